@@ -1,0 +1,20 @@
+# The README's two commands: `make jam` and `make test`. Both create .venv if missing.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+.PHONY: install jam test bench
+install: $(STAMP)
+
+jam: $(STAMP)
+	$(BIN)/jamjax jam --out out/default_jam.json
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
