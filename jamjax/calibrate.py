@@ -41,9 +41,12 @@ from jamjax.stats import EQN13_PAPER_EXPONENT, EQN13_TERMS, PAPER_EQN13
 
 __all__ = [
     "RESIDUAL_TOL", "MU_GRID", "ADAM_STEPS", "ADAM_LR", "NEWTON_STEPS", "MU_SUPPORTED_MAX", "DATA_RANGES",
+    "UNCERTAINTY_METHODS", "bootstrap_thetas",
     "Eqn13Coefficients", "paper_coefficients", "refit_coefficients", "get_coefficients",
     "phi_eqn13", "dphi_dmu", "phi_range", "solve_mu", "Calibration", "calibrate",
-    "load_morphology_json", "resolve_descriptors", "calibrate_report", "format_report", "ClosedLoopResult", "closed_loop",
+    "load_morphology_json", "resolve_descriptors", "calibrate_report", "format_report",
+    "JamOutcome", "as_outcome", "JamFunction", "sphere_jam_function", "library_jam_function", "ClosedLoopResult",
+    "closed_loop", "verify",
 ]
 
 #: Required |phi(mu) - target| for a solve to count as converged.
@@ -169,6 +172,61 @@ def get_coefficients(which: str | Eqn13Coefficients) -> Eqn13Coefficients:
     if which == "refit":
         return refit_coefficients()
     raise ValueError(f"coefficients must be 'paper' or 'refit', got {which!r}")
+
+
+#: Uncertainty methods accepted by :func:`calibrate`.
+UNCERTAINTY_METHODS: tuple[str, ...] = ("delta", "sample", "bootstrap", "none")
+#: Log grid on which :func:`bootstrap_thetas` profiles the exponent c of each resample.
+BOOT_EXPONENT_GRID: np.ndarray = np.logspace(-2, 2, 121)
+
+
+@functools.lru_cache(maxsize=8)
+def _bootstrap_cached(n_boot: int, seed: int) -> np.ndarray:
+    from jamjax.dataset import load_dataset
+    from jamjax.stats import eqn13_design
+
+    df = load_dataset()
+    S, RD, RH, mu = (df[k].to_numpy(float) for k in ("sphericity", "roundness", "roughness", "mu"))
+    y = df["phi_j"].to_numpy(float)
+    n = len(y)
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, n, size=(n_boot, n))
+    best_rss = np.full(n_boot, np.inf)
+    best = np.full((n_boot, 9), np.nan)
+    yb = y[idx]  # (B, n)
+    for c in BOOT_EXPONENT_GRID:
+        Xb = eqn13_design(S, RD, RH, mu, c)[idx]  # (B, n, 8)
+        Q, R = np.linalg.qr(Xb)
+        diag = np.abs(np.diagonal(R, axis1=1, axis2=2))
+        ok = np.all(diag > 1e-10 * np.abs(Xb).max(axis=(1, 2))[:, None], axis=1)
+        qty = np.einsum("bnp,bn->bp", Q, yb)
+        beta = np.linalg.solve(np.where(ok[:, None, None], R, np.eye(8)), qty[..., None])[..., 0]
+        rss = np.sum((yb - np.einsum("bnp,bp->bn", Xb, beta)) ** 2, axis=1)
+        better = ok & (rss < best_rss)
+        best_rss = np.where(better, rss, best_rss)
+        best[better, :8] = beta[better]
+        best[better, 8] = c
+    return best[np.all(np.isfinite(best), axis=1)]
+
+
+def bootstrap_thetas(n_boot: int = 500, seed: int = 0) -> np.ndarray:
+    """Case-resampling bootstrap of eqn (13) on the shipped 71 rows.
+
+    Each resample (71 rows drawn with replacement) is refitted by OLS on a log grid of the exponent c
+    (:data:`BOOT_EXPONENT_GRID`, 1e-2..1e2, the c with the least RSS is kept; batched QR). Rank-deficient
+    resamples are dropped. Cached per (n_boot, seed).
+
+    Returns
+    -------
+    ndarray, shape (m, 9), m <= n_boot
+        Coefficients in :data:`jamjax.stats.EQN13_TERMS` order, then c.
+    """
+    if int(n_boot) != n_boot or n_boot < 10:
+        raise ValueError(f"n_boot must be an integer >= 10, got {n_boot}")
+    out = _bootstrap_cached(int(n_boot), int(seed)).copy()
+    if len(out) < 10:
+        raise ValueError("fewer than 10 bootstrap resamples had a full-rank design")
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -358,8 +416,17 @@ def solve_mu(sphericity, roundness, roughness, target_phi,
     """
     s, rd, rh, t = _validate_inputs(sphericity, roundness, roughness, target_phi)
     co = get_coefficients(coefficients)
+    n = len(s)
+    s, rd, rh, t = (_pad(a) for a in (s, rd, rh, t))
     out = _solve_batch(jnp.asarray(co.theta), jnp.asarray(s), jnp.asarray(rd), jnp.asarray(rh), jnp.asarray(t))
-    return {k: np.asarray(v) for k, v in out.items()}
+    return {k: np.asarray(v)[:n] for k, v in out.items()}
+
+
+def _pad(a: np.ndarray, minimum: int = 8) -> np.ndarray:
+    """Pad axis 0 to the next power of two (>= minimum) by repeating the last entry, so that jit compiles
+    once per size bucket instead of once per batch size (the padded results are discarded)."""
+    m = max(minimum, 1 << max(len(a) - 1, 0).bit_length())
+    return np.concatenate([a, np.repeat(a[-1:], m - len(a), axis=0)]) if m > len(a) else a
 
 
 def _delta_std(theta, cov, s, rd, rh, mu, target_std):
@@ -447,9 +514,12 @@ def calibrate(sphericity, roundness, roughness, target_phi, coefficients: str | 
     uncertainty : {"delta", "sample", "none"}
         ``"delta"``: first-order propagation of the coefficient covariance (9x9, exponent included);
         ``"sample"``: draw ``n_samples`` coefficient vectors from N(theta, cov) (seeded), re-solve each
-        (vmapped) and take the std of the reachable solutions (``samples`` reports how many).
+        (vmapped) and take the std of the reachable solutions (``samples`` reports how many);
+        ``"bootstrap"``: refit eqn (13) (exponent profiled) on ``n_samples`` resamplings of the 71 rows
+        (:func:`bootstrap_thetas`) and re-solve with each — no normality assumption (the residuals of
+        eqn (13) fail Jarque-Bera and Shapiro-Wilk, see docs/calibration.md).
     n_samples, seed : int
-        For ``"sample"``.
+        For ``"sample"`` and ``"bootstrap"``.
     target_std : float
         1-sigma uncertainty of the target phi_J itself (e.g. scatter over realizations), added in
         quadrature: var(mu) += (target_std / |dphi/dmu|)^2.
@@ -458,11 +528,11 @@ def calibrate(sphericity, roundness, roughness, target_phi, coefficients: str | 
     -------
     list of :class:`Calibration`, length n.
     """
-    if uncertainty not in ("delta", "sample", "none"):
-        raise ValueError(f"uncertainty must be 'delta', 'sample' or 'none', got {uncertainty!r}")
+    if uncertainty not in UNCERTAINTY_METHODS:
+        raise ValueError(f"uncertainty must be one of {UNCERTAINTY_METHODS}, got {uncertainty!r}")
     if not (math.isfinite(target_std) and target_std >= 0):
         raise ValueError(f"target_std must be a finite number >= 0, got {target_std}")
-    if uncertainty == "sample" and (int(n_samples) != n_samples or n_samples < 10):
+    if uncertainty in ("sample", "bootstrap") and (int(n_samples) != n_samples or n_samples < 10):
         raise ValueError(f"n_samples must be an integer >= 10, got {n_samples}")
     s, rd, rh, t = _validate_inputs(sphericity, roundness, roughness, target_phi)
     co = get_coefficients(coefficients)
@@ -474,20 +544,29 @@ def calibrate(sphericity, roundness, roughness, target_phi, coefficients: str | 
     if uncertainty == "delta":
         std = _delta_std(jnp.asarray(co.theta), co.cov, jnp.asarray(s), jnp.asarray(rd), jnp.asarray(rh),
                          jnp.asarray(mu_safe), target_std)
-    elif uncertainty == "sample":
+    elif uncertainty in ("sample", "bootstrap"):
         rng = np.random.default_rng(seed)
-        thetas = rng.multivariate_normal(co.theta, co.cov, size=int(n_samples), method="eigh")
+        if uncertainty == "sample":
+            thetas = rng.multivariate_normal(co.theta, co.cov, size=int(n_samples), method="eigh")
+        else:
+            boot = bootstrap_thetas(int(n_samples), seed=seed)
+            # refit: the bootstrap refits themselves; paper: the refit's bootstrap deviations around the
+            # printed coefficients (the paper publishes nothing to resample)
+            thetas = boot if co.name == "refit" else co.theta + (boot - refit_coefficients().theta)
         thetas[:, 8] = np.maximum(thetas[:, 8], 1e-6)  # the exponent must stay positive
         for k in range(len(s)):
             if not ok[k]:
                 continue
-            tk = t[k] + (rng.normal(0, target_std, int(n_samples)) if target_std > 0 else 0.0)
-            tk = np.broadcast_to(tk, (int(n_samples),))
-            r = _solve_samples(jnp.asarray(thetas), s[k], rd[k], rh[k], jnp.asarray(tk))
+            tk = t[k] + (rng.normal(0, target_std, len(thetas)) if target_std > 0 else 0.0)
+            tk = np.broadcast_to(tk, (len(thetas),))
+            m = len(thetas)
+            r = _solve_samples(jnp.asarray(_pad(thetas)), s[k], rd[k], rh[k], jnp.asarray(_pad(np.asarray(tk))))
+            r = {key: np.asarray(v)[:m] for key, v in r.items()}
             good = np.asarray(r["reachable"] & r["converged"])
             mus = np.asarray(r["mu"])[good]
             std[k] = float(np.std(mus, ddof=1)) if mus.size > 1 else np.inf
-            sample_info[k] = {"n": int(n_samples), "n_reachable": int(good.sum()), "seed": int(seed),
+            sample_info[k] = {"method": uncertainty, "n": int(len(thetas)), "n_reachable": int(good.sum()),
+                              "seed": int(seed),
                               "mu_mean": float(mus.mean()) if mus.size else None,
                               "mu_p16_p84": np.percentile(mus, [16, 84]).tolist() if mus.size else None}
     out = []
@@ -622,6 +701,128 @@ def format_report(rep: Mapping) -> str:
 # Closed loop against a simulator
 # ---------------------------------------------------------------------------------------------------
 @dataclass
+class JamOutcome:
+    """phi_J measured by one simulator call at one mu (what :func:`closed_loop` needs from a jam function).
+
+    Attributes
+    ----------
+    phi : float
+        Mean phi_J over the converged realizations.
+    phi_std : float or None
+        Sample std over those realizations (None for a single one or when the simulator gives no spread).
+    n_converged, n_total : int
+        Realizations that jammed, and realizations run.
+    details : dict
+        Whatever the simulator reports (e.g. ``JamResult.to_dict()``), passed through to the report.
+    """
+
+    phi: float
+    phi_std: float | None = None
+    n_converged: int = 1
+    n_total: int = 1
+    details: dict = field(default_factory=dict)
+
+
+def as_outcome(x, mu: float = float("nan")) -> JamOutcome:
+    """Normalise a jam function's return value to a :class:`JamOutcome`.
+
+    Accepts a :class:`JamOutcome`, a number (phi_J), a mapping with ``phi_J`` (list or number) and optional
+    ``converged``, or an object with ``.phi_J`` and ``.converged`` attributes (the engine's ``JamResult``).
+    Realizations that did not converge are left out of the mean.
+
+    Raises
+    ------
+    ValueError
+        Non-numeric or non-finite phi_J, or no realization converged.
+    """
+    if isinstance(x, JamOutcome):
+        out = x
+    elif isinstance(x, (int, float, np.floating, np.integer)) and not isinstance(x, bool):
+        out = JamOutcome(float(x))
+    else:
+        if isinstance(x, Mapping):
+            phis, conv, det = x.get("phi_J"), x.get("converged"), dict(x)
+        elif hasattr(x, "phi_J"):
+            phis, conv = x.phi_J, getattr(x, "converged", None)
+            det = x.to_dict() if hasattr(x, "to_dict") else {}
+        else:
+            raise ValueError(f"jam function at mu = {mu:g} returned {type(x).__name__}, not phi_J / JamResult")
+        try:
+            phis = np.atleast_1d(np.asarray(phis, dtype=float))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"jam function at mu = {mu:g} returned a non-numeric phi_J {phis!r}") from exc
+        conv = np.ones(phis.shape, bool) if conv is None else np.atleast_1d(np.asarray(conv, dtype=bool))
+        if conv.shape != phis.shape:
+            raise ValueError(f"phi_J and converged have different shapes {phis.shape}, {conv.shape}")
+        good = phis[conv]
+        if good.size == 0:
+            raise ValueError(f"no realization jammed at mu = {mu:g} ({phis.size} run): cannot measure phi_J")
+        out = JamOutcome(float(good.mean()), float(good.std(ddof=1)) if good.size > 1 else None,
+                         int(good.size), int(phis.size), _clean(det))
+    if not math.isfinite(out.phi):
+        raise ValueError(f"jam function at mu = {mu:g} returned a non-finite phi_J {out.phi}")
+    return out
+
+
+JamFunction = Callable[[float], object]
+"""A jam function maps mu to phi_J: a float, a ``JamResult``-like object or a :class:`JamOutcome`."""
+
+
+def sphere_jam_function(n: int = 200, realizations: int = 2, seed: int = 0, jam: Callable | None = None,
+                        scene_factory: Callable | None = None, **scene_kw) -> JamFunction:
+    """Jam function for monodisperse frictional spheres with the engine (:mod:`jamjax.compress`).
+
+    ``f(mu)`` builds ``Scene(n=n, mu=mu, seed=seed, **scene_kw)`` and returns
+    ``jam(scene, realizations=realizations)`` (a ``JamResult``; :func:`as_outcome` averages its converged
+    realizations). The same seed is used at every mu (common random numbers), so differences between
+    iterations are due to mu, not to the initial insertion.
+
+    ``jam`` / ``scene_factory`` default to the engine's ``jamjax.compress.jam`` / ``jamjax.scene.Scene``
+    (imported on first call); pass others for tests. Grain libraries (clumps) will get a sibling of this
+    function with the same signature f(mu) -> JamResult; :func:`closed_loop` and ``jamjax calibrate
+    --verify`` take any such callable.
+    """
+    if int(n) != n or n < 2:
+        raise ValueError(f"n must be an integer >= 2, got {n}")
+    if int(realizations) != realizations or realizations < 1:
+        raise ValueError(f"realizations must be an integer >= 1, got {realizations}")
+
+    def f(mu: float):
+        nonlocal jam, scene_factory
+        if jam is None or scene_factory is None:
+            try:
+                from jamjax.compress import jam as _jam
+                from jamjax.scene import Scene as _Scene
+            except ImportError as exc:  # engine not installed / not committed yet
+                raise ValueError(f"the jamming engine is not available: {exc}") from exc
+            jam = jam or _jam
+            scene_factory = scene_factory or _Scene
+        return jam(scene_factory(n=int(n), mu=float(mu), seed=int(seed), **scene_kw), realizations=int(realizations))
+
+    f.description = f"monodisperse spheres, n = {n}, {realizations} realizations, seed {seed}"  # type: ignore[attr-defined]
+    return f
+
+
+def library_jam_function(library: str | os.PathLike, **kw) -> JamFunction:
+    """Jam function for a grain library (clumps). Not available yet: the engine has no clump support.
+
+    Raises
+    ------
+    ValueError
+        Always, until ``jamjax.clumps`` provides a library jam; the CLI reports it as a bad parameter.
+    """
+    try:
+        from jamjax import clumps  # noqa: F401
+    except ImportError:
+        raise ValueError(f"cannot verify with grain library {str(library)!r}: jamjax has no clump engine yet "
+                         "(jamjax.clumps); use --verify without --library to check against spheres") from None
+    fn = getattr(clumps, "library_jam_function", None)
+    if fn is None:
+        raise ValueError("jamjax.clumps has no library_jam_function(library, **kw) -> f(mu) yet")
+    return fn(library, **kw)
+
+
+@dataclass
 class ClosedLoopResult:
     """Outcome of :func:`closed_loop`.
 
@@ -631,45 +832,56 @@ class ClosedLoopResult:
         Best evaluated friction and its simulated phi_J (smallest |phi - target| seen).
     converged : bool
         |phi - target| <= tol.
+    target, tol : float
     iterations : list of dict
-        Every simulator call: ``iteration``, ``mu``, ``phi``, ``residual`` (phi - target), ``clipped``.
+        Every simulator call: ``iteration``, ``mu``, ``phi``, ``phi_std``, ``n_converged``, ``n_total``,
+        ``residual`` (phi - target), ``step`` (how mu was chosen: start, secant, bisection, clipped).
     message : str
         Why the loop stopped.
+    warnings : list of str
     """
 
     mu: float
     phi: float
     converged: bool
+    target: float
+    tol: float
     iterations: list
     message: str
+    warnings: list = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return _clean(asdict(self))
 
 
-def closed_loop(simulate_phi: Callable[[float], float], target: float, mu0: float, tol: float = 2e-3,
-                mu1: float | None = None, max_iter: int = 12, mu_max: float = 10.0) -> ClosedLoopResult:
-    """Refine mu against a simulator by a secant iteration on f(mu) = simulate_phi(mu) - target.
+def closed_loop(simulate_phi: JamFunction, target: float, mu0: float, tol: float = 2e-3,
+                mu1: float | None = None, max_iter: int = 12, mu_max: float = 10.0,
+                callback: Callable[[dict], None] | None = None) -> ClosedLoopResult:
+    """Refine mu against a simulator: safeguarded secant on f(mu) = phi_sim(mu) - target.
 
-    Typical use: ``mu0`` from :func:`calibrate` (eqn 13), ``simulate_phi`` a jamming run returning the mean
-    phi_J over realizations. Choose ``tol`` at or above the simulator's realization scatter (the paper's
-    standard deviations are 0.001-0.018): a secant on noise below that does not converge.
+    Plain secant steps; once two evaluations bracket the target (opposite signs of f), any step that
+    leaves the bracket is replaced by bisection, so for a monotone phi(mu) the loop cannot diverge.
+    Iterates are clipped to [0, mu_max]; if the clipped point was already evaluated, the target lies
+    beyond that end and the loop stops (unreachable over [0, mu_max]).
+
+    Typical use: ``mu0`` from :func:`calibrate` (eqn 13), ``simulate_phi`` from
+    :func:`sphere_jam_function`. Choose ``tol`` at or above the simulator's realization scatter (the paper's
+    standard deviations are 0.001-0.018): chasing noise below that does not converge. A warning is added
+    when the standard error of a simulated mean exceeds ``tol``.
 
     Parameters
     ----------
-    simulate_phi : callable float -> float
-        Returns phi_J at friction mu (must be finite).
+    simulate_phi : callable float -> phi_J (float, JamResult-like or :class:`JamOutcome`)
     target : float in (0, 1)
-    mu0 : float >= 0
-        Starting friction.
+    mu0 : float in [0, mu_max]
     tol : float > 0
-        Stop when |phi - target| <= tol.
     mu1 : float, optional
-        Second starting point; default ``mu0 + max(0.05, 0.25 mu0)`` (clipped to ``mu_max``).
+        Second point; default ``mu0 + max(0.05, 0.25 mu0)`` (or below mu0 if that exceeds mu_max).
     max_iter : int >= 2
         Maximum number of simulator calls.
-    mu_max : float
-        Upper bound on mu (iterates are clipped to [0, mu_max]).
+    mu_max : float > 0
+    callback : callable(dict), optional
+        Called with each iteration record as soon as it is measured (for progress output).
 
     Returns
     -------
@@ -678,68 +890,142 @@ def closed_loop(simulate_phi: Callable[[float], float], target: float, mu0: floa
     Raises
     ------
     ValueError
-        Bad arguments, or the simulator returning a non-finite value.
+        Bad arguments, or the simulator returning a non-finite value / no converged realization.
     """
     if not callable(simulate_phi):
         raise ValueError("simulate_phi must be a callable mu -> phi_J")
     for nme, v in (("target", target), ("mu0", mu0), ("tol", tol), ("mu_max", mu_max)):
-        if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v)):
+        if isinstance(v, bool) or not (isinstance(v, (int, float, np.floating)) and math.isfinite(v)):
             raise ValueError(f"{nme} must be a finite number, got {v!r}")
     if not 0 < target < 1:
         raise ValueError(f"target must lie in (0, 1), got {target}")
     if tol <= 0:
         raise ValueError(f"tol must be > 0, got {tol}")
+    if mu_max <= 0:
+        raise ValueError(f"mu_max must be > 0, got {mu_max}")
     if not 0 <= mu0 <= mu_max:
         raise ValueError(f"mu0 must lie in [0, mu_max = {mu_max}], got {mu0}")
     if int(max_iter) != max_iter or max_iter < 2:
         raise ValueError(f"max_iter must be an integer >= 2, got {max_iter}")
     if mu1 is None:
-        mu1 = min(mu0 + max(0.05, 0.25 * mu0), mu_max)
-        if mu1 == mu0:
-            mu1 = mu0 - max(0.05, 0.25 * mu0)
-    if not (math.isfinite(mu1) and 0 <= mu1 <= mu_max) or mu1 == mu0:
+        mu1 = mu0 + max(0.05, 0.25 * mu0)
+        if mu1 > mu_max:
+            mu1 = max(mu0 - max(0.05, 0.25 * mu0), 0.0)
+    if not (isinstance(mu1, (int, float, np.floating)) and math.isfinite(mu1) and 0 <= mu1 <= mu_max) \
+            or mu1 == mu0:
         raise ValueError(f"mu1 must be a finite number in [0, {mu_max}] different from mu0, got {mu1}")
 
     its: list[dict] = []
+    warns: list[str] = []
 
-    def evaluate(mu: float, clipped: bool) -> float:
-        phi = simulate_phi(float(mu))
-        try:
-            phi = float(phi)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"simulate_phi({mu:g}) returned {phi!r}, not a number") from exc
-        if not math.isfinite(phi):
-            raise ValueError(f"simulate_phi({mu:g}) returned a non-finite value {phi}")
-        its.append({"iteration": len(its), "mu": float(mu), "phi": phi, "residual": phi - target,
-                    "clipped": bool(clipped)})
-        return phi - target
+    def evaluate(mu: float, step: str) -> float:
+        o = as_outcome(simulate_phi(float(mu)), float(mu))
+        rec = {"iteration": len(its), "mu": float(mu), "phi": o.phi, "phi_std": o.phi_std,
+               "n_converged": o.n_converged, "n_total": o.n_total, "residual": o.phi - target, "step": step}
+        its.append(rec)
+        if o.phi_std is not None and o.phi_std / math.sqrt(o.n_converged) > tol and not warns:
+            warns.append(f"standard error of simulated phi_J ({o.phi_std / math.sqrt(o.n_converged):.2g} at "
+                         f"mu = {mu:g}) exceeds tol = {tol:g}: use more realizations/particles or a larger tol")
+        if callback is not None:
+            callback(dict(rec))
+        return o.phi - target
 
     def done(msg: str, conv: bool) -> ClosedLoopResult:
         best = min(its, key=lambda r: abs(r["residual"]))
-        return ClosedLoopResult(best["mu"], best["phi"], conv, its, msg)
+        return ClosedLoopResult(best["mu"], best["phi"], conv, float(target), float(tol), its, msg, warns)
 
-    f0 = evaluate(mu0, False)
+    f0 = evaluate(mu0, "start")
     if abs(f0) <= tol:
         return done(f"converged at the starting mu (|phi - target| = {abs(f0):.3g} <= {tol:g})", True)
     x0, x1 = float(mu0), float(mu1)
-    f1 = evaluate(x1, False)
+    f1 = evaluate(x1, "start")
     while True:
         if abs(f1) <= tol:
             return done(f"converged after {len(its)} simulations (|phi - target| = {abs(f1):.3g} <= {tol:g})", True)
         if len(its) >= max_iter:
             return done(f"not converged after {max_iter} simulations", False)
+        # tightest bracket among all evaluations
+        pos = [r["mu"] for r in its if r["residual"] > 0]
+        neg = [r["mu"] for r in its if r["residual"] < 0]
+        bracket = None
+        if pos and neg:
+            cands = [(a, b) for a in pos for b in neg]
+            a, b = min(cands, key=lambda ab: abs(ab[0] - ab[1]))
+            bracket = (min(a, b), max(a, b))
         if f1 == f0:
-            return done(f"phi_J did not change between mu = {x0:g} and {x1:g}: the secant is undefined", False)
-        x2 = x1 - f1 * (x1 - x0) / (f1 - f0)
-        clipped = not (0 <= x2 <= mu_max)
-        x2 = min(max(x2, 0.0), mu_max)
-        if clipped and x2 == x1:
-            edge = "0" if x2 == 0 else f"mu_max = {mu_max:g}"
-            return done(f"the target lies beyond mu = {edge}: simulate_phi({x2:g}) = {f1 + target:.4g} "
-                        f"is the closest reachable", False)
+            if bracket is None:
+                return done(f"phi_J did not change between mu = {x0:g} and {x1:g}: the secant is undefined", False)
+            x2, step = 0.5 * sum(bracket), "bisection"
+        else:
+            x2, step = x1 - f1 * (x1 - x0) / (f1 - f0), "secant"
+            if bracket is not None and not bracket[0] < x2 < bracket[1]:
+                x2, step = 0.5 * sum(bracket), "bisection"
+        if not 0 <= x2 <= mu_max:
+            x2, step = min(max(x2, 0.0), mu_max), "clipped"
+            if any(r["mu"] == x2 for r in its):
+                edge = "0" if x2 == 0 else f"mu_max = {mu_max:g}"
+                at = next(r for r in its if r["mu"] == x2)
+                return done(f"the target lies beyond mu = {edge}: phi_J there is {at['phi']:.4g}, the closest "
+                            "reachable", False)
         x0, f0 = x1, f1
         x1 = x2
-        f1 = evaluate(x1, clipped)
+        f1 = evaluate(x1, step)
+
+
+def verify(calibration: "Calibration | Mapping", jam_fn: JamFunction, tol: float = 5e-3, iterate: bool = False,
+           max_iter: int = 8, mu_max: float = 10.0, callback: Callable[[dict], None] | None = None) -> dict:
+    """Closed loop for one calibration: jam at the calibrated mu, and optionally iterate to the target.
+
+    Parameters
+    ----------
+    calibration : :class:`Calibration` or its dict (``calibrate_report``)
+        Must be reachable (have a mu).
+    jam_fn : callable mu -> phi_J / JamResult
+        E.g. :func:`sphere_jam_function` (spheres now) or :func:`library_jam_function` (clumps later).
+    tol : float
+        Tolerance on |phi_sim - target| (used for the ``within_tol`` flag and by the iteration).
+    iterate : bool
+        False: one simulation at the calibrated mu. True: :func:`closed_loop` from there.
+
+    Returns
+    -------
+    dict with ``mu_eqn13``, ``phi_sim`` (at the eqn 13 mu), ``phi_sim_std``, ``within_tol``, ``iterations``
+    (every simulation) and, when iterating, ``mu_sim`` (the mu found against the simulator), ``converged``,
+    ``message``, ``warnings``.
+    """
+    d = calibration.to_dict() if hasattr(calibration, "to_dict") else dict(calibration)
+    if not d.get("reachable") or d.get("mu") is None:
+        raise ValueError("cannot verify: the target is not reachable by eqn (13), so there is no mu to simulate")
+    target = float(d["target_phi"])
+    mu0 = float(d["mu"])
+    if not tol > 0:
+        raise ValueError(f"tol must be > 0, got {tol}")
+    if iterate:
+        cl = closed_loop(jam_fn, target, min(mu0, mu_max), tol=tol, max_iter=max_iter, mu_max=mu_max,
+                         callback=callback)
+        first = cl.iterations[0]
+        out = {"mu_eqn13": mu0, "phi_sim": first["phi"], "phi_sim_std": first["phi_std"],
+               "within_tol": bool(abs(first["residual"]) <= tol), "tol": tol, "target_phi": target,
+               "mu_sim": cl.mu, "phi_sim_at_mu_sim": cl.phi, "converged": cl.converged, "message": cl.message,
+               "iterations": cl.iterations, "warnings": cl.warnings}
+    else:
+        o = as_outcome(jam_fn(mu0), mu0)
+        rec = {"iteration": 0, "mu": mu0, "phi": o.phi, "phi_std": o.phi_std, "n_converged": o.n_converged,
+               "n_total": o.n_total, "residual": o.phi - target, "step": "start"}
+        if callback is not None:
+            callback(dict(rec))
+        out = {"mu_eqn13": mu0, "phi_sim": o.phi, "phi_sim_std": o.phi_std,
+               "within_tol": bool(abs(o.phi - target) <= tol), "tol": tol, "target_phi": target,
+               "iterations": [rec], "warnings": []}
+    desc = getattr(jam_fn, "description", None)
+    if desc:
+        out["simulator"] = desc
+    dsc = d.get("descriptors", {})
+    if desc and desc.startswith("monodisperse spheres") and dsc and \
+            (dsc.get("sphericity") != 1.0 or dsc.get("roughness") != 0.0):
+        out["warnings"].append("the simulation used spheres (chi_S = 1, chi_RH = 0), not grains with the given "
+                               "descriptors: it checks the spheres' phi_J(mu), not this grain type")
+    return _clean(out)
 
 
 def resolve_descriptors(sphericity: float | None = None, roundness: float | None = None,
