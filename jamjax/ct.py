@@ -640,3 +640,93 @@ def segment_stack(
         step("done")
     return Segmentation(envelopes=envelopes, voxel_size_um=vox, threshold=t, n_markers=len(coords),
                         n_border=n_border, n_small=n_small, labels=labels, params=params)
+
+
+# ------------------------------------------------------------------------------------------------
+# CT stack -> PSD-matched envelope library (Sections 3.1 and 3.5)
+# ------------------------------------------------------------------------------------------------
+def envelope_library(
+    segmentation: Segmentation,
+    reference,
+    out_dir: str | Path,
+    *,
+    basis: str = "mass",
+    target_rmse: float | None = None,
+    sample_size: int | None = None,
+    sample_trials: int = 1000,
+    n_directions: int | None = None,
+    seed: int = 0,
+    min_grains: int = 10,
+    extra_curves: dict | None = None,
+) -> dict:
+    """Sizes (eqn 4), greedy PSD match and 30-grain check of segmented envelopes; writes the outputs.
+
+    Writes to ``out_dir``: ``envelopes_all.npz`` (every kept envelope), ``envelopes_selected.npz``
+    (the PSD-matched subset, the input of the clumps stage's carving), ``psd.png`` (Fig. 1-like),
+    ``library.json`` (the report returned here).
+
+    Carving the selected envelopes into BPM grains (``jamjax.grains.build_grain`` at d_sp = 0.100 and
+    0.083) belongs to the clumps stage; ``report["bpm_library"]`` says whether it is available.
+
+    Parameters
+    ----------
+    segmentation : Segmentation
+    reference : jamjax.psd.ExperimentalPSD
+        Target PSD (e.g. the laboratory curve read with :func:`jamjax.psd.read_psd_csv`).
+    basis : "mass" or "number"
+        Basis of the library's cumulative curve.
+    target_rmse, sample_size : float, int
+        Defaults: the paper's 3 % and 30 grains (5 % check).
+    min_grains : int
+        The greedy removal keeps at least this many grains (capped at n - 1); samples are drawn with
+        replacement, so a library may be smaller than ``sample_size``.
+    """
+    from jamjax import psd as _psd
+
+    envs = segmentation.envelopes
+    if len(envs) < 2:
+        raise ValueError(f"only {len(envs)} grain(s) segmented: need at least 2 for a PSD")
+    target_rmse = _psd.PAPER_TARGET_RMSE if target_rmse is None else float(target_rmse)
+    sample_size = _psd.PAPER_SAMPLE_SIZE if sample_size is None else int(sample_size)
+    ndir = _psd.DEFAULT_N_DIRECTIONS if n_directions is None else int(n_directions)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    sizes = [_psd.envelope_grain_size(e, ndir) for e in envs]
+    d_g = np.array([s.d_g_um for s in sizes])
+    match = _psd.greedy_psd_match(d_g, reference, target_rmse=target_rmse, basis=basis,
+                                  min_grains=max(1, min(int(min_grains), len(d_g) - 1)))
+    kept = match.kept
+    check = _psd.sampling_check(d_g[kept], reference, n=sample_size, trials=sample_trials, basis=basis,
+                                seed=seed)
+    save_envelopes(out / "envelopes_all.npz", envs)
+    save_envelopes(out / "envelopes_selected.npz", [envs[i] for i in kept])
+    curves = {"all envelopes": d_g, "PSD-matched": d_g[kept]}
+    curves.update(extra_curves or {})
+    _psd.plot_psd(out / "psd.png", [reference], curves, basis=basis,
+                  title="PSD: reference vs CT envelopes (eqn 4)")
+    try:
+        import jamjax.grains  # noqa: F401
+
+        bpm = "available: carve envelopes_selected.npz with jamjax.grains.build_grain"
+    except ImportError:
+        bpm = "pending: jamjax.grains (clumps stage) is not available yet"
+    kept_set = set(kept.tolist())
+    report = {
+        "n_envelopes": len(envs), "n_selected": int(len(kept)), "voxel_size_um": segmentation.voxel_size_um,
+        "basis": basis, "reference": reference.name,
+        "rmse_initial_pct": match.rmse_initial, "rmse_final_pct": match.rmse, "target_rmse_pct": target_rmse,
+        "converged": match.converged,
+        "sampling_check": check.summary(),
+        "selected_index": kept.tolist(),
+        "grains": [{"label": e.label, "origin": list(e.origin), "d_g_um": s.d_g_um, "d_2d_um": s.d_2d_um,
+                    "feret_um": s.feret_um, "d_eq_um": s.d_eq_um, "selected": i in kept_set}
+                   for i, (e, s) in enumerate(zip(envs, sizes))],
+        "segmentation": {k: v for k, v in segmentation.summary().items() if k != "equivalent_diameter_um"},
+        "bpm_library": bpm,
+        "files": {"envelopes_all": str(out / "envelopes_all.npz"),
+                  "envelopes_selected": str(out / "envelopes_selected.npz"), "psd_plot": str(out / "psd.png")},
+    }
+    import json
+
+    (out / "library.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
+    return report
