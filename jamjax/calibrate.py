@@ -14,12 +14,15 @@ The reachable range over mu in [0, inf) follows in closed form from that structu
 3. safeguarded Newton steps on mu inside the bracket until |phi(mu) - target| < :data:`RESIDUAL_TOL`.
 
 Uncertainty on mu comes from the eqn (13) fit (:func:`jamjax.stats.fit_eqn13`): the delta method with the
-coefficient covariance (default), or by sampling coefficients from a normal with that covariance and
-re-solving. The paper publishes no covariance, so for ``coefficients="paper"`` the refit's covariance
-(same 8 terms, same 71 rows) is used — say so when quoting it.
+coefficient covariance (default), by sampling coefficients from a normal with that covariance, or by a
+case-resampling bootstrap of the 71 rows (:func:`bootstrap_thetas`), re-solving for each draw. The paper
+publishes no covariance, so for ``coefficients="paper"`` the refit's covariance / bootstrap spread (same 8
+terms, same 71 rows) is used — say so when quoting it.
 
-:func:`closed_loop` refines mu against a real simulator by a secant iteration (the engine wiring is
-separate: it takes any ``simulate_phi(mu) -> phi_J`` callable).
+Closed loop: :func:`verify` jams at the calibrated mu with a *jam function* ``f(mu) -> JamResult``
+(:func:`sphere_jam_function` wraps the engine's ``jam(Scene(...))`` for spheres; grain libraries will plug
+in through :func:`library_jam_function`) and, with ``iterate=True``, refines mu by :func:`closed_loop`
+(safeguarded secant) until the simulated phi_J is within a tolerance of the target.
 """
 from __future__ import annotations
 
