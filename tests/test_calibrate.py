@@ -313,3 +313,45 @@ def test_cli_verify_iterate_with_fake_engine(monkeypatch):
     r = runner.invoke(app, ["calibrate", "--sphericity", "1", "--roundness", "1", "--roughness", "0",
                             "--target-phi", "0.58", "--verify"])
     assert r.exit_code == 0 and "sim 0: mu = " in r.output and "verify: phi_J at the eqn (13) mu" in r.output
+
+
+# ------------------------------------------------------------------ scripts
+def _load_script(name):
+    import importlib.util
+    from pathlib import Path
+
+    p = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, p)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_regression_report_script_reports_computed_values(tmp_path, capsys):
+    mod = _load_script("regression_report")
+    j, t = tmp_path / "r.json", tmp_path / "r.txt"
+    assert mod.main(["--json", str(j), "--text", str(t), "--no-figures"]) == 0
+    rep = json.loads(j.read_text())
+    txt = t.read_text()
+    assert rep["eqn13_fixed"]["rsquared"] == pytest.approx(0.92730, abs=2e-4)  # hand-checked, see above
+    assert "claimed 0.943" in txt and f"printed {rep['eqn13_fixed']['paper']['r2_on_rows']:.3f}" in txt
+    loo = rep["report_extra"]["eqn10_loo"]
+    assert loo["dropped_row"]["sphericity"] == 0.667 and loo["r2_printed"] > 0.95 and loo["n"] == 20
+    assert {r["source"] for r in rep["report_extra"]["per_source"]} == {
+        "this_work", "donev_2004", "farrell_2010", "silbert_2010", "clemmer_2024"}
+
+
+def test_calibrate_mu_table_script(tmp_path):
+    mod = _load_script("calibrate_mu")
+    csv = tmp_path / "g.csv"
+    csv.write_text("name,sphericity,roundness,roughness,target_phi\na,0.9,0.8,0.03,0.55\nb,0.9,0.8,0.03,0.7\n")
+    out = tmp_path / "o.json"
+    assert mod.main(["table", str(csv), "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    assert [r["name"] for r in rows] == ["a", "b"]
+    assert rows[0]["reachable"] and rows[0]["phi_pred"] == pytest.approx(0.55, abs=1e-6)
+    assert not rows[1]["reachable"] and rows[1]["mu"] is None
+    bad = tmp_path / "bad.csv"
+    bad.write_text("sphericity,roundness\n0.9,0.8\n")
+    with pytest.raises(SystemExit):
+        mod.main(["table", str(bad)])
