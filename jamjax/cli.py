@@ -11,9 +11,145 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="jamjax: jam granular packings, measure grain morphology, calibrate friction.")
 
 # --- engine: jam (owner: engine) -------------------------------------------------------------
+@app.command("jam")
+def jam_cmd(
+    n: int | None = typer.Option(None, "--n", help="Number of spheres (default scene: 500)."),
+    mu: float | None = typer.Option(None, "--mu", help="Friction coefficient (default scene: 0.2)."),
+    realizations: int | None = typer.Option(None, "--realizations", "-r", help="Realizations, vmapped (default 2)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the random insertions."),
+    rate: float | None = typer.Option(None, "--rate", help="Max strain per increment (paper 1e-6; default scene 2e-5)."),
+    phi_init: float | None = typer.Option(None, "--phi-init", help="Packing fraction of the dilute start (paper 0.1)."),
+    p_target: float = typer.Option(1e-5, "--p-target", help="Target isostatic pressure p/E."),
+    dtype: str = typer.Option("float64", "--dtype", help="float64 | float32."),
+    max_steps: int = typer.Option(2_000_000, "--max-steps", help="Step budget; exhausted -> 'not jammed'."),
+    paper: bool = typer.Option(False, "--paper", help="The paper's protocol: phi_init 0.1, rate 1e-6 (slow)."),
+    library: str | None = typer.Option(None, "--library", help="Grain library (.npz) to jam as rigid clumps."),
+    grains: int = typer.Option(50, "--grains", help="Grains per realization with --library."),
+    out: str | None = typer.Option(None, "--out", help="Write the result JSON here."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    json_out: bool = typer.Option(False, "--json", help="Print the JSON instead of the summary."),
+) -> None:
+    """Compress dilute random packings isostatically to p/E and print phi_J (eqn 9)."""
+    import json as _json
+    from pathlib import Path as _Path
+
+    from jamjax.scene import DEFAULT_SCENE
+
+    d = dict(DEFAULT_SCENE)
+    if paper:
+        d.update(n=1000, phi_init=0.1, rate=1e-6, realizations=3)
+    for key, val in (("n", n), ("mu", mu), ("realizations", realizations), ("rate", rate), ("phi_init", phi_init)):
+        if val is not None:
+            d[key] = val
+    R = int(d.pop("realizations"))
+    try:
+        if library is not None:
+            from jamjax.clumps import jam_library
+
+            res = jam_library(library, n_grains=grains, mu=d["mu"], realizations=R, seed=seed, rate=d["rate"],
+                              phi_init=d["phi_init"], p_target=p_target, dtype=dtype, max_steps=max_steps,
+                              progress=progress)
+        else:
+            from jamjax.compress import jam
+            from jamjax.scene import Scene
+
+            scene = Scene(n=int(d["n"]), mu=float(d["mu"]), rate=float(d["rate"]), phi_init=float(d["phi_init"]),
+                          p_target=p_target, seed=seed, dtype=dtype, max_steps=max_steps)
+            res = jam(scene, realizations=R, progress=progress)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    rec = res.to_dict()
+    text = _json.dumps(rec, indent=2)
+    if out is not None:
+        _Path(out).parent.mkdir(parents=True, exist_ok=True)
+        _Path(out).write_text(text + "\n")
+    if json_out:
+        typer.echo(text)
+    else:
+        typer.echo(res.summary())
+        if out is not None:
+            typer.echo(f"result written to {out}")
+    if not all(rec["converged"]):
+        raise typer.Exit(code=2)
 # --- end engine ---------------------------------------------------------------------------------
 
+# --- clumps: grains (owner: grains) ------------------------------------------------------------
+# --- end clumps ---------------------------------------------------------------------------------
+
 # --- morphology: morph (owner: morphology) -------------------------------------------------------
+@app.command("morph")
+def morph_cmd(
+    image: str | None = typer.Argument(None, help="Grain image (PNG/TIFF/JPG, grayscale or binary)."),
+    library: str | None = typer.Option(None, "--library", help="Grain library file (GrainLibrary.load)."),
+    pixel_size: float | None = typer.Option(None, "--pixel-size", help="Image pixel size in um (reports D_2D in um)."),
+    preset: str = typer.Option("paper", "--preset", help="paper | wadell (see docs/morphology.md)."),
+    select: str = typer.Option("single", "--select", help="single | largest | k (k-th largest grain) in an image."),
+    foreground: str = typer.Option("auto", "--foreground", help="auto | dark | bright grain phase in an image."),
+    threshold: float | None = typer.Option(None, "--threshold", help="Gray threshold (default: Otsu)."),
+    px_per_grain: float = typer.Option(900.0, "--px-per-grain", help="Library: px per grain D_2D (paper: ~900)."),
+    px_per_dsp: float | None = typer.Option(None, "--px-per-dsp", help="Library: px per subparticle diameter instead."),
+    orientation: str = typer.Option("pca", "--orientation", help="Library: pca | max_area projection plane."),
+    figure: str | None = typer.Option(None, "--figure", help="Write a Fig. 10-style overlay PNG here."),
+    grain: int = typer.Option(0, "--grain", help="Library: which grain --figure draws."),
+    json_out: bool = typer.Option(False, "--json", help="Print JSON instead of text."),
+    out: str | None = typer.Option(None, "--out", help="Also write the JSON to this file."),
+) -> None:
+    """Sphericity, roundness and roughness (Section 4) of a grain image or of every grain of a library."""
+    import json as _json
+
+    from jamjax import morphology as _m
+
+    if (image is None) == (library is None):
+        raise typer.BadParameter("give exactly one of IMAGE or --library")
+    try:
+        params = _m.MorphologyParams.preset(preset)
+        if library is None:
+            sel: str | int = int(select) if select.lstrip("-").isdigit() else select
+            if isinstance(sel, int) and sel < 0:
+                raise ValueError(f"--select must be single, largest or a rank >= 0, got {select}")
+            res = _m.measure_image(image, pixel_size_um=pixel_size, threshold=threshold,
+                                   foreground=foreground, select=sel, params=params)  # type: ignore[arg-type]
+            rep = res.to_dict()
+            drawn = res
+        else:
+            if pixel_size is not None:
+                raise ValueError("--pixel-size applies to an IMAGE, not to --library")
+            if orientation not in ("pca", "max_area"):
+                raise ValueError(f"--orientation must be pca or max_area, got {orientation!r}")
+            lib = _m.measure_library(_m.load_library(library), px_per_grain=px_per_grain,
+                                     px_per_dsp=px_per_dsp, orientation=orientation,  # type: ignore[arg-type]
+                                     params=params, progress=not json_out)
+            if not (0 <= grain < len(lib.grains)):
+                raise ValueError(f"--grain {grain} is out of range: the library has {len(lib.grains)} grains")
+            rep = lib.to_dict()
+            rep["library"] = library
+            drawn = lib.grains[grain]
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    if figure is not None:
+        from pathlib import Path as _Path
+
+        _Path(figure).parent.mkdir(parents=True, exist_ok=True)
+        _m.plot_morphology(drawn, figure)
+        rep["figure"] = figure
+    text = _json.dumps(rep, indent=2)
+    if out is not None:
+        from pathlib import Path as _Path
+
+        _Path(out).parent.mkdir(parents=True, exist_ok=True)
+        _Path(out).write_text(text + "\n")
+    if json_out:
+        typer.echo(text)
+    elif library is None:
+        typer.echo(f"{image}: sphericity {rep['sphericity']:.4f}  roundness {rep['roundness']:.4f}  "
+                   f"roughness {rep['roughness']:.4f}  D_2D {rep['d2d_px']:.1f} px"
+                   + (f" = {rep['d2d_um']:.1f} um" if rep["d2d_um"] is not None else "")
+                   + ("" if rep["roundness_status"] == "ok" else "  (no corner circle fitted: roundness 0)"))
+    else:
+        mu, sd = rep["mean"], rep["std"]
+        typer.echo(f"{library}: {rep['n_grains']} grains at {rep['px_per_dsp']['mean']:.1f} px/d_sp")
+        for k in ("sphericity", "roundness", "roughness", "d2d_px"):
+            typer.echo(f"  {k:10s} {mu[k]:.4f} +- {sd[k]:.4f}")
 # --- end morphology -----------------------------------------------------------------------------
 
 # --- calibration: calibrate (owner: calibration) -------------------------------------------------

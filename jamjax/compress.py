@@ -202,6 +202,20 @@ class JamResult:
     def phi_J_std(self) -> float:
         return float(np.std(self.phi_J, ddof=1)) if len(self.phi_J) > 1 else 0.0
 
+    def summary(self) -> str:
+        """Human-readable lines: phi_J mean +- std, per-realization outcome, cost."""
+        sc = self.scene
+        lines = [f"phi_J = {self.phi_J_mean:.4f} +- {self.phi_J_std:.4f}  "
+                 f"({len(self.phi_J)} realizations, n={sc.get('n')}, mu={sc.get('mu')}, "
+                 f"p/E target {sc.get('p_target'):.1e})"]
+        for b, (phi, st, z, why) in enumerate(zip(self.phi_J, self.steps, self.contacts_per_particle,
+                                                   self.reason)):
+            lines.append(f"  realization {b}: phi_J {phi:.4f}  steps {st:,}  z {z:.2f}  {why}")
+        d = self.to_dict()
+        lines.append(f"wall {self.wall_s:.1f} s (incl. compile), {d['us_per_particle_step']:.3f} us/particle-step, "
+                     f"{self.rebuilds} rebuilds, {self.reallocations} reallocations")
+        return "\n".join(lines)
+
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["phi_J_mean"] = self.phi_J_mean
