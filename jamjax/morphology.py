@@ -47,6 +47,8 @@ __all__ = [
     "CORNER_TOL_PX",
     "CORNER_FACTOR",
     "MIN_CORNER_POINTS",
+    "CORNER_FIT_POINTS",
+    "CORNER_LOOKAHEAD",
     "MIN_AREA_PX",
     "MIN_D2D_PX",
     "MorphologyParams",
@@ -54,6 +56,9 @@ __all__ = [
     "Morphology",
     "GrainProjection",
     "LibraryMorphology",
+    "BPMGrain",
+    "library_grains",
+    "load_library",
     "load_image",
     "binarize",
     "grain_mask",
@@ -84,8 +89,12 @@ PX_PER_GRAIN: float = 900.0
 #: LOWESS averaging distance as a fraction of D_2D (the paper: D_2D/2).  It is the arc length covered
 #: by the ``frac * n`` nearest contour points used in each local fit: ``frac = 0.5 D_2D / perimeter``.
 LOWESS_WINDOW_D2D: float = 0.5
-#: Robustifying iterations of statsmodels ``lowess`` (its default, 3; 0 = plain local-linear fit).
-LOWESS_IT: int = 3
+#: Robustifying iterations of statsmodels ``lowess`` for the fitted surface.  0 = plain local-linear
+#: fit (our choice).  statsmodels' default, 3, down-weights the corners of straight-sided grains as
+#: outliers, so the fitted surface then depends on the pixel staircase: chi_RH of a rounded rectangle
+#: varied by 10 % and chi_RD by 0.13 over four rotations with it=3, by 5 % and 0.03 with it=0
+#: (docs/morphology.md).
+LOWESS_IT: int = 0
 #: The contour is resampled uniformly in arc length at this spacing (px) before smoothing ...
 LOWESS_SPACING_PX: float = 1.0
 #: ... but to at most this many points (the spacing grows beyond ~3000 px of perimeter).
@@ -112,6 +121,10 @@ CORNER_TOL_PX: float = 0.5
 CORNER_FACTOR: float = 0.98
 #: A corner circle is fitted to a run of at least this many consecutive convex key points.
 MIN_CORNER_POINTS: int = 3
+#: Corner growth goes on past this many consecutive failing spans before it stops (see fit_run).
+CORNER_LOOKAHEAD: int = 3
+#: A corner circle is fitted to at most this many surface points of its span (evenly thinned).
+CORNER_FIT_POINTS: int = 48
 #: Connected foreground components smaller than this (px) are treated as specks and ignored.
 MIN_AREA_PX: int = 25
 #: A grain whose D_2D is below this (px) is refused: the 0.5 px corner threshold and the pixel
@@ -780,6 +793,8 @@ class _CornerFitter:
         pts = self.span(a, b)
         if len(pts) < 3:
             return None
+        if len(pts) > CORNER_FIT_POINTS:  # evenly thinned: the fit is unchanged, 5-10x cheaper
+            pts = pts[np.linspace(0, len(pts) - 1, CORNER_FIT_POINTS).round().astype(np.int64)]
         c, rms = fit_circle(pts)
         if not np.isfinite(c.r) or c.r <= 0:
             return None
@@ -792,29 +807,33 @@ class _CornerFitter:
         return c, rms
 
     def fit_run(self, run: list[int]) -> list[Circle]:
-        """Greedy: the longest sub-run whose circle passes, then the remainders on both sides."""
+        """Greedy along the run (after Zheng & Hryciw): from the first key point, grow the span while
+        its circle passes the tests (tolerating up to ``CORNER_LOOKAHEAD`` failing spans in a row, so
+        one pixel-noise failure does not split an arc), keep the longest span that passed, and restart
+        at the key point where it ended; a start point with no passing circle is skipped."""
         out: list[Circle] = []
-        stack = [run]
-        while stack:
-            r = stack.pop()
-            if len(r) < self.min_pts:
+        i, n = 0, len(run)
+        while n - i >= self.min_pts:
+            best = None
+            j = i + self.min_pts - 1
+            misses = 0
+            while j < n:
+                got = self.try_fit(run[i], run[j])
+                if got is None:
+                    if best is not None:
+                        misses += 1
+                        if misses > CORNER_LOOKAHEAD:
+                            break
+                else:
+                    best, misses = (got[0], j), 0
+                j += 1
+                if best is None and j - i >= self.min_pts + 2:
+                    break  # no circle on the shortest spans from here: move the start on
+            if best is None:
+                i += 1
                 continue
-            found = None
-            for length in range(len(r), self.min_pts - 1, -1):
-                best = None
-                for i in range(len(r) - length + 1):
-                    got = self.try_fit(r[i], r[i + length - 1])
-                    if got is not None and (best is None or got[1] < best[0]):
-                        best = (got[1], got[0], i)
-                if best is not None:
-                    found = (best[1], best[2], length)
-                    break
-            if found is None:
-                continue
-            c, i, length = found
-            out.append(c)
-            stack.append(r[:i])
-            stack.append(r[i + length:])
+            out.append(best[0])
+            i = best[1]
         return out
 
 
@@ -1250,15 +1269,20 @@ def project_grain(offsets: Any, *, px_per_grain: float | None = PX_PER_GRAIN,
 
 def measure_grain(grain: Any, *, px_per_grain: float | None = PX_PER_GRAIN, px_per_dsp: float | None = None,
                   orientation: Literal["pca", "max_area"] | np.ndarray = "pca",
+                  sphere_diameter: float | None = None,
                   params: MorphologyParams | None = None, name: str | None = None) -> Morphology:
-    """Morphology of a BPM grain (sphere centres in subparticle diameters) from its projection.
+    """Morphology of a BPM grain from its projection onto the plane of maximum cross-section.
 
     Parameters
     ----------
     grain
-        (n, 3) offsets or an object with ``.offsets`` (and optionally ``.name``).
+        (n, 3) sphere centres, or an object with ``.offsets`` (and optionally ``.d_sp_abs``, the
+        subparticle diameter in the units of the offsets, and ``.name``).
     px_per_grain, px_per_dsp, orientation
         See :func:`project_grain`.
+    sphere_diameter
+        Subparticle diameter in the units of the centres; None: ``grain.d_sp_abs`` if present, else 1
+        (centres already in subparticle diameters).
     params
         Pipeline settings.
     name
@@ -1269,10 +1293,96 @@ def measure_grain(grain: Any, *, px_per_grain: float | None = PX_PER_GRAIN, px_p
     Morphology
         With ``px_per_dsp`` set.
     """
-    proj = project_grain(grain, px_per_grain=px_per_grain, px_per_dsp=px_per_dsp, orientation=orientation)
+    if sphere_diameter is None:
+        sphere_diameter = float(getattr(grain, "d_sp_abs", 1.0))
+    proj = project_grain(grain, px_per_grain=px_per_grain, px_per_dsp=px_per_dsp, orientation=orientation,
+                         sphere_diameter=sphere_diameter)
     if name is None:
         name = getattr(grain, "name", None)
     return measure_mask(proj.mask, params=params, name=name, px_per_dsp=proj.px_per_dsp)
+
+
+@dataclass(frozen=True)
+class BPMGrain:
+    """A BPM grain as this module needs it: sphere centres and the subparticle diameter.
+
+    Attributes
+    ----------
+    offsets
+        (n, 3) body-frame sphere centres (any length unit).
+    d_sp_abs
+        Subparticle diameter in the same unit.
+    name
+        Label.
+    """
+
+    offsets: np.ndarray
+    d_sp_abs: float
+    name: str
+
+
+def library_grains(library: Any) -> list[BPMGrain]:
+    """Adapter from any grain library to :class:`BPMGrain` records.
+
+    Accepts an object with a ``.grains`` sequence, or a sequence itself, whose items expose
+    ``.offsets`` ((n, 3) sphere centres) and ``.d_sp_abs`` (subparticle diameter, same unit), e.g.
+    ``jamjax.grains.GrainLibrary``.  Names come from ``.name`` (else ``.names[i]`` of the library, else
+    ``grain_<i>``).
+
+    Parameters
+    ----------
+    library
+        The library.
+
+    Returns
+    -------
+    list of BPMGrain
+    """
+    items = getattr(library, "grains", library)
+    if isinstance(items, (str, bytes, Path)) or not hasattr(items, "__len__") or not hasattr(items, "__getitem__"):
+        raise ValueError(f"a library must be a sequence of grains or have a .grains sequence, got "
+                         f"{type(library).__name__}")
+    if len(items) == 0:
+        raise ValueError("the library has no grains")
+    names = getattr(library, "names", None)
+    out = []
+    for i in range(len(items)):
+        g = items[i]
+        if not hasattr(g, "offsets") or not hasattr(g, "d_sp_abs"):
+            raise ValueError(f"grain {i} ({type(g).__name__}) has no .offsets and .d_sp_abs; a library grain "
+                             "must expose body-frame sphere centres and the subparticle diameter")
+        d = float(g.d_sp_abs)
+        if not (np.isfinite(d) and d > 0):
+            raise ValueError(f"grain {i}: d_sp_abs must be a positive number, got {g.d_sp_abs!r}")
+        name = getattr(g, "name", None)
+        if name is None and names is not None and len(names) == len(items):
+            name = names[i]
+        out.append(BPMGrain(offsets=_as_offsets(g.offsets), d_sp_abs=d, name=str(name or f"grain_{i}")))
+    return out
+
+
+def load_library(path: str | Path) -> list[BPMGrain]:
+    """Read a grain library file with ``jamjax.grains.GrainLibrary.load`` and adapt it
+    (:func:`library_grains`).
+
+    Parameters
+    ----------
+    path
+        Library file (e.g. ``lib.npz``).
+
+    Returns
+    -------
+    list of BPMGrain
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"library file not found: {path}")
+    try:
+        from jamjax.grains import GrainLibrary
+    except ImportError as exc:
+        raise ValueError("reading a grain library needs jamjax.grains.GrainLibrary, which is not "
+                         f"available in this install ({exc})") from exc
+    return library_grains(GrainLibrary.load(str(path)))
 
 
 @dataclass
@@ -1288,47 +1398,60 @@ class LibraryMorphology:
     grains: list[Morphology]
 
     def summary(self) -> dict[str, Any]:
-        """Mean and (population) std of each descriptor over the grains, and px per d_sp."""
-        out: dict[str, Any] = {"n_grains": len(self.grains)}
-        for key in ("sphericity", "roundness", "roughness", "d2d_px", "px_per_dsp"):
-            vals = np.array([getattr(g, key) if getattr(g, key) is not None else np.nan for g in self.grains],
-                            dtype=float)
-            if np.all(np.isnan(vals)):
-                out[key] = {"mean": None, "std": None}
-            else:
-                out[key] = {"mean": float(np.nanmean(vals)), "std": float(np.nanstd(vals))}
-        out["n_no_corner_circle"] = int(sum(g.roundness_status != "ok" for g in self.grains))
+        """``n_grains``, ``mean`` and ``std`` (population, ddof=0) of each descriptor over the grains,
+        and the resolution (``px_per_dsp`` mean/min/max) they were measured at."""
+        keys = ("sphericity", "roundness", "roughness", "d2d_px")
+        vals = {k: np.array([float(getattr(g, k)) for g in self.grains]) for k in keys}
+        out: dict[str, Any] = {
+            "n_grains": len(self.grains),
+            "mean": {k: float(v.mean()) for k, v in vals.items()},
+            "std": {k: float(v.std()) for k, v in vals.items()},
+            "n_no_corner_circle": int(sum(g.roundness_status != "ok" for g in self.grains)),
+        }
+        px = [g.px_per_dsp for g in self.grains if g.px_per_dsp is not None]
+        out["px_per_dsp"] = ({"mean": float(np.mean(px)), "min": float(np.min(px)), "max": float(np.max(px))}
+                             if px else None)
         return out
 
     def to_dict(self) -> dict[str, Any]:
-        return {"summary": self.summary(), "grains": [g.to_dict(geometry=False) for g in self.grains]}
+        """JSON-ready: the summary keys at the top level, per-grain scalars under ``grains``."""
+        return {**self.summary(), "params": asdict(self.grains[0].params) if self.grains else None,
+                "grains": [g.to_dict(geometry=False) for g in self.grains]}
 
 
-def measure_library(grains: Sequence[Any], *, px_per_grain: float | None = PX_PER_GRAIN,
+def measure_library(library: Any, *, px_per_grain: float | None = PX_PER_GRAIN,
                     px_per_dsp: float | None = None,
                     orientation: Literal["pca", "max_area"] = "pca",
-                    params: MorphologyParams | None = None) -> LibraryMorphology:
-    """Morphology of every grain in a library (any sequence of objects with ``.offsets``).
+                    params: MorphologyParams | None = None, progress: bool = False) -> LibraryMorphology:
+    """Morphology of every grain in a library (like Tables 3-5).
 
     Parameters
     ----------
-    grains
-        Grains (objects with ``.offsets`` (n, 3) in subparticle diameters; ``.name`` used if present)
-        or plain (n, 3) arrays.
+    library
+        Anything :func:`library_grains` accepts (grains with ``.offsets`` and ``.d_sp_abs``), or a
+        sequence of plain (n, 3) arrays of centres in subparticle diameters.
     px_per_grain, px_per_dsp, orientation, params
         See :func:`measure_grain`.
+    progress
+        Show a progress bar (rich) on stderr.
 
     Returns
     -------
     LibraryMorphology
     """
-    if len(grains) == 0:
-        raise ValueError("the library has no grains")
-    out = []
-    for i, g in enumerate(grains):
-        name = getattr(g, "name", None) or f"grain_{i}"
-        out.append(measure_grain(g, px_per_grain=px_per_grain, px_per_dsp=px_per_dsp,
-                                 orientation=orientation, params=params, name=name))
+    items = getattr(library, "grains", library)
+    if hasattr(items, "__len__") and len(items) > 0 and not hasattr(items[0], "offsets"):
+        grains: list[Any] = [BPMGrain(_as_offsets(g), 1.0, f"grain_{i}") for i, g in enumerate(items)]
+    else:
+        grains = library_grains(library)
+    it: Any = grains
+    if progress:
+        from rich.console import Console
+        from rich.progress import track
+
+        it = track(grains, description="morphology", console=Console(stderr=True))
+    out = [measure_grain(g, px_per_grain=px_per_grain, px_per_dsp=px_per_dsp, orientation=orientation,
+                         params=params) for g in it]
     return LibraryMorphology(out)
 
 

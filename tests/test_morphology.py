@@ -164,3 +164,227 @@ def test_bad_inputs():
         M.MorphologyParams(lowess_window_d2d=0.0)
     with pytest.raises(ValueError):
         M.MorphologyParams(roughness_norm="diameter")
+
+
+# ---------------------------------------------------------------- roundness ----------------------
+@pytest.fixture(scope="module")
+def rounded_squares():
+    out = {}
+    for rc in (20, 40, 60):
+        mask = poly_mask(rounded_rect(200, 200, rc, rot=0.1))
+        out[rc] = (M.measure_mask(mask, params=WADELL), M.measure_mask(mask))
+    return out
+
+
+@pytest.mark.parametrize("rc", [20, 40, 60])
+def test_rounded_square_roundness_is_2rc_over_s(rounded_squares, rc):
+    w, p = rounded_squares[rc]
+    assert w.roundness == pytest.approx(2 * rc / 200, abs=0.05)
+    assert w.roundness_status == "ok" and len(w.corners) == 4
+    # the paper's surface (LOWESS over D_2D/2) blunts corners: never sharper than the geometry
+    assert p.roundness >= w.roundness - 0.02
+    # sphericity from the note's closed form (s^2-(4-pi) rc^2)/(pi((s/2-rc) sqrt2 + rc)^2)
+    s = 200.0
+    exp = (s ** 2 - (4 - np.pi) * rc ** 2) / (np.pi * ((s / 2 - rc) * np.sqrt(2) + rc) ** 2)
+    assert w.sphericity == pytest.approx(exp, rel=0.015)
+
+
+def test_roundness_monotone_in_corner_radius(rounded_squares):
+    for k in (0, 1):  # both presets
+        r = [rounded_squares[rc][k].roundness for rc in (20, 40, 60)]
+        assert r[0] < r[1] < r[2]
+
+
+def test_stadium_and_rounded_rectangle_roundness():
+    st = poly_mask(rounded_rect(300, 100, 50, rot=0.2))
+    # corner radius = inscribed radius: 1 geometrically; the paper's blunting surface fits 4 arcs
+    assert M.measure_mask(st, params=WADELL).roundness > 0.95
+    assert M.measure_mask(st).roundness > 0.9
+    rr = M.measure_mask(poly_mask(rounded_rect(300, 150, 30, rot=0.2)), params=WADELL)
+    assert rr.roundness == pytest.approx(0.4, abs=0.05)  # 2 r_c / W
+
+
+def test_ellipse_roundness_in_the_algorithms_range():
+    m = M.measure_mask(poly_mask(ellipse(300, 150, rot=0.3)), params=WADELL)
+    assert 0.5 < m.roundness < 0.8  # note: ideal b/a = 0.5, this algorithm ~0.6 for 2:1
+    assert m.roundness_status == "ok"
+
+
+def test_sharp_triangle_gives_defined_zero_roundness():
+    m = M.measure_mask(poly_mask(ngon(3, 200, rot=0.1)), params=WADELL)
+    assert m.roundness < 0.1  # sharp corners -> 0
+    d = m.to_dict()
+    assert all(np.isfinite(d[k]) for k in ("sphericity", "roundness", "roughness", "roundness_raw"))
+    if m.roundness_status == "no_corner_circle":
+        assert m.roundness == 0.0 and m.corners == []
+
+
+# ---------------------------------------------------------------- roughness ----------------------
+def test_sinusoidal_roughness_is_eps_over_sqrt2():
+    eps, R = 0.02, 160.0
+    m = M.measure_mask(poly_mask(rough_circle(R, eps, 24)))
+    assert m.roughness == pytest.approx(eps / np.sqrt(2), rel=0.1)
+    assert m.roughness_px == pytest.approx(m.roughness * m.d2d_px / 2)
+    assert m.roughness_px == pytest.approx(eps * R / np.sqrt(2), rel=0.1)  # what roughness_norm="px" reports
+    # smooth disc: pixel staircase only, an order of magnitude below
+    assert M.measure_mask(poly_mask(circle(R))).roughness < 0.2 * m.roughness
+
+
+# ---------------------------------------------------------------- invariances --------------------
+def test_rotation_invariance():
+    res = [M.measure_mask(poly_mask(rounded_rect(300, 150, 30, rot=a)), params=WADELL)
+           for a in (0.0, 0.45, 1.1)]
+    for key, tol in (("sphericity", 0.01), ("roundness", 0.04), ("roughness", 0.003)):
+        v = [getattr(m, key) for m in res]
+        assert max(v) - min(v) < tol, (key, v)
+
+
+def test_contour_start_point_invariance():
+    c = M.outer_contour(M.grain_mask(poly_mask(rounded_rect(300, 150, 30, rot=0.3))))
+    res = [M.measure_contour(np.roll(c, k, axis=0), params=WADELL) for k in (0, 211, 517)]
+    res.append(M.measure_contour(c[::-1], params=WADELL))  # orientation too
+    for key, tol in (("sphericity", 1e-9), ("d2d_px", 1e-9), ("roundness", 0.02), ("roughness", 0.002)):
+        v = [getattr(m, key) for m in res]
+        assert max(v) - min(v) <= tol, (key, v)
+
+
+def test_resolution_convergence():
+    for params in (M.MorphologyParams(), WADELL):
+        lo = M.measure_mask(poly_mask(ellipse(160, 120, rot=0.2)), params=params)
+        hi = M.measure_mask(poly_mask(ellipse(320, 240, rot=0.2)), params=params)
+        for key in ("sphericity", "roundness", "roughness"):
+            assert abs(getattr(hi, key) - getattr(lo, key)) < 0.01, key
+
+
+def test_image_and_mask_paths_agree(tmp_path):
+    import cv2
+
+    mask = poly_mask(ellipse(160, 100, rot=0.4))
+    img = np.where(mask, 40, 215).astype(np.uint8)  # dark grain on a bright field (bright-field microscope)
+    img[img == 215] += np.random.default_rng(0).integers(0, 30, (img == 215).sum()).astype(np.uint8)
+    path = tmp_path / "grain.png"
+    cv2.imwrite(str(path), img)
+    a = M.measure_image(path, pixel_size_um=2.5)
+    b = M.measure_mask(mask)
+    assert a.sphericity == pytest.approx(b.sphericity, abs=1e-9)
+    assert a.d2d_um == pytest.approx(2.5 * b.d2d_px)
+    holed = mask.copy()
+    holed[140:150, 150:170] = False  # a hole (e.g. a bright reflection) is filled
+    assert M.measure_mask(holed).area_px == pytest.approx(b.area_px, rel=1e-9)
+
+
+# ---------------------------------------------------------------- BPM grains ---------------------
+def rsa_sphere(d_sp: float, seed: int = 0, n_try: int = 12000) -> np.ndarray:
+    """Sphere centres (unit subparticle diameter) of a grain of diameter 1/d_sp: random sequential
+    addition, shell first (like the paper's wall-smoothed grains), then the interior."""
+    R = 0.5 / d_sp - 0.5
+    rng = np.random.default_rng(seed)
+    v = rng.normal(size=(n_try // 3, 3))
+    shell = R * v / np.linalg.norm(v, axis=1)[:, None]
+    c = rng.uniform(-R, R, (n_try, 3))
+    acc = np.empty((0, 3))
+    for p in np.vstack([shell, c[np.linalg.norm(c, axis=1) <= R]]):
+        if len(acc) == 0 or np.min(np.sum((acc - p) ** 2, axis=1)) >= 1.0:
+            acc = np.vstack([acc, p])
+    return acc
+
+
+def test_bpm_sphere_grain():
+    fine = M.measure_grain(rsa_sphere(0.1), px_per_grain=400)
+    coarse = M.measure_grain(rsa_sphere(0.2), px_per_grain=400)
+    assert fine.sphericity > 0.93
+    assert fine.roundness > 0.9
+    assert coarse.roughness > fine.roughness > 0.003  # chi_RH grows with d_sp (Tables 3-4)
+    assert fine.px_per_dsp == pytest.approx(400 * 0.1, rel=0.15)  # D_2D ~ 1/d_sp subparticle diameters
+
+
+def test_projection_plane_has_the_largest_area():
+    g = np.stack(np.meshgrid(np.arange(12.0), np.arange(7.0), np.arange(3.0), indexing="ij"), -1).reshape(-1, 3)
+    g = g @ np.linalg.qr(np.random.default_rng(1).normal(size=(3, 3)))[0].T  # arbitrary body orientation
+    ax = M.principal_axes(g)
+    area = {}
+    for k, (i, j) in enumerate([(0, 1), (0, 2), (1, 2)]):
+        n = np.cross(ax[i], ax[j])
+        area[k] = M.rasterize_discs(g @ np.vstack([ax[i], ax[j]]).T, px_per_unit=8).sum()
+    assert area[0] > area[1] > area[2]
+    p = M.project_grain(g, px_per_dsp=8)
+    assert p.mask.sum() == pytest.approx(area[0], rel=0.01)
+    one = M.rasterize_discs(np.zeros((1, 2)), radius=0.5, px_per_unit=200)
+    assert one.sum() == pytest.approx(np.pi * 100 ** 2, rel=0.002)
+
+
+class _FakeGrain:
+    def __init__(self, offsets, d_sp_abs, name=None):
+        self.offsets, self.d_sp_abs = offsets, d_sp_abs
+        if name:
+            self.name = name
+
+
+class _FakeLibrary:
+    def __init__(self, grains):
+        self.grains = grains
+
+    @classmethod
+    def load(cls, path):
+        return _LIB
+
+
+_SPHERE = rsa_sphere(0.2, seed=2)
+_LIB = _FakeLibrary([_FakeGrain(_SPHERE * 2e-4, 2e-4, "a"), _FakeGrain(_SPHERE[:, [1, 2, 0]] * 1e-3, 1e-3)])
+
+
+def test_library_adapter_and_batch():
+    gs = M.library_grains(_LIB)
+    assert [g.name for g in gs] == ["a", "grain_1"]
+    assert gs[0].d_sp_abs == 2e-4
+    lib = M.measure_library(_LIB, px_per_dsp=40)
+    ref = M.measure_grain(_SPHERE, px_per_dsp=40)  # same grain in subparticle units
+    assert lib.grains[0].sphericity == pytest.approx(ref.sphericity, abs=1e-6)
+    assert lib.grains[0].px_per_dsp == 40
+    d = lib.to_dict()
+    assert d["n_grains"] == 2 and set(d["mean"]) >= {"sphericity", "roundness", "roughness", "d2d_px"}
+    v = [g["sphericity"] for g in d["grains"]]
+    assert d["mean"]["sphericity"] == pytest.approx(np.mean(v))
+    assert d["std"]["sphericity"] == pytest.approx(np.std(v))
+    with pytest.raises(ValueError, match="no grains"):
+        M.library_grains(_FakeLibrary([]))
+    with pytest.raises(ValueError, match="d_sp_abs"):
+        M.library_grains([object()])
+    with pytest.raises(ValueError, match="positive"):
+        M.library_grains([_FakeGrain(_SPHERE, 0.0)])
+
+
+# ---------------------------------------------------------------- CLI ----------------------------
+def test_cli_image_and_library(tmp_path, monkeypatch):
+    import json
+    import sys
+    import types
+
+    import cv2
+    from typer.testing import CliRunner
+
+    from jamjax.cli import app
+
+    path = tmp_path / "g.png"
+    cv2.imwrite(str(path), np.where(poly_mask(circle(150)), 30, 220).astype(np.uint8))
+    runner = CliRunner()
+    r = runner.invoke(app, ["morph", str(path), "--pixel-size", "2", "--json", "--figure", str(tmp_path / "f.png")])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)
+    assert d["sphericity"] == pytest.approx(1, abs=0.01) and d["roundness"] == pytest.approx(1, abs=0.02)
+    assert d["roughness"] < 0.003 and d["d2d_um"] == pytest.approx(2 * d["d2d_px"])
+    assert (tmp_path / "f.png").stat().st_size > 10_000
+    assert runner.invoke(app, ["morph"]).exit_code != 0  # neither image nor library
+    assert runner.invoke(app, ["morph", str(tmp_path / "missing.png")]).exit_code != 0
+    assert runner.invoke(app, ["morph", str(path), "--preset", "nope"]).exit_code != 0
+
+    fake = types.ModuleType("jamjax.grains")
+    fake.GrainLibrary = _FakeLibrary
+    monkeypatch.setitem(sys.modules, "jamjax.grains", fake)
+    lib = tmp_path / "lib.npz"
+    lib.write_bytes(b"")
+    r = runner.invoke(app, ["morph", "--library", str(lib), "--px-per-dsp", "40", "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)
+    assert d["n_grains"] == 2 and len(d["grains"]) == 2 and d["px_per_dsp"]["mean"] == 40
+    assert {"sphericity", "roundness", "roughness", "d2d_px"} <= set(d["grains"][0])
