@@ -92,7 +92,7 @@ LOWESS_WINDOW_D2D: float = 0.5
 #: Robustifying iterations of statsmodels ``lowess`` for the fitted surface.  0 = plain local-linear
 #: fit (our choice).  statsmodels' default, 3, down-weights the corners of straight-sided grains as
 #: outliers, so the fitted surface then depends on the pixel staircase: chi_RH of a rounded rectangle
-#: varied by 10 % and chi_RD by 0.13 over four rotations with it=3, by 5 % and 0.03 with it=0
+#: varied by 10 % and chi_RD by 0.06 over four rotations with it=3, by 5 % and 0.015 with it=0
 #: (docs/morphology.md).
 LOWESS_IT: int = 0
 #: The contour is resampled uniformly in arc length at this spacing (px) before smoothing ...
