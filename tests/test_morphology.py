@@ -304,7 +304,6 @@ def test_projection_plane_has_the_largest_area():
     ax = M.principal_axes(g)
     area = {}
     for k, (i, j) in enumerate([(0, 1), (0, 2), (1, 2)]):
-        n = np.cross(ax[i], ax[j])
         area[k] = M.rasterize_discs(g @ np.vstack([ax[i], ax[j]]).T, px_per_unit=8).sum()
     assert area[0] > area[1] > area[2]
     p = M.project_grain(g, px_per_dsp=8)
