@@ -710,7 +710,7 @@ def build_grain(envelope: Envelope | str = "sphere", d_sp: float = 0.2, surface:
         packing = subparticle_packing(default_packing_size(d), seed=seed, progress=progress)
     pts, info = carve(packing, envelope, d, centre=centre)
     prov = dict(envelope=dict(envelope.describe(), **info), d_sp=d, surface=surface, seed=int(seed),
-                packing=dict(n=packing.n, box=packing.box.tolist(), phi=packing.phi, **packing.meta),
+                packing=dict(packing.meta, n=packing.n, box=packing.box.tolist(), phi=packing.phi),
                 phi_rule="eqn3_packing_fraction")
     if name is not None:
         prov["name"] = name
