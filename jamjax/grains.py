@@ -352,7 +352,7 @@ def carve(packing: Packing, envelope: Envelope, d_sp: float, centre: Sequence[fl
 def smooth_with_wall(points: np.ndarray, wall_radius: float, *, amplitude: float = 0.5,
                      periods: int = 4, decay_per_period: float = 0.25, period: float = 60.0,
                      relax: float = 100.0, damping_time: float = 5.0, dt: float = 0.05,
-                     nu: float = 0.3, rebuild_every: int = 200) -> np.ndarray:
+                     nu: float = 0.3, rebuild_every: int = 50) -> np.ndarray:
     """Rearrange the carved subparticles by a spherical wall of stiffness E (Section 3.3).
 
     Frictionless unit spheres (Hertz, ``ContactLaw.from_material(E=1)``) inside a spherical wall of
@@ -455,43 +455,78 @@ def monte_carlo_phi(points: np.ndarray, radius: float, n_points: int = 1_000_000
 # ------------------------------------------------------------------------------------------------
 # 4. Grain and library
 # ------------------------------------------------------------------------------------------------
-def _fibonacci_sphere(k: int) -> np.ndarray:
-    i = np.arange(k) + 0.5
-    z = 1.0 - 2.0 * i / k
-    r = np.sqrt(1.0 - z * z)
-    phi = math.pi * (3.0 - math.sqrt(5.0)) * i
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+def _caps_cover_sphere(C: np.ndarray, cos_a: np.ndarray, eps: float = 1e-9) -> bool:
+    """Whether the spherical caps ``{u : u . C_j > cos_a_j}`` cover the whole unit sphere.
+
+    Exact test: the uncovered set, if non-empty, has a boundary made of cap circles, so it contains
+    either an intersection point of two circles or (for a circle meeting no other) any point of a
+    circle; each candidate is checked against every cap (boundary counts as uncovered).
+    """
+    if np.any(cos_a <= -1.0):
+        return True
+    keep = cos_a < 1.0
+    C, cos_a = C[keep], cos_a[keep]
+    k = C.shape[0]
+    if k == 0:
+        return False
+    # one point on each circle
+    helper = np.where(np.abs(C[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    w = np.cross(C, helper)
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    sin_a = np.sqrt(np.maximum(1.0 - cos_a**2, 0.0))
+    cands = [cos_a[:, None] * C + sin_a[:, None] * w]
+    if k > 1:
+        ia, ib = np.triu_indices(k, 1)
+        a, b, ca, cb = C[ia], C[ib], cos_a[ia], cos_a[ib]
+        kk = np.sum(a * b, axis=1)
+        den = 1.0 - kk * kk
+        ok = den > 1e-12
+        a, b, ca, cb, kk, den = a[ok], b[ok], ca[ok], cb[ok], kk[ok], den[ok]
+        al = (ca - kk * cb) / den
+        be = (cb - kk * ca) / den
+        q = 1.0 - (al * al + be * be + 2.0 * al * be * kk)
+        ok = q >= 0.0
+        base = al[ok, None] * a[ok] + be[ok, None] * b[ok]
+        g = np.sqrt(q[ok] / den[ok])[:, None] * np.cross(a[ok], b[ok])
+        cands += [base + g, base - g]
+    U = np.concatenate(cands)
+    free = np.all(U @ C.T <= cos_a[None, :] + eps, axis=1)
+    return not bool(np.any(free))
 
 
-def exposed_mask(offsets: np.ndarray, n_directions: int = 256, tolerance: float = 0.05) -> np.ndarray:
+def exposed_mask(offsets: np.ndarray, tolerance: float = 0.05) -> np.ndarray:
     """Subparticles an outside unit sphere could touch.
 
-    Rule: subparticle ``i`` is exposed when, for at least one of ``n_directions`` Fibonacci
-    directions ``u``, a probe sphere of diameter 1 touching it at ``x_i + u`` overlaps no other
-    subparticle of the grain by more than ``tolerance`` (centre distance ``>= 1 - tolerance``).
-    The tolerance (5% of d, far above contact overlaps ~(p/E)^(2/3) ~ 5e-4 d) errs on the side of
-    marking too many exposed, which only costs time. Internal cavities that fit a whole probe are
-    counted as exposed too (none occur in jammed packings).
+    Rule: subparticle ``i`` is exposed when a probe sphere of diameter 1 can touch it (centre at
+    ``x_i + u``, ``|u| = 1``) while overlapping no other subparticle of the grain by more than
+    ``tolerance`` (centre distances ``>= 1 - tolerance``). Each neighbour ``j`` forbids a spherical
+    cap of directions ``u . c_ij > (1 + d_ij^2 - (1 - tolerance)^2) / (2 d_ij)``; ``i`` is exposed when
+    the caps leave any direction free, decided exactly by :func:`_caps_cover_sphere` (no direction
+    sampling). The tolerance (5% of d, far above contact overlaps ~(p/E)^(2/3) ~ 5e-4 d at the
+    jamming pressure) errs on the side of marking too many exposed, which only costs time. Internal
+    cavities that fit a whole probe would count as exposed (none occur in jammed packings).
     """
     from scipy.spatial import cKDTree
 
     x = np.asarray(offsets, dtype=np.float64)
     n = x.shape[0]
+    if not (math.isfinite(tolerance) and 0.0 <= tolerance < 1.0):
+        raise ValueError(f"tolerance must lie in [0, 1), got {tolerance}")
+    s2 = (1.0 - tolerance) ** 2
+    out = np.ones(n, dtype=bool)
     if n == 1:
-        return np.ones(1, dtype=bool)
-    u = _fibonacci_sphere(n_directions)
-    tree = cKDTree(x)
-    neigh = tree.query_ball_point(x, r=2.0)
-    out = np.zeros(n, dtype=bool)
-    thr = (1.0 - tolerance) ** 2
+        return out
+    neigh = cKDTree(x).query_ball_point(x, r=2.0 - tolerance)
     for i in range(n):
         nb = np.array([j for j in neigh[i] if j != i], dtype=np.int64)
         if nb.size == 0:
-            out[i] = True
             continue
-        probes = x[i] + u  # (k, 3)
-        d2 = np.sum((probes[:, None, :] - x[nb][None, :, :]) ** 2, axis=-1)
-        out[i] = bool(np.any(np.all(d2 >= thr, axis=1)))
+        dv = x[nb] - x[i]
+        d = np.linalg.norm(dv, axis=1)
+        if np.any(d < 1e-12):
+            out[i] = False  # a coincident subparticle blocks every direction
+            continue
+        out[i] = not _caps_cover_sphere(dv / d[:, None], (1.0 + d * d - s2) / (2.0 * d))
     return out
 
 
@@ -720,8 +755,8 @@ def build_grain(envelope: Envelope | str = "sphere", d_sp: float = 0.2, surface:
         D = 1.0 / d
         pts = smooth_with_wall(pts, D / 2.0 + 0.5, **(smooth_kw or {}))
         com = pts.mean(axis=0)
-        phi_G = monte_carlo_phi(pts - com, D / 2.0, n_points=mc_points, seed=seed)
-        prov.update(phi_rule="monte_carlo_envelope_sphere", mc_points=int(mc_points),
+        phi_G = monte_carlo_phi(pts - com, D / 2.0 - 0.5, n_points=mc_points, seed=seed)
+        prov.update(phi_rule="monte_carlo_sphere_D/2-1/2", mc_points=int(mc_points),
                     wall_radius=D / 2.0 + 0.5, smooth=dict(smooth_kw or {}))
     return Grain.from_points(pts, d, phi_G, provenance=prov)
 

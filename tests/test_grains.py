@@ -66,10 +66,34 @@ def test_exposed_cube_lattice_interior_hidden():
     centre = np.flatnonzero(np.all(g == 1.0, axis=1))[0]
     assert not ex[centre]
     assert ex.sum() == 26  # every surface site (faces, edges, corners) can be touched
-    # removing the z = 0 face neighbour and its four edge neighbours opens the centre to a probe
-    gone = [[1, 1, 0], [0, 1, 0], [2, 1, 0], [1, 0, 0], [1, 2, 0]]
-    holed = g[~np.any(np.all(g[:, None] == np.array(gone, float)[None], axis=2), axis=1)]
-    assert exposed_mask(holed)[np.flatnonzero(np.all(holed == 1.0, axis=1))[0]]
+    # removing the z = 0 face neighbour opens a window: a probe at (1, 1, 0) sits exactly one
+    # diameter from the centre and from the four edge neighbours around the hole
+    holed = np.delete(g, np.flatnonzero(np.all(g == [1, 1, 0], axis=1)), axis=0)
+    c = np.flatnonzero(np.all(holed == 1.0, axis=1))[0]
+    assert exposed_mask(holed)[c]
+    # shrink the lattice spacing to 0.9: the window is now too small for a probe within 5%
+    assert not exposed_mask(holed * 0.9)[c]
+
+
+def test_exposed_exact_rule_contains_every_sampled_direction():
+    """Brute force: probes along 4000 directions; any subparticle a sampled probe can touch must be
+    exposed by the exact cap test, and the exact test finds at most a few more (narrow windows)."""
+    from jamjax.grains import lattice_packing as lp
+
+    pts, _ = carve(lp(5, "fcc", jitter=0.12, seed=9), SphereEnvelope(), 0.2)
+    i = np.arange(4000) + 0.5
+    z = 1 - 2 * i / 4000
+    ang = np.pi * (3 - np.sqrt(5)) * i
+    u = np.stack([np.sqrt(1 - z * z) * np.cos(ang), np.sqrt(1 - z * z) * np.sin(ang), z], 1)
+    sampled = np.zeros(len(pts), bool)
+    for k in range(len(pts)):
+        probes = pts[k] + u
+        d2 = np.sum((probes[:, None] - np.delete(pts, k, 0)[None]) ** 2, -1)
+        sampled[k] = np.any(np.all(d2 >= 0.95**2, axis=1))
+    exact = exposed_mask(pts)
+    assert np.all(exact[sampled])
+    assert exact.sum() - sampled.sum() <= max(2, 0.05 * exact.sum())
+    assert 0 < exact.sum() < len(pts)
 
 
 # --- carving and phi_G ------------------------------------------------------------------------------
@@ -101,6 +125,31 @@ def test_sdf_sphere_equals_sphere_envelope_and_voxel_ball_scaling():
     assert info["um_per_subparticle"] == pytest.approx(0.2 * d_eq)
     assert np.max(np.linalg.norm(c, axis=1)) < 2.5 + 0.2
     assert abs(len(c) - len(a)) <= 0.1 * len(a)
+
+
+def test_rough_grain_monte_carlo_phi_agrees_with_eqn3():
+    # the Monte Carlo region used for smooth grains (radius D/2 - 1/2) measures the bulk fraction
+    pk = lattice_packing(6, "fcc", jitter=0.05, seed=2)
+    g = build_grain(SphereEnvelope(), 0.1, packing=pk)
+    assert monte_carlo_phi(g.offsets, 4.5, n_points=200_000) == pytest.approx(pk.phi, abs=0.02)
+
+
+def test_smoothing_rounds_the_surface_and_keeps_subparticles_inside():
+    pk = lattice_packing(5, "fcc", jitter=0.08, seed=3)
+    rough = build_grain(SphereEnvelope(), 0.2, "rough", packing=pk)
+    smooth = build_grain(SphereEnvelope(), 0.2, "smooth", packing=pk, mc_points=200_000)
+    assert smooth.n == rough.n
+    # wall at D/2 + 1/2 = 3: centres end within D/2 (Hertz wall overlaps are tiny)
+    assert np.max(np.linalg.norm(smooth.offsets, axis=1)) < 2.5 + 0.02
+    # no subparticle pair left strongly overlapping after the squeeze
+    d = np.linalg.norm(smooth.offsets[:, None] - smooth.offsets[None], axis=-1) + 10 * np.eye(smooth.n)
+    assert d.min() > 0.95
+    # outer surface (support function h(u) = max_i x_i.u + 1/2) closer to a sphere
+    u = np.random.default_rng(0).normal(size=(2000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    h = lambda g: (g.offsets @ u.T).max(0) + 0.5  # noqa: E731
+    assert np.std(h(smooth)) < 0.9 * np.std(h(rough))
+    assert smooth.provenance["surface"] == "smooth" and 0.4 < smooth.phi_G < 0.8
 
 
 def test_monte_carlo_phi_of_a_single_sphere():
