@@ -1,0 +1,287 @@
+"""BPM bonds within a grain and export to LAMMPS (Martin & Cooper 2025, Section 3.4).
+
+* :func:`bpm_bonds`: a bond network of mean coordination 12 inside each grain (the ``6 n`` shortest
+  subparticle pairs, i.e. every pair closer than the cutoff at which the mean coordination reaches 12).
+* :func:`bond_coefficients`: ``bond_style bpm/rotational`` coefficients from ``E`` and ``nu``.
+* :func:`write_molecule`: one grain as a LAMMPS molecule file (template for ``fix pour``/``create_atoms``).
+* :func:`write_packing`: a jammed packing of grains (library grains per body, COM positions,
+  quaternions ``[w, x, y, z]``, periodic box) as a LAMMPS data file plus an input script using either
+  ``fix rigid/small`` (``mode="rigid"``, the model jamjax jams) or ``bond_style bpm/rotational`` with
+  ``fix nve/bpm/sphere`` (``mode="bpm"``, deformable grains for high-pressure compaction).
+
+Units: the files use LAMMPS ``units si``. jamjax lengths (subparticle diameters), stresses (E) and
+masses (subparticle masses) convert through :class:`jamjax.units.ReducedUnits` with the subparticle
+diameter ``d_sp * grain_diameter_m`` metres (default grain diameter 1 m, the jamjax convention),
+``E = 10 GPa`` and ``rho_sp = 1 kg/m^3`` (0.001 g/cm^3, Section 3.2). ``docs/grains.md`` tabulates
+the conversion and documents what the paper does not give (the bond-coefficient relationships).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from jamjax.grains import Grain
+from jamjax.units import PAPER, ReducedUnits
+
+__all__ = ["bpm_bonds", "BondCoefficients", "bond_coefficients", "quat_to_matrix", "write_molecule",
+           "write_packing", "packing_positions", "export_units"]
+
+
+# ------------------------------------------------------------------------------------------------
+# Bonds
+# ------------------------------------------------------------------------------------------------
+def bpm_bonds(offsets: np.ndarray | Grain, coordination: float = 12.0) -> np.ndarray:
+    """Bonded pairs ``(n_bonds, 2)`` (i < j, sorted by length) with mean coordination ``coordination``.
+
+    The ``round(coordination * n / 2)`` shortest pairs are bonded, which is the same as bonding every
+    pair closer than a cutoff chosen so that the mean coordination is 12 (ties at the cutoff are
+    broken by index order). Raises ``ValueError`` when the grain has too few pairs (a grain of
+    ``n`` subparticles has at most ``n - 1`` bonds per subparticle).
+    """
+    from scipy.spatial import cKDTree
+
+    x = np.asarray(getattr(offsets, "offsets", offsets), dtype=np.float64)
+    n = x.shape[0]
+    if not (math.isfinite(coordination) and coordination > 0):
+        raise ValueError(f"coordination must be positive, got {coordination}")
+    n_bonds = int(round(coordination * n / 2.0))
+    if n_bonds > n * (n - 1) // 2:
+        raise ValueError(f"a grain of {n} subparticles cannot reach mean coordination {coordination} "
+                         f"(at most {n - 1})")
+    tree = cKDTree(x)
+    r = 1.5
+    while True:
+        pairs = tree.query_pairs(r, output_type="ndarray")
+        if pairs.shape[0] >= n_bonds or r > 4.0 * (n ** (1.0 / 3.0) + 1.0):
+            break
+        r *= 1.25
+    d = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
+    order = np.lexsort((pairs[:, 1], pairs[:, 0], d))[:n_bonds]
+    return pairs[order]
+
+
+@dataclasses.dataclass(frozen=True)
+class BondCoefficients:
+    """``bond_style bpm/rotational`` coefficients, in the units they are given (SI in exports)."""
+
+    kr: float  #: radial stiffness, force/distance
+    ks: float  #: shear stiffness, force/distance
+    kt: float  #: twist stiffness, force*distance/radian
+    kb: float  #: bending stiffness, force*distance/radian
+    fcr: float = 1e300  #: critical radial force (unbreakable: grains are effectively rigid)
+    fcs: float = 1e300
+    tct: float = 1e300
+    tcb: float = 1e300
+    gamma_n: float = 0.0  #: damping, force/velocity
+    gamma_s: float = 0.0
+    gamma_r: float = 0.0
+    gamma_t: float = 0.0
+
+    def line(self) -> str:
+        v = dataclasses.astuple(self)
+        return " ".join(f"{x:.10g}" for x in v)
+
+
+def bond_coefficients(E: float = 1.0, nu: float = PAPER.nu, length: float = 1.0, radius: float = 0.5,
+                      damping: float = 0.0) -> BondCoefficients:
+    """Bond stiffnesses of a cylindrical elastic beam joining two subparticles.
+
+    The paper takes the microscale bond properties from the relationships of its ref. 54 (Martin
+    & Cooper 2024, Comput. Part. Mech. 11, 1463) but does not print them; jamjax uses the
+    standard beam (parallel-bond) relations for a cylinder of radius ``radius`` (default: the
+    subparticle radius) and length ``length`` (default: one diameter), with ``G = E / (2 (1 + nu))``::
+
+        A = pi r^2,  I = pi r^4 / 4,  J = 2 I
+        k_r = E A / L,  k_s = G A / L,  k_t = G J / L,  k_b = E I / L
+
+    Grains are effectively rigid in the paper, so the bonds are made unbreakable (critical forces
+    1e300) and the exact stiffness only sets how rigid; ``damping`` multiplies ``sqrt(k m)``-free
+    defaults of zero. Arguments are in any consistent units (reduced: E = 1, length in d).
+    """
+    for name, v in (("E", E), ("length", length), ("radius", radius)):
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be positive, got {v}")
+    if not (-1.0 < nu < 0.5):
+        raise ValueError(f"nu must lie in (-1, 0.5), got {nu}")
+    G = E / (2.0 * (1.0 + nu))
+    A = math.pi * radius**2
+    Ib = math.pi * radius**4 / 4.0
+    return BondCoefficients(kr=E * A / length, ks=G * A / length, kt=G * 2.0 * Ib / length,
+                            kb=E * Ib / length, gamma_n=damping, gamma_s=damping,
+                            gamma_r=damping * radius**2, gamma_t=damping * radius**2)
+
+
+# ------------------------------------------------------------------------------------------------
+# Geometry
+# ------------------------------------------------------------------------------------------------
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of unit quaternions ``[w, x, y, z]`` (body -> lab)."""
+    from scipy.spatial.transform import Rotation
+
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape[-1] != 4:
+        raise ValueError(f"quaternions must have 4 components [w, x, y, z], got shape {q.shape}")
+    nrm = np.linalg.norm(q, axis=-1)
+    if not np.all(np.isfinite(nrm)) or np.any(nrm < 1e-12):
+        raise ValueError("quaternions must be finite and non-zero")
+    return Rotation.from_quat(q.reshape(-1, 4), scalar_first=True).as_matrix().reshape(q.shape[:-1] + (3, 3))
+
+
+def _check_packing(grains: Sequence[Grain], com: np.ndarray, quat: np.ndarray, box: np.ndarray):
+    grains = list(grains)
+    com = np.asarray(com, dtype=np.float64)
+    quat = np.asarray(quat, dtype=np.float64)
+    box = np.asarray(box, dtype=np.float64).reshape(-1)
+    G = len(grains)
+    if G == 0:
+        raise ValueError("no grains to export")
+    if com.shape != (G, 3):
+        raise ValueError(f"com must be ({G}, 3) for {G} grains, got {com.shape}")
+    if quat.shape != (G, 4):
+        raise ValueError(f"quat must be ({G}, 4) [w, x, y, z] for {G} grains, got {quat.shape}")
+    if box.size == 1:
+        box = np.repeat(box, 3)
+    if box.shape != (3,) or not np.all(np.isfinite(box)) or np.any(box <= 0):
+        raise ValueError(f"box must be 3 positive side lengths, got {box}")
+    for i, g in enumerate(grains):
+        if not isinstance(g, Grain):
+            raise ValueError(f"grain {i} is a {type(g).__name__}, not a jamjax.grains.Grain")
+    return grains, com, quat, box
+
+
+def packing_positions(grains: Sequence[Grain], com: np.ndarray, quat: np.ndarray, box: np.ndarray):
+    """Lab-frame subparticle centres (wrapped into ``[0, box)``) and body index per subparticle."""
+    grains, com, quat, box = _check_packing(grains, com, quat, box)
+    R = quat_to_matrix(quat)
+    pos = [com[i] + g.offsets @ R[i].T for i, g in enumerate(grains)]
+    body = np.concatenate([np.full(g.n, i) for i, g in enumerate(grains)])
+    return np.mod(np.concatenate(pos), box), body
+
+
+def export_units(d_sp: float, grain_diameter_m: float = 1.0) -> ReducedUnits:
+    """The :class:`ReducedUnits` of an export: subparticle diameter ``d_sp * grain_diameter_m`` m."""
+    return ReducedUnits(diameter_m=float(d_sp) * float(grain_diameter_m))
+
+
+# ------------------------------------------------------------------------------------------------
+# Files
+# ------------------------------------------------------------------------------------------------
+def write_molecule(grain: Grain, path: str | Path, *, grain_diameter_m: float = 1.0,
+                   bonds: bool = True, coordination: float = 12.0) -> Path:
+    """Write ``grain`` as a LAMMPS molecule file (SI units; sections Coords, Types, Diameters,
+    Masses and, with ``bonds``, Bonds of type 1; LAMMPS generates the special lists)."""
+    u = export_units(grain.d_sp, grain_diameter_m)
+    L, m = u.length_m, u.mass_kg
+    x = grain.offsets * L
+    lines = [f"# jamjax grain {grain.name or ''} d_sp={grain.d_sp:g} n={grain.n} (units si, "
+             f"subparticle diameter {L:.6g} m)", "", f"{grain.n} atoms"]
+    b = bpm_bonds(grain, coordination) if bonds else np.zeros((0, 2), int)
+    if bonds:
+        lines.append(f"{b.shape[0]} bonds")
+    lines += ["", "Coords", ""]
+    lines += [f"{i + 1} {p[0]:.12g} {p[1]:.12g} {p[2]:.12g}" for i, p in enumerate(x)]
+    lines += ["", "Types", ""] + [f"{i + 1} 1" for i in range(grain.n)]
+    lines += ["", "Diameters", ""] + [f"{i + 1} {L:.12g}" for i in range(grain.n)]
+    lines += ["", "Masses", ""] + [f"{i + 1} {m:.12g}" for i in range(grain.n)]
+    if bonds:
+        lines += ["", "Bonds", ""] + [f"{k + 1} 1 {i + 1} {j + 1}" for k, (i, j) in enumerate(b)]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def write_packing(grains: Sequence[Grain], com: np.ndarray, quat: np.ndarray, box: np.ndarray,
+                  stem: str | Path, *, mode: str = "rigid", mu: float = 0.0,
+                  grain_diameter_m: float = 1.0, gamma_si: float = PAPER.gamma_si, nu: float = PAPER.nu,
+                  E_pa: float = PAPER.E_pa, dt_frac: float = 0.02, run_steps: int = 1000,
+                  coordination: float = 12.0) -> tuple[Path, Path]:
+    """Write ``<stem>.data`` and ``<stem>.in`` for a jammed packing of rigid grains.
+
+    Parameters
+    ----------
+    grains: the library grain of each body (G of them; repeats allowed).
+    com: (G, 3) centres of mass, subparticle diameters. quat: (G, 4) ``[w, x, y, z]`` body -> lab.
+    box: (3,) periodic box sides, subparticle diameters (origin at 0).
+    mode: ``"rigid"`` (``fix rigid/small molecule``, no bonds) or ``"bpm"`` (mean-coordination-12
+        ``bpm/rotational`` bonds, ``fix nve/bpm/sphere``).
+    mu: intergranular friction of ``pair_style gran/hertz/history`` (the law of :mod:`jamjax.contact`).
+    dt_frac: time step in units of ``t0 = sqrt(m_sp / (E d))``.
+    run_steps: steps of the holding run the script ends with (edit to compact further).
+
+    Returns the data-file and input-script paths. Atom style ``bpm/sphere`` (molecule ID = body)
+    serves both modes.
+    """
+    if mode not in ("rigid", "bpm"):
+        raise ValueError(f"mode must be 'rigid' or 'bpm', got {mode!r}")
+    if not (math.isfinite(mu) and mu >= 0):
+        raise ValueError(f"mu must be >= 0, got {mu}")
+    grains, com, quat, box = _check_packing(grains, com, quat, box)
+    dsp = {round(g.d_sp, 12) for g in grains}
+    if len(dsp) != 1:
+        raise ValueError(f"all grains of a packing must share one d_sp, got {sorted(dsp)}")
+    u = ReducedUnits(diameter_m=grains[0].d_sp * grain_diameter_m, E_pa=E_pa)
+    L, m = u.length_m, u.mass_kg
+    pos, body = packing_positions(grains, com, quat, box)
+    pos = pos * L
+    n = pos.shape[0]
+    rho = u.rho_kg_m3
+    bonds = []
+    if mode == "bpm":
+        start = 0
+        for g in grains:
+            bonds.append(bpm_bonds(g, coordination) + start)
+            start += g.n
+    bonds_arr = np.concatenate(bonds) if bonds else np.zeros((0, 2), int)
+
+    stem = Path(stem)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    data, inp = stem.with_suffix(".data"), stem.with_suffix(".in")
+    hdr = [f"LAMMPS data file from jamjax: {len(grains)} grains, {n} subparticles, d_sp={grains[0].d_sp:g}, "
+           f"units si (subparticle diameter {L:.6g} m)", "", f"{n} atoms", "1 atom types"]
+    if mode == "bpm":
+        hdr += [f"{bonds_arr.shape[0]} bonds", "1 bond types"]
+    hdr += ["", f"0 {box[0] * L:.12g} xlo xhi", f"0 {box[1] * L:.12g} ylo yhi", f"0 {box[2] * L:.12g} zlo zhi",
+            "", "Atoms # bpm/sphere", ""]
+    rows = [f"{i + 1} {body[i] + 1} 1 {L:.12g} {rho:.12g} {p[0]:.12g} {p[1]:.12g} {p[2]:.12g}"
+            for i, p in enumerate(pos)]
+    text = hdr + rows
+    if mode == "bpm":
+        text += ["", "Bonds", ""] + [f"{k + 1} 1 {i + 1} {j + 1}" for k, (i, j) in enumerate(bonds_arr)]
+    data.write_text("\n".join(text) + "\n")
+
+    from jamjax.contact import ContactLaw
+
+    law = ContactLaw.from_material(E=1.0, nu=nu, mu=mu)
+    kn, kt = law.kn * E_pa, law.kt * E_pa  # pressure units for gran/hertz/history
+    dt = dt_frac * u.time_s
+    # fix rigid/small needs ghosts out to the body extent (max |offset| + 1/2 from the COM)
+    extent = max(float(np.max(np.linalg.norm(g.offsets, axis=1))) + 0.5 for g in grains)
+    ghost = (2.0 * extent + 0.3 + 0.1) * L
+    s = [f"# jamjax export: {len(grains)} grains ({mode}), units si; see docs/grains.md",
+         "units si", "atom_style bpm/sphere", "dimension 3", "boundary p p p",
+         "newton on off" if mode == "bpm" else "newton on",
+         f"comm_modify vel yes cutoff {ghost:.10g}", f"read_data {data.name}" + (" extra/special/per/atom 64" if mode == "bpm" else ""),
+         "",
+         f"pair_style gran/hertz/history {kn:.10g} {kt:.10g} {gamma_si:.10g} {gamma_si / 2:.10g} {mu:.10g} 1",
+         "pair_coeff * *",
+         f"neighbor {0.3 * L:.10g} bin", "neigh_modify delay 0 every 1 check yes exclude molecule/intra all"]
+    if mode == "bpm":
+        bc = bond_coefficients(E=E_pa, nu=nu, length=L, radius=L / 2.0)
+        s += ["special_bonds lj 0 1 1 coul 1 1 1", "bond_style bpm/rotational break no smooth no",
+              f"bond_coeff 1 {bc.line()}", "fix integ all nve/bpm/sphere"]
+    else:
+        s += ["fix integ all rigid/small molecule"]
+    s += [f"timestep {dt:.10g}", "compute tsph all temp/sphere",
+          "compute kea all ke", "compute pr all pressure NULL virial",
+          "thermo_style custom step temp c_kea c_pr c_pr[1] c_pr[2] c_pr[3] vol", "thermo_modify temp tsph",
+          "thermo 100",
+          f"# pressure in Pa; the jammed state was at p/E ~ {PAPER.p_over_E:g} (p ~ {PAPER.p_over_E * E_pa:.3g} Pa)",
+          "# continue to high-pressure compaction e.g. with: fix comp all deform 1 x erate -1e-3 y erate -1e-3 "
+          "z erate -1e-3 remap x", f"run {int(run_steps)}"]
+    inp.write_text("\n".join(s) + "\n")
+    return data, inp
