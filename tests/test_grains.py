@@ -219,3 +219,30 @@ def test_other_bad_inputs():
         VoxelEnvelope(np.ones((3, 3, 3), bool), voxel_size=0.0)
     with pytest.raises(ValueError, match="at least one"):
         GrainLibrary([])
+
+
+# --- CLI -----------------------------------------------------------------------------------------------
+def test_cli_build_and_info(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from jamjax.cli import app
+
+    # a pre-seeded packing cache: the CLI reuses it instead of running the engine
+    monkeypatch.setenv("JAMJAX_CACHE", str(tmp_path / "cache"))
+    pk = lattice_packing(5, "fcc", jitter=0.05, seed=0)
+    pk.save(tmp_path / "cache" / "packings" / f"n{pk.n}_seed0.npz")
+    out = tmp_path / "lib.npz"
+    run = CliRunner().invoke
+    r = run(app, ["grains", "build", "--envelope", "sphere", "--d-sp", "0.25", "--surface", "rough",
+                  "--n-grains", "1", "--seed", "0", "--packing-n", str(pk.n), "--out", str(out), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    lib = GrainLibrary.load(out)
+    assert len(lib) == 1 and lib[0].phi_G == pytest.approx(pk.phi)
+    r = run(app, ["grains", "info", str(out), "--json"])
+    assert r.exit_code == 0 and '"n":' in r.output
+    for bad in (["--d-sp", "1.5"], ["--surface", "bumpy"], ["--out", str(tmp_path / "x.txt")]):
+        args = ["grains", "build", "--d-sp", "0.25", "--out", str(tmp_path / "y.npz"), "--no-progress"]
+        r = run(app, args + bad)
+        assert r.exit_code == 2, r.output
+    r = run(app, ["grains", "info", str(tmp_path / "missing.npz")])
+    assert r.exit_code == 2
