@@ -113,12 +113,16 @@ def grains_build_cmd(
             if len(envs) < n_grains:
                 raise ValueError(f"{envelope} holds {len(envs)} envelopes, fewer than --n-grains {n_grains}")
         n_pack = packing_n if packing_n is not None else _g.default_packing_size(d_sp)
-        grains = []
-        for k in range(n_grains):
+        packings = []
+        for k in range(n_grains):  # engine runs first (each shows its own jamming bar), cached
             if progress:
-                typer.echo(f"grain {k + 1}/{n_grains}: packing n={n_pack} seed={seed + k}")
-            pk = _g.subparticle_packing(n_pack, seed=seed + k, progress=progress)
-            grains.append(_g.build_grain(envs[k], d_sp, surface, seed=seed + k, packing=pk, name=f"grain_{k}"))
+                typer.echo(f"packing {k + 1}/{n_grains}: n={n_pack} seed={seed + k}")
+            packings.append(_g.subparticle_packing(n_pack, seed=seed + k, progress=progress))
+        from rich.progress import track
+
+        grains = [_g.build_grain(envs[k], d_sp, surface, seed=seed + k, packing=packings[k], name=f"grain_{k}")
+                  for k in track(range(n_grains), description=f"building {surface} grains",
+                                 disable=not progress)]
         lib = _g.GrainLibrary(grains)
         lib.save(out)
     except ValueError as exc:

@@ -585,6 +585,8 @@ class Grain:
         m, com, w, V = _mass_properties(x)
         off = (x - com) @ V
         ex = exposed_mask(off, **exposed_kw) if exposed is None else np.asarray(exposed, dtype=bool)
+        if ex.shape != (x.shape[0],):
+            raise ValueError(f"exposed must be a ({x.shape[0]},) bool array, got shape {ex.shape}")
         return cls(offsets=off, d_sp=d, mass=m, inertia=w, exposed=ex, phi_G=float(phi_G),
                    volume=float(x.shape[0] * V_SP / phi_G), provenance=dict(provenance or {}))
 
@@ -772,28 +774,16 @@ def build_library(n_grains: int = 1, envelope: Envelope | Sequence[Envelope] | s
     if len(envs) != n_grains:
         raise ValueError(f"got {len(envs)} envelopes for n_grains={n_grains}")
     rng = np.random.default_rng(seed)
-    grains = []
-    it = range(int(n_grains))
-    bar = None
-    if progress:
-        from rich.progress import Progress
+    if packing is None:  # engine runs first (each shows its own bar; rich allows one live display)
+        n_pack = default_packing_size(d_sp)
+        packs = [subparticle_packing(n_pack, seed=seed + k, progress=progress) for k in range(int(n_grains))]
+        centres = [None] * int(n_grains)
+    else:
+        packs = [packing] * int(n_grains)
+        centres = [rng.uniform(0, 1, 3) * packing.box if n_grains > 1 else None for _ in range(int(n_grains))]
+    from rich.progress import track
 
-        bar = Progress()
-        bar.start()
-        task = bar.add_task("building grains", total=int(n_grains))
-    try:
-        for k in it:
-            if packing is not None:
-                centre = rng.uniform(0, 1, 3) * packing.box if n_grains > 1 else None
-                g = build_grain(envs[k], d_sp, surface, seed=seed + k, packing=packing, centre=centre,
-                                name=f"grain_{k}", **kw)
-            else:
-                g = build_grain(envs[k], d_sp, surface, seed=seed + k, progress=progress,
-                                name=f"grain_{k}", **kw)
-            grains.append(g)
-            if bar is not None:
-                bar.update(task, advance=1)
-    finally:
-        if bar is not None:
-            bar.stop()
+    grains = [build_grain(envs[k], d_sp, surface, seed=seed + k, packing=packs[k], centre=centres[k],
+                          name=f"grain_{k}", **kw)
+              for k in track(range(int(n_grains)), description="building grains", disable=not progress)]
     return GrainLibrary(grains)

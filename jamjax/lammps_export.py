@@ -99,8 +99,9 @@ def bond_coefficients(E: float = 1.0, nu: float = PAPER.nu, length: float = 1.0,
         k_r = E A / L,  k_s = G A / L,  k_t = G J / L,  k_b = E I / L
 
     Grains are effectively rigid in the paper, so the bonds are made unbreakable (critical forces
-    1e300) and the exact stiffness only sets how rigid; ``damping`` multiplies ``sqrt(k m)``-free
-    defaults of zero. Arguments are in any consistent units (reduced: E = 1, length in d).
+    1e300) and the exact stiffness only sets how rigid. ``damping`` (force/velocity; default 0) sets
+    ``gamma_n = gamma_s`` and ``gamma_r = gamma_t = damping r^2``. Arguments are in any consistent
+    units (reduced: E = 1, length in d).
     """
     for name, v in (("E", E), ("length", length), ("radius", radius)):
         if not (math.isfinite(v) and v > 0):
