@@ -13,13 +13,14 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 # --- engine: jam (owner: engine) -------------------------------------------------------------
 @app.command("jam")
 def jam_cmd(
-    n: int | None = typer.Option(None, "--n", help="Number of spheres (default scene: 500)."),
+    n: int | None = typer.Option(None, "--n", help="Number of spheres (default scene: 400)."),
     mu: float | None = typer.Option(None, "--mu", help="Friction coefficient (default scene: 0.2)."),
     realizations: int | None = typer.Option(None, "--realizations", "-r", help="Realizations, vmapped (default 2)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the random insertions."),
-    rate: float | None = typer.Option(None, "--rate", help="Max strain per increment (paper 1e-6; default scene 2e-5)."),
+    rate: float | None = typer.Option(None, "--rate", help="Max strain per increment (paper 1e-6; default scene 5e-5)."),
     phi_init: float | None = typer.Option(None, "--phi-init", help="Packing fraction of the dilute start (paper 0.1)."),
     p_target: float = typer.Option(1e-5, "--p-target", help="Target isostatic pressure p/E."),
+    ke_stop: float | None = typer.Option(None, "--ke-stop", help="KE/mass stop, reduced (paper 5.2e-29; default scene 1e-20)."),
     dtype: str = typer.Option("float64", "--dtype", help="float64 | float32."),
     max_steps: int = typer.Option(2_000_000, "--max-steps", help="Step budget; exhausted -> 'not jammed'."),
     paper: bool = typer.Option(False, "--paper", help="The paper's protocol: phi_init 0.1, rate 1e-6 (slow)."),
@@ -37,8 +38,11 @@ def jam_cmd(
 
     d = dict(DEFAULT_SCENE)
     if paper:
-        d.update(n=1000, phi_init=0.1, rate=1e-6, realizations=3)
-    for key, val in (("n", n), ("mu", mu), ("realizations", realizations), ("rate", rate), ("phi_init", phi_init)):
+        from jamjax.units import ReducedUnits
+
+        d.update(n=1000, phi_init=0.1, rate=1e-6, realizations=3, ke_per_mass=ReducedUnits().paper_ke_per_mass())
+    for key, val in (("n", n), ("mu", mu), ("realizations", realizations), ("rate", rate), ("phi_init", phi_init),
+                     ("ke_per_mass", ke_stop)):
         if val is not None:
             d[key] = val
     R = int(d.pop("realizations"))
@@ -47,14 +51,16 @@ def jam_cmd(
             from jamjax.clumps import jam_library
 
             res = jam_library(library, n_grains=grains, mu=d["mu"], realizations=R, seed=seed, rate=d["rate"],
-                              phi_init=d["phi_init"], p_target=p_target, dtype=dtype, max_steps=max_steps,
+                              phi_init=d["phi_init"], p_target=p_target, ke_per_mass=d["ke_per_mass"],
+                              dtype=dtype, max_steps=max_steps,
                               progress=progress)
         else:
             from jamjax.compress import jam
             from jamjax.scene import Scene
 
             scene = Scene(n=int(d["n"]), mu=float(d["mu"]), rate=float(d["rate"]), phi_init=float(d["phi_init"]),
-                          p_target=p_target, seed=seed, dtype=dtype, max_steps=max_steps)
+                          p_target=p_target, ke_per_mass=float(d["ke_per_mass"]), seed=seed, dtype=dtype,
+                          max_steps=max_steps)
             res = jam(scene, realizations=R, progress=progress)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc

@@ -101,6 +101,7 @@ class JamState:
     contacts: jnp.ndarray  #: (B,) number of touching pairs
     steps: jnp.ndarray  #: (B,) increments taken until jammed
     done: jnp.ndarray  #: (B,) jammed (pressure in band and KE below threshold)
+    hold: jnp.ndarray  #: (B,) box held fixed: all axes reached the inner band, none has left the band
     overflow: jnp.ndarray  #: () a rebuild overflowed: the chunk must be replayed
     rebuilds: jnp.ndarray  #: () batch-wide rebuild count
 
@@ -246,6 +247,8 @@ class Engine:
         self.friction = scene.effects.friction
         self.dt = float(self.model_dt())
         self.tau_drag = scene.damping_time * self.contact_time()
+        self.gain = scene.gain if scene.gain is not None else scene.auto_gain(self.model.solid_volume(),
+                                                                               self.contact_time())
         self.chunk = int(chunk)
         self.capacity_multiplier = capacity_multiplier
         self.phi_alloc = phi_alloc
@@ -326,7 +329,7 @@ class Engine:
                       box_ref=box_batch, strain=jnp.full((B, 3), sc.rate, self.dtype),
                       pressure=jnp.zeros((B, 3), self.dtype), ke=jnp.zeros(B, self.dtype),
                       contacts=jnp.zeros(B, jnp.int32), steps=jnp.zeros(B, jnp.int32),
-                      done=jnp.zeros(B, bool), overflow=jnp.zeros((), bool), rebuilds=jnp.zeros((), jnp.int32))
+                      done=jnp.zeros(B, bool), hold=jnp.zeros(B, bool), overflow=jnp.zeros((), bool), rebuilds=jnp.zeros((), jnp.int32))
         return jax.jit(self._refresh)(st)
 
     # one realization's measurements ----------------------------------------------------------
@@ -372,13 +375,22 @@ class Engine:
         dof = jax.vmap(lambda d, ff: m.kick(d, ff, 0.5 * dt))(dof, f)
         ke, _ = jax.vmap(m.kinetic)(dof)
         # pressure-guided strain, read every `read_every` increments (per axis, per realization)
-        err = 1.0 - p / sc.p_target
-        new_strain = jnp.where(jnp.abs(err) <= sc.band, 0.0, sc.rate * jnp.clip(err, -1.0, 1.0))
-        strain = jnp.where((k % sc.read_every) == 0, new_strain, st.strain)
-        jammed = jnp.all(jnp.abs(err) <= sc.band, axis=1) & (ke <= sc.ke_per_mass * m.total_mass)
+        # gain rises as p falls (Hertz: stiffness ~ p^(1/3), sound crossing ~ p^(-1/6)), capped by `rate`.
+        # Hysteresis: once every axis is within band/2 the box is held still (no chatter at the band
+        # edge that would keep feeding kinetic energy) until an axis leaves the band.
+        pr = p / sc.p_target
+        err = 1.0 - pr
+        aerr = jnp.abs(err)
+        read = (k % sc.read_every) == 0
+        g = self.gain * jnp.maximum(pr, 1e-3) ** (-5.0 / 6.0)
+        hold = jnp.where(read, jnp.where(st.hold, jnp.all(aerr <= sc.band, axis=1),
+                                         jnp.all(aerr <= 0.5 * sc.band, axis=1)), st.hold)
+        new_strain = jnp.where((aerr <= 0.5 * sc.band) | hold[:, None], 0.0, jnp.clip(g * err, -sc.rate, sc.rate))
+        strain = jnp.where(read, new_strain, st.strain)
+        jammed = hold & jnp.all(aerr <= sc.band, axis=1) & (ke <= sc.ke_per_mass * m.total_mass)
         new = JamState(dof=dof, force=f, hist=hist, nbrs=nbrs, box=box, s_ref=s_ref, box_ref=box_ref,
                        strain=strain.astype(st.strain.dtype), pressure=p, ke=ke, contacts=c,
-                       steps=st.steps + 1, done=jammed, overflow=overflow,
+                       steps=st.steps + 1, done=jammed, hold=hold, overflow=overflow,
                        rebuilds=st.rebuilds + need.astype(jnp.int32))
         # realizations that were already jammed stay frozen
         keep = st.done
@@ -390,7 +402,7 @@ class Engine:
             return jnp.where(keep.reshape(shape), b, a)
 
         batched = ("dof", "force", "hist", "nbrs", "box", "s_ref", "box_ref", "strain", "pressure", "ke",
-                   "contacts", "steps", "done")
+                   "contacts", "steps", "done", "hold")
         out = {name: jax.tree_util.tree_map(sel, getattr(new, name), getattr(st, name)) for name in batched}
         return JamState(**out, overflow=overflow, rebuilds=new.rebuilds)
 

@@ -48,7 +48,8 @@ class Scene:
     band: float = 0.01  #: the pressure may rest within +-band of the target (relative)
     dt_frac: float = 0.02  #: time step as a fraction of the Hertz contact time at p_target
     damping_time: float = 10.0  #: background viscous damping time constant, in contact times
-    skin: float = 0.3  #: neighbour-list skin, diameters
+    gain: float | None = None  #: controller strain/increment per unit relative pressure error at p*; None = auto
+    skin: float = 0.15  #: neighbour-list skin, diameters
     max_steps: int = 2_000_000  #: step budget; exhausted -> "not jammed"
     seed: int = 0
     dtype: str = "float64"  #: "float64" or "float32" for positions, velocities and forces
@@ -73,6 +74,8 @@ class Scene:
         need(0 < self.band < 0.5, f"band must be in (0, 0.5), got {self.band}")
         need(0 < self.dt_frac <= 0.2, f"dt_frac must be in (0, 0.2] for a stable Verlet step, got {self.dt_frac}")
         need(self.damping_time > 0, "damping_time must be > 0")
+        need(self.gain is None or (isinstance(self.gain, (int, float)) and math.isfinite(self.gain) and self.gain > 0),
+             f"gain must be None or a positive finite number, got {self.gain!r}")
         need(0 < self.skin <= 2.0, f"skin must be in (0, 2] diameters, got {self.skin}")
         need(self.max_steps >= 1, "max_steps must be >= 1")
         need(self.dtype in ("float32", "float64"), f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
@@ -123,6 +126,25 @@ class Scene:
     def dt(self) -> float:
         return self.dt_frac * self.contact_time
 
+    def auto_gain(self, solid_volume: float, contact_time: float, phi: float = 0.6) -> float:
+        """Controller gain near the target: strain per increment per unit relative pressure error.
+
+        A Hertz packing at ``p*`` has a relative pressure stiffness ``dln p/d eps ~ 1.5 d / delta*``
+        (``delta*`` the overlap at a contact force ``2 p* d^2``), and a strain imposed at the box
+        reaches the far side after a sound-crossing time. The gain is chosen so that, at unit
+        error, the pressure changes by at most 30 % per crossing time; a proportional controller
+        with a faster gain overshoots the 1 % band and oscillates (measured: see README "Protocol").
+        """
+        d = 2.0 * float(np.mean(self.radius_array()))
+        law = self.law
+        delta = (2.0 * self.p_target * d * d / (law.kn * math.sqrt(d / 4.0))) ** (2.0 / 3.0)
+        stiff = 1.5 * d / delta  # dln p / d strain
+        rho = phi * 6.0 / math.pi / d**3 * d**3  # mass density (mass of a diameter-d sphere = d^3)
+        c = math.sqrt(self.p_target * stiff / rho)
+        L = (solid_volume / phi) ** (1.0 / 3.0)
+        n_cross = (L / c) / (self.dt_frac * contact_time)
+        return 0.3 / (stiff * n_cross)
+
     @property
     def solid_volume(self) -> float:
         return float(np.sum(4.0 / 3.0 * math.pi * self.radius_array() ** 3))
@@ -144,4 +166,6 @@ class Scene:
 FLOAT32_KE_FLOOR = 1e-16
 
 #: The built-in scene of ``make jam`` / ``jamjax jam``: small and fast (about a minute here).
-DEFAULT_SCENE = dict(n=500, mu=0.2, phi_init=0.3, rate=2e-5, realizations=2)
+#: Its kinetic-energy stop is looser than the paper's (5.2e-29): the box is already held at p* when
+#: the stop is tested, so phi_J does not change while KE decays further (README "Protocol").
+DEFAULT_SCENE = dict(n=400, mu=0.2, phi_init=0.3, rate=5e-5, ke_per_mass=1e-20, realizations=2)
