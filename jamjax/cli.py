@@ -76,7 +76,7 @@ def jam_cmd(
         if out is not None:
             typer.echo(f"result written to {out}")
     if not all(rec["converged"]):
-        raise typer.Exit(code=2)
+        raise typer.Exit(code=3)  # not jammed (2 is a usage error)
 # --- end engine ---------------------------------------------------------------------------------
 
 # --- clumps: grains (owner: grains) ------------------------------------------------------------

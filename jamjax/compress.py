@@ -29,7 +29,7 @@ from jax_md import dataclasses as jdc
 from jax_md import partition, space
 
 from .contact import ContactLaw, normal_force, pair_geometry, remap_history, tangential_force
-from .scene import Scene
+from .scene import Effects, Scene
 
 __all__ = ["JamState", "JamResult", "SphereModel", "Engine", "jam", "random_insertion", "contact_forces"]
 
@@ -124,13 +124,13 @@ class SphereDof:
 class SphereModel:
     """Frictional spheres: translation always, rotation only when the scene has friction."""
 
-    def __init__(self, scene: Scene, dtype):
+    def __init__(self, scene: Scene, dtype, rotation: Optional[bool] = None):
         self.scene = scene
         self.dtype = dtype
         self.radius = jnp.asarray(scene.radius_array(), dtype)
         self.mass = jnp.asarray(scene.mass_array(), dtype)
         self.inertia = 0.4 * self.mass * self.radius**2
-        self.rotation = scene.effects.rotation
+        self.rotation = scene.effects.rotation if rotation is None else rotation
         self.n_contact = scene.n
         self.total_mass = float(np.sum(scene.mass_array()))
         self.cutoff = 2.0 * float(np.max(scene.radius_array()))
@@ -239,12 +239,14 @@ class Engine:
     """
 
     def __init__(self, scene: Scene, model=None, chunk: int = 2000, capacity_multiplier: float = 1.3,
-                 phi_alloc: float = 0.72):
+                 phi_alloc: float = 0.72, effects: Optional[Effects] = None):
+        """``effects`` overrides ``scene.effects`` (e.g. the general frictional path at mu = 0, for tests)."""
         self.scene = scene
+        self.effects = scene.effects if effects is None else effects
         self.dtype = jnp.float64 if scene.dtype == "float64" else jnp.float32
-        self.model = model if model is not None else SphereModel(scene, self.dtype)
+        self.model = model if model is not None else SphereModel(scene, self.dtype, rotation=self.effects.rotation)
         self.law = scene.law
-        self.friction = scene.effects.friction
+        self.friction = self.effects.friction
         self.dt = float(self.model_dt())
         self.tau_drag = scene.damping_time * self.contact_time()
         self.gain = scene.gain if scene.gain is not None else scene.auto_gain(self.model.solid_volume(),

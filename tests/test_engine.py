@@ -1,0 +1,168 @@
+"""Compression engine: protocol, batching, neighbour-list recovery, effects, hard cases (small scenes)."""
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jamjax.compress import Engine, random_insertion
+from jamjax.contact import pair_keys
+from jamjax.scene import Effects, Scene
+
+# A small fast scene: the controller gain is raised above the automatic (conservative) value.
+FAST = dict(n=64, phi_init=0.3, rate=5e-4, ke_per_mass=1e-14, gain=3e-5, max_steps=60000, seed=1)
+
+
+def touching_pairs(st, eng, b=0):
+    """Brute-force set of touching pairs (i < j) of realization b, all pairs, numpy."""
+    x = np.asarray(st.dof.s[b]) * np.asarray(st.box[b])
+    L = np.asarray(st.box[b])
+    d = x[:, None, :] - x[None, :, :]
+    d -= np.round(d / L) * L
+    r = np.asarray(eng.model.radius)
+    gap = np.linalg.norm(d, axis=-1) - (r[:, None] + r[None, :])
+    i, j = np.nonzero(np.triu(gap < 0, 1))
+    return set(zip(i.tolist(), j.tolist()))
+
+
+def listed_pairs(st, b=0, n=64):
+    idx = np.asarray(st.nbrs.idx[b])
+    keep = idx[0] < n
+    return set(zip(np.minimum(idx[0], idx[1])[keep].tolist(), np.maximum(idx[0], idx[1])[keep].tolist()))
+
+
+@pytest.fixture(scope="module")
+def jammed():
+    eng = Engine(Scene(mu=0.2, **FAST), chunk=1000)
+    res, st = eng.run(2)
+    return eng, res, st
+
+
+def test_jams_to_target(jammed):
+    eng, res, st = jammed
+    sc = eng.scene
+    assert res.converged == [True, True], res.reason
+    for phi, p, ke, z in zip(res.phi_J, res.pressure_over_E, res.ke_per_mass, res.contacts_per_particle):
+        assert 0.55 < phi < 0.66
+        assert np.all(np.abs(np.asarray(p) / sc.p_target - 1) <= sc.band)  # every axis at p*
+        assert ke <= sc.ke_per_mass
+        assert 3.5 < z < 7.0
+    # phi_J is eqn (9) for spheres: solid volume over box volume
+    box = np.asarray(st.box)
+    np.testing.assert_allclose(res.phi_J, sc.solid_volume / np.prod(box, axis=1), rtol=1e-12)
+
+
+def test_no_contact_missing_from_list(jammed):
+    eng, res, st = jammed
+    for b in range(2):
+        touch = touching_pairs(st, eng, b)
+        assert touch and touch <= listed_pairs(st, b)
+        assert len(touch) == int(st.contacts[b])
+
+
+def test_same_seed_same_phi(jammed):
+    eng, res, _ = jammed
+    again, _ = eng.run(2)
+    assert again.phi_J == res.phi_J and again.steps == res.steps
+    assert res.phi_J[0] != res.phi_J[1]  # realizations differ
+
+
+def test_result_json_keys(jammed):
+    _, res, _ = jammed
+    d = json.loads(json.dumps(res.to_dict()))
+    for key in ("phi_J", "phi_J_mean", "phi_J_std", "pressure_over_E", "steps", "wall_s", "converged"):
+        assert key in d
+    assert len(d["phi_J"]) == 2 and d["phi_J_mean"] == pytest.approx(np.mean(res.phi_J))
+
+
+def test_history_survives_forced_rebuild_bit_for_bit(jammed):
+    eng, res, st = jammed
+    s_c = st.dof.s
+    nbrs, hist = eng.allocate(s_c, st.box, hist=st.hist, old_idx=st.nbrs.idx, capacity_multiplier=2.0)
+    assert nbrs.idx.shape[2] != st.nbrs.idx.shape[2]  # a genuinely different slot layout
+    n = eng.scene.n
+    for b in range(2):
+        ko, kn = np.asarray(pair_keys(st.nbrs.idx[b], n)), np.asarray(pair_keys(nbrs.idx[b], n))
+        old = {k: np.asarray(st.hist[b, m]) for m, k in enumerate(ko) if k < n * n}
+        new = {k: np.asarray(hist[b, m]) for m, k in enumerate(kn) if k < n * n}
+        carried = [k for k in old if np.any(old[k] != 0)]
+        assert len(carried) > 20
+        for k in carried:
+            assert np.array_equal(old[k], new[k])  # bit-for-bit
+
+
+def test_frictionless_scene_compiles_no_friction_state():
+    sc = Scene(mu=0.0, **FAST)
+    assert sc.effects == Effects(friction=False, rotation=False, damping=True)
+    eng = Engine(sc)
+    st = eng.init(1)
+    assert st.hist is None and st.dof.w is None
+    general = Engine(sc, effects=Effects(friction=True, rotation=True, damping=True))
+    st_g = general.init(1)
+    assert st_g.hist is not None and st_g.dof.w is not None
+    n_leaves = lambda s: len(jax.tree_util.tree_leaves(s))
+    assert n_leaves(st) < n_leaves(st_g)
+    # same physics: run both 1500 steps from the same insertion
+    a, _ = eng._chunk_fn(st, jnp.asarray(0, jnp.int32), jnp.asarray(1500, jnp.int32))
+    b, _ = general._chunk_fn(st_g, jnp.asarray(0, jnp.int32), jnp.asarray(1500, jnp.int32))
+    np.testing.assert_allclose(np.asarray(a.dof.s), np.asarray(b.dof.s), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(a.pressure), np.asarray(b.pressure), rtol=1e-9, atol=1e-20)
+    assert float(jnp.abs(b.dof.w).max()) == 0.0
+
+
+def test_overflow_recovery_and_hard_scene():
+    """List sized for phi 0.35 overflows during compression; mu = 10, float32, E/p = 1e7."""
+    sc = Scene(mu=10.0, dtype="float32", p_target=1e-7, **{**FAST, "ke_per_mass": 1e-12, "max_steps": 4000})
+    eng = Engine(sc, chunk=500, capacity_multiplier=1.0, phi_alloc=0.35)
+    res, st = eng.run(1)
+    assert res.reallocations >= 1
+    assert touching_pairs(st, eng) <= listed_pairs(st)
+    for leaf in jax.tree_util.tree_leaves(st):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert bool(jnp.all(jnp.isfinite(leaf)))
+    assert st.dof.s.dtype == jnp.float32
+    assert res.converged == [False] and "step budget" in res.reason[0]  # a clear "not jammed"
+
+
+def test_huge_initial_overlaps_stay_finite():
+    sc = Scene(mu=0.5, **{**FAST, "max_steps": 300})
+    eng = Engine(sc, chunk=300)
+    pos, L = random_insertion(np.full(64, 0.5), 0.3, np.random.default_rng(0))
+    L_dense = L * (0.3 / 1.2) ** (1 / 3)  # phi 1.2: every sphere deeply overlapped
+    dof = jax.tree_util.tree_map(lambda x: x[None], eng.model.init_dof(pos))
+    st = eng.init(1, dof_batch=dof, box_batch=np.full((1, 3), L_dense))
+    res, st = eng.run(state=st)
+    assert np.all(np.isfinite(np.asarray(st.dof.s))) and np.all(np.isfinite(np.asarray(st.pressure)))
+    assert np.all(np.asarray(st.box) > L_dense)  # the controller expands an over-pressured box
+
+
+@pytest.mark.parametrize("bad", [dict(n=1), dict(mu=-0.1), dict(mu=float("nan")), dict(p_target=0.0),
+                                 dict(phi_init=0.7), dict(dtype="float16"), dict(rate=0.5),
+                                 dict(radii=(0.5, -1.0), n=2), dict(dtype="float32", ke_per_mass=1e-29),
+                                 dict(gain=-1.0)])
+def test_scene_rejects_bad_input(bad):
+    with pytest.raises(ValueError):
+        Scene(**bad)
+
+
+def test_box_too_small_is_a_clear_error():
+    with pytest.raises(ValueError, match="too few"):
+        Engine(Scene(n=4, phi_init=0.3)).init(1)
+
+
+def test_cli_jam_json(tmp_path):
+    from typer.testing import CliRunner
+
+    from jamjax.cli import app
+
+    out = tmp_path / "r.json"
+    r = CliRunner().invoke(app, ["jam", "--n", "64", "--mu", "0.1", "--realizations", "1", "--rate", "5e-4",
+                                 "--ke-stop", "1e-14", "--max-steps", "500", "--no-progress", "--out", str(out)])
+    assert r.exit_code == 3, r.output  # budget too small: "not jammed", not a wrong phi_J
+    d = json.loads(out.read_text())
+    assert d["converged"] == [False] and "not jammed" in d["reason"][0]
+    assert "phi_J" in r.output
+    bad = CliRunner().invoke(app, ["jam", "--n", "1", "--no-progress"])
+    assert bad.exit_code == 2 and "n must be" in bad.output
