@@ -43,7 +43,8 @@ _OVERFLOW_BITS = int(partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW
 # ----------------------------------------------------------------------------------------------
 def contact_forces(displacement: Callable, s: jnp.ndarray, vel: jnp.ndarray, omega: Optional[jnp.ndarray],
                    box: jnp.ndarray, idx: jnp.ndarray, hist: Optional[jnp.ndarray], radius: jnp.ndarray,
-                   body_mass: jnp.ndarray, law: ContactLaw, dt: float, friction: bool):
+                   body_mass: jnp.ndarray, law: ContactLaw, dt: float, friction: bool,
+                   active: Optional[jnp.ndarray] = None):
     """Eqns (1)-(2) summed per contact sphere.
 
     Parameters
@@ -51,6 +52,7 @@ def contact_forces(displacement: Callable, s: jnp.ndarray, vel: jnp.ndarray, ome
     s: (N, 3) fractional positions of the contact spheres; ``vel``/``omega`` their velocities.
     idx: (2, M) OrderedSparse pairs, padding = N.  hist: (M, 3) spring per slot (``friction`` only).
     radius: (N,) radii; body_mass: (N,) mass of the body each sphere belongs to (sets m_eff).
+    active: optional (N,) bool; pairs with an inactive sphere (clump padding) exert nothing.
 
     Returns ``(force (N,3), torque (N,3) or None, hist, dr (M,3), f_pair (M,3), touching (M,))`` where
     torque is about each sphere's own centre and ``f_pair`` is the force on ``idx[0]``.
@@ -59,6 +61,8 @@ def contact_forces(displacement: Callable, s: jnp.ndarray, vel: jnp.ndarray, ome
     i, j = idx[0], idx[1]
     valid = i < n
     ic, jc = jnp.where(valid, i, 0), jnp.where(valid, j, 0)
+    if active is not None:
+        valid = valid & active[ic] & active[jc]
     dr = space.map_bond(partial(displacement, box=box))(s[ic], s[jc])
     geom = pair_geometry(dr, radius[ic], radius[jc], valid)
     mi, mj = body_mass[ic], body_mass[jc]
@@ -140,7 +144,7 @@ class SphereModel:
         z = jnp.zeros((self.scene.n, 3), self.dtype)
         return SphereDof(jnp.asarray(s, self.dtype), z, z if self.rotation else None)
 
-    def contact_positions(self, dof: SphereDof):
+    def contact_positions(self, dof: SphereDof, box=None):
         return dof.s
 
     def kick(self, dof: SphereDof, force, h: float) -> SphereDof:
@@ -194,6 +198,7 @@ class JamResult:
     rebuilds: int
     reallocations: int
     scene: dict
+    extra: dict = dataclasses.field(default_factory=dict)  #: model-specific keys merged into to_dict()
 
     @property
     def phi_J_mean(self) -> float:
@@ -219,6 +224,7 @@ class JamResult:
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
+        d.update(d.pop("extra"))
         d["phi_J_mean"] = self.phi_J_mean
         d["phi_J_std"] = self.phi_J_std
         d["realizations"] = len(self.phi_J)
@@ -249,8 +255,12 @@ class Engine:
         self.friction = self.effects.friction
         self.dt = float(self.model_dt())
         self.tau_drag = scene.damping_time * self.contact_time()
-        self.gain = scene.gain if scene.gain is not None else scene.auto_gain(self.model.solid_volume(),
-                                                                               self.contact_time())
+        if scene.gain is not None:
+            self.gain = scene.gain
+        elif hasattr(self.model, "auto_gain"):
+            self.gain = self.model.auto_gain()
+        else:
+            self.gain = scene.auto_gain(float(np.mean(self.model.solid_volume())), self.contact_time())
         self.chunk = int(chunk)
         self.capacity_multiplier = capacity_multiplier
         self.phi_alloc = phi_alloc
@@ -272,12 +282,13 @@ class Engine:
         return self.scene.dt_frac * self.contact_time()
 
     # neighbour lists -----------------------------------------------------------------------
-    def allocate(self, s_batch, box_batch, hist=None, old_idx=None, capacity_multiplier=None):
+    def allocate(self, s_batch, box_batch, hist=None, old_idx=None, capacity_multiplier=None, dof_batch=None):
         """Allocate batched neighbour lists sized for the dense state (Python, not jittable).
 
         Capacity comes from the positions affinely compressed to ``phi_alloc``; cells are sized for
         the smallest box that compression reaches, so shrinking the box does not invalidate them.
-        The history is remapped onto the new slots.
+        With ``dof_batch`` the model places its contact spheres in that box itself (rigid clumps keep
+        their size while their centres move affinely). The history is remapped onto the new slots.
         """
         s_batch, box_batch = np.asarray(s_batch), np.asarray(box_batch)
         phi_now = self.model.solid_volume() / np.prod(box_batch, axis=1)
@@ -292,9 +303,14 @@ class Engine:
             capacity_multiplier=capacity_multiplier, fractional_coordinates=True,
             format=partition.NeighborListFormat.OrderedSparse,
             custom_mask_function=getattr(self.model, "mask_function", None))
-        lists = [nf.allocate(jnp.asarray(s), box=jnp.full(3, box_alloc, self.dtype)) for s in s_batch]
+        b_alloc = jnp.full(3, box_alloc, self.dtype)
+        s_alloc = s_batch if dof_batch is None else np.asarray(
+            jax.vmap(lambda d: self.model.contact_positions(d, b_alloc))(dof_batch))
+        lists = [nf.allocate(jnp.asarray(s), box=b_alloc) for s in s_alloc]
         best = max(lists, key=lambda nb: nb.idx.shape[1])
-        caps = [nb.cell_list_capacity for nb in lists if nb.cell_list_capacity is not None]
+        cell_lists = lists if dof_batch is None else lists + [nf.allocate(jnp.asarray(s), box=b_alloc)
+                                                              for s in s_batch]
+        caps = [nb.cell_list_capacity for nb in cell_lists if nb.cell_list_capacity is not None]
         if caps:
             best = dataclasses.replace(best, cell_list_capacity=max(caps))
         template = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (len(lists),) + x.shape), best)
@@ -323,8 +339,8 @@ class Engine:
             dof_batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *dofs)
             box_batch = np.stack(box)
         box_batch = jnp.asarray(box_batch, self.dtype)
-        s_c = jax.vmap(self.model.contact_positions)(dof_batch)
-        nbrs, hist = self.allocate(s_c, box_batch)
+        s_c = jax.vmap(self.model.contact_positions)(dof_batch, box_batch)
+        nbrs, hist = self.allocate(s_c, box_batch, dof_batch=dof_batch)
         B = box_batch.shape[0]
         force = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), self.model.zero_force())
         st = JamState(dof=dof_batch, force=force, hist=hist, nbrs=nbrs, box=box_batch, s_ref=s_c,
@@ -361,7 +377,7 @@ class Engine:
         dof = jax.vmap(lambda d, f: m.kick(d, f, 0.5 * dt))(st.dof, st.force)
         box = st.box * (1.0 - st.strain)
         dof = jax.vmap(lambda d, b: m.drift(d, dt, b))(dof, box)
-        s_c = jax.vmap(m.contact_positions)(dof)
+        s_c = jax.vmap(m.contact_positions)(dof, box)
         need = jnp.any(jax.vmap(self._rebuild_needed)(s_c, st.s_ref, box, st.box_ref))
 
         def rebuild(args):
@@ -438,9 +454,9 @@ class Engine:
                     # never continue with a truncated list: grow, remap the history and replay
                     reallocs += 1
                     mult *= 1.5
-                    s_c = jax.vmap(self.model.contact_positions)(st.dof)
+                    s_c = jax.vmap(self.model.contact_positions)(st.dof, st.box)
                     nbrs, hist = self.allocate(s_c, st.box, hist=st.hist, old_idx=st.nbrs.idx,
-                                               capacity_multiplier=mult)
+                                               capacity_multiplier=mult, dof_batch=st.dof)
                     st = dataclasses.replace(st, nbrs=nbrs, hist=hist, s_ref=s_c, box_ref=st.box)
                     if reallocs > 20:
                         raise RuntimeError("neighbour list keeps overflowing after 20 reallocations")
@@ -457,8 +473,7 @@ class Engine:
     def result(self, st: JamState, wall: float, reallocs: int = 0) -> JamResult:
         sc = self.scene
         box = np.asarray(st.box)
-        phi = self.model.solid_volume() / np.prod(box, axis=1)
-        phi = phi / getattr(self.model, "phi_G", 1.0)
+        phi = self.model.solid_volume() / np.prod(box, axis=1)  # eqn (9): sum of grain volumes / box
         done = np.asarray(st.done)
         pressure = np.asarray(st.pressure)
         ke = np.asarray(st.ke) / self.model.total_mass
@@ -480,6 +495,7 @@ class Engine:
         scene_d["dt"] = self.dt
         scene_d["contact_time"] = self.contact_time()
         return JamResult(
+            extra=dict(getattr(self.model, "result_extra", {})),
             phi_J=[float(x) for x in phi], pressure_over_E=pressure.tolist(), ke_per_mass=ke.tolist(),
             steps=[int(x) for x in np.asarray(st.steps)],
             contacts_per_particle=[2.0 * int(c) / n_bodies for c in np.asarray(st.contacts)],
