@@ -151,9 +151,16 @@ def time_jamjax(a, state: dict, which: str, dtype: str, B: int) -> dict:
 # LAMMPS
 # ----------------------------------------------------------------------------------------------
 def lammps_available():
+    """The ``lammps`` module if an instance can be created, else ``(None, why)``.
+
+    ``import lammps`` succeeds even when its shared libraries (libmpi) cannot be loaded; that only
+    shows when an instance is made, hence the probe.
+    """
     try:
-        import lammps  # noqa: F401
-    except Exception as exc:  # ImportError, or OSError from a missing liblammps
+        import lammps
+
+        lammps.lammps(cmdargs=["-log", "none", "-screen", "none", "-nocite"]).close()
+    except Exception as exc:  # ImportError, or OSError from a missing liblammps / libmpi
         return None, f"{type(exc).__name__}: {exc}"
     return lammps, None
 
