@@ -37,6 +37,8 @@ def jam_cmd(
     from jamjax.scene import DEFAULT_SCENE
 
     d = dict(DEFAULT_SCENE)
+    if library is not None:  # grains: the paper's dilute start; 5 realizations (10 for many-grain libraries)
+        d.update(phi_init=0.1, rate=1e-5, realizations=5)
     if paper:
         from jamjax.units import ReducedUnits
 
