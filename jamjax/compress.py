@@ -410,7 +410,9 @@ class Engine:
                        strain=strain.astype(st.strain.dtype), pressure=p, ke=ke, contacts=c,
                        steps=st.steps + 1, done=jammed, hold=hold, overflow=overflow,
                        rebuilds=st.rebuilds + need.astype(jnp.int32))
-        # realizations that were already jammed stay frozen
+        # realizations that were already jammed stay frozen (one realization: the loop simply stops)
+        if st.done.shape[0] == 1:
+            return new
         keep = st.done
 
         def sel(a, b):
@@ -419,10 +421,11 @@ class Engine:
             shape = (-1,) + (1,) * (a.ndim - 1)
             return jnp.where(keep.reshape(shape), b, a)
 
-        batched = ("dof", "force", "hist", "nbrs", "box", "s_ref", "box_ref", "strain", "pressure", "ke",
+        # the neighbour list of a frozen realization is rebuilt from frozen positions: no need to select it
+        batched = ("dof", "force", "hist", "box", "s_ref", "box_ref", "strain", "pressure", "ke",
                    "contacts", "steps", "done", "hold")
         out = {name: jax.tree_util.tree_map(sel, getattr(new, name), getattr(st, name)) for name in batched}
-        return JamState(**out, overflow=overflow, rebuilds=new.rebuilds)
+        return JamState(**out, nbrs=new.nbrs, overflow=overflow, rebuilds=new.rebuilds)
 
     def _run_chunk(self, st: JamState, k0, n_steps):
         def cond(c):

@@ -162,8 +162,9 @@ class Scene:
         return cls(**base)
 
 
-#: Below this per-mass KE float32 noise dominates (measured: see README "Numerics").
-FLOAT32_KE_FLOOR = 1e-16
+#: float32 cannot resolve a smaller per-mass KE: a held float32 packing (n=64, mu=0.2) stalls at
+#: 5e-14 while float64 reaches 3e-31 (measured 2026-12-13, README "Numerics"); 20x margin.
+FLOAT32_KE_FLOOR = 1e-12
 
 #: The built-in scene of ``make jam`` / ``jamjax jam``: small and fast (about a minute here).
 #: Its kinetic-energy stop is looser than the paper's (5.2e-29): the box is already held at p* when
