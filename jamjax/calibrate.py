@@ -807,12 +807,12 @@ def sphere_jam_function(n: int = 200, realizations: int = 2, seed: int = 0, jam:
 
 
 def library_jam_function(library: str | os.PathLike, **kw) -> JamFunction:
-    """Jam function for a grain library (clumps). Not available yet: the engine has no clump support.
+    """Jam function for a grain library: :func:`jamjax.clumps.library_jam_function` (50 grains by default).
 
     Raises
     ------
     ValueError
-        Always, until ``jamjax.clumps`` provides a library jam; the CLI reports it as a bad parameter.
+        When the clump engine cannot be imported or the library cannot be read.
     """
     try:
         from jamjax import clumps  # noqa: F401

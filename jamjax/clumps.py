@@ -40,7 +40,7 @@ from jax_md import dataclasses as jdc
 from .compress import Engine, JamResult, _wrap, contact_forces, random_insertion
 from .scene import Effects, Scene
 
-__all__ = ["ClumpModel", "ClumpDof", "jam_library", "quat_rotate", "quat_multiply", "random_quaternions"]
+__all__ = ["ClumpModel", "ClumpDof", "jam_library", "library_jam_function", "select_grains", "quat_rotate", "quat_multiply", "random_quaternions"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -306,3 +306,17 @@ def jam_library(library, n_grains: int = 50, mu: float = 0.2, realizations: int 
     eng = Engine(scene, model=model, effects=effects)
     res, st = eng.run(realizations, progress=progress)
     return (res, st, eng) if return_state else res
+
+
+def library_jam_function(library, n_grains: int = 50, realizations: int = 5, seed: int = 0, **kw):
+    """``f(mu) -> JamResult`` jamming ``library`` at friction mu (the calibration closed loop's hook)."""
+    if isinstance(library, (str, Path)):
+        from .grains import GrainLibrary
+
+        library = GrainLibrary.load(library)
+
+    def f(mu: float) -> JamResult:
+        return jam_library(library, n_grains=n_grains, mu=float(mu), realizations=realizations, seed=seed, **kw)
+
+    f.description = f"{n_grains} grains from a {len(library)}-grain library, {realizations} realizations"
+    return f

@@ -252,7 +252,7 @@ def test_sphere_jam_function_wiring_and_verify():
         cal.verify(cal.calibrate_report(1.0, 1.0, 0.0, 0.9), f)
     with pytest.raises(ValueError, match="n must"):
         cal.sphere_jam_function(n=1)
-    with pytest.raises(ValueError, match="clump"):
+    with pytest.raises(ValueError, match="not found"):  # the clump engine reads the library up front
         cal.library_jam_function("lib.json")
 
 
