@@ -437,6 +437,8 @@ def ct_library_cmd(
     min_separation_um: float = _PG_SEP, threshold: str = _PG_THR, dark_grains: bool = _PG_DARK,
     presmooth: float = _PG_SMOOTH, min_voxels: int = _PG_MINV,
     seed: int = typer.Option(0, "--seed", help="Seed of the 30-grain sampling check."),
+    d_sp: float | None = typer.Option(None, "--d-sp", help="Also carve the selected envelopes into BPM grains "
+                                      "at this d_sp (paper: 0.1, 0.083); writes DIR/bpm_library.npz."),
     json_out: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
     """CT stack -> envelopes -> eqn (4) sizes -> PSD-matched selection (RMSE < 3 %) + PSD plot."""
@@ -446,6 +448,13 @@ def ct_library_cmd(
         ref = _pg_reference(psd_csv, ref_lognormal)
         seg = _pg_segment(stack, voxel_um, min_separation_um, threshold, dark_grains, presmooth, min_voxels)
         rep = _ct.envelope_library(seg, ref, out, basis=basis, target_rmse=target_rmse, seed=seed)
+        if d_sp is not None:
+            from pathlib import Path as _Path
+
+            sel = [seg.envelopes[i] for i in rep["selected_index"]]
+            lib_path = _Path(out) / "bpm_library.npz"
+            lib = _ct.bpm_library(sel, d_sp, lib_path, progress=not json_out)
+            rep["bpm_library"] = f"{len(lib)} grains at d_sp = {d_sp}: {lib_path}"
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     chk = rep["sampling_check"]

@@ -296,6 +296,29 @@ def voxel_envelopes(envelopes: Sequence[Envelope]) -> list:
     return [VoxelEnvelope(mask=e.mask, voxel_size=e.voxel_size_um) for e in envelopes]
 
 
+def bpm_library(envelopes: Sequence[Envelope], d_sp: float, out: str | Path | None = None, *, packing=None,
+                seed: int = 0, progress: bool = False):
+    """Carve CT envelopes into rigid BPM grains (Section 3.5): one grain per envelope, all carved from one
+    jammed subparticle packing (``packing``; default: the engine's cached packing sized for ``d_sp``),
+    each envelope scaled so that its equivalent-sphere diameter is ``1 / d_sp`` subparticle diameters.
+
+    Returns the :class:`jamjax.grains.GrainLibrary` (saved to ``out`` when given).
+    """
+    from jamjax import grains as _g
+
+    envs = list(envelopes)
+    if not envs:
+        raise ValueError("no envelopes to carve")
+    vox = voxel_envelopes(envs)
+    if packing is None:
+        packing = _g.subparticle_packing(_g.default_packing_size(float(d_sp)), seed=seed, progress=progress)
+    lib = _g.build_library(n_grains=len(vox), envelope=vox, d_sp=d_sp, surface="rough", seed=seed,
+                           packing=packing, progress=progress)
+    if out is not None:
+        lib.save(out)
+    return lib
+
+
 def save_envelopes(path: str | Path, envelopes: Sequence[Envelope]) -> Path:
     """Save envelopes to one compressed ``.npz`` (format in the module docstring).
 
@@ -707,7 +730,7 @@ def envelope_library(
     try:
         import jamjax.grains  # noqa: F401
 
-        bpm = "available: carve envelopes_selected.npz with jamjax.grains.build_grain"
+        bpm = "available: rerun with --d-sp (jamjax.ct.bpm_library) to carve envelopes_selected.npz"
     except ImportError:
         bpm = "pending: jamjax.grains (clumps stage) is not available yet"
     kept_set = set(kept.tolist())

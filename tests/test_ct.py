@@ -138,3 +138,21 @@ def test_envelope_save_load(tmp_path, seg):
         assert b.voxel_size_um == a.voxel_size_um
     assert back[0].equivalent_diameter_um == pytest.approx(
         (6 * back[0].n_voxels / math.pi) ** (1 / 3) * back[0].voxel_size_um)
+
+
+def test_bpm_library_from_envelopes(tmp_path, seg):
+    """Selected CT envelopes carve into rigid grains (one per envelope) through jamjax.grains."""
+    from jamjax.ct import bpm_library
+    from jamjax.grains import GrainLibrary, lattice_packing
+
+    envs = seg.envelopes[:3]
+    pk = lattice_packing(cells=8, kind="fcc", jitter=0.05, seed=0)
+    lib = bpm_library(envs, 0.25, tmp_path / "lib.npz", packing=pk)
+    assert len(lib) == 3
+    back = GrainLibrary.load(tmp_path / "lib.npz")
+    for g, e in zip(back, envs):
+        # equivalent diameter 1/d_sp = 4 subparticle diameters: about 0.74 * 4^3 subparticles (fcc)
+        assert 15 < g.n < 80
+        assert g.phi_G == pytest.approx(pk.phi, rel=1e-9) and g.n_exposed <= g.n
+    with pytest.raises(ValueError):
+        bpm_library([], 0.25)
