@@ -114,7 +114,7 @@ def test_frictionless_scene_compiles_no_friction_state():
 
 def test_overflow_recovery_and_hard_scene():
     """List sized for phi 0.35 overflows during compression; mu = 10, float32, E/p = 1e7."""
-    sc = Scene(mu=10.0, dtype="float32", p_target=1e-7, **{**FAST, "ke_per_mass": 1e-12, "max_steps": 4000})
+    sc = Scene(mu=10.0, dtype="float32", p_target=1e-7, **{**FAST, "ke_per_mass": 1e-12, "max_steps": 1500})
     eng = Engine(sc, chunk=500, capacity_multiplier=1.0, phi_alloc=0.35)
     res, st = eng.run(1)
     assert res.reallocations >= 1
