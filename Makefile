@@ -18,3 +18,7 @@ jam: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
+
+bench: $(STAMP)  # quick presets; see README "Benchmarks" (resumable, results under out/)
+	$(BIN)/python scripts/bench_spheres.py --preset quick
+	$(BIN)/python scripts/bench_grains.py --preset quick
