@@ -1,0 +1,679 @@
+"""Resumable studies: the paper's matrix of grain types x d_sp x mu x realizations (Table 2).
+
+A study is a list of :class:`Case` (one grain type, subparticle diameter ``d_sp`` and friction ``mu``,
+jammed in ``realizations`` vmapped packings of ``n_grains`` grains) run under one :class:`Protocol`.
+:func:`run_study` works through the cases in a study folder::
+
+    <out>/study.json     preset, protocol and case list (a restart must match it)
+    <out>/cases.jsonl    one JSON record per finished case: phi_J per realization, morphology, cost
+    <out>/results.csv    the dataset rows (jamjax.dataset columns): load_dataset(extra=<out>/results.csv)
+    <out>/libraries/     the grain library of each (grain type, d_sp) and its morphology (cached)
+    <out>/figures/       Fig. 12, 13, 14 and 16 analogues (:func:`plot_study`)
+
+**Resumability.** After each case, ``cases.jsonl`` and then ``results.csv`` are rewritten whole via a
+temp file in the same folder and ``os.replace`` (atomic on POSIX), so a kill at any moment (even
+``kill -9``) leaves both files valid and loses at most the case in flight (its realizations are one
+vmapped batch). ``cases.jsonl`` is authoritative: a restart skips every case recorded there and
+regenerates ``results.csv`` from it (the two differ only when the kill fell between the two writes).
+Libraries and morphology files are written the same way and reused.
+
+A case whose realizations all fail to jam is recorded with ``status = "not_jammed"`` (and no dataset
+row); a restart skips it unless ``retry_failed=True``. Realizations that did not jam are left out of
+``phi_j`` / ``phi_j_std`` (``n_realizations`` counts the ones that jammed).
+
+Presets (:data:`PRESETS`): ``paper`` is Table 2 in full with the paper's protocol (50 grains, 5
+realizations for regular grains and 10 for irregular ones, rate 1e-6, KE stop 1e-18 J/kg: weeks on a
+CPU); ``quick`` is regular rough grains at d_sp = 0.2, mu in {0, 0.2}, 12 grains, 2 realizations, rate
+1e-4 and KE/mass 1e-16 (a few minutes on 2 cores).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "GRAIN_TYPES", "PRESETS", "Case", "Protocol", "CaseOutcome", "StudySpec", "preset", "table2_cases",
+    "run_study", "read_records", "results_frame", "default_case_fn", "plot_study", "write_atomic",
+    "write_xyz", "packing_spheres", "build_case_library", "case_morphology", "run_and_plot", "TABLE2",
+]
+
+#: Grain types of Table 2 (dataset ``grain_type`` labels).
+GRAIN_TYPES: tuple[str, ...] = ("irregular", "regular_rough", "regular_smooth")
+#: ``source`` label of the dataset rows a study writes.
+SOURCE = "jamjax"
+#: Table 2: d_sp of each grain type and whether it was run at mu in {0, 0.2, 0.4} (True) or {0} only.
+TABLE2: dict[str, dict[float, bool]] = {
+    "irregular": {0.083: True, 0.100: True},
+    "regular_rough": {0.083: True, 0.100: True, 0.125: True, 0.143: True, 0.167: True, 0.200: True},
+    "regular_smooth": {0.083: True, 0.100: True, 0.125: False, 0.143: False, 0.167: False, 0.200: True},
+}
+TABLE2_MUS: tuple[float, ...] = (0.0, 0.2, 0.4)
+#: Realizations per case in the paper (Fig. 13/14 captions): 5 for regular grains, 10 for irregular ones.
+PAPER_REALIZATIONS: dict[str, int] = {"irregular": 10, "regular_rough": 5, "regular_smooth": 5}
+PRESETS: tuple[str, ...] = ("paper", "quick")
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ValueError(msg)
+
+
+@dataclasses.dataclass(frozen=True)
+class Case:
+    """One cell of the study matrix."""
+
+    grain_type: str
+    d_sp: float
+    mu: float
+    realizations: int
+
+    def __post_init__(self) -> None:
+        _check(self.grain_type in GRAIN_TYPES, f"grain_type must be one of {GRAIN_TYPES}, got {self.grain_type!r}")
+        _check(isinstance(self.d_sp, (int, float)) and 0 < self.d_sp < 1, f"d_sp must lie in (0, 1), got {self.d_sp!r}")
+        _check(isinstance(self.mu, (int, float)) and math.isfinite(self.mu) and self.mu >= 0,
+               f"mu must be a finite number >= 0, got {self.mu!r}")
+        _check(isinstance(self.realizations, (int, np.integer)) and self.realizations >= 1,
+               f"realizations must be an integer >= 1, got {self.realizations!r}")
+        object.__setattr__(self, "d_sp", float(self.d_sp))
+        object.__setattr__(self, "mu", float(self.mu))
+        object.__setattr__(self, "realizations", int(self.realizations))
+
+    @property
+    def key(self) -> str:
+        """Identity of the case in the study files (d_sp and mu to 1e-3, as in Table 2)."""
+        return f"{self.grain_type}/d_sp={self.d_sp:.3f}/mu={self.mu:.3f}"
+
+    @property
+    def library_key(self) -> str:
+        return f"{self.grain_type}_d{self.d_sp:.3f}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Protocol:
+    """How each case is jammed (:func:`jamjax.clumps.jam_library` arguments) and measured."""
+
+    n_grains: int = 50  #: grains per realization (paper: 50)
+    rate: float = 1e-6  #: max strain per increment (paper 1e-6)
+    phi_init: float = 0.1  #: dilute start (paper 0.1)
+    ke_per_mass: float | None = None  #: KE/mass stop, reduced; None = the paper's 1e-18 J/kg
+    p_target: float = 1e-5
+    max_steps: int = 20_000_000
+    seed: int = 0  #: insertion seed; also the grain-building seed
+    dtype: str = "float64"
+    px_per_grain: float = 900.0  #: morphology resolution (paper: ~900 px per grain diameter)
+
+    def __post_init__(self) -> None:
+        _check(isinstance(self.n_grains, (int, np.integer)) and self.n_grains >= 2,
+               f"n_grains must be an integer >= 2, got {self.n_grains!r}")
+        _check(self.rate > 0 and math.isfinite(self.rate), f"rate must be > 0, got {self.rate!r}")
+        _check(0 < self.phi_init < 0.6, f"phi_init must lie in (0, 0.6), got {self.phi_init!r}")
+        _check(self.ke_per_mass is None or self.ke_per_mass > 0, f"ke_per_mass must be > 0, got {self.ke_per_mass!r}")
+        _check(self.p_target > 0, f"p_target must be > 0, got {self.p_target!r}")
+        _check(isinstance(self.max_steps, (int, np.integer)) and self.max_steps >= 1,
+               f"max_steps must be an integer >= 1, got {self.max_steps!r}")
+        _check(self.dtype in ("float64", "float32"), f"dtype must be float64 or float32, got {self.dtype!r}")
+        _check(self.px_per_grain > 0, f"px_per_grain must be > 0, got {self.px_per_grain!r}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass
+class StudySpec:
+    """A named list of cases and the protocol they share."""
+
+    name: str
+    cases: list[Case]
+    protocol: Protocol
+
+    def __post_init__(self) -> None:
+        _check(len(self.cases) > 0, "a study needs at least one case")
+        keys = [c.key for c in self.cases]
+        dup = sorted({k for k in keys if keys.count(k) > 1})
+        _check(not dup, f"duplicate cases {dup}")
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "protocol": self.protocol.to_dict(),
+                "cases": [dataclasses.asdict(c) for c in self.cases]}
+
+
+def table2_cases(grain_types: Sequence[str] = GRAIN_TYPES, realizations: Mapping[str, int] | int | None = None
+                 ) -> list[Case]:
+    """Every cell of Table 2 for ``grain_types`` (27 cases for all three)."""
+    out = []
+    for gt in grain_types:
+        _check(gt in TABLE2, f"unknown grain type {gt!r}; choose from {GRAIN_TYPES}")
+        R = (PAPER_REALIZATIONS[gt] if realizations is None else
+             realizations if isinstance(realizations, int) else realizations[gt])
+        for d, full in sorted(TABLE2[gt].items()):
+            for mu in (TABLE2_MUS if full else (0.0,)):
+                out.append(Case(gt, d, mu, R))
+    return out
+
+
+def preset(name: str, *, grain_types: Sequence[str] | None = None, d_sps: Sequence[float] | None = None,
+           mus: Sequence[float] | None = None, realizations: int | None = None, **protocol_overrides: Any
+           ) -> StudySpec:
+    """A named study. ``paper``: Table 2 in full, paper protocol. ``quick``: regular rough, d_sp 0.2,
+    mu {0, 0.2}, 12 grains, R = 2, rate 1e-4, KE/mass 1e-16, phi_init 0.1.
+
+    ``grain_types``, ``d_sps`` and ``mus`` filter the preset's cases (for ``quick`` they replace its
+    values: the full cross product is run); ``realizations`` overrides R; the rest override
+    :class:`Protocol` fields.
+    """
+    if name == "paper":
+        protocol = Protocol()
+        cases = table2_cases(tuple(grain_types) if grain_types else GRAIN_TYPES)
+        if d_sps:
+            cases = [c for c in cases if any(abs(c.d_sp - d) < 5e-4 for d in d_sps)]
+        if mus:
+            cases = [c for c in cases if any(abs(c.mu - m) < 5e-4 for m in mus)]
+        if realizations is not None:
+            cases = [dataclasses.replace(c, realizations=int(realizations)) for c in cases]
+    elif name == "quick":
+        protocol = Protocol(n_grains=12, rate=1e-4, phi_init=0.1, ke_per_mass=1e-16, max_steps=1_000_000,
+                            px_per_grain=900.0)
+        R = 2 if realizations is None else int(realizations)
+        cases = [Case(gt, d, m, R) for gt in (grain_types or ("regular_rough",))
+                 for d in (d_sps or (0.2,)) for m in (mus or (0.0, 0.2))]
+    else:
+        raise ValueError(f"unknown preset {name!r}; choose from {PRESETS}")
+    _check(len(cases) > 0, f"the filters leave no case of preset {name!r}")
+    if protocol_overrides:
+        protocol = dataclasses.replace(protocol, **{k: v for k, v in protocol_overrides.items() if v is not None})
+    return StudySpec(name, cases, protocol)
+
+
+# ----------------------------------------------------------------------------------------------
+# atomic files
+# ----------------------------------------------------------------------------------------------
+def write_atomic(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temp file in the same folder, fsync, then ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _clean_stale_temps(folder: Path) -> None:
+    for p in folder.glob(".*.tmp"):  # left by a kill -9 during a write; never the live files
+        try:
+            p.unlink()
+        except OSError:
+            pass
+
+
+def read_records(path: str | os.PathLike) -> dict[str, dict]:
+    """The case records of a ``cases.jsonl`` (key -> record); empty if the file does not exist.
+
+    Raises ValueError naming the line when a line is not a JSON object with ``key`` and ``status``.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / "cases.jsonl"
+    if not path.exists():
+        return {}
+    out: dict[str, dict] = {}
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}:{i}: not valid JSON ({exc})") from exc
+        if not isinstance(rec, dict) or "key" not in rec or "status" not in rec:
+            raise ValueError(f"{path}:{i}: a case record needs 'key' and 'status'")
+        out[rec["key"]] = rec
+    return out
+
+
+def _finite(x):
+    """JSON-safe: NaN/inf -> None, numpy scalars -> Python."""
+    if isinstance(x, dict):
+        return {str(k): _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _finite(x.tolist())
+    if isinstance(x, (np.bool_, bool)):
+        return bool(x)
+    if isinstance(x, (np.integer, int)):
+        return int(x)
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
+def _dataset_row(rec: Mapping) -> dict | None:
+    if rec.get("status") != "ok":
+        return None
+    m = rec["morphology"]
+    return {"source": SOURCE, "grain_type": rec["grain_type"], "d_sp": rec["d_sp"],
+            "sphericity": m["sphericity"], "roundness": m["roundness"], "roughness": m["roughness"],
+            "mu": rec["mu"], "phi_j": rec["phi_j"], "phi_j_std": rec["phi_j_std"],
+            "n_realizations": rec["n_jammed"]}
+
+
+def results_frame(records: Mapping[str, Mapping] | Iterable[Mapping]):
+    """Dataset rows (validated by :func:`jamjax.dataset.validate_rows`) of the finished cases."""
+    import pandas as pd
+
+    from jamjax.dataset import COLUMNS, validate_rows
+
+    recs = records.values() if isinstance(records, Mapping) else records
+    rows = [r for r in (_dataset_row(x) for x in recs) if r is not None]
+    if not rows:
+        return pd.DataFrame({c: [] for c in COLUMNS})
+    return validate_rows(rows)
+
+
+def _write_outputs(folder: Path, records: Mapping[str, Mapping]) -> None:
+    """cases.jsonl (authoritative) then results.csv (derived), each atomically."""
+    write_atomic(folder / "cases.jsonl", "".join(json.dumps(_finite(r)) + "\n" for r in records.values()))
+    df = results_frame(records)
+    write_atomic(folder / "results.csv", df.to_csv(index=False, float_format="%.6g"))
+
+
+# ----------------------------------------------------------------------------------------------
+# cases
+# ----------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class CaseOutcome:
+    """What a case function returns: phi_J per realization, which jammed, and the grain morphology."""
+
+    phi_J: list[float]
+    converged: list[bool]
+    morphology: dict  #: at least sphericity, roundness, roughness (library means)
+    details: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.phi_J = [float(x) for x in np.atleast_1d(self.phi_J)]
+        self.converged = [bool(x) for x in np.atleast_1d(self.converged)]
+        _check(len(self.phi_J) == len(self.converged) and self.phi_J,
+               f"phi_J ({len(self.phi_J)}) and converged ({len(self.converged)}) must have one entry per realization")
+        for k in ("sphericity", "roundness", "roughness"):
+            _check(k in self.morphology and math.isfinite(float(self.morphology[k])),
+                   f"morphology needs a finite {k!r}, got {self.morphology.get(k)!r}")
+
+
+CaseFn = Callable[[Case, Protocol, Path], CaseOutcome]
+
+
+def _library_path(folder: Path, case: Case) -> Path:
+    return folder / "libraries" / f"{case.library_key}.npz"
+
+
+def build_case_library(case: Case, protocol: Protocol, folder: Path, envelopes: str | os.PathLike | None = None,
+                       progress: bool = False):
+    """The grain library of ``case`` (cached in ``folder/libraries``): one regular grain (rough or
+    smooth sphere envelope), or every CT envelope of ``envelopes`` carved at ``d_sp`` (irregular)."""
+    from jamjax.grains import GrainLibrary, build_library
+
+    path = _library_path(folder, case)
+    if path.is_file():
+        return GrainLibrary.load(path)
+    if case.grain_type == "irregular":
+        if envelopes is None:
+            raise ValueError("irregular grains need CT envelopes: pass envelopes= (the envelopes_selected.npz "
+                             "written by `jamjax ct library`)")
+        from jamjax.ct import bpm_library, load_envelopes
+
+        lib = bpm_library(load_envelopes(envelopes), case.d_sp, seed=protocol.seed, progress=progress)
+    else:
+        surface = "rough" if case.grain_type == "regular_rough" else "smooth"
+        lib = build_library(1, "sphere", d_sp=case.d_sp, surface=surface, seed=protocol.seed, progress=progress)
+    lib.save(path)  # GrainLibrary.save writes a temp file + os.replace
+    return lib
+
+
+def case_morphology(case: Case, protocol: Protocol, folder: Path, library) -> dict:
+    """Library-mean morphology (:func:`jamjax.morphology.measure_library`), cached beside the library."""
+    path = _library_path(folder, case).with_suffix(".morph.json")
+    if path.is_file():
+        return json.loads(path.read_text())
+    from jamjax.morphology import measure_library
+
+    s = measure_library(library, px_per_grain=protocol.px_per_grain).summary()
+    m = {"sphericity": s["mean"]["sphericity"], "roundness": s["mean"]["roundness"],
+         "roughness": s["mean"]["roughness"], "std": s["std"], "n_grains": s["n_grains"],
+         "px_per_dsp": s["px_per_dsp"], "px_per_grain": protocol.px_per_grain}
+    write_atomic(path, json.dumps(_finite(m), indent=1) + "\n")
+    return m
+
+
+def default_case_fn(envelopes: str | os.PathLike | None = None) -> CaseFn:
+    """The real case function: library (cached) -> morphology (cached) -> :func:`jamjax.clumps.jam_library`."""
+
+    def fn(case: Case, protocol: Protocol, folder: Path) -> CaseOutcome:
+        from jamjax.clumps import jam_library
+
+        lib = build_case_library(case, protocol, folder, envelopes)
+        morph = case_morphology(case, protocol, folder, lib)
+        res = jam_library(lib, n_grains=protocol.n_grains, mu=case.mu, realizations=case.realizations,
+                          seed=protocol.seed, rate=protocol.rate, phi_init=protocol.phi_init,
+                          p_target=protocol.p_target, ke_per_mass=protocol.ke_per_mass, dtype=protocol.dtype,
+                          max_steps=protocol.max_steps, progress=False)
+        d = res.to_dict()
+        details = {k: d.get(k) for k in ("steps", "reason", "contacts_per_particle", "wall_s", "rebuilds",
+                                         "reallocations", "phi_G", "subparticles", "exposed_subparticles",
+                                         "us_per_particle_step")}
+        return CaseOutcome(res.phi_J, res.converged, morph, details)
+
+    return fn
+
+
+def _record(case: Case, out: CaseOutcome, wall: float) -> dict:
+    phis = np.asarray(out.phi_J)[np.asarray(out.converged)]
+    ok = phis.size > 0 and np.all((phis > 0) & (phis < 1))
+    rec = {"key": case.key, **dataclasses.asdict(case), "status": "ok" if ok else "not_jammed",
+           "phi_J": out.phi_J, "converged": out.converged, "n_jammed": int(phis.size),
+           "phi_j": float(phis.mean()) if ok else None,
+           "phi_j_std": (float(phis.std(ddof=1)) if phis.size > 1 else None) if ok else None,
+           "morphology": out.morphology, "details": out.details, "wall_s": wall,
+           "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    return _finite(rec)
+
+
+# ----------------------------------------------------------------------------------------------
+# runner
+# ----------------------------------------------------------------------------------------------
+def _check_manifest(folder: Path, spec: StudySpec) -> None:
+    path = folder / "study.json"
+    if path.is_file():
+        old = json.loads(path.read_text())
+        if old.get("protocol") != spec.protocol.to_dict():
+            diff = {k: (old.get("protocol", {}).get(k), v) for k, v in spec.protocol.to_dict().items()
+                    if old.get("protocol", {}).get(k) != v}
+            raise ValueError(f"{folder} holds a study run with another protocol (old, new: {diff}); "
+                             "use another output folder")
+        # cases may be added or filtered between runs; keep the union in the manifest
+        known = {json.dumps(c, sort_keys=True) for c in old.get("cases", [])}
+        cases = old.get("cases", []) + [dataclasses.asdict(c) for c in spec.cases
+                                         if json.dumps(dataclasses.asdict(c), sort_keys=True) not in known]
+        manifest = {**spec.to_dict(), "cases": cases}
+    else:
+        manifest = spec.to_dict()
+    write_atomic(path, json.dumps(manifest, indent=1) + "\n")
+
+
+def run_study(spec: StudySpec, out_dir: str | os.PathLike, case_fn: CaseFn | None = None, *,
+              progress: bool = True, retry_failed: bool = False, max_cases: int | None = None,
+              log: Callable[[str], None] | None = None) -> dict[str, dict]:
+    """Run the cases of ``spec`` not yet recorded in ``out_dir``; return all records (key -> record).
+
+    ``case_fn(case, protocol, folder) -> CaseOutcome`` defaults to :func:`default_case_fn` (regular
+    grains only; irregular ones need ``default_case_fn(envelopes=...)``). ``max_cases`` stops after
+    that many newly run cases. Exceptions from ``case_fn`` propagate after the finished cases are
+    saved (they are saved as they finish), so a restart resumes where it stopped.
+    """
+    folder = Path(out_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    _clean_stale_temps(folder)
+    _check_manifest(folder, spec)
+    case_fn = case_fn or default_case_fn()
+    records = read_records(folder / "cases.jsonl")
+    _write_outputs(folder, records)  # results.csv back in step with cases.jsonl after a kill
+    todo = [c for c in spec.cases
+            if c.key not in records or (retry_failed and records[c.key]["status"] != "ok")]
+    if max_cases is not None:
+        todo = todo[:int(max_cases)]
+    say = log or (lambda s: None)
+    say(f"{len(spec.cases) - len(todo)} of {len(spec.cases)} cases already done in {folder}; {len(todo)} to run")
+    if not todo:
+        return records
+
+    from rich.console import Console
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                               TimeRemainingColumn)
+
+    bar = Progress(TextColumn("[bold]study {task.fields[name]}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.fields[case]}"), TimeElapsedColumn(), TextColumn("eta"),
+                   TimeRemainingColumn(), console=Console(stderr=True), disable=not progress)
+    with bar:
+        task = bar.add_task("study", total=len(todo), name=spec.name, case="")
+        for case in todo:
+            bar.update(task, case=case.key)
+            t0 = time.perf_counter()
+            out = case_fn(case, spec.protocol, folder)
+            if not isinstance(out, CaseOutcome):
+                raise ValueError(f"case function returned {type(out).__name__}, not a CaseOutcome")
+            records[case.key] = _record(case, out, time.perf_counter() - t0)
+            _write_outputs(folder, records)
+            r = records[case.key]
+            say(f"{case.key}: " + (f"phi_J = {r['phi_j']:.4f} ({r['n_jammed']}/{case.realizations} jammed, "
+                                   f"{r['wall_s']:.0f} s)" if r["status"] == "ok" else "no realization jammed"))
+            bar.advance(task)
+    return records
+
+
+# ----------------------------------------------------------------------------------------------
+# plots (Figs. 12, 13, 14, 16 analogues)
+# ----------------------------------------------------------------------------------------------
+_STYLE = {"regular_rough": dict(marker="o", fillstyle="full"), "regular_smooth": dict(marker="o", fillstyle="none"),
+          "irregular": dict(marker="s", fillstyle="none")}
+_LABEL = {"regular_rough": "regular (rough)", "regular_smooth": "regular (smooth)", "irregular": "irregular"}
+
+
+def _paper_rows():
+    from jamjax.dataset import load_dataset
+
+    df = load_dataset()
+    return df[df["source"] == "this_work"]
+
+
+def _errorbar(ax, x, y, e, gt, color, label, paper=False):
+    st = dict(_STYLE[gt])
+    kw = dict(color=color, alpha=0.35, linestyle=":", markersize=5) if paper else dict(color=color, capsize=3)
+    e = None if e is None or np.all(np.isnan(np.asarray(e, float))) else np.nan_to_num(np.asarray(e, float))
+    ax.errorbar(x, y, yerr=e, label=label, **st, **kw)
+
+
+def plot_study(results: str | os.PathLike, out_dir: str | os.PathLike | None = None, *, paper: bool = True,
+               dpi: int = 120) -> dict[str, str]:
+    """Figs. 12-14 and 16 analogues from a ``results.csv`` (or a study folder) as PNGs.
+
+    ``paper=True`` overlays the paper's own values (Tables 3-5, faded dotted). Returns
+    ``{figure: path or 'skipped: why'}``; a figure is skipped when the results have no case for it.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    from jamjax.dataset import validate_rows
+
+    results = Path(results)
+    if results.is_dir():
+        results = results / "results.csv"
+    if not results.is_file():
+        raise ValueError(f"results file {results} does not exist")
+    df = pd.read_csv(results, dtype={"source": str, "grain_type": str})
+    df = validate_rows(df) if len(df) else df
+    out = Path(out_dir) if out_dir is not None else results.parent / "figures"
+    out.mkdir(parents=True, exist_ok=True)
+    ref = _paper_rows() if paper else df.iloc[:0]
+    written: dict[str, str] = {}
+
+    def save(fig, name):
+        p = out / name
+        fig.tight_layout()
+        fig.savefig(p, dpi=dpi)
+        plt.close(fig)
+        return str(p)
+
+    # Fig. 12: phi_J vs d_sp at mu = 0, regular rough (solid) and smooth (open)
+    m0 = df[np.isclose(df["mu"], 0.0) & df["grain_type"].isin(["regular_rough", "regular_smooth"])]
+    if len(m0):
+        fig, ax = plt.subplots(figsize=(5, 4))
+        for gt, color in (("regular_rough", "C0"), ("regular_smooth", "C1")):
+            g = m0[m0["grain_type"] == gt].sort_values("d_sp")
+            if len(g):
+                _errorbar(ax, g["d_sp"], g["phi_j"], g["phi_j_std"], gt, color, f"jamjax {_LABEL[gt]}")
+            r = ref[np.isclose(ref["mu"], 0.0) & (ref["grain_type"] == gt)].sort_values("d_sp")
+            if len(r):
+                _errorbar(ax, r["d_sp"], r["phi_j"], r["phi_j_std"], gt, color, f"paper {_LABEL[gt]}", paper=True)
+        ax.set(xlabel="$d_{sp}$", ylabel=r"$\phi_J$", title=r"Fig. 12 analogue: $\mu = 0$")
+        ax.legend(fontsize=8)
+        written["fig12"] = save(fig, "fig12_phiJ_vs_dsp.png")
+    else:
+        written["fig12"] = "skipped: no regular grain at mu = 0"
+
+    # Fig. 13: phi_J vs mu, (a) rough (b) smooth, one line per d_sp
+    reg = df[df["grain_type"].isin(["regular_rough", "regular_smooth"])]
+    if len(reg):
+        fig, axes = plt.subplots(1, 2, figsize=(9, 4), sharey=True)
+        dsps = sorted(set(TABLE2["regular_rough"]) | set(np.round(reg["d_sp"], 3)))
+        colors = {d: f"C{i}" for i, d in enumerate(dsps)}
+        for ax, gt, tag in zip(axes, ("regular_rough", "regular_smooth"), "ab"):
+            for d in dsps:
+                g = reg[(reg["grain_type"] == gt) & np.isclose(reg["d_sp"], d)].sort_values("mu")
+                if len(g):
+                    _errorbar(ax, g["mu"], g["phi_j"], g["phi_j_std"], gt, colors[d], f"jamjax $d_{{sp}}$={d:.3f}")
+                r = ref[(ref["grain_type"] == gt) & np.isclose(ref["d_sp"], d)].sort_values("mu")
+                if len(r) > 1 and len(g):
+                    _errorbar(ax, r["mu"], r["phi_j"], r["phi_j_std"], gt, colors[d], f"paper {d:.3f}", paper=True)
+            ax.set(xlabel=r"$\mu$", title=f"({tag}) {_LABEL[gt]}")
+            if not (reg["grain_type"] == gt).any():
+                ax.text(0.5, 0.5, "no jamjax case", transform=ax.transAxes, ha="center", color="0.5")
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=7)
+        axes[0].set_ylabel(r"$\phi_J$")
+        fig.suptitle("Fig. 13 analogue")
+        written["fig13"] = save(fig, "fig13_phiJ_vs_mu.png")
+    else:
+        written["fig13"] = "skipped: no regular grain"
+
+    # Fig. 14: phi_J vs mu, rough (solid) vs irregular (open), lab silica sand line at 0.591. The paper
+    # shows d_sp = 0.083 and 0.100; every d_sp of the results is drawn here, the paper's irregular rows faded.
+    f14 = df[df["grain_type"].isin(["regular_rough", "irregular"])]
+    if len(f14):
+        fig, ax = plt.subplots(figsize=(5, 4))
+        i = 0
+        for gt in ("regular_rough", "irregular"):
+            for d in sorted(set(np.round(f14.loc[f14["grain_type"] == gt, "d_sp"], 3))):
+                g = f14[(f14["grain_type"] == gt) & np.isclose(f14["d_sp"], d)].sort_values("mu")
+                _errorbar(ax, g["mu"], g["phi_j"], g["phi_j_std"], gt, f"C{i}", f"jamjax {_LABEL[gt]} {d:.3f}")
+                i += 1
+        for d, g in ref[ref["grain_type"] == "irregular"].groupby("d_sp"):
+            _errorbar(ax, g["mu"], g["phi_j"], g["phi_j_std"], "irregular", f"C{i}", f"paper irregular {d:.3f}",
+                      paper=True)
+            i += 1
+        ax.axhline(0.591, color="k", lw=1, label="silica sand (lab)")
+        ax.set(xlabel=r"$\mu$", ylabel=r"$\phi_J$", title="Fig. 14 analogue")
+        ax.legend(fontsize=7)
+        written["fig14"] = save(fig, "fig14_rough_vs_irregular.png")
+    else:
+        written["fig14"] = "skipped: no regular rough or irregular grain"
+
+    # Fig. 16: normalised phi_tilde (eqn 12) vs mu, needs mu = 0 and mu = 0.4 of a (type, d_sp)
+    from jamjax.stats import PAPER_EQN12, master_curve_data
+
+    try:  # master_curve_data reads this work's rows: label ours as such for the computation only
+        mc = master_curve_data(reg.assign(source="this_work"))
+    except ValueError as exc:
+        written["fig16"] = f"skipped: {exc}"
+    else:
+        fig, ax = plt.subplots(figsize=(5, 4))
+        for gt, color in (("regular_rough", "C0"), ("regular_smooth", "C1")):
+            g = mc[mc["grain_type"] == gt]
+            if len(g):
+                ax.plot(g["mu"], g["phi_tilde"], linestyle="none", color=color, label=f"jamjax {_LABEL[gt]}",
+                        **_STYLE[gt])
+        mu = np.linspace(0, max(0.5, float(mc["mu"].max())), 200)
+        for (lab, p), ls in zip((("Yuan", PAPER_EQN12["yuan"]), ("paper fit", PAPER_EQN12["paper_fit"])), ("-", "--")):
+            ax.plot(mu, 1 / (1 + (mu / p["mu_star"]) ** p["alpha"]), "k", ls=ls,
+                    label=fr"{lab}: $\mu^*$={p['mu_star']:g}, $\alpha$={p['alpha']:g}")
+        ax.set(xlabel=r"$\mu$", ylabel=r"$\tilde\phi_J$ (eqn 12)", title="Fig. 16 analogue")
+        ax.legend(fontsize=7)
+        written["fig16"] = save(fig, "fig16_master_curve.png")
+    return written
+
+
+# ----------------------------------------------------------------------------------------------
+# visual check: extended XYZ with grain ids (OVITO reads it)
+# ----------------------------------------------------------------------------------------------
+def write_xyz(path: str | os.PathLike, positions: np.ndarray, box: Sequence[float], grain_id: np.ndarray | None = None,
+              radius: float | np.ndarray = 0.5) -> Path:
+    """Write one frame of spheres as extended XYZ (``Lattice``, ``pos``, ``radius``, ``grain_id``)."""
+    pos = np.asarray(positions, float)
+    _check(pos.ndim == 2 and pos.shape[1] == 3 and len(pos) > 0, f"positions must be (n, 3), got {pos.shape}")
+    box = np.broadcast_to(np.asarray(box, float), (3,))
+    gid = np.zeros(len(pos), int) if grain_id is None else np.asarray(grain_id, int)
+    rad = np.broadcast_to(np.asarray(radius, float), (len(pos),))
+    _check(len(gid) == len(pos), "grain_id needs one entry per sphere")
+    lat = " ".join(f"{v:.10g}" for v in np.diag(box).ravel())
+    lines = [str(len(pos)), f'Lattice="{lat}" Properties=species:S:1:pos:R:3:radius:R:1:grain_id:I:1 pbc="T T T"']
+    lines += [f"S {x:.8g} {y:.8g} {z:.8g} {r:.6g} {g}" for (x, y, z), r, g in zip(pos, rad, gid)]
+    return write_atomic(path, "\n".join(lines) + "\n")
+
+
+def packing_spheres(state, model, realization: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Positions (n, 3), box (3,) and body ids (n,) of the contact spheres of one realization of an
+    engine state (``jam_library(..., return_state=True)`` gives ``(result, state, engine)``; pass
+    ``engine.model``). For grains these are the exposed subparticles, padding slots dropped."""
+    import jax
+
+    _check(0 <= realization < int(np.asarray(state.box).shape[0]), f"no realization {realization} in the state")
+    dof = jax.tree_util.tree_map(lambda x: x[realization], state.dof)
+    box = np.broadcast_to(np.asarray(state.box[realization], float).reshape(-1), (3,)).copy()
+    s = np.asarray(model.contact_positions(dof, state.box[realization]), float)
+    n = s.shape[0]
+    per = n // int(getattr(model, "n_bodies", n))
+    ids = np.arange(n) // per
+    keep = np.asarray(getattr(dof, "active", np.ones(n, bool)), bool).reshape(-1)
+    return (s * box)[keep], box, ids[keep]
+
+
+def run_and_plot(preset_name: str = "quick", out_dir: str | os.PathLike | None = None, *,
+                 grain_types: Sequence[str] | None = None, d_sps: Sequence[float] | None = None,
+                 mus: Sequence[float] | None = None, realizations: int | None = None,
+                 envelopes: str | os.PathLike | None = None, retry_failed: bool = False,
+                 max_cases: int | None = None, plot: bool = True, run: bool = True, progress: bool = True,
+                 log: Callable[[str], None] | None = print, **protocol_overrides: Any) -> dict:
+    """What ``jamjax study`` and ``scripts/run_study.py`` do: build the preset, run what is left, plot.
+
+    Returns a JSON-ready summary: folder, files, counts, the dataset rows and the figures.
+    """
+    spec = preset(preset_name, grain_types=grain_types, d_sps=d_sps, mus=mus, realizations=realizations,
+                  **protocol_overrides)
+    if envelopes is None and any(c.grain_type == "irregular" for c in spec.cases) and run:
+        raise ValueError("the study has irregular cases, which need CT envelopes (--envelopes, the "
+                         "envelopes_selected.npz of `jamjax ct library`); or leave them out with --types "
+                         "regular_rough,regular_smooth")
+    folder = Path(out_dir) if out_dir is not None else Path("out") / f"study_{preset_name}"
+    t0 = time.perf_counter()
+    if run:
+        records = run_study(spec, folder, default_case_fn(envelopes), progress=progress,
+                            retry_failed=retry_failed, max_cases=max_cases, log=log)
+    else:
+        records = read_records(folder / "cases.jsonl")
+    keys = {c.key for c in spec.cases}
+    done = [k for k in keys if k in records]
+    df = results_frame(records)
+    figs = plot_study(folder / "results.csv") if plot and len(df) else {}
+    return _finite({"preset": spec.name, "folder": str(folder), "results": str(folder / "results.csv"),
+                    "cases": len(spec.cases), "done": len(done),
+                    "ok": sum(records[k]["status"] == "ok" for k in done), "remaining": len(keys) - len(done),
+                    "wall_s": time.perf_counter() - t0, "protocol": spec.protocol.to_dict(),
+                    "rows": df.astype(object).where(df.notna(), None).to_dict("records"), "figures": figs})
