@@ -12,8 +12,8 @@ A case whose jam did not converge inside its step budget is reported with the en
 never as a phi_J.
 
 Cost gate: before a case runs, its time is estimated from the cases already measured in this file
-(per-step cost per exposed subparticle x the case's exposed subparticles x R x the steps the measured
-case with the same mu took, plus compile). A case estimated above ``--max-estimate-min`` (default 12)
+(per-step cost per exposed subparticle and steps of the measured case with the same mu, times the
+case's exposed subparticles and R, plus compile). A case estimated above ``--max-estimate-min`` (default 12)
 is recorded as ``skipped`` with its estimate and not run; rerun with a larger limit to run it. The gate
 applies to the first case of a d_sp only (once one case of a d_sp ran, its other mu values run too).
 
@@ -227,8 +227,8 @@ def estimate(d_sp: float, mu: float, lib: Path, proto: dict, done: list) -> dict
             return None
         src = tiled
     n, n_exp, used = exposed_count(src)
-    cost = min(r["us_per_exposed_step"] for r in meas)  # the cheapest measured: an optimistic estimate
-    same_mu = [r for r in meas if abs(r["mu"] - mu) < 1e-9] or meas
+    same_mu = [r for r in meas if abs(r["mu"] - mu) < 1e-9] or meas  # friction costs more per step
+    cost = min(r["us_per_exposed_step"] for r in same_mu)  # the cheapest: an optimistic estimate
     steps = max(max(r["steps"]) for r in same_mu)
     R, G = proto["realizations"], proto["n_grains"]
     s = COMPILE_S + cost * 1e-6 * steps * R * G * n_exp
@@ -329,6 +329,11 @@ def plot(records: list, paper: dict, path: Path, title: str) -> None:
             for r in rs:
                 bx.annotate(f"{max(r['steps']) / 1000:.3g}k steps", (r["mu"] + 0.03 * (k - 0.5), r["wall_s"] / 60),
                             fontsize=6, ha="center", va="bottom")
+        for r in (r for r in records if r["d_sp"] == d and r["status"] == "skipped"):
+            x, e = r["mu"] + 0.03 * (k - 0.5), r["estimate"]["estimate_s"] / 60
+            bx.bar([x], [e], width=0.03, facecolor="none", edgecolor=col, hatch="//",
+                   label=f"d_sp={d:g}, estimate (not run)" if r["mu"] == min(
+                       q["mu"] for q in records if q["d_sp"] == d and q["status"] == "skipped") else None)
     ax.set_xlabel("friction coefficient μ")
     ax.set_ylabel("φ_J (eqn 9)")
     ax.set_xlim(-0.05, 0.45)
