@@ -1477,10 +1477,7 @@ def plot_morphology(m: Morphology, path: str | Path | None = None, *, dpi: int =
     -------
     matplotlib.figure.Figure
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # the caller's backend (headless: matplotlib falls back to Agg)
     from matplotlib.patches import Circle as CirclePatch
 
     fig, axs = plt.subplots(1, 3, figsize=(13, 4.9))

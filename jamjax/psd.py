@@ -620,10 +620,7 @@ def plot_psd(path: str | Path, references: Sequence[ExperimentalPSD], libraries:
     libraries : ``{label: sizes_um}``; each drawn as its cumulative step curve
     basis : "mass" or "number" for the libraries
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # the caller's backend (headless: matplotlib falls back to Agg)
 
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     lo, hi = np.inf, 0.0

@@ -495,10 +495,7 @@ def plot_study(results: str | os.PathLike, out_dir: str | os.PathLike | None = N
     ``paper=True`` overlays the paper's own values (Tables 3-5, faded dotted). Returns
     ``{figure: path or 'skipped: why'}``; a figure is skipped when the results have no case for it.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # the caller's backend (headless: matplotlib falls back to Agg)
     import pandas as pd
 
     from jamjax.dataset import validate_rows
