@@ -59,6 +59,9 @@ MUS = (0.0, 0.2)
 COMPILE_S = 30.0  # compile + setup seen on this machine for one case (2026-12-13); used by the estimate
 
 
+from jamjax.provenance import load_results as load, machine_info, save_results as save  # noqa: E402
+
+
 def presets() -> dict:
     from jamjax.units import ReducedUnits
 
@@ -69,40 +72,6 @@ def presets() -> dict:
     }
 
 
-def machine_info() -> dict:
-    """Platform, CPU model, core count, load, date, jax version, engine commit and the command line."""
-    import jax
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        load = os.getloadavg()[0]
-    except OSError:
-        load = None
-    try:
-        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, timeout=10).stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        commit = None
-    return {
-        "platform": platform.platform(),
-        "cpu_model": cpu,
-        "cores": os.cpu_count(),
-        "load_avg_1min": load,
-        "date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
-        "python": platform.python_version(),
-        "jax_version": jax.__version__,
-        "jax_backend": jax.default_backend(),
-        "engine_commit": commit,
-        "nice": os.nice(0) if hasattr(os, "nice") else None,
-        "command": " ".join([Path(sys.executable).name] + sys.argv),
-    }
 
 
 def paper_values(path: Path = PAPER_CSV) -> dict:
@@ -186,21 +155,8 @@ def library_path(a: argparse.Namespace, d_sp: float) -> Path:
     return ROOT / "out" / f"lib_rough_{d_sp:g}.npz"
 
 
-def load(path: Path, proto: dict, fresh: bool) -> dict:
-    if fresh or not path.exists():
-        return {"protocol": proto, "records": []}
-    doc = json.loads(path.read_text())
-    if doc.get("protocol") != proto:
-        raise SystemExit(f"{path} holds records of another protocol:\n  {doc.get('protocol')}\nvs now\n  {proto}\n"
-                         "use --fresh to overwrite or --out for another file")
-    return doc
 
 
-def save(path: Path, doc: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    tmp.replace(path)  # atomic: a kill mid-write never corrupts the file
 
 
 def _key(d_sp: float, mu: float) -> tuple:

@@ -37,6 +37,9 @@ ROOT = Path(__file__).resolve().parents[1]
 MUS = (0.0, 0.1, 0.2, 0.5, 1.0)
 
 
+from jamjax.provenance import load_results as load, machine_info, save_results as save  # noqa: E402
+
+
 def presets() -> dict:
     from jamjax.units import ReducedUnits
 
@@ -46,33 +49,6 @@ def presets() -> dict:
     }
 
 
-def machine_info() -> dict:
-    """Platform, CPU model, core count, date, jax version and the command line."""
-    import jax
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        load = os.getloadavg()[0]
-    except OSError:
-        load = None
-    return {
-        "platform": platform.platform(),
-        "cpu_model": cpu,
-        "cores": os.cpu_count(),
-        "load_avg_1min": load,
-        "date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
-        "python": platform.python_version(),
-        "jax_version": jax.__version__,
-        "jax_backend": jax.default_backend(),
-        "command": " ".join([Path(sys.executable).name] + sys.argv),
-    }
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -116,21 +92,8 @@ def protocol(a: argparse.Namespace) -> dict:
     return {"scene": pr, "realizations": a.realizations if a.realizations is not None else R}
 
 
-def load(path: Path, proto: dict, fresh: bool) -> dict:
-    if fresh or not path.exists():
-        return {"protocol": proto, "records": []}
-    doc = json.loads(path.read_text())
-    if doc.get("protocol") != proto:
-        raise SystemExit(f"{path} holds records of another protocol:\n  {doc.get('protocol')}\nvs now\n  {proto}\n"
-                         "use --fresh to overwrite or --out for another file")
-    return doc
 
 
-def save(path: Path, doc: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    tmp.replace(path)  # atomic: a kill mid-write never corrupts the file
 
 
 def run_one(mu: float, proto: dict, progress: bool) -> dict:

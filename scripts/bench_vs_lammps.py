@@ -233,7 +233,7 @@ def main(argv=None) -> int:
     a = parse_args(argv)
     import numpy as np
 
-    from bench_spheres import machine_info
+    from jamjax.provenance import machine_info
 
     lmp_mod, why = lammps_available()
     if lmp_mod is None:
