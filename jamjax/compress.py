@@ -266,11 +266,7 @@ class Engine:
         self.phi_alloc = phi_alloc
         self.r_cut = self.model.cutoff + scene.skin
         self.displacement, _ = space.periodic_general(jnp.ones(3), fractional_coordinates=True)
-        self.neighbor_fn = partition.neighbor_list(
-            self.displacement, jnp.ones(3), self.r_cut, dr_threshold=0.0,
-            capacity_multiplier=capacity_multiplier, fractional_coordinates=True,
-            format=partition.NeighborListFormat.OrderedSparse,
-            custom_mask_function=getattr(self.model, "mask_function", None))
+        self.neighbor_fn = self._neighbor_fn(capacity_multiplier)
         self._chunk_fn = jax.jit(self._run_chunk)
 
     # time scales ---------------------------------------------------------------------------
@@ -282,6 +278,14 @@ class Engine:
         return self.scene.dt_frac * self.contact_time()
 
     # neighbour lists -----------------------------------------------------------------------
+    def _neighbor_fn(self, capacity_multiplier: float):
+        """jax-md OrderedSparse list on fractional coordinates; the model's mask drops same-body pairs."""
+        return partition.neighbor_list(
+            self.displacement, jnp.ones(3), self.r_cut, dr_threshold=0.0,
+            capacity_multiplier=capacity_multiplier, fractional_coordinates=True,
+            format=partition.NeighborListFormat.OrderedSparse,
+            custom_mask_function=getattr(self.model, "mask_function", None))
+
     def allocate(self, s_batch, box_batch, hist=None, old_idx=None, capacity_multiplier=None, dof_batch=None):
         """Allocate batched neighbour lists sized for the dense state (Python, not jittable).
 
@@ -298,11 +302,7 @@ class Engine:
             raise ValueError(
                 f"the box would shrink to {box_alloc:.2f} diameters, less than twice the neighbour cutoff "
                 f"({self.r_cut:.2f}): use more particles (n={self.scene.n} is too few for a periodic box)")
-        nf = self.neighbor_fn if capacity_multiplier is None else partition.neighbor_list(
-            self.displacement, jnp.ones(3), self.r_cut, dr_threshold=0.0,
-            capacity_multiplier=capacity_multiplier, fractional_coordinates=True,
-            format=partition.NeighborListFormat.OrderedSparse,
-            custom_mask_function=getattr(self.model, "mask_function", None))
+        nf = self.neighbor_fn if capacity_multiplier is None else self._neighbor_fn(capacity_multiplier)
         b_alloc = jnp.full(3, box_alloc, self.dtype)
         s_alloc = s_batch if dof_batch is None else np.asarray(
             jax.vmap(lambda d: self.model.contact_positions(d, b_alloc))(dof_batch))
