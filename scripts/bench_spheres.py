@@ -168,7 +168,7 @@ def main(argv=None) -> int:
         save(a.out, doc)
         print(f"mu = {mu:g}: phi_J = {rec['phi_J_mean']:.4f} +- {rec['phi_J_std']:.4f}, "
               f"{rec['wall_s']:.0f} s, {rec['us_per_particle_step']:.3f} us/particle-step", flush=True)
-    recs = [r for r in doc["records"] if r["mu"] in set(a.mu)]
+    recs = sorted(doc["records"], key=lambda r: r["mu"])  # table and figure show every stored mu
     if not recs:
         return 0
     m = recs[-1]["machine"]
