@@ -7,6 +7,18 @@ from __future__ import annotations
 
 import typer
 
+def _report_json(rep: dict, out: str | None) -> str:
+    """The report as indented JSON, also written to ``out`` (parent folders created) when given."""
+    import json
+    from pathlib import Path
+
+    text = json.dumps(rep, indent=2)
+    if out is not None:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(text + "\n")
+    return text
+
+
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="jamjax: jam granular packings, measure grain morphology, calibrate friction.")
 
@@ -31,9 +43,6 @@ def jam_cmd(
     json_out: bool = typer.Option(False, "--json", help="Print the JSON instead of the summary."),
 ) -> None:
     """Compress dilute random packings isostatically to p/E and print phi_J (eqn 9)."""
-    import json as _json
-    from pathlib import Path as _Path
-
     from jamjax.scene import DEFAULT_SCENE
 
     d = dict(DEFAULT_SCENE)
@@ -74,10 +83,7 @@ def jam_cmd(
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     rec = res.to_dict()
-    text = _json.dumps(rec, indent=2)
-    if out is not None:
-        _Path(out).parent.mkdir(parents=True, exist_ok=True)
-        _Path(out).write_text(text + "\n")
+    text = _report_json(rec, out)
     if json_out:
         typer.echo(text)
     else:
@@ -181,7 +187,6 @@ def morph_cmd(
     out: str | None = typer.Option(None, "--out", help="Also write the JSON to this file."),
 ) -> None:
     """Sphericity, roundness and roughness (Section 4) of a grain image or of every grain of a library."""
-    import json as _json
 
     from jamjax import morphology as _m
 
@@ -218,12 +223,7 @@ def morph_cmd(
         _Path(figure).parent.mkdir(parents=True, exist_ok=True)
         _m.plot_morphology(drawn, figure)
         rep["figure"] = figure
-    text = _json.dumps(rep, indent=2)
-    if out is not None:
-        from pathlib import Path as _Path
-
-        _Path(out).parent.mkdir(parents=True, exist_ok=True)
-        _Path(out).write_text(text + "\n")
+    text = _report_json(rep, out)
     if json_out:
         typer.echo(text)
     elif library is None:
@@ -264,7 +264,6 @@ def calibrate_cmd(
     out: str | None = typer.Option(None, "--out", help="Also write the JSON report to this file."),
 ) -> None:
     """Effective friction mu for given grain descriptors and target phi_J, from eqn (13) (Section 7)."""
-    import json as _json
 
     from jamjax import calibrate as _cal
 
@@ -306,12 +305,7 @@ def calibrate_cmd(
                     typer.echo(f"warning: {w}")
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
-    text = _json.dumps(rep, indent=2)
-    if out is not None:
-        from pathlib import Path as _Path
-
-        _Path(out).parent.mkdir(parents=True, exist_ok=True)
-        _Path(out).write_text(text + "\n")
+    text = _report_json(rep, out)
     if json_out:
         typer.echo(text)
 # --- end calibration ----------------------------------------------------------------------------
