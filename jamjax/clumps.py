@@ -205,9 +205,13 @@ class ClumpModel:
         q = jnp.repeat(dof.q, self.P, axis=0)
         return quat_rotate(q, dof.off)
 
-    def contact_positions(self, dof: ClumpDof, box):
+    def _placed(self, dof: ClumpDof, box):
+        """Fractional contact-sphere positions and their world-frame offsets from the grain centres."""
         r = self._world_offsets(dof)
-        return _wrap(jnp.repeat(dof.s, self.P, axis=0) + r / box)
+        return _wrap(jnp.repeat(dof.s, self.P, axis=0) + r / box), r
+
+    def contact_positions(self, dof: ClumpDof, box):
+        return self._placed(dof, box)[0]
 
     def _omega(self, q, L, inertia):
         return quat_rotate(q, quat_rotate_inverse(q, L) / inertia)
@@ -225,8 +229,7 @@ class ClumpModel:
 
     def forces(self, engine: Engine, dof: ClumpDof, box, idx, hist, tau_drag: float):
         G, P = self.G, self.P
-        r = self._world_offsets(dof)
-        s_c = _wrap(jnp.repeat(dof.s, P, axis=0) + r / box)
+        s_c, r = self._placed(dof, box)
         omega = self._omega(dof.q, dof.L, dof.inertia)
         om_c = jnp.repeat(omega, P, axis=0)
         v_c = jnp.repeat(dof.v, P, axis=0) + jnp.cross(om_c, r)
