@@ -8,6 +8,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test]'
+	$(BIN)/python -m jamjax.native || true  # build the native pair kernel now (needs g++; without it the engine warns and runs pure JAX)
 	touch $(STAMP)
 
 .PHONY: install jam test bench

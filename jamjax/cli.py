@@ -35,7 +35,7 @@ def jam_cmd(
     ke_stop: float | None = typer.Option(None, "--ke-stop", help="KE/mass stop, reduced (paper 5.2e-29; default scene 1e-20)."),
     dtype: str = typer.Option("float64", "--dtype", help="float64 | float32."),
     dt_frac: float | None = typer.Option(None, "--dt-frac",
-                                         help="Time step / Hertz contact time at p* (default protocol 0.05, --paper 0.02)."),
+                                         help="Time step / Hertz contact time at p* (default 0.02, as --paper)."),
     max_steps: int = typer.Option(2_000_000, "--max-steps", help="Step budget; exhausted -> 'not jammed'."),
     paper: bool = typer.Option(False, "--paper", help="The paper's protocol: phi_init 0.1, rate 1e-6 (slow)."),
     library: str | None = typer.Option(None, "--library", help="Grain library (.npz) to jam as rigid clumps."),
@@ -43,6 +43,9 @@ def jam_cmd(
     out: str | None = typer.Option(None, "--out", help="Write the result JSON here."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
     json_out: bool = typer.Option(False, "--json", help="Print the JSON instead of the summary."),
+    kernel: str = typer.Option("auto", "--kernel",
+                               help="Pair kernel: native (C++ XLA FFI, fast) | jax (pure jax.numpy) | auto "
+                                    "(native where it builds, else jax with a warning)."),
 ) -> None:
     """Compress dilute random packings isostatically to p/E and print phi_J (eqn 9)."""
     from jamjax.scene import DEFAULT_SCENE
@@ -74,7 +77,7 @@ def jam_cmd(
             res = jam_library(library, n_grains=grains, mu=d["mu"], realizations=R, seed=seed, rate=d["rate"],
                               phi_init=d["phi_init"], p_target=p_target, ke_per_mass=d["ke_per_mass"],
                               dtype=dtype, max_steps=max_steps, dt_frac=float(d["dt_frac"]),
-                              progress=progress)
+                              progress=progress, kernel=kernel)
         else:
             from jamjax.compress import jam
             from jamjax.scene import Scene
@@ -82,7 +85,7 @@ def jam_cmd(
             scene = Scene(n=int(d["n"]), mu=float(d["mu"]), rate=float(d["rate"]), phi_init=float(d["phi_init"]),
                           p_target=p_target, ke_per_mass=float(d["ke_per_mass"]), seed=seed, dtype=dtype,
                           max_steps=max_steps, dt_frac=float(d["dt_frac"]))
-            res = jam(scene, realizations=R, progress=progress)
+            res = jam(scene, realizations=R, progress=progress, kernel=kernel)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     rec = res.to_dict()

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax_md import dataclasses as jdc
 
-from .compress import Engine, JamResult, _wrap, contact_forces, random_insertion
+from .compress import Engine, JamResult, _wrap, random_insertion
 from .scene import Effects, Scene
 
 __all__ = ["ClumpModel", "ClumpDof", "jam_library", "library_jam_function", "select_grains", "quat_rotate", "quat_multiply", "random_quaternions"]
@@ -234,20 +234,15 @@ class ClumpModel:
         om_c = jnp.repeat(omega, P, axis=0)
         v_c = jnp.repeat(dof.v, P, axis=0) + jnp.cross(om_c, r)
         m_c = jnp.repeat(dof.mass, P, axis=0)
-        f, tq, hist, dr, fp, touching = contact_forces(
+        f, tq, hist, virial, contacts = engine.pair_forces(
             engine.displacement, s_c, v_c, om_c, box, idx, hist, self.radius, m_c, engine.law, engine.dt,
-            engine.friction, active=dof.active)
+            engine.friction, active=dof.active, offset=r)
         tau = jnp.cross(r, f)
         if tq is not None:
             tau = tau + tq
         F = jnp.sum(f.reshape(G, P, 3), axis=1) - dof.mass[:, None] * dof.v / tau_drag
         T = jnp.sum(tau.reshape(G, P, 3), axis=1) - dof.L / tau_drag
-        n = G * P
-        i, j = idx[0], idx[1]
-        ic, jc = jnp.where(i < n, i, 0), jnp.where(j < n, j, 0)
-        branch = dr - (r[ic] - r[jc])  # centre-to-centre vector, minimum image of the contact pair
-        virial = jnp.sum(fp * branch, axis=0)
-        return (F, T), hist, virial, touching
+        return (F, T), hist, virial, contacts
 
     def kinetic(self, dof: ClumpDof):
         kt = 0.5 * jnp.sum(dof.mass[:, None] * dof.v**2, axis=0)
@@ -286,8 +281,10 @@ def jam_library(library, n_grains: int = 50, mu: float = 0.2, realizations: int 
                 rate: float = 1e-5, phi_init: float = 0.1, p_target: float = 1e-5,
                 ke_per_mass: Optional[float] = None, dtype: str = "float64", max_steps: int = 2_000_000,
                 progress: bool = False, exposed_only: bool = True, return_state: bool = False,
-                **scene_kw) -> JamResult:
+                kernel: str = "auto", **scene_kw) -> JamResult:
     """Jam ``realizations`` packings of ``n_grains`` rigid grains from a library (file or object).
+
+    ``kernel``: the pair kernel (:class:`jamjax.compress.Engine`).
 
     Returns the engine's :class:`JamResult`; ``to_dict()`` adds ``phi_G``, ``subparticles``,
     ``exposed_subparticles`` and ``grains``.
@@ -297,14 +294,15 @@ def jam_library(library, n_grains: int = 50, mu: float = 0.2, realizations: int 
     if ke_per_mass is not None:
         kw["ke_per_mass"] = ke_per_mass
     kw.update(scene_kw)
-    _, eng = library_engine(library, Scene(**kw), realizations, exposed_only=exposed_only)
+    _, eng = library_engine(library, Scene(**kw), realizations, exposed_only=exposed_only, kernel=kernel)
     res, st = eng.run(realizations, progress=progress)
     return (res, st, eng) if return_state else res
 
 
-def library_engine(library, scene: Scene, realizations: int, exposed_only: bool = True):
+def library_engine(library, scene: Scene, realizations: int, exposed_only: bool = True, **engine_kw):
     """The :class:`ClumpModel` and :class:`Engine` jamming ``realizations`` selections of ``scene.n``
-    grains from ``library`` (a GrainLibrary or its file); grains always rotate."""
+    grains from ``library`` (a GrainLibrary or its file); grains always rotate. ``engine_kw`` go to
+    :class:`Engine` (e.g. ``kernel``)."""
     if isinstance(library, (str, Path)):
         from .grains import GrainLibrary
 
@@ -313,7 +311,7 @@ def library_engine(library, scene: Scene, realizations: int, exposed_only: bool 
     model = ClumpModel(scene, jnp.float64 if scene.dtype == "float64" else jnp.float32, sel,
                        exposed_only=exposed_only)
     effects = Effects(friction=scene.mu > 0, rotation=True, damping=scene.gamma_n > 0)
-    return model, Engine(scene, model=model, effects=effects)
+    return model, Engine(scene, model=model, effects=effects, **engine_kw)
 
 
 def library_jam_function(library, n_grains: int = 50, realizations: int = 5, seed: int = 0, **kw):

@@ -49,8 +49,11 @@ _OVERFLOW_BITS = int(partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW
 def contact_forces(displacement: Callable, s: jnp.ndarray, vel: jnp.ndarray, omega: Optional[jnp.ndarray],
                    box: jnp.ndarray, idx: jnp.ndarray, hist: Optional[jnp.ndarray], radius: jnp.ndarray,
                    body_mass: jnp.ndarray, law: ContactLaw, dt: float, friction: bool,
-                   active: Optional[jnp.ndarray] = None):
-    """Eqns (1)-(2) summed per contact sphere.
+                   active: Optional[jnp.ndarray] = None, offset: Optional[jnp.ndarray] = None):
+    """Eqns (1)-(2) summed per contact sphere: the pure ``jax.numpy`` reference of the pair kernel.
+
+    :func:`jamjax.native.contact_forces_native` computes the same in one C++ call (the default on
+    CPU, ``Engine(kernel=...)``); ``tests/test_native.py`` holds the two to rounding.
 
     Parameters
     ----------
@@ -58,9 +61,12 @@ def contact_forces(displacement: Callable, s: jnp.ndarray, vel: jnp.ndarray, ome
     idx: (2, M) OrderedSparse pairs, padding = N.  hist: (M, 3) spring per slot (``friction`` only).
     radius: (N,) radii; body_mass: (N,) mass of the body each sphere belongs to (sets m_eff).
     active: optional (N,) bool; pairs with an inactive sphere (clump padding) exert nothing.
+    offset: optional (N, 3) position of each sphere relative to its body's centre (rigid clumps): the
+        virial's branch vector is body centre to body centre, ``dr - (offset_i - offset_j)``.
 
-    Returns ``(force (N,3), torque (N,3) or None, hist, dr (M,3), f_pair (M,3), touching (M,))`` where
-    torque is about each sphere's own centre and ``f_pair`` is the force on ``idx[0]``.
+    Returns ``(force (N,3), torque (N,3) or None, hist, virial (3,), contacts)``: torque is about each
+    sphere's own centre, ``virial`` the per-axis contact virial ``sum f_ij,a branch_ij,a`` and
+    ``contacts`` the number of touching pairs.
     """
     n = s.shape[0]
     i, j = idx[0], idx[1]
@@ -87,7 +93,28 @@ def contact_forces(displacement: Callable, s: jnp.ndarray, vel: jnp.ndarray, ome
         torque = (zeros.at[i].add(-radius[ic, None] * t).at[j].add(-radius[jc, None] * t))[:n]
     zeros = jnp.zeros((n + 1, 3), s.dtype)
     force = (zeros.at[i].add(f_pair).at[j].add(-f_pair))[:n]
-    return force, torque, hist, dr, f_pair, geom.touching
+    branch = dr if offset is None else dr - (offset[ic] - offset[jc])
+    virial = jnp.sum(f_pair * branch, axis=0)
+    return force, torque, hist, virial, jnp.sum(geom.touching).astype(jnp.int32)
+
+
+def _pick_kernel(kernel: str):
+    """``(name, function)`` of the pair kernel; see :class:`Engine`."""
+    if kernel == "jax":
+        return "jax", contact_forces
+    if kernel not in ("native", "auto"):
+        raise ValueError(f"kernel must be 'auto', 'native' or 'jax', got {kernel!r}")
+    from . import native
+
+    if kernel == "native":
+        native.load()  # raises NativeBuildError with the reason and the way out
+        return "native", native.contact_forces_native
+    ok, why = native.available()
+    if ok:
+        return "native", native.contact_forces_native
+    warnings.warn(f"jamjax: the native pair kernel is not available, using the pure-JAX law "
+                  f"(same results, about 4x slower on CPU): {why}", RuntimeWarning, stacklevel=3)
+    return "jax", contact_forces
 
 
 # ----------------------------------------------------------------------------------------------
@@ -161,14 +188,13 @@ class SphereModel:
         return dataclasses.replace(dof, s=_wrap(dof.s + dt * dof.v / box))
 
     def forces(self, engine: "Engine", dof: SphereDof, box, idx, hist, tau_drag: float):
-        f, tq, hist, dr, fp, touching = contact_forces(
+        f, tq, hist, virial, contacts = engine.pair_forces(
             engine.displacement, dof.s, dof.v, dof.w, box, idx, hist, self.radius, self.body_mass,
             engine.law, engine.dt, engine.friction)
         f = f - self.mass[:, None] * dof.v / tau_drag
         if self.rotation:
             tq = tq - self.inertia[:, None] * dof.w / tau_drag
-        virial = jnp.sum(fp * dr, axis=0)  # branch vector = sphere centres
-        return (f, tq), hist, virial, touching
+        return (f, tq), hist, virial, contacts
 
     def kinetic(self, dof: SphereDof):
         kt = 0.5 * jnp.sum(self.mass[:, None] * dof.v**2, axis=0)  # (3,) per axis
@@ -255,8 +281,14 @@ class Engine:
     """
 
     def __init__(self, scene: Scene, model=None, chunk: int = 2000, capacity_multiplier: float = 1.3,
-                 phi_alloc: float = 0.72, effects: Optional[Effects] = None, devices=None):
+                 phi_alloc: float = 0.72, effects: Optional[Effects] = None, devices=None,
+                 kernel: str = "auto"):
         """``effects`` overrides ``scene.effects`` (e.g. the general frictional path at mu = 0, for tests).
+
+        ``kernel`` picks the pair-force implementation (the same law, :mod:`jamjax.native`): ``"native"``
+        (one C++ XLA FFI call, about 4x faster on CPU; compiled on first use), ``"jax"`` (pure
+        ``jax.numpy``, :func:`contact_forces`; differentiable) or ``"auto"``: native where it builds,
+        otherwise jax with a warning saying why. ``Engine.kernel`` and every result record which ran.
 
         ``devices`` spreads the realizations over devices (:mod:`jamjax.devices`): ``None`` (auto) uses
         the largest number of local devices that divides the batch (one device: nothing changes), an
@@ -266,6 +298,7 @@ class Engine:
 
         self.placement = BatchPlacement(devices)
         self.scene = scene
+        self.kernel, self.pair_forces = _pick_kernel(kernel)
         self.effects = scene.effects if effects is None else effects
         self.dtype = jnp.float64 if scene.dtype == "float64" else jnp.float32
         self.model = model if model is not None else SphereModel(scene, self.dtype, rotation=self.effects.rotation)
@@ -384,11 +417,11 @@ class Engine:
 
     # one realization's measurements ----------------------------------------------------------
     def _measure(self, dof, box, idx, hist):
-        gforce, hist, virial, touching = self.model.forces(self, dof, box, idx, hist, self.tau_drag)
+        gforce, hist, virial, contacts = self.model.forces(self, dof, box, idx, hist, self.tau_drag)
         ke, kin = self.model.kinetic(dof)
         vol = jnp.prod(box)
         pressure = (virial + kin) / vol
-        return gforce, hist, pressure, ke, jnp.sum(touching).astype(jnp.int32)
+        return gforce, hist, pressure, ke, contacts
 
     def _refresh(self, st: JamState) -> JamState:
         """Recompute forces and measurements at the current positions (no integration)."""
@@ -534,6 +567,7 @@ class Engine:
         scene_d["n_contact"] = self.model.n_contact
         scene_d["dt"] = self.dt
         scene_d["contact_time"] = self.contact_time()
+        scene_d["kernel"] = self.kernel
         return JamResult(
             extra=dict(getattr(self.model, "result_extra", {})),
             phi_J=[float(x) for x in phi], pressure_over_E=pressure.tolist(), ke_per_mass=ke.tolist(),

@@ -78,11 +78,15 @@ def parse_args(argv=None):
     p.add_argument("--parts", nargs="+", choices=PARTS, default=["batch", "jam", "profile", "devices"])
     p.add_argument("--devices", type=int, default=None, help="also time B realizations over N devices")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=ROOT / "out" / "batch_efficiency.json")
+    p.add_argument("--kernel", choices=("native", "jax"), default="native", help="pair kernel (Engine(kernel=...))")
+    p.add_argument("--out", type=Path, default=None,
+                   help="results (default out/batch_efficiency_native.json; out/batch_efficiency.json with --kernel jax)")
     p.add_argument("--fresh", action="store_true", help="discard stored records")
     p.add_argument("--redo", nargs="+", choices=PARTS, default=[], help="discard the stored records of these parts")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
+    if a.out is None:
+        a.out = ROOT / "out" / ("batch_efficiency.json" if a.kernel == "jax" else f"batch_efficiency_{a.kernel}.json")
     if a.n < 2 or a.jam_n < 2 or a.jam_max_steps < 1 or a.steps < 1 or a.warmup < 1 or a.repeats < 1 or a.reps < 1:
         p.error("--n, --jam-n >= 2 and --steps, --warmup, --repeats, --reps, --jam-max-steps >= 1 are required")
     if any(b < 1 for b in a.batches + a.profile_batches):
@@ -106,7 +110,7 @@ def protocol(a) -> dict:
     return {"n": a.n, "mu": a.mu, "steps": a.steps, "warmup": a.warmup, "repeats": a.repeats,
             "batches": sorted(a.batches), "prep_rate": a.prep_rate, "prep_phi": a.prep_phi, "rate": RATE,
             "reps": a.reps,
-            "jam_n": a.jam_n, "jam_max_steps": a.jam_max_steps, "seed": a.seed}
+            "jam_n": a.jam_n, "jam_max_steps": a.jam_max_steps, "seed": a.seed, "kernel": a.kernel}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -151,7 +155,7 @@ def compressed_states(a, log) -> dict:
         if str(z["meta"]) == meta:
             return {k: z[k] for k in z.files if k != "meta"} | {"info": json.loads(str(z["info"]))}
     sc = Scene(n=a.n, mu=a.mu, phi_init=0.25, rate=a.prep_rate, p_target=1e-3, band=1e-9, gain=1e3, seed=a.seed)
-    eng = Engine(sc, chunk=250, devices=1)
+    eng = Engine(sc, chunk=250, devices=1, kernel=a.kernel)
     t0 = time.perf_counter()
     st = eng.init(B)
     phi = lambda s: eng.model.solid_volume() / np.prod(np.asarray(s.box), axis=1)  # noqa: E731
@@ -297,7 +301,7 @@ def redo_parts(parts) -> set:
 def part_batch(a, rec, states):
     from jamjax.compress import Engine
 
-    eng = Engine(timing_scene(a), devices=1)
+    eng = Engine(timing_scene(a), devices=1, kernel=a.kernel)
     full = full_state(eng, states)
     cases, extra = {}, {}
     for B in sorted(set(a.batches)):
@@ -329,7 +333,7 @@ def part_jam(a, rec):
         if rec.done(key):
             continue
         t0 = time.perf_counter()
-        eng = Engine(sc, devices=1)  # fresh: what one more call of jam() costs, compile included
+        eng = Engine(sc, devices=1, kernel=a.kernel)  # fresh: what one more call of jam() costs, compile included
         pos, L = random_insertion(sc.radius_array(), sc.phi_init, np.random.default_rng([sc.seed, b]))
         dof = jax.tree_util.tree_map(lambda x: x[None], eng.model.init_dof(pos))
         res, _ = eng.run(state=eng.init(1, dof_batch=dof, box_batch=L[None]))
@@ -342,7 +346,7 @@ def part_jam(a, rec):
         if rec.done(key) or B == 1:  # B = 1 is serial realization 0
             continue
         t0 = time.perf_counter()
-        res, _ = Engine(sc, devices=1).run(B)
+        res, _ = Engine(sc, devices=1, kernel=a.kernel).run(B)
         wall = time.perf_counter() - t0
         rec.add(key, {"part": "jam_batch", "B": B, "wall_s": wall, "steps": res.steps, "phi_J": res.phi_J,
                       "converged": res.converged, "rebuilds": res.rebuilds})
@@ -354,10 +358,10 @@ def part_profile(a, rec, states):
     import jax.numpy as jnp
     from functools import partial
 
-    from jamjax.compress import Engine, contact_forces
+    from jamjax.compress import Engine
     from jamjax.contact import remap_history
 
-    eng = Engine(timing_scene(a), devices=1)
+    eng = Engine(timing_scene(a), devices=1, kernel=a.kernel)
     m, dt = eng.model, eng.dt
     full = full_state(eng, states)
     vm = jax.vmap
@@ -382,8 +386,8 @@ def part_profile(a, rec, states):
         return vm(partial(remap_history, n=m.n_contact))(old_idx, hist, new_idx)
 
     def forces(dof, box, idx, hist):
-        return vm(lambda d, b, i, h: contact_forces(eng.displacement, d.s, d.v, d.w, b, i, h, m.radius, m.body_mass,
-                                                    eng.law, eng.dt, eng.friction)[:3])(dof, box, idx, hist)
+        return vm(lambda d, b, i, h: eng.pair_forces(eng.displacement, d.s, d.v, d.w, b, i, h, m.radius, m.body_mass,
+                                                     eng.law, eng.dt, eng.friction)[:3])(dof, box, idx, hist)
 
     def measure(dof, box, idx, hist):
         return vm(eng._measure)(dof, box, idx, hist)
@@ -442,7 +446,7 @@ def part_devices(a, rec, states):
     from jamjax.devices import BatchPlacement, spread
 
     N = a.devices
-    eng = Engine(timing_scene(a), devices=1)
+    eng = Engine(timing_scene(a), devices=1, kernel=a.kernel)
     full = full_state(eng, states)
     place = BatchPlacement(N)
     for B in sorted({b for b in a.batches if b % N == 0} | ({N} if N <= max(a.batches) else set())):
@@ -488,7 +492,7 @@ def run_devices(a, rec, log):
             "--devices", str(a.devices), "--n", str(a.n), "--mu", repr(a.mu), "--steps", str(a.steps),
             "--warmup", str(a.warmup), "--repeats", str(a.repeats), "--prep-rate", repr(a.prep_rate),
             "--prep-phi", repr(a.prep_phi), "--reps", str(a.reps), "--jam-n", str(a.jam_n),
-            "--jam-max-steps", str(a.jam_max_steps), "--seed", str(a.seed), "--out", str(a.out),
+            "--jam-max-steps", str(a.jam_max_steps), "--seed", str(a.seed), "--out", str(a.out), "--kernel", a.kernel,
             "--batches", *map(str, a.batches)]
     log(f"part devices: child process with {a.devices} forced CPU host devices")
     env = forced_host_env(a.devices)

@@ -83,6 +83,8 @@ def parse_args(argv=None):
     p.add_argument("--states", nargs="+", choices=("dense", "dilute"), default=["dense", "dilute"])
     p.add_argument("--batches", type=int, nargs="+", default=[1, 4])
     p.add_argument("--dtypes", nargs="+", choices=("float64", "float32"), default=["float64", "float32"])
+    p.add_argument("--kernels", nargs="+", choices=("native", "jax"), default=["native", "jax"],
+                   help="jamjax pair kernels to time (step timing; --jam uses the default, native)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=ROOT / "out" / "bench_vs_lammps.json")
     j = p.add_argument_group("--jam: time to jam in both codes")
@@ -113,13 +115,13 @@ def parse_args(argv=None):
 # scenes and starting states (jamjax)
 # ----------------------------------------------------------------------------------------------
 def timing_scene(a, dtype: str, phi_init: float):
-    from jamjax.scene import Scene
+    from jamjax.scene import FLOAT32_KE_FLOOR, Scene
 
     # band=1e-9: the box is never held, so no realization stops (and freezes) while timed;
     # gain=1e3: below p* the controller always sits at the rate cap, i.e. a constant 1e-6 strain
     # per increment like LAMMPS's fix deform. Neither changes dt or the per-step work.
     return Scene(n=a.n, mu=a.mu, phi_init=phi_init, rate=RATE, band=1e-9, gain=1e3, seed=a.seed, dtype=dtype,
-                 ke_per_mass=1e-16 if dtype == "float32" else Scene().ke_per_mass)
+                 ke_per_mass=FLOAT32_KE_FLOOR if dtype == "float32" else Scene().ke_per_mass)
 
 
 def make_state(a, which: str) -> dict:
@@ -155,7 +157,7 @@ def make_state(a, which: str) -> dict:
             "box": np.asarray(st.box[0]), "info": info}
 
 
-def time_jamjax(a, state: dict, which: str, dtype: str, B: int) -> dict:
+def time_jamjax(a, state: dict, which: str, dtype: str, B: int, kernel: str = "native") -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -163,7 +165,7 @@ def time_jamjax(a, state: dict, which: str, dtype: str, B: int) -> dict:
     from jamjax.compress import Engine, SphereDof
 
     sc = timing_scene(a, dtype, 0.1 if which == "dilute" else 0.3)
-    eng = Engine(sc)
+    eng = Engine(sc, kernel=kernel)
     dt = eng.dtype
     rep = lambda x: jnp.asarray(np.broadcast_to(x, (B,) + x.shape), dt)  # noqa: E731
     dof = SphereDof(rep(state["s"]), rep(state["v"]), rep(state["w"]) if eng.model.rotation else None)
@@ -182,7 +184,7 @@ def time_jamjax(a, state: dict, which: str, dtype: str, B: int) -> dict:
     steps = int(k2) - int(k)
     if bool(st.overflow) or steps != a.steps:
         raise RuntimeError(f"jamjax timing run invalid: overflow={bool(st.overflow)}, steps {steps}/{a.steps}")
-    return {"code": "jamjax", "state": which, "dtype": dtype, "B": B, "steps": steps, "wall_s": wall,
+    return {"code": "jamjax", "kernel": kernel, "state": which, "dtype": dtype, "B": B, "steps": steps, "wall_s": wall,
             "warmup_incl_compile_s": compile_s, "rebuilds": int(st.rebuilds) - r0,
             "neighbor_capacity": int(st.nbrs.idx.shape[-1]), "dt": eng.dt,
             "us_per_particle_step": 1e6 * wall / (steps * a.n * B),
@@ -255,13 +257,14 @@ def main(argv=None) -> int:
             rows.append(r)
             print(f"[{which}] LAMMPS {r['version']}: {r['us_per_particle_step']:.3f} us/particle-step "
                   f"(p/E start {np.mean(r['p_over_E_start']):.3e})", flush=True)
-        for dtype in a.dtypes:
-            for B in a.batches:
-                r = time_jamjax(a, states[which], which, dtype, B)
-                rows.append(r)
-                print(f"[{which}] jamjax {dtype} B={B}: {r['us_per_particle_step']:.3f} us/particle-step "
-                      f"(warm-up+compile {r['warmup_incl_compile_s']:.1f} s, {r['rebuilds']} rebuilds, "
-                      f"p/E start {np.mean(r['p_over_E_start']):.3e})", flush=True)
+        for kernel in a.kernels:
+            for dtype in a.dtypes:
+                for B in a.batches:
+                    r = time_jamjax(a, states[which], which, dtype, B, kernel)
+                    rows.append(r)
+                    print(f"[{which}] jamjax {kernel} {dtype} B={B}: {r['us_per_particle_step']:.3f} us/particle-step "
+                          f"(warm-up+compile {r['warmup_incl_compile_s']:.1f} s, {r['rebuilds']} rebuilds, "
+                          f"p/E start {np.mean(r['p_over_E_start']):.3e})", flush=True)
     ref = {r["state"]: r["us_per_particle_step"] for r in rows if r["code"] == "lammps"}
     for r in rows:
         r["ratio_to_lammps"] = r["us_per_particle_step"] / ref[r["state"]] if r["state"] in ref else None
@@ -277,7 +280,7 @@ def main(argv=None) -> int:
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         ratio = f"{r['ratio_to_lammps']:.2f}" if r["ratio_to_lammps"] is not None else "—"
-        code = f"LAMMPS {r['version']}" if r["code"] == "lammps" else "jamjax"
+        code = f"LAMMPS {r['version']}" if r["code"] == "lammps" else f"jamjax ({r['kernel']} kernel)"
         print(f"| {r['state']} (φ={states[r['state']]['info']['phi']:.3f}) | {code} | {r['dtype']} | {r['B']} | "
               f"{r['us_per_particle_step']:.3f} | {ratio} | {r.get('rebuilds', '—')} |")
     print(f"\nwrote {a.out}")

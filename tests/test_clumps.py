@@ -75,8 +75,8 @@ def forces_of(eng, model, dof, box, hist=None):
     nbrs, h = eng.allocate(s_c[None], box[None], dof_batch=jax.tree_util.tree_map(lambda x: x[None], dof))
     hist = h[0] if h is not None else None
     fn = jax.jit(lambda d, b, i, h: model.forces(eng, d, b, i, h, jnp.inf))
-    (F, T), hist, virial, touching = fn(dof, box, nbrs.idx[0], hist)
-    return F, T, virial, int(jnp.sum(touching)), nbrs
+    (F, T), hist, virial, contacts = fn(dof, box, nbrs.idx[0], hist)
+    return F, T, virial, int(contacts), nbrs
 
 
 def test_same_grain_pairs_never_listed(grains):
@@ -139,8 +139,8 @@ def test_two_grain_collision_conserves_momentum_and_energy(grains):
             return model.kick(d, f, 0.5 * dt)
 
         dof = jax.lax.fori_loop(0, 20, one, dof)
-        touching = model.forces(eng, dof, box, nbrs.idx, None, jnp.inf)[3]
-        return dof, nbrs, jnp.sum(touching)
+        contacts = model.forces(eng, dof, box, nbrs.idx, None, jnp.inf)[3]
+        return dof, nbrs, contacts
 
     e0, p0 = energy(dof), (m[:, None] * np.asarray(dof.v)).sum(0)
     touched = 0

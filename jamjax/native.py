@@ -1,0 +1,150 @@
+"""The native pair kernel: eqns (1)-(2) over the neighbour list as one XLA FFI custom call on CPU.
+
+Why: on CPU, XLA compiles :func:`jamjax.compress.contact_forces` (the pure ``jax.numpy`` law)
+into a dozen non-vectorised fusions over ``(M, 3)`` pair arrays that each recompute parts of the
+geometry, plus four scatters; that is about 95 % of a step and costs 4-5x LAMMPS per particle-step
+(docs/benchmarks.md). The kernel in ``jamjax/native/hertz.cc`` does the same arithmetic in one pass
+over the pair slots, in the same order, so the two agree to rounding (``tests/test_native.py``).
+
+What stays in JAX: everything else — ``jax_md.space`` and ``jax_md.partition`` build and rebuild the
+neighbour list, the history remap, integration, the controller, ``vmap`` over realizations (the call
+is batched with ``vmap_method="broadcast_all"``, the kernel loops over the batch). What is lost: the
+kernel has no derivative rule, so ``jax.grad`` through an engine step needs ``kernel="jax"`` (nothing in
+jamjax differentiates through the engine).
+
+Build: the first use compiles the C++ source with the system C++ compiler (``$CXX`` or ``g++``)
+against the FFI headers shipped with jaxlib, into ``$JAMJAX_CACHE`` (default ``~/.cache/jamjax``),
+keyed by a hash of the source, the compiler and jaxlib's version. About 5 s, once per machine.
+``make install`` does it ahead of time (``python -m jamjax.native``).
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+from functools import lru_cache
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["available", "build", "load", "contact_forces_native", "NativeBuildError"]
+
+_SRC = Path(__file__).with_name("native") / "hertz.cc"
+_TARGETS = {(False, "float64"): "JamjaxHertzF64", (False, "float32"): "JamjaxHertzF32",
+            (True, "float64"): "JamjaxHertzHistoryF64", (True, "float32"): "JamjaxHertzHistoryF32"}
+
+
+class NativeBuildError(RuntimeError):
+    """The native kernel could not be compiled or loaded (the message says why and what to do)."""
+
+
+def _compiler() -> str:
+    cxx = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++") or shutil.which("clang++")
+    if not cxx:
+        raise NativeBuildError("no C++ compiler found (set $CXX, or install g++: `apt install g++`); "
+                               "or run the pure-JAX law with Engine(..., kernel='jax') / `--kernel jax` "
+                               "(about 5x slower on CPU)")
+    return cxx
+
+
+def _arch_flags() -> list[str]:
+    """x86-64-v2 (SSE4.1: ``floor`` is one instruction, not a libm call) where the CPU is x86-64."""
+    return ["-march=x86-64-v2"] if platform.machine() in ("x86_64", "AMD64") else []
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("JAMJAX_CACHE", Path.home() / ".cache" / "jamjax")) / "native"
+
+
+def build(cache_dir: Path | None = None) -> Path:
+    """Compile the kernel into ``cache_dir`` unless a build of this source is already there."""
+    import jaxlib
+
+    cxx = _compiler()
+    src = _SRC.read_bytes()
+    key = hashlib.sha256(src + cxx.encode() + " ".join(_arch_flags()).encode() + jaxlib.__version__.encode()
+                         + sys.platform.encode()).hexdigest()[:16]
+    lib = (_cache_dir() if cache_dir is None else Path(cache_dir)) / key / "libjamjax_hertz.so"
+    if lib.exists():
+        return lib
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
+        out = Path(tmp) / lib.name
+        cmd = [cxx, "-O3", "-std=c++17", "-shared", "-fPIC", "-Wno-attributes", "-Wno-return-type", *_arch_flags(),
+               f"-I{jax.ffi.include_dir()}", str(_SRC), "-o", str(out)]
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+        except OSError as e:
+            raise NativeBuildError(f"cannot run the C++ compiler {cxx!r} ({e}); set $CXX or install g++, or use "
+                                   "Engine(..., kernel='jax') / `--kernel jax`") from e
+        if proc.returncode != 0:
+            raise NativeBuildError(f"compiling the native pair kernel failed ({' '.join(cmd)}):\n"
+                                   f"{proc.stderr[-3000:]}\nUse Engine(..., kernel='jax') / `--kernel jax` "
+                                   "to run the pure-JAX law instead.")
+        os.replace(out, lib)  # atomic: concurrent first uses never load a half-written file
+    return lib
+
+
+@lru_cache(maxsize=1)
+def load() -> Path:
+    """Build (once per machine, cached) and register the kernel with XLA; returns the library's path."""
+    lib = build()
+    try:
+        so = ctypes.cdll.LoadLibrary(str(lib))
+    except OSError as e:
+        raise NativeBuildError(f"loading {lib} failed: {e}; delete it to rebuild, or use kernel='jax'") from e
+    for name in _TARGETS.values():
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(so, name)), platform="cpu")
+    return lib
+
+
+def available() -> tuple[bool, str]:
+    """``(True, path)`` when the kernel builds and loads here, else ``(False, reason)``."""
+    try:
+        return True, str(load())
+    except NativeBuildError as e:
+        return False, str(e)
+
+
+def contact_forces_native(displacement, s, vel, omega, box, idx, hist, radius, body_mass, law, dt: float,
+                          friction: bool, active=None, offset=None):
+    """Drop-in for :func:`jamjax.compress.contact_forces` (same arguments and returns).
+
+    ``displacement`` is not called: the kernel applies the minimum image of
+    ``jax_md.space.periodic_general(fractional_coordinates=True)`` on a diagonal box itself.
+    """
+    del displacement
+    load()
+    dtype = s.dtype
+    name = "float64" if dtype == jnp.float64 else "float32"
+    n, m = s.shape[0], idx.shape[1]
+    radius = jnp.broadcast_to(jnp.asarray(radius, dtype), (n,))
+    body_mass = jnp.broadcast_to(jnp.asarray(body_mass, dtype), (n,))
+    active = jnp.ones(n, bool) if active is None else jnp.asarray(active, bool)
+    box = jnp.broadcast_to(jnp.asarray(box, dtype), (3,))
+    one = jnp.zeros((1,), dtype)  # placeholder for an absent array
+    sds = jax.ShapeDtypeStruct
+    out = (sds((n, 3), dtype), sds((n, 3) if friction else (1,), dtype), sds((m, 3) if friction else (1,), dtype),
+           sds((3,), dtype), sds((), jnp.int32))
+    call = jax.ffi.ffi_call(_TARGETS[(bool(friction), name)], out, vmap_method="broadcast_all")
+    f, tq, h_new, virial, contacts = call(
+        s, vel, omega if friction else one, box, idx.astype(jnp.int32), hist if friction else one, radius,
+        body_mass, active, one if offset is None else jnp.asarray(offset, dtype),
+        kn=np.float64(law.kn), kt=np.float64(law.kt), gamma_n=np.float64(law.gamma_n),
+        gamma_t=np.float64(law.gamma_t), mu=np.float64(law.mu), dt=np.float64(dt))
+    if not friction:
+        return f, None, hist, virial, contacts
+    return f, tq, h_new, virial, contacts
+
+
+if __name__ == "__main__":  # `python -m jamjax.native`: build now (make install), print where
+    ok, msg = available()
+    print(("native pair kernel: " if ok else "native pair kernel NOT available: ") + msg)
+    sys.exit(0 if ok else 1)

@@ -1,0 +1,150 @@
+"""The native pair kernel (jamjax/native/hertz.cc) against the pure-JAX law it replaces."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jamjax import native
+from jamjax.compress import Engine, contact_forces, random_insertion
+from jamjax.contact import ContactLaw
+from jamjax.scene import Scene
+
+pytestmark = pytest.mark.skipif(not native.available()[0], reason=f"native kernel: {native.available()[1]}")
+
+LAW = ContactLaw.from_material(E=1.0, nu=0.3, gamma_n=0.3, mu=0.4)
+FAST = dict(n=64, phi_init=0.3, rate=5e-4, ke_per_mass=1e-14, gain=3e-5, max_steps=60000, seed=1)
+
+
+def dense_pairs(n=80, phi=0.62, seed=0, dtype=jnp.float64):
+    """A random state squeezed affinely to ``phi``: many contacts, some deep, plus padding slots."""
+    rng = np.random.default_rng(seed)
+    radii = rng.uniform(0.35, 0.6, n)
+    s, L = random_insertion(radii, 0.3, rng)
+    box = jnp.asarray(L * (0.3 / phi) ** (1 / 3), dtype)
+    x = s * np.asarray(box)
+    d = x[:, None] - x[None]
+    d -= np.round(d / np.asarray(box)) * np.asarray(box)
+    i, j = np.nonzero(np.triu(np.linalg.norm(d, axis=-1) < 1.4 * (radii[:, None] + radii[None]), 1))
+    pad = 17
+    idx = jnp.asarray(np.stack([np.r_[i, np.full(pad, n)], np.r_[j, np.full(pad, n)]]), jnp.int32)
+    m = idx.shape[1]
+    cast = lambda a: jnp.asarray(a, dtype)  # noqa: E731
+    return dict(s=cast(s), vel=cast(rng.normal(0, 0.05, (n, 3))), omega=cast(rng.normal(0, 0.2, (n, 3))), box=box,
+                idx=idx, hist=cast(rng.normal(0, 0.02, (m, 3))), radius=cast(radii),
+                body_mass=cast(rng.uniform(0.5, 2.0, n)))
+
+
+def both(args, law=LAW, dt=0.01, friction=True, **kw):
+    disp = Engine(Scene(n=64), kernel="jax").displacement
+    call = lambda fn: fn(disp, args["s"], args["vel"], args["omega"], args["box"], args["idx"],  # noqa: E731
+                         args["hist"] if friction else None, args["radius"], args["body_mass"], law, dt,
+                         friction, **kw)
+    return call(contact_forces), jax.jit(lambda: call(native.contact_forces_native))()
+
+
+def assert_same(ref, out, rtol):
+    for name, a, b in zip(("force", "torque", "hist", "virial", "contacts"), ref, out):
+        if a is None:
+            assert b is None, name
+            continue
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        assert np.all(np.isfinite(b)), name
+        np.testing.assert_allclose(b, a, rtol=rtol, atol=rtol * max(np.max(np.abs(a)), 1e-30), err_msg=name)
+
+
+@pytest.mark.parametrize("friction", [True, False])
+@pytest.mark.parametrize("dtype,rtol", [(jnp.float64, 1e-11), (jnp.float32, 2e-4)])
+def test_native_equals_jax_law(friction, dtype, rtol):
+    args = dense_pairs(dtype=dtype)
+    ref, out = both(args, friction=friction)
+    assert int(ref[4]) > 50  # many touching pairs, so the comparison means something
+    capped = np.asarray(ref[2]) if friction else None
+    assert_same(ref, out, rtol)
+    if friction:  # the Coulomb cap is exercised: some springs were reset below their elastic length
+        assert np.any(np.abs(capped) > 0)
+
+
+def test_native_offsets_active_mask_and_vmap():
+    args = dense_pairs(seed=3)
+    n = args["s"].shape[0]
+    rng = np.random.default_rng(5)
+    offset = jnp.asarray(rng.normal(0, 0.2, (n, 3)))
+    active = jnp.asarray(rng.random(n) > 0.2)
+    ref, out = both(args, offset=offset, active=active)
+    assert_same(ref, out, 1e-11)
+    # a batch of three different states in one vmapped call equals each member alone
+    states = [dense_pairs(seed=k) for k in (0, 1, 2)]
+    m = min(st["idx"].shape[1] for st in states)
+    states = [dict(st, idx=st["idx"][:, :m], hist=st["hist"][:m]) for st in states]
+    stack = {k: jnp.stack([st[k] for st in states]) for k in states[0]}
+
+    def one(s, v, w, box, idx, hist, r, bm):
+        return native.contact_forces_native(None, s, v, w, box, idx, hist, r, bm, LAW, 0.01, True)
+
+    batched = jax.jit(jax.vmap(one))(*(stack[k] for k in ("s", "vel", "omega", "box", "idx", "hist", "radius",
+                                                          "body_mass")))
+    for b, st in enumerate(states):
+        ref, _ = both(st)
+        assert_same(ref, [x[b] for x in batched], 1e-11)
+
+
+@pytest.mark.parametrize("case", ["coincident", "touching", "huge_overlap", "mu0", "mu10", "stiff"])
+def test_native_hard_cases_finite_and_equal(case):
+    law = {"mu0": dataclasses.replace(LAW, mu=0.0), "mu10": dataclasses.replace(LAW, mu=10.0),
+           "stiff": ContactLaw.from_material(E=1e7, nu=0.3, gamma_n=0.3, mu=0.4)}.get(case, LAW)
+    gap = {"coincident": 0.0, "touching": 1.0, "huge_overlap": 0.05}.get(case, 0.97)
+    s = jnp.array([[0.5, 0.5, 0.5], [0.5 + gap / 8.0, 0.5, 0.5]])
+    args = dict(s=s, vel=jnp.array([[0.0, 0.1, 0.0], [0.0, -0.1, 0.2]]), omega=jnp.array([[1.0, 0, 0], [0, 0, 2.0]]),
+                box=jnp.full(3, 8.0), idx=jnp.array([[0], [1]], jnp.int32), hist=jnp.array([[0.0, 0.01, 0.0]]),
+                radius=jnp.array([0.5, 0.5]), body_mass=jnp.ones(2))
+    ref, out = both(args, law=law)
+    assert_same(ref, out, 1e-12)
+    if case == "touching":
+        assert int(out[4]) == 0 and np.all(np.asarray(out[0]) == 0)
+
+
+def test_engine_native_and_jax_kernels_agree():
+    """A few thousand steps of the fast scene: same trajectory to rounding, then the same outcome."""
+    sc = Scene(mu=0.2, **FAST)
+    runs = {}
+    for kernel in ("native", "jax"):
+        eng = Engine(sc, chunk=500, kernel=kernel)
+        assert eng.kernel == kernel
+        st = eng.init(2)
+        st, _ = eng._chunk_fn(st, jnp.asarray(0, jnp.int32), jnp.asarray(1500, jnp.int32))
+        runs[kernel] = st
+    a, b = runs["native"], runs["jax"]
+    np.testing.assert_allclose(np.asarray(a.box), np.asarray(b.box), rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(a.dof.s), np.asarray(b.dof.s), rtol=0, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(a.pressure), np.asarray(b.pressure), rtol=1e-6, atol=1e-14)
+    assert np.array_equal(np.asarray(a.contacts), np.asarray(b.contacts))
+
+
+def test_clump_engine_native_and_jax_agree():
+    from jamjax.clumps import library_engine
+    from jamjax.grains import GrainLibrary, build_grain, lattice_packing
+
+    p = lattice_packing(cells=4, kind="fcc", jitter=0.05, seed=0)
+    lib = GrainLibrary([build_grain("sphere", d_sp=0.34, packing=p, centre=[2.8, 2.8, 2.8], seed=k) for k in range(3)])
+    states = {}
+    for kernel in ("native", "jax"):
+        model, eng = library_engine(lib, Scene(n=10, mu=0.3, phi_init=0.1, rate=1e-3, seed=2), 1, kernel=kernel)
+        assert eng.kernel == kernel
+        st = eng.init(1)
+        st, _ = eng._chunk_fn(st, jnp.asarray(0, jnp.int32), jnp.asarray(600, jnp.int32))
+        states[kernel] = st
+    a, b = states["native"], states["jax"]
+    assert int(a.contacts[0]) > 0
+    np.testing.assert_allclose(np.asarray(a.box), np.asarray(b.box), rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(a.pressure), np.asarray(b.pressure), rtol=1e-6, atol=1e-14)
+    assert np.array_equal(np.asarray(a.contacts), np.asarray(b.contacts))
+
+
+def test_bad_kernel_and_missing_compiler_are_clear_errors(tmp_path, monkeypatch):
+    with pytest.raises(ValueError, match="kernel must be"):
+        Engine(Scene(n=64), kernel="fortran")
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    with pytest.raises(native.NativeBuildError, match="kernel='jax'"):
+        native.build(tmp_path / "cache")
