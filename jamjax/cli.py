@@ -51,14 +51,16 @@ def jam_cmd(
     from jamjax.scene import DEFAULT_SCENE
 
     d = dict(DEFAULT_SCENE)
-    if library is not None:  # grains: the paper's dilute start; 5 realizations (10 for many-grain libraries)
+    if library is not None:  # grains: DEFAULT_GRAIN_PROTOCOL (dilute start); 5 realizations (10 for many-grain libraries)
         from jamjax.grains import GrainLibrary
 
         try:
             lib_obj = GrainLibrary.load(library)
         except ValueError as exc:
             raise typer.BadParameter(str(exc)) from exc
-        d.update(phi_init=0.1, rate=1e-5, realizations=5 if len(lib_obj) == 1 else 10)
+        from jamjax.scene import DEFAULT_GRAIN_PROTOCOL
+
+        d.update(DEFAULT_GRAIN_PROTOCOL, realizations=5 if len(lib_obj) == 1 else 10)
         library = lib_obj
     if paper:
         from jamjax.units import ReducedUnits

@@ -38,7 +38,7 @@ import numpy as np
 from jax_md import dataclasses as jdc
 
 from .compress import Engine, JamResult, _wrap, random_insertion
-from .scene import Effects, Scene
+from .scene import DEFAULT_GRAIN_PROTOCOL, Effects, Scene
 
 __all__ = ["ClumpModel", "ClumpDof", "jam_library", "library_jam_function", "select_grains", "quat_rotate", "quat_multiply", "random_quaternions"]
 
@@ -278,21 +278,21 @@ def select_grains(library, n_grains: int, realizations: int, seed: int = 0) -> l
 
 
 def jam_library(library, n_grains: int = 50, mu: float = 0.2, realizations: int = 5, seed: int = 0,
-                rate: float = 1e-5, phi_init: float = 0.1, p_target: float = 1e-5,
-                ke_per_mass: Optional[float] = None, dtype: str = "float64", max_steps: int = 2_000_000,
+                rate: float = DEFAULT_GRAIN_PROTOCOL["rate"], phi_init: float = DEFAULT_GRAIN_PROTOCOL["phi_init"],
+                p_target: float = 1e-5, ke_per_mass: float = DEFAULT_GRAIN_PROTOCOL["ke_per_mass"],
+                dtype: str = "float64", max_steps: int = 2_000_000,
                 progress: bool = False, exposed_only: bool = True, return_state: bool = False,
                 kernel: str = "auto", **scene_kw) -> JamResult:
     """Jam ``realizations`` packings of ``n_grains`` rigid grains from a library (file or object).
 
+    Defaults: :data:`jamjax.scene.DEFAULT_GRAIN_PROTOCOL` (what ``jamjax jam --library`` runs).
     ``kernel``: the pair kernel (:class:`jamjax.compress.Engine`).
 
     Returns the engine's :class:`JamResult`; ``to_dict()`` adds ``phi_G``, ``subparticles``,
     ``exposed_subparticles`` and ``grains``.
     """
     kw = dict(n=n_grains, mu=mu, rate=rate, phi_init=phi_init, p_target=p_target, dtype=dtype,
-              max_steps=max_steps, seed=seed)
-    if ke_per_mass is not None:
-        kw["ke_per_mass"] = ke_per_mass
+              max_steps=max_steps, seed=seed, ke_per_mass=ke_per_mass)
     kw.update(scene_kw)
     _, eng = library_engine(library, Scene(**kw), realizations, exposed_only=exposed_only, kernel=kernel)
     res, st = eng.run(realizations, progress=progress)

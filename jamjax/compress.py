@@ -6,7 +6,9 @@ Structure (each piece a pure function chosen when the step is built, before ``ji
 * a **body model** (:class:`SphereModel` here, :class:`jamjax.clumps.ClumpModel` for rigid grains)
   knows the degrees of freedom, how to place contact spheres, integrate and measure kinetic energy;
 * :func:`contact_forces` evaluates eqns (1)-(2) over a ``jax_md.partition`` OrderedSparse neighbour
-  list; the friction term and the history array exist only when ``mu > 0``;
+  list; the friction term and the history array exist only when ``mu > 0``. It is the pure-JAX
+  reference; the engine runs :func:`jamjax.native.contact_forces_native` (the same law in one C++ XLA
+  FFI call, ``Engine(kernel=...)``) where it builds;
 * the **protocol** (this module) is shared: velocity-Verlet with half-step velocities in the
   velocity-dependent forces (as LAMMPS), a weak background drag so that rattlers come to rest, per-axis
   strain increments from the per-axis contact-virial pressures read every ``read_every`` increments,
@@ -106,6 +108,12 @@ def _pick_kernel(kernel: str):
         raise ValueError(f"kernel must be 'auto', 'native' or 'jax', got {kernel!r}")
     from . import native
 
+    backend = jax.default_backend()
+    if backend != "cpu":  # the native kernel is a CPU custom call; XLA's fused law suits accelerators
+        if kernel == "native":
+            raise ValueError(f"kernel='native' runs on CPU only (the default backend here is {backend!r}); "
+                             "use kernel='jax' or 'auto'")
+        return "jax", contact_forces
     if kernel == "native":
         native.load()  # raises NativeBuildError with the reason and the way out
         return "native", native.contact_forces_native
@@ -113,7 +121,7 @@ def _pick_kernel(kernel: str):
     if ok:
         return "native", native.contact_forces_native
     warnings.warn(f"jamjax: the native pair kernel is not available, using the pure-JAX law "
-                  f"(same results, about 4x slower on CPU): {why}", RuntimeWarning, stacklevel=3)
+                  f"(same results, 2.5-11x slower per step on CPU): {why}", RuntimeWarning, stacklevel=3)
     return "jax", contact_forces
 
 
@@ -286,9 +294,10 @@ class Engine:
         """``effects`` overrides ``scene.effects`` (e.g. the general frictional path at mu = 0, for tests).
 
         ``kernel`` picks the pair-force implementation (the same law, :mod:`jamjax.native`): ``"native"``
-        (one C++ XLA FFI call, about 4x faster on CPU; compiled on first use), ``"jax"`` (pure
-        ``jax.numpy``, :func:`contact_forces`; differentiable) or ``"auto"``: native where it builds,
-        otherwise jax with a warning saying why. ``Engine.kernel`` and every result record which ran.
+        (one C++ XLA FFI call, 2.5-11x faster per step on CPU; compiled on first use), ``"jax"`` (pure
+        ``jax.numpy``, :func:`contact_forces`; differentiable) or ``"auto"``: native on CPU where it
+        builds (otherwise jax with a warning saying why), jax on a GPU/TPU backend.
+        ``Engine.kernel`` and every result (``scene["kernel"]``) record which one ran.
 
         ``devices`` spreads the realizations over devices (:mod:`jamjax.devices`): ``None`` (auto) uses
         the largest number of local devices that divides the batch (one device: nothing changes), an

@@ -2,8 +2,8 @@
 
 Why: on CPU, XLA compiles :func:`jamjax.compress.contact_forces` (the pure ``jax.numpy`` law)
 into a dozen non-vectorised fusions over ``(M, 3)`` pair arrays that each recompute parts of the
-geometry, plus four scatters; that is about 95 % of a step and costs 4-5x LAMMPS per particle-step
-(docs/benchmarks.md). The kernel in ``jamjax/native/hertz.cc`` does the same arithmetic in one pass
+geometry, plus four scatters; that was about 95 % of a step, 3.8x (dense) to 13x (dilute) LAMMPS per
+particle-step (docs/benchmarks.md; native: 1.5x and 1.2x). The kernel in ``jamjax/native/hertz.cc`` does the same arithmetic in one pass
 over the pair slots, in the same order, so the two agree to rounding (``tests/test_native.py``).
 
 What stays in JAX: everything else — ``jax_md.space`` and ``jax_md.partition`` build and rebuild the
@@ -50,7 +50,7 @@ def _compiler() -> str:
     if not cxx:
         raise NativeBuildError("no C++ compiler found (set $CXX, or install g++: `apt install g++`); "
                                "or run the pure-JAX law with Engine(..., kernel='jax') / `--kernel jax` "
-                               "(about 5x slower on CPU)")
+                               "(2.5-11x slower per step on CPU)")
     return cxx
 
 

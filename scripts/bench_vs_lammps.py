@@ -43,7 +43,8 @@ Two comparisons per case:
 
 * ``like``: like for like, the same protocol in both codes (spheres: phi_init 0.3, 5e-5 strain per
   increment, KE stop 1e-20; grains: phi_init 0.1, 1e-4, 1e-18, bench_grains' quick preset);
-* ``switch``: jamjax at ``jamjax.scene.DEFAULT_PROTOCOL`` (read at run time) against LAMMPS at the
+* ``switch``: jamjax at its default (``jamjax.scene.DEFAULT_PROTOCOL`` for spheres, ``DEFAULT_GRAIN_PROTOCOL``
+  for grains; read at run time) against LAMMPS at the
   paper's protocol (phi_init 0.1, 1e-6, ``ReducedUnits().paper_ke_per_mass()``): what a user switching
   tools gets. ``--switch-grains`` sets the grain count of this comparison (default ``--grains``).
 
@@ -299,11 +300,12 @@ def paper_protocol() -> dict:
     return dict(phi_init=0.1, rate=1e-6, ke_per_mass=ReducedUnits().paper_ke_per_mass())
 
 
-def default_protocol() -> dict:
-    """jamjax's default protocol, read now (the lead may change it; never hard-coded here)."""
-    from jamjax.scene import DEFAULT_PROTOCOL
+def default_protocol(case: str) -> dict:
+    """jamjax's default protocol for ``case``, read now (never hard-coded here): spheres
+    ``DEFAULT_PROTOCOL``, grains ``DEFAULT_GRAIN_PROTOCOL`` (what ``jamjax jam --library`` runs)."""
+    from jamjax.scene import DEFAULT_GRAIN_PROTOCOL, DEFAULT_PROTOCOL
 
-    return dict(DEFAULT_PROTOCOL)
+    return dict(DEFAULT_GRAIN_PROTOCOL if case == "grains" else DEFAULT_PROTOCOL)
 
 
 def load_library(path: Path):
@@ -338,7 +340,7 @@ def run_plan(a, library) -> list[dict]:
                 pj = pl = dict(LIKE[case])
                 names = ("like-for-like", "like-for-like")
             else:
-                pj, pl = default_protocol(), paper_protocol()
+                pj, pl = default_protocol(case), paper_protocol()
                 names = ("jamjax default", "paper")
                 if case == "grains":
                     size = a.switch_grains or a.grains
