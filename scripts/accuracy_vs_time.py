@@ -46,10 +46,11 @@ GRAIN_PHI_INIT = 0.15  # grains: random insertion of their bounding spheres (<= 
 
 
 def is_default(rec: dict) -> bool:
-    """Whether a record ran jamjax's current default protocol (``DEFAULT_PROTOCOL``)."""
-    from jamjax.scene import DEFAULT_PROTOCOL, Scene
+    """Whether a record ran jamjax's current default protocol (``DEFAULT_PROTOCOL`` for spheres,
+    ``DEFAULT_GRAIN_PROTOCOL`` for grains)."""
+    from jamjax.scene import DEFAULT_GRAIN_PROTOCOL, DEFAULT_PROTOCOL, Scene
 
-    want = dict(DEFAULT_PROTOCOL, **({"phi_init": GRAIN_PHI_INIT} if rec["family"] == "grains" else {}))
+    want = dict(DEFAULT_GRAIN_PROTOCOL if rec["family"] == "grains" else DEFAULT_PROTOCOL)
     fill = lambda d: {k: d.get(k, getattr(Scene, k)) for k in set(d) | set(want)}
     return fill(rec["scene"]) == fill(want)
 
