@@ -92,7 +92,7 @@ def grain_cases(mu: float, R: int, full: bool) -> list[dict]:
              ("g10_d0.2_dt0.02", 10, 0.2, dict(dt_frac=0.02)), ("g10_d0.2_dt0.05", 10, 0.2, dict(dt_frac=0.05))]
     cases += [(f"g10_d{d:g}", 10, d, {}) for d in d_sps[1:]]
     if full:
-        cases += [("g50_d0.2", 50, 0.2, {})]
+        cases += [("g50_d0.2", 50, 0.2, {}), ("g50_d0.2_reference", 50, 0.2, dict(rate=1e-5, phi_init=0.1))]
     return [dict(family="grains", key=f"grains_mu{mu:g}_{k}", label=k, mu=mu, n=g, R=R, d_sp=d,
                  knob=k, scene={**base, **o}) for k, g, d, o in cases]
 
@@ -137,8 +137,9 @@ def run_case(case: dict, max_steps: int, progress: bool) -> dict:
 def reference_of(rec: dict, by_key: dict) -> dict | None:
     if rec["family"] == "spheres":
         return by_key.get(f"spheres_mu{rec['mu']:g}_reference")
-    return by_key.get(f"grains_mu{rec['mu']:g}_g10_d0.2_reference") if rec.get("d_sp") == 0.2 and rec["n"] == 10 \
-        else None
+    if rec.get("d_sp") == 0.2 and rec["n"] in (10, 50):
+        return by_key.get(f"grains_mu{rec['mu']:g}_g{rec['n']}_d0.2_reference")
+    return None
 
 
 def annotate(doc: dict) -> list[dict]:
