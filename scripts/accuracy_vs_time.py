@@ -75,6 +75,7 @@ def sphere_cases(mu: float, n: int, R: int) -> list[dict]:
          dict(protocol="adaptive", inertial=1e-2, rate=2e-4, phi_init=0.1)),
         ("band_0.03", "pressure band 3 %", dict(band=0.03)),
         ("adaptive_3e-4", "adaptive, I <= 3e-4", dict(protocol="adaptive", inertial=3e-4, rate=2e-4)),
+        ("start_0.1", "cap 5e-5 from phi 0.1 (the paper's start)", dict(phi_init=0.1)),
     ]
     if mu == 0:  # frictionless jams settle 3x longer: the paper's rate from 0.1 (~1M steps) is out of reach here
         cases = [c for c in cases if c[0] != "rate_1e-5"]
