@@ -267,7 +267,7 @@ def calibrate_cmd(
     n_particles: int = typer.Option(200, "--n", help="Spheres per realization for --verify."),
     realizations: int = typer.Option(2, "--realizations", help="Realizations per simulation for --verify."),
     jam_seed: int = typer.Option(0, "--jam-seed", help="Seed of the jamming runs (same at every mu)."),
-    library: str | None = typer.Option(None, "--library", help="Grain library to jam with --verify (not yet supported)."),
+    library: str | None = typer.Option(None, "--library", help="Grain library (.npz) to jam with --verify (rigid clumps) instead of spheres."),
     json_out: bool = typer.Option(False, "--json", help="Print JSON instead of text."),
     out: str | None = typer.Option(None, "--out", help="Also write the JSON report to this file."),
 ) -> None:

@@ -688,8 +688,9 @@ def envelope_library(
     (the PSD-matched subset, the input of the clumps stage's carving), ``psd.png`` (Fig. 1-like),
     ``library.json`` (the report returned here).
 
-    Carving the selected envelopes into BPM grains (``jamjax.grains.build_grain`` at d_sp = 0.100 and
-    0.083) belongs to the clumps stage; ``report["bpm_library"]`` says whether it is available.
+    Carving the selected envelopes into BPM grains (:func:`bpm_library`, ``jamjax.grains.build_grain`` at
+    d_sp = 0.100 and 0.083) is a separate, slower step (``--d-sp`` in the CLI); ``report["bpm_library"]``
+    says whether it was done.
 
     Parameters
     ----------
@@ -727,12 +728,7 @@ def envelope_library(
     curves.update(extra_curves or {})
     _psd.plot_psd(out / "psd.png", [reference], curves, basis=basis,
                   title="PSD: reference vs CT envelopes (eqn 4)")
-    try:
-        import jamjax.grains  # noqa: F401
-
-        bpm = "available: rerun with --d-sp (jamjax.ct.bpm_library) to carve envelopes_selected.npz"
-    except ImportError:
-        bpm = "pending: jamjax.grains (clumps stage) is not available yet"
+    bpm = "not carved: rerun with --d-sp (jamjax.ct.bpm_library) to carve envelopes_selected.npz"
     kept_set = set(kept.tolist())
     report = {
         "n_envelopes": len(envs), "n_selected": int(len(kept)), "voxel_size_um": segmentation.voxel_size_um,
