@@ -3,7 +3,7 @@
 Why: on CPU, XLA compiles :func:`jamjax.compress.contact_forces` (the pure ``jax.numpy`` law)
 into a dozen non-vectorised fusions over ``(M, 3)`` pair arrays that each recompute parts of the
 geometry, plus four scatters; that was about 95 % of a step, 3.8x (dense) to 13x (dilute) LAMMPS per
-particle-step (docs/benchmarks.md; native: 1.5x and 1.2x). The kernel in ``jamjax/native/hertz.cc`` does the same arithmetic in one pass
+particle-step (docs/benchmarks.md; native: 1.5x and 1.2x). The kernel in ``jamjax/csrc/hertz.cc`` does the same arithmetic in one pass
 over the pair slots, in the same order, so the two agree to rounding (``tests/test_native.py``).
 
 What stays in JAX: everything else — ``jax_md.space`` and ``jax_md.partition`` build and rebuild the
@@ -36,7 +36,7 @@ import numpy as np
 
 __all__ = ["available", "build", "load", "contact_forces_native", "NativeBuildError"]
 
-_SRC = Path(__file__).with_name("native") / "hertz.cc"
+_SRC = Path(__file__).with_name("csrc") / "hertz.cc"
 _TARGETS = {(False, "float64"): "JamjaxHertzF64", (False, "float32"): "JamjaxHertzF32",
             (True, "float64"): "JamjaxHertzHistoryF64", (True, "float32"): "JamjaxHertzHistoryF32"}
 

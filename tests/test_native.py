@@ -1,4 +1,4 @@
-"""The native pair kernel (jamjax/native/hertz.cc) against the pure-JAX law it replaces."""
+"""The native pair kernel (jamjax/csrc/hertz.cc) against the pure-JAX law it replaces."""
 import dataclasses
 
 import jax
