@@ -178,7 +178,9 @@ FLOAT32_KE_FLOOR = 1e-12
 #: looser than the paper's (5.2e-29): the box is already held at p* when the stop is tested, so phi_J
 #: does not change while KE decays further (a stop of 1e-16 gave the same phi_J to 1e-4). A time step
 #: of 0.05 contact times (``--dt-frac 0.05``) needs 2.7x fewer steps and is as accurate at mu = 0.2 and
-#: for grains, but lowered frictionless phi_J by 0.005, so the default stays at 0.02.
+#: for grains, but lowered frictionless phi_J by 0.005, so the default stays at 0.02. Known limit: on
+#: 1000 spheres (4 realizations) it jams 0.005 denser than the paper's protocol; starting at phi 0.1
+#: (``--phi-init 0.1``) matches the paper there but is noisier and 2.4x slower on 400 (docs/benchmarks.md).
 DEFAULT_PROTOCOL = dict(phi_init=0.3, rate=5e-5, ke_per_mass=1e-20, dt_frac=0.02)
 #: ``jamjax jam`` with no options: the default protocol on 400 spheres at mu = 0.2, 2 realizations.
 DEFAULT_SCENE = dict(n=400, mu=0.2, realizations=2, **DEFAULT_PROTOCOL)
