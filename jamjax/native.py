@@ -105,8 +105,10 @@ def load() -> Path:
     return lib
 
 
+@lru_cache(maxsize=1)
 def available() -> tuple[bool, str]:
-    """``(True, path)`` when the kernel builds and loads here, else ``(False, reason)``."""
+    """``(True, path)`` when the kernel builds and loads here, else ``(False, reason)``; the answer is
+    kept, so a machine without a compiler tries (and the engine warns) once per process."""
     try:
         return True, str(load())
     except NativeBuildError as e:

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax_md import space
 
 from jamjax import native
 from jamjax.compress import Engine, contact_forces, random_insertion
@@ -37,7 +38,7 @@ def dense_pairs(n=80, phi=0.62, seed=0, dtype=jnp.float64):
 
 
 def both(args, law=LAW, dt=0.01, friction=True, **kw):
-    disp = Engine(Scene(n=64), kernel="jax").displacement
+    disp, _ = space.periodic_general(jnp.ones(3), fractional_coordinates=True)  # what the engine uses
     call = lambda fn: fn(disp, args["s"], args["vel"], args["omega"], args["box"], args["idx"],  # noqa: E731
                          args["hist"] if friction else None, args["radius"], args["body_mass"], law, dt,
                          friction, **kw)
