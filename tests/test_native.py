@@ -149,3 +149,13 @@ def test_bad_kernel_and_missing_compiler_are_clear_errors(tmp_path, monkeypatch)
     monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
     with pytest.raises(native.NativeBuildError, match="kernel='jax'"):
         native.build(tmp_path / "cache")
+
+
+def test_kernel_choice_off_cpu(monkeypatch):
+    """On a GPU/TPU backend 'auto' runs the XLA law and an explicit 'native' is refused."""
+    import jamjax.compress as compress
+
+    monkeypatch.setattr(compress.jax, "default_backend", lambda: "gpu")
+    assert compress._pick_kernel("auto") == ("jax", contact_forces)
+    with pytest.raises(ValueError, match="CPU only"):
+        compress._pick_kernel("native")
