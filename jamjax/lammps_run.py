@@ -360,6 +360,14 @@ def _box_commands(box) -> list[str]:
     return cmds
 
 
+def _setup(lmp, cmds: list[str]) -> None:
+    """Issue the set-up ``cmds`` (which define computes ``pv``, ``ket``, ``ker``), the thermo output
+    that :func:`_run_jam` reads, and a ``run 0`` so that the computes are current."""
+    for c in cmds + ["thermo_style custom step c_pv[1] c_pv[2] c_pv[3] c_ket c_ker", "thermo 1000000000",
+                     "run 0 post no"]:
+        lmp.command(c)
+
+
 def _run_jam(lmp, controller: PressureController, box0: np.ndarray, read_every: int, max_steps: int,
              solid_volume: float, total_mass: float, progress: bool, label: str) -> dict:
     """The compression loop: chunks of ``read_every`` increments, controller between chunks."""
@@ -470,13 +478,9 @@ def jam_spheres(scene: Scene, realization: int = 0, *, controller: str = "jamjax
         data = write_sphere_data(Path(tmp) / "start.data", st)
         lmp = lammps.lammps(cmdargs=list(_CMDARGS))
         try:
-            cmds = sphere_commands(data, eng) + _box_commands(st["box"])
-            cmds += [f"timestep {eng.dt!r}", "compute tt all temp", "compute pv all pressure tt",
-                     "compute ket all ke", "compute ker all erotate/sphere",
-                     "thermo_style custom step c_pv[1] c_pv[2] c_pv[3] c_ket c_ker", "thermo 1000000000",
-                     "run 0 post no"]
-            for c in cmds:
-                lmp.command(c)
+            _setup(lmp, sphere_commands(data, eng) + _box_commands(st["box"])
+                   + [f"timestep {eng.dt!r}", "compute tt all temp", "compute pv all pressure tt",
+                      "compute ket all ke", "compute ker all erotate/sphere"])
             setup = time.perf_counter() - t0
             out = _run_jam(lmp, ctl, np.asarray(st["box"], float), scene.read_every, scene.max_steps,
                            scene.solid_volume, float(np.sum(scene.mass_array())), progress, f"spheres r{realization}")
@@ -553,14 +557,9 @@ def jam_grains(library, scene: Scene, realization: int = 0, *, controller: str =
         data, infile, offs = write_grain_data(Path(tmp) / "start", st["grains"], st["com"], st["quat"], st["box"])
         lmp = lammps.lammps(cmdargs=list(_CMDARGS))
         try:
-            cmds = grain_commands(data, infile, st["grains"], eng)
-            cmds += _box_commands(st["box"])
-            cmds += ["compute pv all pressure NULL virial",
-                     "compute ket all ke/rigid integ", "compute ker all erotate/rigid integ",
-                     "thermo_style custom step c_pv[1] c_pv[2] c_pv[3] c_ket c_ker", "thermo 1000000000",
-                     "run 0 post no"]
-            for c in cmds:
-                lmp.command(c)
+            _setup(lmp, grain_commands(data, infile, st["grains"], eng) + _box_commands(st["box"])
+                   + ["compute pv all pressure NULL virial", "compute ket all ke/rigid integ",
+                      "compute ker all erotate/rigid integ"])
             setup = time.perf_counter() - t0
             out = _run_jam(lmp, ctl, st["box"], scene.read_every, scene.max_steps,
                            float(model.solid_volume()[realization]), total_mass, progress, f"grains r{realization}")

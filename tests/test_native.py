@@ -61,10 +61,9 @@ def test_native_equals_jax_law(friction, dtype, rtol):
     args = dense_pairs(dtype=dtype)
     ref, out = both(args, friction=friction)
     assert int(ref[4]) > 50  # many touching pairs, so the comparison means something
-    capped = np.asarray(ref[2]) if friction else None
     assert_same(ref, out, rtol)
-    if friction:  # the Coulomb cap is exercised: some springs were reset below their elastic length
-        assert np.any(np.abs(capped) > 0)
+    if friction:  # touching pairs carry their springs (not all forgotten)
+        assert np.any(np.abs(np.asarray(out[2])) > 0)
 
 
 def test_native_offsets_active_mask_and_vmap():
