@@ -69,6 +69,16 @@ def test_same_seed_same_phi(jammed):
     assert res.phi_J[0] != res.phi_J[1]  # realizations differ
 
 
+def test_realization_does_not_depend_on_its_batch(jammed):
+    """Realization 0 run alone jams as it does beside realization 1 (no coupling through the shared
+    rebuild decision, the increment clock or the frozen-realization selects): same steps, phi_J to
+    rounding (vmapped and unbatched arithmetic may differ in the last bits)."""
+    eng, res, _ = jammed
+    alone, _ = eng.run(1)
+    assert alone.steps[0] == res.steps[0]
+    assert abs(alone.phi_J[0] - res.phi_J[0]) < 1e-9
+
+
 def test_result_json_keys(jammed):
     _, res, _ = jammed
     d = json.loads(json.dumps(res.to_dict()))
