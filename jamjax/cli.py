@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import typer
 
+from jamjax.scene import DEFAULT_GRAIN_PROTOCOL as _DG, DEFAULT_SCENE as _DS  # the help states the real defaults
+
+
 def _report_json(rep: dict, out: str | None) -> str:
     """The report as indented JSON, also written to ``out`` (parent folders created) when given."""
     import json
@@ -25,14 +28,14 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 # --- engine: jam (owner: engine) -------------------------------------------------------------
 @app.command("jam")
 def jam_cmd(
-    n: int | None = typer.Option(None, "--n", help="Number of spheres (default scene: 400)."),
-    mu: float | None = typer.Option(None, "--mu", help="Friction coefficient (default scene: 0.2)."),
-    realizations: int | None = typer.Option(None, "--realizations", "-r", help="Realizations, vmapped (default 2)."),
+    n: int | None = typer.Option(None, "--n", help=f"Number of spheres (default scene: {_DS['n']})."),
+    mu: float | None = typer.Option(None, "--mu", help=f"Friction coefficient (default scene: {_DS['mu']:g})."),
+    realizations: int | None = typer.Option(None, "--realizations", "-r", help=f"Realizations, vmapped (default {_DS['realizations']})."),
     seed: int = typer.Option(0, "--seed", help="Seed of the random insertions."),
-    rate: float | None = typer.Option(None, "--rate", help="Max strain per increment (paper 1e-6; default scene 5e-5)."),
-    phi_init: float | None = typer.Option(None, "--phi-init", help="Packing fraction of the dilute start (paper 0.1)."),
+    rate: float | None = typer.Option(None, "--rate", help=f"Max strain per increment (paper 1e-6; default {_DS['rate']:g}, grains {_DG['rate']:g})."),
+    phi_init: float | None = typer.Option(None, "--phi-init", help=f"Packing fraction of the dilute start (paper 0.1; default {_DS['phi_init']:g}, grains {_DG['phi_init']:g})."),
     p_target: float = typer.Option(1e-5, "--p-target", help="Target isostatic pressure p/E."),
-    ke_stop: float | None = typer.Option(None, "--ke-stop", help="KE/mass stop, reduced (paper 5.2e-29; default scene 1e-20)."),
+    ke_stop: float | None = typer.Option(None, "--ke-stop", help=f"KE/mass stop, reduced (paper 5.2e-29; default {_DS['ke_per_mass']:g}, grains {_DG['ke_per_mass']:g})."),
     dtype: str = typer.Option("float64", "--dtype", help="float64 | float32."),
     dt_frac: float | None = typer.Option(None, "--dt-frac",
                                          help="Time step / Hertz contact time at p* (default 0.02, as --paper)."),

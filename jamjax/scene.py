@@ -171,17 +171,18 @@ class Scene:
 #: 5e-14 while float64 reaches 3e-31 (measured 2026-12-13, README "Numerics"); 20x margin.
 FLOAT32_KE_FLOOR = 1e-12
 
-#: jamjax's default protocol (Scene fields): what ``jamjax jam`` uses unless told otherwise. Checked
-#: by ``scripts/accuracy_vs_time.py`` (docs/accuracy.md): on 400 spheres at mu = 0.2 it matches the
-#: paper's slow protocol (rate 1e-6 from phi 0.1) within the realization spread in a fifth of its steps,
-#: and neither the adaptive protocol nor other fixed caps beat it beyond the noise of 3 realizations. Its KE stop is
-#: looser than the paper's (5.2e-29): the box is already held at p* when the stop is tested, so phi_J
-#: does not change while KE decays further (a stop of 1e-16 gave the same phi_J to 1e-4). A time step
-#: of 0.05 contact times (``--dt-frac 0.05``) needs 2.7x fewer steps and is as accurate at mu = 0.2 and
-#: for grains, but lowered frictionless phi_J by 0.005, so the default stays at 0.02. Known limit: on
-#: 1000 spheres (4 realizations) it jams 0.005 denser than the paper's protocol; starting at phi 0.1
-#: (``--phi-init 0.1``) matches the paper there but is noisier and 2.4x slower on 400 (docs/benchmarks.md).
-DEFAULT_PROTOCOL = dict(phi_init=0.3, rate=5e-5, ke_per_mass=1e-20, dt_frac=0.02)
+#: jamjax's default protocol (Scene fields): what ``jamjax jam`` uses unless told otherwise. The paper's
+#: dilute start (phi 0.1) at a 50x faster strain cap than the paper's 1e-6 (docs/accuracy.md, item 2b):
+#: on 1000 spheres at mu = 0.2, from the same six insertions, it jams at 0.5818 +- 0.0033 against the
+#: paper's protocol's 0.5810 +- 0.0030 (LAMMPS reproduces the latter per realization) in 85k-137k steps
+#: instead of 1.07M-2M. The earlier default's denser start (phi 0.3) jammed 0.005 denser there
+#: (0.5856 +- 0.0024, 4 realizations), 2.7 standard errors. Its KE stop is looser than the paper's
+#: (5.2e-29): it is tested only once the box is held at p*. Going on from 1e-16 to 1e-20 left phi_J
+#: identical to every digit in 5 of those 6 realizations and moved the sixth by 7e-6, at up to 9x the
+#: steps. A time step of 0.05 contact times (``--dt-frac 0.05``) needs 2.7x fewer steps and is as
+#: accurate at mu = 0.2 and for grains, but lowered frictionless phi_J by 0.005, so the default stays at
+#: 0.02. The adaptive protocol did not beat a fixed cap (item 3).
+DEFAULT_PROTOCOL = dict(phi_init=0.1, rate=5e-5, ke_per_mass=1e-16, dt_frac=0.02)
 #: ``jamjax jam`` with no options: the default protocol on 400 spheres at mu = 0.2, 2 realizations.
 DEFAULT_SCENE = dict(n=400, mu=0.2, realizations=2, **DEFAULT_PROTOCOL)
 #: Rigid grains (``jamjax jam --library``, :func:`jamjax.clumps.jam_library`): the paper's dilute start

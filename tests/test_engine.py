@@ -70,9 +70,11 @@ def test_same_seed_same_phi(jammed):
 
 
 def test_realization_does_not_depend_on_its_batch(jammed):
-    """Realization 0 run alone jams as it does beside realization 1 (no coupling through the shared
-    rebuild decision, the increment clock or the frozen-realization selects): same steps, phi_J to
-    rounding (vmapped and unbatched arithmetic may differ in the last bits)."""
+    """Realization 0 run alone jams as it does beside realization 1: no state leaks between the
+    realizations of a batch (through the shared rebuild decision, the increment clock or the
+    frozen-realization selects). Same steps, phi_J to 1e-9: what a batch can change is rounding (the
+    pair order after a rebuild, vmapped reductions), which a long jam of a large packing amplifies
+    chaotically (docs/accuracy.md: up to 1e-3 in phi_J at 1000 spheres, below the realization spread)."""
     eng, res, _ = jammed
     alone, _ = eng.run(1)
     assert alone.steps[0] == res.steps[0]
