@@ -8,10 +8,11 @@ included, all R realizations of the case in one vmapped call).
 
 Families (each at mu = 0.2 and mu = 0):
 
-* ``spheres``: N monodisperse spheres (``--n``, default 400). Knobs, one at a time from the default
-  protocol ``BASE`` (the default before this study): fixed strain cap per increment (``rate``), the
-  adaptive protocol (``protocol="adaptive"``, inertial bound ``inertial``), KE stop (``ke``), time step
-  as a fraction of the Hertz contact time (``dt``), float32.
+* ``spheres``: N monodisperse spheres (``--n``, default 400). Knobs, one at a time from the base
+  protocol ``BASE`` (jamjax's default when the study began: phi 0.3 start): fixed strain cap per
+  increment (``rate``), the adaptive protocol (``protocol="adaptive"``, inertial bound ``inertial``),
+  KE stop (``ke``), time step as a fraction of the Hertz contact time (``dt``), float32, the starting
+  density (``start_0.1``; with KE stop 1e-16 it is today's ``DEFAULT_PROTOCOL``).
 * ``grains``: regular rough BPM grains (one-grain library per d_sp, built and kept under
   ``out/libs/``, all carved from one cached 500-subparticle packing), number of grains 10-20 and
   d_sp 0.2 -> 0.14 -> 0.1 (0.083 and 50 grains in the ``full`` preset).
@@ -39,8 +40,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-#: The protocol every knob is varied from: jamjax's default before this study (the study then moved
-#: the default to dt_frac 0.05, the ``dt_0.05`` case). Fixed here so that stored records keep their meaning.
+#: The protocol every knob is varied from: jamjax's default when the study began. The study then moved
+#: the sphere default to the phi 0.1 start with KE stop 1e-16 (``start_0.1_ke_1e-16``) and gave grains
+#: their slow-start reference. Fixed here so that stored records keep their meaning.
 BASE = dict(phi_init=0.3, rate=5e-5, ke_per_mass=1e-20, dt_frac=0.02)
 GRAIN_PHI_INIT = 0.15  # grains: random insertion of their bounding spheres (<= ~0.19)
 
@@ -76,6 +78,7 @@ def sphere_cases(mu: float, n: int, R: int) -> list[dict]:
         ("band_0.03", "pressure band 3 %", dict(band=0.03)),
         ("adaptive_3e-4", "adaptive, I <= 3e-4", dict(protocol="adaptive", inertial=3e-4, rate=2e-4)),
         ("start_0.1", "cap 5e-5 from phi 0.1 (the paper's start)", dict(phi_init=0.1)),
+        ("start_0.1_ke_1e-16", "cap 5e-5 from phi 0.1, KE stop 1e-16", dict(phi_init=0.1, ke_per_mass=1e-16)),
     ]
     if mu == 0:  # frictionless jams settle 3x longer: the paper's rate from 0.1 (~1M steps) is out of reach here
         cases = [c for c in cases if c[0] != "rate_1e-5"]
@@ -156,7 +159,7 @@ def annotate(doc: dict) -> list[dict]:
                                           ref["phi_J_std"] / math.sqrt(len(ref["phi_J"])))
             r["ref_phi"] = ref["phi_J_mean"]
             r["ref_std"] = ref["phi_J_std"]
-            r["speedup_vs_ref"] = ref["wall_s"] / r["wall_s"]
+            r["steps_vs_ref"] = max(r["steps"]) / max(ref["steps"])  # kernel-, load- and R-independent
         out.append(r)
     return out
 
@@ -166,18 +169,23 @@ def annotate(doc: dict) -> list[dict]:
 SILBERT = {0.0: 0.639, 0.1: 0.614, 0.2: 0.595, 0.5: 0.574, 1.0: 0.556}
 
 
+def label_of(rec: dict) -> str:
+    """The case's label (older records of the base case carry the label "default protocol")."""
+    return "base: cap 5e-5 from 0.3, dt 0.02" if rec["knob"] == "default" else rec["label"]
+
+
 def table(recs: list[dict]) -> str:
     lines = ["| case | family | mu | N | phi_J (mean ± std) | R | converged | steps (max) | wall (s) | "
-             "load | \\|phi_J − ref\\| (± σ) | time vs ref | phi_J − Silbert |",
+             "load | \\|phi_J − ref\\| (± σ) | steps vs ref | phi_J − Silbert |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in recs:
         err = f"{r['error']:.4f} ± {r['error_sigma']:.4f}" if "error" in r else ("(ref)" if "reference" in r["key"]
                                                                                 else "–")
-        sp = f"{1 / r['speedup_vs_ref']:.2f}×" if "speedup_vs_ref" in r else "–"
+        sp = f"{r['steps_vs_ref']:.2f}×" if "steps_vs_ref" in r else "–"
         fam = r["family"] + (f" d_sp {r['d_sp']:g}" if r["family"] == "grains" else "")
         silbert = (f"{r['phi_J_mean'] - SILBERT[r['mu']]:+.4f}" if r["family"] == "spheres" and r["mu"] in SILBERT
                    else "–")
-        label = "base: cap 5e-5 from 0.3, dt 0.02" if r["knob"] == "default" else r["label"]
+        label = label_of(r)
         phi = f"{r['phi_J_mean']:.4f} ± {r['phi_J_std']:.4f}"
         if not all(r["converged"]):  # never a phi_J as if it had jammed
             phi, silbert = f"**not jammed** (box at {r['phi_J_mean']:.4f} when the budget ran out)", "–"
@@ -197,16 +205,17 @@ def plot(recs: list[dict], path: Path, machine: str) -> None:
     groups = sorted({(r["family"], r["mu"]) for r in recs if "error" in r})
     if not groups:
         return
-    # top row: wall time as measured (other jobs shared the cores: see the load in the table);
-    # bottom row: particle-steps (max steps x R x N), the load-independent cost (float32 is ~25 %
-    # cheaper per particle-step than float64, which this row does not show)
+    # top row: wall time as measured (other jobs shared the cores, and older rows ran the pure-JAX
+    # pair law: see the load in the table); bottom row: particle-steps per realization (max steps x N),
+    # the load-, kernel- and R-independent cost (float32 is ~8-25 % cheaper per particle-step than
+    # float64, which this row does not show)
     fig, axes = plt.subplots(2, len(groups), figsize=(max(7.5, 5.2 * len(groups)), 8.4), squeeze=False)
     for col, (fam, mu) in enumerate(groups):
         rs = [r for r in recs if r["family"] == fam and r["mu"] == mu and "error" in r]
         ref = next((r for r in recs if r["family"] == fam and r["mu"] == mu and "reference" in r["key"]), None)
         for row, xof, xlabel in ((0, lambda r: r["wall_s"], "wall time of the case (s)"),
-                                 (1, lambda r: max(r["steps"]) * len(r["steps"]) * r["n"],
-                                  "particle-steps (max steps x R x N)")):
+                                 (1, lambda r: max(r["steps"]) * r["n"],
+                                  "particle-steps per realization (max steps x N)")):
             ax = axes[row][col]
             for r in rs:
                 mk, ms, c = "o", 6, "C0"
@@ -215,7 +224,7 @@ def plot(recs: list[dict], path: Path, machine: str) -> None:
                 elif "adaptive" in r["knob"]:
                     mk, ms, c = "s", 8, "C2"
                 ax.errorbar(xof(r), r["error"], yerr=r["error_sigma"], fmt=mk, ms=ms, color=c, capsize=2)
-                ax.annotate(r["label"], (xof(r), r["error"]), fontsize=7, xytext=(3, 3), textcoords="offset points")
+                ax.annotate(label_of(r), (xof(r), r["error"]), fontsize=7, xytext=(3, 3), textcoords="offset points")
             if ref is not None:
                 ax.axvline(xof(ref), color="k", ls=":", lw=1)
                 ax.axhline(ref["phi_J_std"], color="grey", ls="--", lw=1)
@@ -225,7 +234,9 @@ def plot(recs: list[dict], path: Path, machine: str) -> None:
             ax.grid(alpha=0.3, which="both")
             ax.xaxis.set_minor_formatter(NullFormatter())
     fig.suptitle("accuracy vs time: star = default protocol, square = adaptive, dotted = reference's time, "
-                 f"dashed = reference's realization std\n{machine}", fontsize=8)
+                 "dashed = reference's realization std; wall times: rows measured with the pure-JAX pair law "
+                 "under load and with the native kernel mix (see the table), steps do not depend on either"
+                 f"\n{machine}", fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
