@@ -188,5 +188,7 @@ DEFAULT_SCENE = dict(n=400, mu=0.2, realizations=2, **DEFAULT_PROTOCOL)
 #: Rigid grains (``jamjax jam --library``, :func:`jamjax.clumps.jam_library`): the paper's dilute start
 #: phi 0.1, so that clusters form before jamming. Starting denser jams denser: 50 rough d_sp 0.2 grains
 #: jam at 0.527 +- 0.006 from phi 0.167 at 5e-5, at 0.498 +- 0.001 from 0.1 at 1e-4, and LAMMPS at the
-#: paper's 1e-6 from 0.1 gives 0.488 +- 0.007 on 10 grains (docs/benchmarks.md, time to jam).
-DEFAULT_GRAIN_PROTOCOL = dict(phi_init=0.1, rate=1e-5, ke_per_mass=1e-20, dt_frac=0.02)
+#: paper's 1e-6 from 0.1 gives 0.488 +- 0.007 on 10 grains (docs/benchmarks.md, time to jam). KE stop
+#: as for spheres: 1e-16 gave the same phi_J as 1e-20 for 10 and 50 grains (2 realizations each, equal
+#: to 1e-6) in 1-5 % fewer steps.
+DEFAULT_GRAIN_PROTOCOL = dict(phi_init=0.1, rate=1e-5, ke_per_mass=1e-16, dt_frac=0.02)

@@ -97,6 +97,9 @@ def grain_cases(mu: float, R: int, full: bool) -> list[dict]:
     cases += [(f"g10_d{d:g}", 10, d, {}) for d in d_sps[1:]]
     if full:
         cases += [("g50_d0.2", 50, 0.2, {}), ("g50_d0.2_reference", 50, 0.2, dict(rate=1e-5, phi_init=0.1))]
+        # the reference with the sphere default's KE stop: does 1e-16 change a grain packing's phi_J?
+        cases += [(f"g{g}_d0.2_reference_ke_1e-16", g, 0.2, dict(rate=1e-5, phi_init=0.1, ke_per_mass=1e-16))
+                  for g in (10, 50)]
     return [dict(family="grains", key=f"grains_mu{mu:g}_{k}", label=k, mu=mu, n=g, R=R, d_sp=d,
                  knob=k, scene={**base, **o}) for k, g, d, o in cases]
 
