@@ -42,7 +42,8 @@ jamjax's own controller rule ported to Python. Cases:
 Two comparisons per case:
 
 * ``like``: like for like, the same protocol in both codes (spheres: phi_init 0.3, 5e-5 strain per
-  increment, KE stop 1e-20; grains: phi_init 0.1, 1e-4, 1e-18, bench_grains' quick preset);
+  increment, KE stop 1e-20; grains: phi_init 0.1, 1e-4, 1e-18, bench_grains' quick preset;
+  ``--like-rate`` sets another strain cap for both codes);
 * ``switch``: jamjax at its default (``jamjax.scene.DEFAULT_PROTOCOL`` for spheres, ``DEFAULT_GRAIN_PROTOCOL``
   for grains; read at run time) against LAMMPS at the
   paper's protocol (phi_init 0.1, 1e-6, ``ReducedUnits().paper_ke_per_mass()``): what a user switching
@@ -97,12 +98,16 @@ def parse_args(argv=None):
     j.add_argument("--switch-grains", type=int, default=None, help="grains in the switch comparison (default --grains)")
     j.add_argument("--library", type=Path, default=ROOT / "out" / "lib_rough_0.2.npz")
     j.add_argument("--realizations", type=int, default=2)
+    j.add_argument("--like-rate", type=float, default=None,
+                   help="strain cap of the like-for-like runs (default: spheres 5e-5, grains 1e-4)")
     j.add_argument("--lammps-controller", choices=("jamjax", "paper"), default="jamjax",
                    help="controller rule of the LAMMPS runs (jamjax.lammps_run.PressureController)")
     j.add_argument("--redo", action="store_true", help="rerun selected runs even if stored")
     j.add_argument("--no-progress", action="store_true")
     j.add_argument("--jam-out", type=Path, default=ROOT / "out" / "bench_vs_lammps_jam.json")
     a = p.parse_args(argv)
+    if a.like_rate is not None and not 0 < a.like_rate <= 1e-2:
+        p.error("--like-rate must be in (0, 1e-2]")
     if a.jam and (a.grains < 2 or (a.switch_grains is not None and a.switch_grains < 2) or a.realizations < 1):
         p.error("--grains and --switch-grains must be >= 2 and --realizations >= 1")
     if a.n < 2 or a.steps < 1 or a.warmup < 1 or any(b < 1 for b in a.batches):
@@ -337,7 +342,7 @@ def run_plan(a, library) -> list[dict]:
         size = a.n if case == "spheres" else a.grains
         for part in a.parts:
             if part == "like":
-                pj = pl = dict(LIKE[case])
+                pj = pl = dict(LIKE[case], **({} if a.like_rate is None else {"rate": a.like_rate}))
                 names = ("like-for-like", "like-for-like")
             else:
                 pj, pl = default_protocol(case), paper_protocol()
