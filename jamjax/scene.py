@@ -181,7 +181,7 @@ FLOAT32_KE_FLOOR = 1e-12
 #: identical to every digit in 5 of those 6 realizations and moved the sixth by 7e-6, at up to 9x the
 #: steps. A time step of 0.05 contact times (``--dt-frac 0.05``) needs 2.7x fewer steps and is as
 #: accurate at mu = 0.2 and for grains, but lowered frictionless phi_J by 0.005, so the default stays at
-#: 0.02. The adaptive protocol did not beat a fixed cap (item 3).
+#: 0.02. The adaptive protocol did not beat a fixed cap, from 0.3 or from 0.1 (item 3).
 DEFAULT_PROTOCOL = dict(phi_init=0.1, rate=5e-5, ke_per_mass=1e-16, dt_frac=0.02)
 #: ``jamjax jam`` with no options: the default protocol on 400 spheres at mu = 0.2, 2 realizations.
 DEFAULT_SCENE = dict(n=400, mu=0.2, realizations=2, **DEFAULT_PROTOCOL)
