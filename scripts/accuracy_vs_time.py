@@ -237,8 +237,8 @@ def plot(recs: list[dict], path: Path, machine: str) -> None:
             ax.grid(alpha=0.3, which="both")
             ax.xaxis.set_minor_formatter(NullFormatter())
     fig.suptitle("accuracy vs time: star = default protocol, square = adaptive, dotted = reference's time, "
-                 "dashed = reference's realization std; wall times: rows measured with the pure-JAX pair law "
-                 "under load and with the native kernel mix (see the table), steps do not depend on either"
+                 "dashed = reference's realization std;\nwall times mix the pure-JAX pair law under load and the "
+                 "native kernel (see the table); steps depend on neither"
                  f"\n{machine}", fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
