@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import typer
 
-from jamjax.scene import DEFAULT_GRAIN_PROTOCOL as _DG, DEFAULT_SCENE as _DS  # the help states the real defaults
+# light (numpy only; jax is already imported by the package): the jam help states the real defaults
+from jamjax.scene import DEFAULT_GRAIN_PROTOCOL as _DG, DEFAULT_SCENE as _DS
 
 
 def _report_json(rep: dict, out: str | None) -> str:
@@ -51,9 +52,7 @@ def jam_cmd(
                                     "(native where it builds, else jax with a warning)."),
 ) -> None:
     """Compress dilute random packings isostatically to p/E and print phi_J (eqn 9)."""
-    from jamjax.scene import DEFAULT_SCENE
-
-    d = dict(DEFAULT_SCENE)
+    d = dict(_DS)
     if library is not None:  # grains: DEFAULT_GRAIN_PROTOCOL (dilute start); 5 realizations (10 for many-grain libraries)
         from jamjax.grains import GrainLibrary
 
@@ -61,9 +60,7 @@ def jam_cmd(
             lib_obj = GrainLibrary.load(library)
         except ValueError as exc:
             raise typer.BadParameter(str(exc)) from exc
-        from jamjax.scene import DEFAULT_GRAIN_PROTOCOL
-
-        d.update(DEFAULT_GRAIN_PROTOCOL, realizations=5 if len(lib_obj) == 1 else 10)
+        d.update(_DG, realizations=5 if len(lib_obj) == 1 else 10)
         library = lib_obj
     if paper:
         from jamjax.units import ReducedUnits

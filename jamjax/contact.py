@@ -22,9 +22,9 @@ term by term, in reduced units (see :mod:`jamjax.units`)::
 
 Everything here is a pure per-pair function of plain arrays; :mod:`jamjax.compress` maps it over a
 ``jax_md.partition`` neighbour list. ``jamjax/csrc/hertz.cc`` (:mod:`jamjax.native`) is the same
-law, operation for operation, as one C++ loop over the pair slots: the engine's fast path on CPU. Hard cases are made finite: coincident centres get a fixed
-normal, and ``sqrt(delta)`` is guarded so that the force and its gradient are exactly zero at
-``delta = 0``.
+law, operation for operation, as one C++ loop over the pair slots: the engine's fast path on CPU.
+Hard cases are made finite: coincident centres get a fixed normal, and ``sqrt(delta)`` is guarded so
+that the force and its gradient are exactly zero at ``delta = 0``.
 """
 from __future__ import annotations
 

@@ -3,8 +3,9 @@
 Why: on CPU, XLA compiles :func:`jamjax.compress.contact_forces` (the pure ``jax.numpy`` law)
 into a dozen non-vectorised fusions over ``(M, 3)`` pair arrays that each recompute parts of the
 geometry, plus four scatters; that was about 95 % of a step, 3.8x (dense) to 13x (dilute) LAMMPS per
-particle-step (docs/benchmarks.md; native: 1.5x and 1.2x). The kernel in ``jamjax/csrc/hertz.cc`` does the same arithmetic in one pass
-over the pair slots, in the same order, so the two agree to rounding (``tests/test_native.py``).
+particle-step (docs/benchmarks.md; native: 1.5x and 1.2x). The kernel in ``jamjax/csrc/hertz.cc``
+does the same arithmetic in one pass over the pair slots, in the same order, so the two agree to
+rounding (``tests/test_native.py``).
 
 What stays in JAX: everything else — ``jax_md.space`` and ``jax_md.partition`` build and rebuild the
 neighbour list, the history remap, integration, the controller, ``vmap`` over realizations (the call
