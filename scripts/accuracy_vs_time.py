@@ -50,7 +50,7 @@ GRAIN_PHI_INIT = 0.15  # grains: random insertion of their bounding spheres (<= 
 def is_default(rec: dict) -> bool:
     """Whether a record ran jamjax's current default protocol (``DEFAULT_PROTOCOL`` for spheres,
     ``DEFAULT_GRAIN_PROTOCOL`` for grains)."""
-    from jamjax.scene import DEFAULT_GRAIN_PROTOCOL, DEFAULT_PROTOCOL, Scene
+    from jamjax.engine.config import DEFAULT_GRAIN_PROTOCOL, DEFAULT_PROTOCOL, Scene
 
     want = dict(DEFAULT_GRAIN_PROTOCOL if rec["family"] == "grains" else DEFAULT_PROTOCOL)
     fill = lambda d: {k: d.get(k, getattr(Scene, k)) for k in set(d) | set(want)}
@@ -123,15 +123,15 @@ def library(d_sp: float):
 
 
 def run_case(case: dict, max_steps: int, progress: bool) -> dict:
-    from jamjax.compress import jam
-    from jamjax.scene import Scene
+    from jamjax.engine.engine import jam
+    from jamjax.engine.config import Scene
 
     sc = dict(case["scene"], max_steps=max_steps)
     t0 = time.perf_counter()
     if case["family"] == "spheres":
         res = jam(Scene(n=case["n"], mu=case["mu"], **sc), realizations=case["R"], progress=progress)
     else:
-        from jamjax.clumps import jam_library
+        from jamjax.engine.clumps import jam_library
 
         lib = library(case["d_sp"])
         res = jam_library(lib, n_grains=case["n"], mu=case["mu"], realizations=case["R"], progress=progress, **sc)
@@ -269,7 +269,7 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from jamjax.provenance import load_results, machine_info, save_results
+    from jamjax.workflows.provenance import load_results, machine_info, save_results
 
     proto = {"preset": args.preset, "n": args.n, "realizations": args.realizations, "version": 1}
     doc = load_results(args.out, proto, fresh=False)

@@ -30,7 +30,7 @@ Scene: N = 1000 Hertz-history spheres, mu = 0.2 (as scripts/bench_vs_lammps.py).
 * ``devices`` (only with ``--devices N``): this script again, in a child process with
   ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (or in this process where N devices already
   exist, e.g. GPUs), timing B = N and the batches of ``--batches`` that N divides, on 1 device and
-  spread over N (``jamjax.devices.BatchPlacement(N)``, what ``Engine(devices=N)`` uses), and checking
+  spread over N (``jamjax.engine.devices.BatchPlacement(N)``, what ``Engine(devices=N)`` uses), and checking
   that both give the same positions.
 
 Results: ``out/batch_efficiency.json`` (``{"protocol", "records"}``, each record with the machine, the
@@ -117,7 +117,7 @@ def protocol(a) -> dict:
 # scenes, compressed states
 # ----------------------------------------------------------------------------------------------
 def timing_scene(a):
-    from jamjax.scene import Scene
+    from jamjax.engine.config import Scene
 
     # band=1e-9: no realization is ever held or stops while timed; gain=1e3: below p* the controller
     # sits at the rate cap, a constant 1e-6 strain per increment (as bench_vs_lammps)
@@ -125,7 +125,7 @@ def timing_scene(a):
 
 
 def jam_scene(a):
-    from jamjax.scene import Scene
+    from jamjax.engine.config import Scene
 
     return Scene(n=a.jam_n, mu=0.2, phi_init=0.3, rate=5e-4, ke_per_mass=1e-14, gain=3e-5,
                  max_steps=a.jam_max_steps, seed=a.seed + 1)
@@ -143,8 +143,8 @@ def compressed_states(a, log) -> dict:
     import numpy as np
     from rich.progress import Progress
 
-    from jamjax.compress import Engine
-    from jamjax.scene import Scene
+    from jamjax.engine.engine import Engine
+    from jamjax.engine.config import Scene
 
     B = max(a.batches)
     path = a.out.with_name(a.out.stem + "_states.npz")
@@ -187,7 +187,7 @@ def full_state(eng, states):
     import jax.numpy as jnp
     import numpy as np
 
-    from jamjax.compress import SphereDof
+    from jamjax.engine.engine import SphereDof
 
     dt = eng.dtype
     dof = SphereDof(jnp.asarray(states["s"], dt), jnp.asarray(states["v"], dt),
@@ -264,7 +264,7 @@ def timed_rounds(a, rec, cases: dict, extra: dict) -> None:
 # ----------------------------------------------------------------------------------------------
 class Recorder:
     def __init__(self, a, log):
-        from jamjax.provenance import load_results, machine_info
+        from jamjax.workflows.provenance import load_results, machine_info
 
         self.a, self.log = a, log
         self.machine = machine_info()
@@ -283,7 +283,7 @@ class Recorder:
         return next((r for r in self.doc["records"] if r.get("key") == key), None)
 
     def add(self, key: str, rec: dict) -> None:
-        from jamjax.provenance import save_results
+        from jamjax.workflows.provenance import save_results
 
         rec = {"key": key, **rec, "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                "load_avg_1min": os.getloadavg()[0], "machine": self.machine}
@@ -299,7 +299,7 @@ def redo_parts(parts) -> set:
 
 
 def part_batch(a, rec, states):
-    from jamjax.compress import Engine
+    from jamjax.engine.engine import Engine
 
     eng = Engine(timing_scene(a), devices=1, kernel=a.kernel)
     full = full_state(eng, states)
@@ -324,7 +324,7 @@ def part_jam(a, rec):
     import jax
     import numpy as np
 
-    from jamjax.compress import Engine, random_insertion
+    from jamjax.engine.engine import Engine, random_insertion
 
     sc = jam_scene(a)
     Bmax = max(a.batches)
@@ -358,8 +358,8 @@ def part_profile(a, rec, states):
     import jax.numpy as jnp
     from functools import partial
 
-    from jamjax.compress import Engine
-    from jamjax.contact import remap_history
+    from jamjax.engine.engine import Engine
+    from jamjax.engine.contact import remap_history
 
     eng = Engine(timing_scene(a), devices=1, kernel=a.kernel)
     m, dt = eng.model, eng.dt
@@ -442,8 +442,8 @@ def part_devices(a, rec, states):
     import jax
     import numpy as np
 
-    from jamjax.compress import Engine
-    from jamjax.devices import BatchPlacement, spread
+    from jamjax.engine.engine import Engine
+    from jamjax.engine.devices import BatchPlacement, spread
 
     N = a.devices
     eng = Engine(timing_scene(a), devices=1, kernel=a.kernel)
@@ -480,7 +480,7 @@ def run_devices(a, rec, log):
     """Part ``devices`` here when N devices exist, else in a child with N forced CPU host devices."""
     import jax
 
-    from jamjax.devices import forced_host_env
+    from jamjax.engine.devices import forced_host_env
 
     if a.child or jax.local_device_count() >= a.devices:
         part_devices(a, rec, compressed_states(a, log))
@@ -629,7 +629,7 @@ def main(argv=None) -> int:
         part_profile(a, rec, states)
     if "devices" in a.parts:
         run_devices(a, rec, log)
-    from jamjax.provenance import load_results
+    from jamjax.workflows.provenance import load_results
 
     doc = load_results(a.out, protocol(a), False)
     print(tables(doc))

@@ -1,7 +1,7 @@
 """Grain benchmark (issue 3, item 8): time to jam G regular rough BPM grains (rigid clumps).
 
 For every case (d_sp, mu) R realizations of G grains from a single-grain regular rough library are
-jammed in one vmapped call of :func:`jamjax.clumps.jam_library`. One JSON record per case (steps, wall
+jammed in one vmapped call of :func:`jamjax.engine.clumps.jam_library`. One JSON record per case (steps, wall
 time, cost per step per exposed subparticle, phi_J per realization and mean/std, the engine's reason
 strings, machine, date, command) is written to ``--out`` right after that case, so an interrupted run
 loses nothing; a rerun with the same preset and overrides skips the cases already there (``--fresh``
@@ -59,11 +59,11 @@ MUS = (0.0, 0.2)
 COMPILE_S = 30.0  # compile + setup seen on this machine for one case (2026-12-13); used by the estimate
 
 
-from jamjax.provenance import load_results as load, machine_info, save_results as save  # noqa: E402
+from jamjax.workflows.provenance import load_results as load, machine_info, save_results as save  # noqa: E402
 
 
 def presets() -> dict:
-    from jamjax.units import ReducedUnits
+    from jamjax.engine.units import ReducedUnits
 
     return {
         "paper": dict(n_grains=50, phi_init=0.1, rate=1e-6, ke_per_mass=ReducedUnits().paper_ke_per_mass(),
@@ -193,7 +193,7 @@ def estimate(d_sp: float, mu: float, lib: Path, proto: dict, done: list) -> dict
 
 
 def run_one(d_sp: float, mu: float, lib: Path, proto: dict, progress: bool) -> dict:
-    from jamjax.clumps import jam_library
+    from jamjax.engine.clumps import jam_library
 
     kw = dict(proto)
     G, R = kw.pop("n_grains"), kw.pop("realizations")

@@ -1,6 +1,6 @@
 """Validation benchmark (issue 2, item 9): phi_J of N monodisperse Hertz spheres vs friction mu.
 
-For each mu, R realizations are jammed in one vmapped call of :func:`jamjax.compress.jam`. One JSON
+For each mu, R realizations are jammed in one vmapped call of :func:`jamjax.engine.engine.jam`. One JSON
 record per mu (phi_J per realization, mean/std, steps, wall time, cost per particle-step, machine
 info) is appended to ``--out`` right after that mu finishes, so an interrupted run loses nothing:
 a rerun skips the mu values already there (same preset and overrides; ``--fresh`` starts over).
@@ -37,11 +37,11 @@ ROOT = Path(__file__).resolve().parents[1]
 MUS = (0.0, 0.1, 0.2, 0.5, 1.0)
 
 
-from jamjax.provenance import load_results as load, machine_info, save_results as save  # noqa: E402
+from jamjax.workflows.provenance import load_results as load, machine_info, save_results as save  # noqa: E402
 
 
 def presets() -> dict:
-    from jamjax.units import ReducedUnits
+    from jamjax.engine.units import ReducedUnits
 
     return {
         "paper": dict(phi_init=0.1, rate=1e-6, ke_per_mass=ReducedUnits().paper_ke_per_mass(), realizations=3),
@@ -97,8 +97,8 @@ def protocol(a: argparse.Namespace) -> dict:
 
 
 def run_one(mu: float, proto: dict, progress: bool) -> dict:
-    from jamjax.compress import jam
-    from jamjax.scene import Scene
+    from jamjax.engine.engine import jam
+    from jamjax.engine.config import Scene
 
     scene = Scene(mu=mu, **proto["scene"])
     res = jam(scene, realizations=proto["realizations"], progress=progress).to_dict()

@@ -1,7 +1,7 @@
 """Cost per particle-step, jamjax vs LAMMPS, on the same scene (issue 2, "Performance target").
 
 Scene: N = 1000 monodisperse Hertz-history spheres, mu = 0.2, E = 1, nu, gamma_n and the time step
-dt taken from :class:`jamjax.scene.Scene` (reduced units, which LAMMPS runs as ``units lj`` with
+dt taken from :class:`jamjax.engine.config.Scene` (reduced units, which LAMMPS runs as ``units lj`` with
 diameter 1 and mass 1). Two starting states, both made by jamjax and handed to LAMMPS through a
 data file (positions, velocities, angular velocities):
 
@@ -32,7 +32,7 @@ Without the ``lammps`` module only the jamjax half runs (exit status 0).
 -----------------------------------------------------
 Full isostatic jams of the same scenes in both codes, 2 realizations each (different seeds:
 realization b starts from jamjax's insertion ``[seed, b]`` in both codes; jamjax vmaps them, LAMMPS
-runs them one after the other on 1 MPI rank). LAMMPS is driven by :mod:`jamjax.lammps_run` with
+runs them one after the other on 1 MPI rank). LAMMPS is driven by :mod:`jamjax.lammps.run` with
 jamjax's own controller rule ported to Python. Cases:
 
 * ``spheres``: N = ``--n`` (1000) spheres at ``--mu`` (0.2);
@@ -44,7 +44,7 @@ Two comparisons per case:
 * ``like``: like for like, the same protocol in both codes (spheres: phi_init 0.3, 5e-5 strain per
   increment, KE stop 1e-20; grains: phi_init 0.1, 1e-4, 1e-18, bench_grains' quick preset;
   ``--like-rate`` sets another strain cap for both codes);
-* ``switch``: jamjax at its default (``jamjax.scene.DEFAULT_PROTOCOL`` for spheres, ``DEFAULT_GRAIN_PROTOCOL``
+* ``switch``: jamjax at its default (``jamjax.engine.config.DEFAULT_PROTOCOL`` for spheres, ``DEFAULT_GRAIN_PROTOCOL``
   for grains; read at run time) against LAMMPS at the
   paper's protocol (phi_init 0.1, 1e-6, ``ReducedUnits().paper_ke_per_mass()``): what a user switching
   tools gets. ``--switch-grains`` sets the grain count of this comparison (default ``--grains``).
@@ -101,7 +101,7 @@ def parse_args(argv=None):
     j.add_argument("--like-rate", type=float, default=None,
                    help="strain cap of the like-for-like runs (default: spheres 5e-5, grains 1e-4)")
     j.add_argument("--lammps-controller", choices=("jamjax", "paper"), default="jamjax",
-                   help="controller rule of the LAMMPS runs (jamjax.lammps_run.PressureController)")
+                   help="controller rule of the LAMMPS runs (jamjax.lammps.run.PressureController)")
     j.add_argument("--redo", action="store_true", help="rerun selected runs even if stored")
     j.add_argument("--no-progress", action="store_true")
     j.add_argument("--jam-out", type=Path, default=ROOT / "out" / "bench_vs_lammps_jam.json")
@@ -121,7 +121,7 @@ def parse_args(argv=None):
 # scenes and starting states (jamjax)
 # ----------------------------------------------------------------------------------------------
 def timing_scene(a, dtype: str, phi_init: float):
-    from jamjax.scene import FLOAT32_KE_FLOOR, Scene
+    from jamjax.engine.config import FLOAT32_KE_FLOOR, Scene
 
     # band=1e-9: the box is never held, so no realization stops (and freezes) while timed;
     # gain=1e3: below p* the controller always sits at the rate cap, i.e. a constant 1e-6 strain
@@ -135,8 +135,8 @@ def make_state(a, which: str) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    from jamjax.compress import Engine
-    from jamjax.scene import Scene
+    from jamjax.engine.engine import Engine
+    from jamjax.engine.config import Scene
 
     if which == "dilute":
         eng = Engine(timing_scene(a, "float64", 0.1))
@@ -168,7 +168,7 @@ def time_jamjax(a, state: dict, which: str, dtype: str, B: int, kernel: str = "n
     import jax.numpy as jnp
     import numpy as np
 
-    from jamjax.compress import Engine, SphereDof
+    from jamjax.engine.engine import Engine, SphereDof
 
     sc = timing_scene(a, dtype, 0.1 if which == "dilute" else 0.3)
     eng = Engine(sc, kernel=kernel)
@@ -202,8 +202,8 @@ def time_jamjax(a, state: dict, which: str, dtype: str, B: int, kernel: str = "n
 # LAMMPS
 # ----------------------------------------------------------------------------------------------
 def time_lammps(lmp_mod, a, state: dict, which: str) -> dict:
-    from jamjax.compress import Engine
-    from jamjax.lammps_run import sphere_commands, write_sphere_data
+    from jamjax.engine.engine import Engine
+    from jamjax.lammps.run import sphere_commands, write_sphere_data
 
     eng = Engine(timing_scene(a, "float64", 0.1 if which == "dilute" else 0.3))
     dt = eng.dt
@@ -244,9 +244,9 @@ def main(argv=None) -> int:
         return main_jam(a)
     import numpy as np
 
-    from jamjax.provenance import machine_info
+    from jamjax.workflows.provenance import machine_info
 
-    from jamjax.lammps_run import lammps_available
+    from jamjax.lammps.run import lammps_available
 
     lmp_mod, why = lammps_available()
     if lmp_mod is None:
@@ -300,7 +300,7 @@ LIKE = {"spheres": dict(phi_init=0.3, rate=5e-5, ke_per_mass=1e-20),
 
 
 def paper_protocol() -> dict:
-    from jamjax.units import ReducedUnits
+    from jamjax.engine.units import ReducedUnits
 
     return dict(phi_init=0.1, rate=1e-6, ke_per_mass=ReducedUnits().paper_ke_per_mass())
 
@@ -308,7 +308,7 @@ def paper_protocol() -> dict:
 def default_protocol(case: str) -> dict:
     """jamjax's default protocol for ``case``, read now (never hard-coded here): spheres
     ``DEFAULT_PROTOCOL``, grains ``DEFAULT_GRAIN_PROTOCOL`` (what ``jamjax jam --library`` runs)."""
-    from jamjax.scene import DEFAULT_GRAIN_PROTOCOL, DEFAULT_PROTOCOL
+    from jamjax.engine.config import DEFAULT_GRAIN_PROTOCOL, DEFAULT_PROTOCOL
 
     return dict(DEFAULT_GRAIN_PROTOCOL if case == "grains" else DEFAULT_PROTOCOL)
 
@@ -372,7 +372,7 @@ def run_key(a, plan: dict) -> str:
 
 
 def scene_for(a, plan: dict):
-    from jamjax.scene import Scene
+    from jamjax.engine.config import Scene
 
     return Scene(n=plan["size"], mu=a.mu, seed=a.seed, **plan["protocol"])
 
@@ -380,11 +380,11 @@ def scene_for(a, plan: dict):
 def run_jamjax(a, plan: dict, library) -> dict:
     sc = scene_for(a, plan)
     if plan["case"] == "spheres":
-        from jamjax.compress import jam
+        from jamjax.engine.engine import jam
 
         res = jam(sc, realizations=a.realizations, progress=not a.no_progress)
     else:
-        from jamjax.clumps import jam_library
+        from jamjax.engine.clumps import jam_library
 
         kw = {k: v for k, v in plan["protocol"].items()}
         res = jam_library(library, n_grains=plan["size"], mu=a.mu, realizations=a.realizations, seed=a.seed,
@@ -398,7 +398,7 @@ def run_jamjax(a, plan: dict, library) -> dict:
 def run_lammps(a, plan: dict, library, partial: list, checkpoint) -> dict:
     """R serial LAMMPS jams; each finished realization goes to ``partial`` and ``checkpoint()`` saves it,
     so an interrupted run resumes at the next realization."""
-    from jamjax import lammps_run
+    from jamjax.lammps import run as lammps_run
 
     sc = scene_for(a, plan)
     for b in range(a.realizations):
@@ -489,11 +489,11 @@ def jam_table(a, plans: list[dict], store: dict) -> str:
 
 
 def main_jam(a) -> int:
-    from jamjax.provenance import machine_info, save_results
+    from jamjax.workflows.provenance import machine_info, save_results
 
     codes = set(a.codes)
     if "lammps" in codes:
-        from jamjax.lammps_run import lammps_available
+        from jamjax.lammps.run import lammps_available
 
         mod, why = lammps_available()
         if mod is None:

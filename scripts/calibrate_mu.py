@@ -24,7 +24,7 @@ import pandas as pd
 
 
 def _table(path: str, coefficients: str, uncertainty: str, samples: int, seed: int) -> list[dict]:
-    from jamjax import calibrate as cal
+    from jamjax import calibration as cal
 
     p = Path(path)
     if not p.is_file():
@@ -41,8 +41,8 @@ def _table(path: str, coefficients: str, uncertainty: str, samples: int, seed: i
 
 
 def _dataset_check(coefficients: str) -> dict:
-    from jamjax import calibrate as cal
-    from jamjax.dataset import load_dataset
+    from jamjax import calibration as cal
+    from jamjax.calibration.dataset import load_dataset
 
     df = load_dataset()
     res = cal.calibrate(df["sphericity"].to_numpy(), df["roundness"].to_numpy(), df["roughness"].to_numpy(),

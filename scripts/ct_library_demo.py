@@ -2,7 +2,7 @@
 
     .venv/bin/python scripts/ct_library_demo.py [--size 96] [--seed 0] [--out out/ct_demo]
 
-Writes ``<out>/stack.tif``, ``<out>/library/`` (``jamjax.ct.envelope_library`` outputs: envelopes, psd.png,
+Writes ``<out>/stack.tif``, ``<out>/library/`` (``jamjax.physical.ct.envelope_library`` outputs: envelopes, psd.png,
 library.json) and ``<out>/demo.json`` (recovery, timings, peak RSS, date, machine).
 """
 from __future__ import annotations
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jamjax import ct, psd, synthetic
+from jamjax.physical import ct, psd, synthetic
 
 
 def main() -> None:

@@ -17,8 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from jamjax import stats as st
-from jamjax.dataset import donev_rows, load_dataset
+from jamjax._io import write_atomic, write_json
+from jamjax.calibration import regression as st
+from jamjax.calibration.dataset import donev_rows, load_dataset
 
 SOURCE_STYLE = {  # marker, colour, label (Fig. 17 groups by source)
     "this_work": ("o", "tab:blue", "this work (BPM grains, silica sand)"),
@@ -267,9 +268,8 @@ def main(argv=None) -> int:
     if not a.no_figures:
         rep["figures"] = figures(rep, df, Path(a.figures))
         print("\nfigures: " + ", ".join(rep["figures"]))
-    for path, content in ((a.json, json.dumps(st._jsonable(rep), indent=1)), (a.text, txt)):
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(content + "\n")
+    write_json(a.json, rep)
+    write_atomic(a.text, txt + "\n")
     print(f"wrote {a.json}, {a.text}")
     return 0
 

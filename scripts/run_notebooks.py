@@ -114,7 +114,7 @@ def main(argv=None) -> int:
     except ValueError as exc:
         ap.error(str(exc))
     sys.path.insert(0, str(ROOT))
-    from jamjax.provenance import load_results, machine_info, save_results
+    from jamjax.workflows.provenance import load_results, machine_info, save_results
 
     out = Path(args.out)
     files = Path(os.environ.get("JAMJAX_NB_OUT", out / "files"))

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from jamjax import calibrate as cal
-from jamjax import stats as st
+from jamjax import calibration as cal
+from jamjax.calibration import regression as st
 from jamjax.cli import app
 
 
@@ -37,7 +37,7 @@ def test_refit_r2_is_computed_and_pinned(refit, paper):
 
 
 def test_jax_equation_matches_numpy_design(refit):
-    from jamjax.dataset import load_dataset
+    from jamjax.calibration.dataset import load_dataset
 
     df = load_dataset()
     S, RD, RH, mu = (df[k].to_numpy() for k in ("sphericity", "roundness", "roughness", "mu"))
@@ -209,7 +209,7 @@ def test_closed_loop_bad_arguments():
 
 
 class FakeJamResult:
-    """Stands in for jamjax.compress.JamResult: per-realization phi_J and converged flags."""
+    """Stands in for jamjax.engine.engine.JamResult: per-realization phi_J and converged flags."""
 
     def __init__(self, phi, converged):
         self.phi_J, self.converged = list(phi), list(converged)

@@ -6,12 +6,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jamjax.clumps import (ClumpModel, jam_library, quat_exp, quat_multiply, quat_rotate, random_quaternions,
+from jamjax.engine.clumps import (ClumpModel, jam_library, quat_exp, quat_multiply, quat_rotate, random_quaternions,
                            select_grains)
-from jamjax.compress import Engine
-from jamjax.contact import hertz_energy, pair_geometry
+from jamjax.engine.engine import Engine
+from jamjax.engine.contact import hertz_energy, pair_geometry
 from jamjax.grains import GrainLibrary, build_grain, lattice_packing
-from jamjax.scene import Effects, Scene
+from jamjax.engine.config import Effects, Scene
 
 
 @pytest.fixture(scope="module")

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from jax_md import space
 
-from jamjax.compress import contact_forces
-from jamjax.contact import (ContactLaw, hertz_energy, normal_force, pair_geometry, remap_history,
+from jamjax.engine.engine import contact_forces
+from jamjax.engine.contact import (ContactLaw, hertz_energy, normal_force, pair_geometry, remap_history,
                             tangential_force)
 
 LAW = ContactLaw.from_material(E=1.0, nu=0.3, gamma_n=0.0, mu=0.5)
@@ -227,7 +227,7 @@ def test_scene_time_step_resolves_a_ten_times_mean_force_contact(dt_frac):
     """At the scene's dt (dt_frac of the Hertz contact time at p*), a head-on collision reaching ten
     times the mean contact force p* d^2 still conserves energy and rebounds elastically: dt_frac
     0.05 (the default protocol's) is stable with margin on stiffer contacts."""
-    from jamjax.scene import Scene
+    from jamjax.engine.config import Scene
 
     sc = Scene(n=2, gamma_n=0.0, dt_frac=dt_frac)
     law = ContactLaw.from_material(E=1.0, nu=sc.nu, gamma_n=0.0, mu=0.0)

@@ -1,11 +1,11 @@
-"""CT stack input and segmentation (jamjax.ct) on small synthetic stacks with known grains."""
+"""CT stack input and segmentation (jamjax.physical.ct) on small synthetic stacks with known grains."""
 import math
 
 import numpy as np
 import pytest
 import tifffile
 
-from jamjax import ct, synthetic
+from jamjax.physical import ct, synthetic
 
 
 def _match(stack, seg):
@@ -142,7 +142,7 @@ def test_envelope_save_load(tmp_path, seg):
 
 def test_bpm_library_from_envelopes(tmp_path, seg):
     """Selected CT envelopes carve into rigid grains (one per envelope) through jamjax.grains."""
-    from jamjax.ct import bpm_library
+    from jamjax.physical.ct import bpm_library
     from jamjax.grains import GrainLibrary, lattice_packing
 
     envs = seg.envelopes[:3]

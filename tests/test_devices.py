@@ -1,4 +1,4 @@
-"""Realizations spread over devices (jamjax.devices): the placement rule, clear refusals, and a
+"""Realizations spread over devices (jamjax.engine.devices): the placement rule, clear refusals, and a
 2-device run (forced CPU host devices, in a subprocess) that must equal the single-device run."""
 import json
 import subprocess
@@ -10,9 +10,9 @@ import jax
 import numpy as np
 import pytest
 
-from jamjax.compress import Engine
-from jamjax.devices import BatchPlacement, devices_for_batch, forced_host_env
-from jamjax.scene import Scene
+from jamjax.engine.engine import Engine
+from jamjax.engine.devices import BatchPlacement, devices_for_batch, forced_host_env
+from jamjax.engine.config import Scene
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = dict(n=48, mu=0.2, phi_init=0.3, rate=2e-4, ke_per_mass=1e-14, max_steps=1000, seed=3)
@@ -59,9 +59,9 @@ CHILD = textwrap.dedent("""
     import json, sys
     import jax
     import numpy as np
-    from jamjax.compress import Engine
-    from jamjax.devices import BatchPlacement, shard_rows, spread
-    from jamjax.scene import Scene
+    from jamjax.engine.engine import Engine
+    from jamjax.engine.devices import BatchPlacement, shard_rows, spread
+    from jamjax.engine.config import Scene
 
     sc = Scene(**json.loads(sys.argv[1]))
     out = {"device_count": jax.device_count(), "platform": jax.devices()[0].platform}

@@ -1,5 +1,4 @@
 """Compression engine: protocol, batching, neighbour-list recovery, effects, hard cases (small scenes)."""
-import dataclasses
 import json
 
 import jax
@@ -7,9 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jamjax.compress import Engine, jam, random_insertion
-from jamjax.contact import pair_keys
-from jamjax.scene import Effects, Scene
+from jamjax.engine.engine import Engine, jam, random_insertion
+from jamjax.engine.contact import pair_keys
+from jamjax.engine.config import Effects, Scene
 
 # A small fast scene: the controller gain is raised above the automatic (conservative) value.
 FAST = dict(n=64, phi_init=0.3, rate=5e-4, ke_per_mass=1e-14, gain=3e-5, max_steps=60000, seed=1)

@@ -1,4 +1,4 @@
-"""ASTM D7481 reduction (jamjax.lab): Table 1 of the paper, uncertainty propagation, Canny bed height."""
+"""ASTM D7481 reduction (jamjax.physical.lab): Table 1 of the paper, uncertainty propagation, Canny bed height."""
 import math
 from pathlib import Path
 
@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from jamjax import lab
+from jamjax.physical import lab
 
 TABLE1 = Path(__file__).resolve().parents[2] / "shared" / "data" / "lab_astm_d7481_table1.csv"
 

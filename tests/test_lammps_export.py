@@ -1,4 +1,4 @@
-"""Tests of jamjax.lammps_export: BPM bonds, bond coefficients, quaternions, molecule/data/input files.
+"""Tests of jamjax.lammps.export: BPM bonds, bond coefficients, quaternions, molecule/data/input files.
 
 The LAMMPS run test is optional: it needs the ``lammps`` extra (``pip install lammps mpich``) and
 is skipped when the module is not installed.
@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from jamjax.grains import Grain, SphereEnvelope, build_grain, lattice_packing
-from jamjax.lammps_export import (bond_coefficients, bpm_bonds, packing_positions, quat_to_matrix,
+from jamjax.lammps.export import (bond_coefficients, bpm_bonds, packing_positions, quat_to_matrix,
                                   write_molecule, write_packing)
 
 

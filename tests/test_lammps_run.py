@@ -1,4 +1,4 @@
-"""Tests of jamjax.lammps_run: the ported controller rule, and (optional, marker ``lammps``) full
+"""Tests of jamjax.lammps.run: the ported controller rule, and (optional, marker ``lammps``) full
 LAMMPS jams of a tiny sphere scene and a tiny grain packing.
 
 The LAMMPS tests are skipped when the ``lammps`` module (extra ``lammps``: ``pip install lammps
@@ -12,8 +12,8 @@ import math
 import numpy as np
 import pytest
 
-from jamjax.lammps_run import PressureController
-from jamjax.scene import Scene
+from jamjax.lammps.run import PressureController
+from jamjax.engine.config import Scene
 
 P = 1e-5
 
@@ -78,8 +78,8 @@ def test_controller_rejects_bad_input():
 
 
 def test_starting_state_is_jamjax_insertion():
-    from jamjax.lammps_run import sphere_start
-    from jamjax.compress import random_insertion
+    from jamjax.lammps.run import sphere_start
+    from jamjax.engine.engine import random_insertion
 
     sc = Scene(n=20, phi_init=0.2, seed=3)
     st = sphere_start(sc, 1)
@@ -97,7 +97,7 @@ def test_starting_state_is_jamjax_insertion():
 def _need_lammps():
     if importlib.util.find_spec("lammps") is None:
         pytest.skip("LAMMPS python module not installed (optional extra: pip install lammps mpich)")
-    from jamjax.lammps_run import lammps_available
+    from jamjax.lammps.run import lammps_available
 
     mod, why = lammps_available()
     if mod is None:
@@ -111,8 +111,8 @@ _FAST = dict(n=64, mu=0.2, phi_init=0.3, rate=5e-4, ke_per_mass=1e-12, seed=1, m
 @pytest.mark.lammps
 def test_lammps_sphere_jam_matches_jamjax():
     _need_lammps()
-    from jamjax.compress import jam
-    from jamjax.lammps_run import jam_spheres
+    from jamjax.engine.engine import jam
+    from jamjax.lammps.run import jam_spheres
 
     sc = Scene(**_FAST)
     lm = jam_spheres(sc, 0)
@@ -134,7 +134,7 @@ def test_lammps_sphere_jam_matches_jamjax():
 def test_lammps_grain_jam_keeps_grains_rigid():
     _need_lammps()
     from jamjax.grains import GrainLibrary, SphereEnvelope, build_grain, lattice_packing
-    from jamjax.lammps_run import jam_grains
+    from jamjax.lammps.run import jam_grains
 
     g = build_grain(SphereEnvelope(), 0.2, packing=lattice_packing(5, "fcc", jitter=0.05, seed=1))
     lib = GrainLibrary([g])
@@ -164,8 +164,8 @@ def test_lammps_grain_drag_is_jamjax_drag():
     from pathlib import Path
 
     from jamjax.grains import GrainLibrary, SphereEnvelope, build_grain, lattice_packing
-    from jamjax.clumps import library_engine
-    from jamjax.lammps_run import grain_commands, grain_start, load_lammps, write_grain_data
+    from jamjax.engine.clumps import library_engine
+    from jamjax.lammps.run import grain_commands, grain_start, load_lammps, write_grain_data
     from lammps import LMP_STYLE_LOCAL, LMP_TYPE_ARRAY
 
     g = build_grain(SphereEnvelope(), 0.2, packing=lattice_packing(5, "fcc", jitter=0.05, seed=1))
@@ -199,7 +199,7 @@ def test_lammps_grain_drag_is_jamjax_drag():
 def test_missing_lammps_module_says_how_to_install(monkeypatch):
     import sys
 
-    import jamjax.lammps_run as lr
+    import jamjax.lammps.run as lr
 
     monkeypatch.setattr(lr, "_LAMMPS", None)
     monkeypatch.setitem(sys.modules, "lammps", None)  # `import lammps` raises ImportError

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from jax_md import space
 
-from jamjax import native
-from jamjax.compress import Engine, contact_forces, random_insertion
-from jamjax.contact import ContactLaw
-from jamjax.scene import Scene
+from jamjax.engine import native
+from jamjax.engine.engine import Engine, contact_forces, random_insertion
+from jamjax.engine.contact import ContactLaw
+from jamjax.engine.config import Scene
 
 pytestmark = pytest.mark.skipif(not native.available()[0], reason=f"native kernel: {native.available()[1]}")
 
@@ -123,7 +123,7 @@ def test_engine_native_and_jax_kernels_agree():
 
 
 def test_clump_engine_native_and_jax_agree():
-    from jamjax.clumps import library_engine
+    from jamjax.engine.clumps import library_engine
     from jamjax.grains import GrainLibrary, build_grain, lattice_packing
 
     p = lattice_packing(cells=4, kind="fcc", jitter=0.05, seed=0)
@@ -152,7 +152,7 @@ def test_bad_kernel_and_missing_compiler_are_clear_errors(tmp_path, monkeypatch)
 
 def test_kernel_choice_off_cpu(monkeypatch):
     """On a GPU/TPU backend 'auto' runs the XLA law and an explicit 'native' is refused."""
-    import jamjax.compress as compress
+    import jamjax.engine.engine as compress
 
     monkeypatch.setattr(compress.jax, "default_backend", lambda: "gpu")
     assert compress._pick_kernel("auto") == ("jax", contact_forces)

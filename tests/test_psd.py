@@ -1,10 +1,10 @@
-"""Grain size by eqn (4), PSD, RMSE, greedy PSD matching and the 30-grain sampling check (jamjax.psd)."""
+"""Grain size by eqn (4), PSD, RMSE, greedy PSD matching and the 30-grain sampling check (jamjax.physical.psd)."""
 import math
 
 import numpy as np
 import pytest
 
-from jamjax import psd
+from jamjax.physical import psd
 
 
 def _ball(d):

@@ -1,4 +1,4 @@
-"""Tests for the dataset loader and the Section 7 regressions (jamjax.dataset, jamjax.stats)."""
+"""Tests for the dataset loader and the Section 7 regressions (jamjax.calibration.dataset, jamjax.calibration.regression)."""
 from __future__ import annotations
 
 import os
@@ -7,8 +7,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from jamjax import dataset as ds
-from jamjax import stats as st
+from jamjax.calibration import dataset as ds
+from jamjax.calibration import regression as st
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Tests of the study runner (jamjax.study), its CLI and the notebooks' structure.
+"""Tests of the study runner (jamjax.workflows.study), its CLI and the notebooks' structure.
 
 No real simulation runs here: case functions are fakes with values known in closed form.
 """
@@ -17,9 +17,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from jamjax import study
-from jamjax.dataset import N_PAPER_ROWS, load_dataset
-from jamjax.study import Case, CaseOutcome, Protocol, StudySpec
+from jamjax.workflows import study
+from jamjax.calibration.dataset import N_PAPER_ROWS, load_dataset
+from jamjax.workflows.study import Case, CaseOutcome, Protocol, StudySpec
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = ["01_jam_spheres", "02_build_grains_and_jam", "03_morphology", "04_calibrate_mu"]
@@ -205,8 +205,8 @@ def test_corrupt_records_file_is_reported(tmp_path):
 
 _CHILD = """
 import sys, time
-from jamjax import study
-from jamjax.study import Case, CaseOutcome, Protocol, StudySpec
+from jamjax.workflows import study
+from jamjax.workflows.study import Case, CaseOutcome, Protocol, StudySpec
 
 calls = open(sys.argv[2], "a", buffering=1)
 

@@ -1,10 +1,10 @@
-"""Synthetic CT stacks (jamjax.synthetic): ground truth consistency, shapes, determinism."""
+"""Synthetic CT stacks (jamjax.physical.synthetic): ground truth consistency, shapes, determinism."""
 import math
 
 import numpy as np
 import pytest
 
-from jamjax import synthetic
+from jamjax.physical import synthetic
 
 
 def test_ground_truth_is_consistent():

@@ -2,7 +2,7 @@ import math
 
 import pytest
 
-from jamjax.units import PAPER, ReducedUnits
+from jamjax.engine.units import PAPER, ReducedUnits
 
 
 @pytest.mark.parametrize("kind", ["length", "mass", "time", "force", "energy", "stress", "velocity", "gamma"])

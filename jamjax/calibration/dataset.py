@@ -31,13 +31,14 @@ Rows produced by jamjax's own studies can be added with :func:`append_rows` (in 
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from jamjax._io import atomic_open
 
 __all__ = [
     "COLUMNS",
@@ -98,7 +99,7 @@ def load_dataset(extra: str | os.PathLike | Sequence[str | os.PathLike] | None =
     ValueError
         If an extra file is missing, lacks a required column, or has out-of-range values.
     """
-    with resources.files("jamjax").joinpath("data", _DATA_FILE).open("r") as fh:
+    with resources.files("jamjax.calibration").joinpath("data", _DATA_FILE).open("r") as fh:
         df = validate_rows(_read_csv(fh))
     if len(df) != N_PAPER_ROWS:  # guards against a damaged install
         raise ValueError(f"shipped dataset has {len(df)} rows, expected {N_PAPER_ROWS}; reinstall jamjax")
@@ -263,15 +264,8 @@ def write_dataset_atomic(df: pd.DataFrame, path: str | os.PathLike) -> None:
     path = Path(path)
     if not path.parent.is_dir():
         raise ValueError(f"folder {str(path.parent)!r} does not exist; create it first")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            df.to_csv(fh, index=False, float_format="%.6g")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path, "w", newline="") as fh:
+        df.to_csv(fh, index=False, float_format="%.6g")
 
 
 def donev_rows(df: pd.DataFrame | None = None, subset: str = "all") -> pd.DataFrame:

@@ -13,7 +13,7 @@ The reachable range over mu in [0, inf) follows in closed form from that structu
 2. Adam (optax, cosine-decayed step) on (phi(softplus(z)) - target)^2, so mu = softplus(z) >= 0;
 3. safeguarded Newton steps on mu inside the bracket until |phi(mu) - target| < :data:`RESIDUAL_TOL`.
 
-Uncertainty on mu comes from the eqn (13) fit (:func:`jamjax.stats.fit_eqn13`): the delta method with the
+Uncertainty on mu comes from the eqn (13) fit (:func:`jamjax.calibration.regression.fit_eqn13`): the delta method with the
 coefficient covariance (default), by sampling coefficients from a normal with that covariance, or by a
 case-resampling bootstrap of the 71 rows (:func:`bootstrap_thetas`), re-solving for each draw. The paper
 publishes no covariance, so for ``coefficients="paper"`` the refit's covariance / bootstrap spread (same 8
@@ -30,7 +30,7 @@ import functools
 import json
 import math
 import os
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -39,17 +39,17 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jamjax.dataset import ROUNDNESS_MAX
-from jamjax.stats import EQN13_PAPER_EXPONENT, EQN13_TERMS, PAPER_EQN13
+from jamjax._io import jsonable
+from jamjax._x64 import require_x64
+from jamjax.calibration.dataset import ROUNDNESS_MAX
+from jamjax.calibration.regression import EQN13_TERMS, PAPER_EQN13
 
 __all__ = [
     "RESIDUAL_TOL", "MU_GRID", "ADAM_STEPS", "ADAM_LR", "NEWTON_STEPS", "MU_SUPPORTED_MAX", "DATA_RANGES",
-    "UNCERTAINTY_METHODS", "bootstrap_thetas",
+    "UNCERTAINTY_METHODS", "BOOT_EXPONENT_GRID", "bootstrap_thetas",
     "Eqn13Coefficients", "paper_coefficients", "refit_coefficients", "get_coefficients",
     "phi_eqn13", "dphi_dmu", "phi_range", "solve_mu", "Calibration", "calibrate",
     "load_morphology_json", "resolve_descriptors", "calibrate_report", "format_report",
-    "JamOutcome", "as_outcome", "JamFunction", "sphere_jam_function", "library_jam_function", "ClosedLoopResult",
-    "closed_loop", "verify",
 ]
 
 #: Required |phi(mu) - target| for a solve to count as converged.
@@ -79,7 +79,7 @@ class Eqn13Coefficients:
     name : str
         ``"paper"`` or ``"refit"``.
     theta : ndarray, shape (9,)
-        The 8 coefficients in :data:`jamjax.stats.EQN13_TERMS` order, then the exponent c.
+        The 8 coefficients in :data:`jamjax.calibration.regression.EQN13_TERMS` order, then the exponent c.
     cov : ndarray, shape (9, 9)
         Covariance of ``theta`` (row/column 8 is zero when c was held fixed).
     r2 : float
@@ -116,7 +116,7 @@ def _fit_to_theta(fit) -> tuple[np.ndarray, np.ndarray]:
 
 @functools.lru_cache(maxsize=4)
 def _default_refit(exponent) -> tuple:
-    from jamjax.stats import fit_eqn13
+    from jamjax.calibration.regression import fit_eqn13
 
     fit = fit_eqn13(None, exponent)
     theta, cov = _fit_to_theta(fit)
@@ -131,12 +131,12 @@ def refit_coefficients(df=None, exponent: float | str = "profile") -> Eqn13Coeff
     df : pandas.DataFrame, optional
         Dataset rows (e.g. ``load_dataset(extra=...)``); default the shipped table (cached).
     exponent : float or "profile"
-        See :func:`jamjax.stats.fit_eqn13`.
+        See :func:`jamjax.calibration.regression.fit_eqn13`.
     """
     if df is None:
         theta, cov, r2, n = _default_refit(exponent)
     else:
-        from jamjax.stats import fit_eqn13
+        from jamjax.calibration.regression import fit_eqn13
 
         fit = fit_eqn13(df, exponent)
         theta, cov = _fit_to_theta(fit)
@@ -154,8 +154,8 @@ def paper_coefficients() -> Eqn13Coefficients:
     same 71 rows is attached so that an uncertainty can be quoted. Its R^2 on the shipped table is ~0.73
     (the paper states 0.943).
     """
-    from jamjax.dataset import load_dataset
-    from jamjax.stats import eqn13_predict, r_squared
+    from jamjax.calibration.dataset import load_dataset
+    from jamjax.calibration.regression import eqn13_predict, r_squared
 
     df = load_dataset()
     theta = np.append([PAPER_EQN13["coefficients"][t] for t in EQN13_TERMS], PAPER_EQN13["exponent"])
@@ -185,8 +185,8 @@ BOOT_EXPONENT_GRID: np.ndarray = np.logspace(-2, 2, 121)
 
 @functools.lru_cache(maxsize=8)
 def _bootstrap_cached(n_boot: int, seed: int) -> np.ndarray:
-    from jamjax.dataset import load_dataset
-    from jamjax.stats import eqn13_design
+    from jamjax.calibration.dataset import load_dataset
+    from jamjax.calibration.regression import eqn13_design
 
     df = load_dataset()
     S, RD, RH, mu = (df[k].to_numpy(float) for k in ("sphericity", "roundness", "roughness", "mu"))
@@ -222,7 +222,7 @@ def bootstrap_thetas(n_boot: int = 500, seed: int = 0) -> np.ndarray:
     Returns
     -------
     ndarray, shape (m, 9), m <= n_boot
-        Coefficients in :data:`jamjax.stats.EQN13_TERMS` order, then c.
+        Coefficients in :data:`jamjax.calibration.regression.EQN13_TERMS` order, then c.
     """
     if int(n_boot) != n_boot or n_boot < 10:
         raise ValueError(f"n_boot must be an integer >= 10, got {n_boot}")
@@ -241,7 +241,7 @@ def phi_eqn13(theta, S, RD, RH, mu):
     Parameters
     ----------
     theta : array, shape (9,)
-        8 coefficients (:data:`jamjax.stats.EQN13_TERMS` order) and the exponent c.
+        8 coefficients (:data:`jamjax.calibration.regression.EQN13_TERMS` order) and the exponent c.
     S, RD, RH, mu : array_like (broadcastable)
         Sphericity, roundness, roughness, friction coefficient (dimensionless).
 
@@ -417,6 +417,7 @@ def solve_mu(sphericity, roundness, roughness, target_phi,
         Non-finite inputs, sphericity outside (0, 1], roundness outside (0, 1.05], roughness < 0,
         target outside (0, 1).
     """
+    require_x64()  # the solve converges to RESIDUAL_TOL = 1e-6, below float32 resolution near phi ~ 0.6
     s, rd, rh, t = _validate_inputs(sphericity, roundness, roughness, target_phi)
     co = get_coefficients(coefficients)
     n = len(s)
@@ -482,21 +483,7 @@ class Calibration:
         """JSON-ready dict (non-finite numbers as None)."""
         d = asdict(self)
         d["phi_range"] = list(d["phi_range"])
-        return _clean(d)
-
-
-def _clean(x):
-    if isinstance(x, Mapping):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, np.bool_):
-        return bool(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
+        return jsonable(d)
 
 
 def _fin(x: float) -> float | None:
@@ -672,7 +659,7 @@ def calibrate_report(sphericity: float, roundness: float, roughness: float, targ
     d = cal.to_dict()
     d["coefficients"] = co.as_dict()
     d["target_std"] = float(target_std)
-    return _clean(d)
+    return jsonable(d)
 
 
 def format_report(rep: Mapping) -> str:
@@ -699,336 +686,6 @@ def format_report(rep: Mapping) -> str:
     lines += [f"warning: {w}" for w in rep["warnings"]]
     return "\n".join(lines)
 
-
-# ---------------------------------------------------------------------------------------------------
-# Closed loop against a simulator
-# ---------------------------------------------------------------------------------------------------
-@dataclass
-class JamOutcome:
-    """phi_J measured by one simulator call at one mu (what :func:`closed_loop` needs from a jam function).
-
-    Attributes
-    ----------
-    phi : float
-        Mean phi_J over the converged realizations.
-    phi_std : float or None
-        Sample std over those realizations (None for a single one or when the simulator gives no spread).
-    n_converged, n_total : int
-        Realizations that jammed, and realizations run.
-    details : dict
-        Whatever the simulator reports (e.g. ``JamResult.to_dict()``), passed through to the report.
-    """
-
-    phi: float
-    phi_std: float | None = None
-    n_converged: int = 1
-    n_total: int = 1
-    details: dict = field(default_factory=dict)
-
-
-def as_outcome(x, mu: float = float("nan")) -> JamOutcome:
-    """Normalise a jam function's return value to a :class:`JamOutcome`.
-
-    Accepts a :class:`JamOutcome`, a number (phi_J), a mapping with ``phi_J`` (list or number) and optional
-    ``converged``, or an object with ``.phi_J`` and ``.converged`` attributes (the engine's ``JamResult``).
-    Realizations that did not converge are left out of the mean.
-
-    Raises
-    ------
-    ValueError
-        Non-numeric or non-finite phi_J, or no realization converged.
-    """
-    if isinstance(x, JamOutcome):
-        out = x
-    elif isinstance(x, (int, float, np.floating, np.integer)) and not isinstance(x, bool):
-        out = JamOutcome(float(x))
-    else:
-        if isinstance(x, Mapping):
-            phis, conv, det = x.get("phi_J"), x.get("converged"), dict(x)
-        elif hasattr(x, "phi_J"):
-            phis, conv = x.phi_J, getattr(x, "converged", None)
-            det = x.to_dict() if hasattr(x, "to_dict") else {}
-        else:
-            raise ValueError(f"jam function at mu = {mu:g} returned {type(x).__name__}, not phi_J / JamResult")
-        try:
-            phis = np.atleast_1d(np.asarray(phis, dtype=float))
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"jam function at mu = {mu:g} returned a non-numeric phi_J {phis!r}") from exc
-        conv = np.ones(phis.shape, bool) if conv is None else np.atleast_1d(np.asarray(conv, dtype=bool))
-        if conv.shape != phis.shape:
-            raise ValueError(f"phi_J and converged have different shapes {phis.shape}, {conv.shape}")
-        good = phis[conv]
-        if good.size == 0:
-            raise ValueError(f"no realization jammed at mu = {mu:g} ({phis.size} run): cannot measure phi_J")
-        out = JamOutcome(float(good.mean()), float(good.std(ddof=1)) if good.size > 1 else None,
-                         int(good.size), int(phis.size), _clean(det))
-    if not math.isfinite(out.phi):
-        raise ValueError(f"jam function at mu = {mu:g} returned a non-finite phi_J {out.phi}")
-    return out
-
-
-JamFunction = Callable[[float], object]
-"""A jam function maps mu to phi_J: a float, a ``JamResult``-like object or a :class:`JamOutcome`."""
-
-
-def sphere_jam_function(n: int = 200, realizations: int = 2, seed: int = 0, jam: Callable | None = None,
-                        scene_factory: Callable | None = None, **scene_kw) -> JamFunction:
-    """Jam function for monodisperse frictional spheres with the engine (:mod:`jamjax.compress`).
-
-    ``f(mu)`` builds ``Scene(n=n, mu=mu, seed=seed, **scene_kw)`` and returns
-    ``jam(scene, realizations=realizations)`` (a ``JamResult``; :func:`as_outcome` averages its converged
-    realizations). The same seed is used at every mu (common random numbers), so differences between
-    iterations are due to mu, not to the initial insertion.
-
-    ``jam`` / ``scene_factory`` default to the engine's ``jamjax.compress.jam`` / ``jamjax.scene.Scene``
-    (imported on first call); pass others for tests. Grain libraries (clumps) will get a sibling of this
-    function with the same signature f(mu) -> JamResult; :func:`closed_loop` and ``jamjax calibrate
-    --verify`` take any such callable.
-    """
-    if int(n) != n or n < 2:
-        raise ValueError(f"n must be an integer >= 2, got {n}")
-    if int(realizations) != realizations or realizations < 1:
-        raise ValueError(f"realizations must be an integer >= 1, got {realizations}")
-
-    def f(mu: float):
-        nonlocal jam, scene_factory
-        if jam is None or scene_factory is None:
-            try:
-                from jamjax.compress import jam as _jam
-                from jamjax.scene import Scene as _Scene
-            except ImportError as exc:  # engine not installed / not committed yet
-                raise ValueError(f"the jamming engine is not available: {exc}") from exc
-            jam = jam or _jam
-            scene_factory = scene_factory or _Scene
-        return jam(scene_factory(n=int(n), mu=float(mu), seed=int(seed), **scene_kw), realizations=int(realizations))
-
-    f.description = f"monodisperse spheres, n = {n}, {realizations} realizations, seed {seed}"  # type: ignore[attr-defined]
-    return f
-
-
-def library_jam_function(library: str | os.PathLike, **kw) -> JamFunction:
-    """Jam function for a grain library: :func:`jamjax.clumps.library_jam_function` (50 grains by default).
-
-    Raises
-    ------
-    ValueError
-        When the clump engine cannot be imported or the library cannot be read.
-    """
-    try:
-        from jamjax import clumps  # noqa: F401
-    except ImportError:
-        raise ValueError(f"cannot verify with grain library {str(library)!r}: jamjax has no clump engine yet "
-                         "(jamjax.clumps); use --verify without --library to check against spheres") from None
-    fn = getattr(clumps, "library_jam_function", None)
-    if fn is None:
-        raise ValueError("jamjax.clumps has no library_jam_function(library, **kw) -> f(mu) yet")
-    return fn(library, **kw)
-
-
-@dataclass
-class ClosedLoopResult:
-    """Outcome of :func:`closed_loop`.
-
-    Attributes
-    ----------
-    mu, phi : float
-        Best evaluated friction and its simulated phi_J (smallest |phi - target| seen).
-    converged : bool
-        |phi - target| <= tol.
-    target, tol : float
-    iterations : list of dict
-        Every simulator call: ``iteration``, ``mu``, ``phi``, ``phi_std``, ``n_converged``, ``n_total``,
-        ``residual`` (phi - target), ``step`` (how mu was chosen: start, secant, bisection, clipped).
-    message : str
-        Why the loop stopped.
-    warnings : list of str
-    """
-
-    mu: float
-    phi: float
-    converged: bool
-    target: float
-    tol: float
-    iterations: list
-    message: str
-    warnings: list = field(default_factory=list)
-
-    def to_dict(self) -> dict:
-        return _clean(asdict(self))
-
-
-def closed_loop(simulate_phi: JamFunction, target: float, mu0: float, tol: float = 2e-3,
-                mu1: float | None = None, max_iter: int = 12, mu_max: float = 10.0,
-                callback: Callable[[dict], None] | None = None) -> ClosedLoopResult:
-    """Refine mu against a simulator: safeguarded secant on f(mu) = phi_sim(mu) - target.
-
-    Plain secant steps; once two evaluations bracket the target (opposite signs of f), any step that
-    leaves the bracket is replaced by bisection, so for a monotone phi(mu) the loop cannot diverge.
-    Iterates are clipped to [0, mu_max]; if the clipped point was already evaluated, the target lies
-    beyond that end and the loop stops (unreachable over [0, mu_max]).
-
-    Typical use: ``mu0`` from :func:`calibrate` (eqn 13), ``simulate_phi`` from
-    :func:`sphere_jam_function`. Choose ``tol`` at or above the simulator's realization scatter (the paper's
-    standard deviations are 0.001-0.018): chasing noise below that does not converge. A warning is added
-    when the standard error of a simulated mean exceeds ``tol``.
-
-    Parameters
-    ----------
-    simulate_phi : callable float -> phi_J (float, JamResult-like or :class:`JamOutcome`)
-    target : float in (0, 1)
-    mu0 : float in [0, mu_max]
-    tol : float > 0
-    mu1 : float, optional
-        Second point; default ``mu0 + max(0.05, 0.25 mu0)`` (or below mu0 if that exceeds mu_max).
-    max_iter : int >= 2
-        Maximum number of simulator calls.
-    mu_max : float > 0
-    callback : callable(dict), optional
-        Called with each iteration record as soon as it is measured (for progress output).
-
-    Returns
-    -------
-    ClosedLoopResult
-
-    Raises
-    ------
-    ValueError
-        Bad arguments, or the simulator returning a non-finite value / no converged realization.
-    """
-    if not callable(simulate_phi):
-        raise ValueError("simulate_phi must be a callable mu -> phi_J")
-    for nme, v in (("target", target), ("mu0", mu0), ("tol", tol), ("mu_max", mu_max)):
-        if isinstance(v, bool) or not (isinstance(v, (int, float, np.floating)) and math.isfinite(v)):
-            raise ValueError(f"{nme} must be a finite number, got {v!r}")
-    if not 0 < target < 1:
-        raise ValueError(f"target must lie in (0, 1), got {target}")
-    if tol <= 0:
-        raise ValueError(f"tol must be > 0, got {tol}")
-    if mu_max <= 0:
-        raise ValueError(f"mu_max must be > 0, got {mu_max}")
-    if not 0 <= mu0 <= mu_max:
-        raise ValueError(f"mu0 must lie in [0, mu_max = {mu_max}], got {mu0}")
-    if int(max_iter) != max_iter or max_iter < 2:
-        raise ValueError(f"max_iter must be an integer >= 2, got {max_iter}")
-    if mu1 is None:
-        mu1 = mu0 + max(0.05, 0.25 * mu0)
-        if mu1 > mu_max:
-            mu1 = max(mu0 - max(0.05, 0.25 * mu0), 0.0)
-    if not (isinstance(mu1, (int, float, np.floating)) and math.isfinite(mu1) and 0 <= mu1 <= mu_max) \
-            or mu1 == mu0:
-        raise ValueError(f"mu1 must be a finite number in [0, {mu_max}] different from mu0, got {mu1}")
-
-    its: list[dict] = []
-    warns: list[str] = []
-
-    def evaluate(mu: float, step: str) -> float:
-        o = as_outcome(simulate_phi(float(mu)), float(mu))
-        rec = {"iteration": len(its), "mu": float(mu), "phi": o.phi, "phi_std": o.phi_std,
-               "n_converged": o.n_converged, "n_total": o.n_total, "residual": o.phi - target, "step": step}
-        its.append(rec)
-        if o.phi_std is not None and o.phi_std / math.sqrt(o.n_converged) > tol and not warns:
-            warns.append(f"standard error of simulated phi_J ({o.phi_std / math.sqrt(o.n_converged):.2g} at "
-                         f"mu = {mu:g}) exceeds tol = {tol:g}: use more realizations/particles or a larger tol")
-        if callback is not None:
-            callback(dict(rec))
-        return o.phi - target
-
-    def done(msg: str, conv: bool) -> ClosedLoopResult:
-        best = min(its, key=lambda r: abs(r["residual"]))
-        return ClosedLoopResult(best["mu"], best["phi"], conv, float(target), float(tol), its, msg, warns)
-
-    f0 = evaluate(mu0, "start")
-    if abs(f0) <= tol:
-        return done(f"converged at the starting mu (|phi - target| = {abs(f0):.3g} <= {tol:g})", True)
-    x0, x1 = float(mu0), float(mu1)
-    f1 = evaluate(x1, "start")
-    while True:
-        if abs(f1) <= tol:
-            return done(f"converged after {len(its)} simulations (|phi - target| = {abs(f1):.3g} <= {tol:g})", True)
-        if len(its) >= max_iter:
-            return done(f"not converged after {max_iter} simulations", False)
-        # tightest bracket among all evaluations
-        pos = [r["mu"] for r in its if r["residual"] > 0]
-        neg = [r["mu"] for r in its if r["residual"] < 0]
-        bracket = None
-        if pos and neg:
-            cands = [(a, b) for a in pos for b in neg]
-            a, b = min(cands, key=lambda ab: abs(ab[0] - ab[1]))
-            bracket = (min(a, b), max(a, b))
-        if f1 == f0:
-            if bracket is None:
-                return done(f"phi_J did not change between mu = {x0:g} and {x1:g}: the secant is undefined", False)
-            x2, step = 0.5 * sum(bracket), "bisection"
-        else:
-            x2, step = x1 - f1 * (x1 - x0) / (f1 - f0), "secant"
-            if bracket is not None and not bracket[0] < x2 < bracket[1]:
-                x2, step = 0.5 * sum(bracket), "bisection"
-        if not 0 <= x2 <= mu_max:
-            x2, step = min(max(x2, 0.0), mu_max), "clipped"
-            if any(r["mu"] == x2 for r in its):
-                edge = "0" if x2 == 0 else f"mu_max = {mu_max:g}"
-                at = next(r for r in its if r["mu"] == x2)
-                return done(f"the target lies beyond mu = {edge}: phi_J there is {at['phi']:.4g}, the closest "
-                            "reachable", False)
-        x0, f0 = x1, f1
-        x1 = x2
-        f1 = evaluate(x1, step)
-
-
-def verify(calibration: "Calibration | Mapping", jam_fn: JamFunction, tol: float = 5e-3, iterate: bool = False,
-           max_iter: int = 8, mu_max: float = 10.0, callback: Callable[[dict], None] | None = None) -> dict:
-    """Closed loop for one calibration: jam at the calibrated mu, and optionally iterate to the target.
-
-    Parameters
-    ----------
-    calibration : :class:`Calibration` or its dict (``calibrate_report``)
-        Must be reachable (have a mu).
-    jam_fn : callable mu -> phi_J / JamResult
-        E.g. :func:`sphere_jam_function` (spheres now) or :func:`library_jam_function` (clumps later).
-    tol : float
-        Tolerance on |phi_sim - target| (used for the ``within_tol`` flag and by the iteration).
-    iterate : bool
-        False: one simulation at the calibrated mu. True: :func:`closed_loop` from there.
-
-    Returns
-    -------
-    dict with ``mu_eqn13``, ``phi_sim`` (at the eqn 13 mu), ``phi_sim_std``, ``within_tol``, ``iterations``
-    (every simulation) and, when iterating, ``mu_sim`` (the mu found against the simulator), ``converged``,
-    ``message``, ``warnings``.
-    """
-    d = calibration.to_dict() if hasattr(calibration, "to_dict") else dict(calibration)
-    if not d.get("reachable") or d.get("mu") is None:
-        raise ValueError("cannot verify: the target is not reachable by eqn (13), so there is no mu to simulate")
-    target = float(d["target_phi"])
-    mu0 = float(d["mu"])
-    if not tol > 0:
-        raise ValueError(f"tol must be > 0, got {tol}")
-    if iterate:
-        cl = closed_loop(jam_fn, target, min(mu0, mu_max), tol=tol, max_iter=max_iter, mu_max=mu_max,
-                         callback=callback)
-        first = cl.iterations[0]
-        out = {"mu_eqn13": mu0, "phi_sim": first["phi"], "phi_sim_std": first["phi_std"],
-               "within_tol": bool(abs(first["residual"]) <= tol), "tol": tol, "target_phi": target,
-               "mu_sim": cl.mu, "phi_sim_at_mu_sim": cl.phi, "converged": cl.converged, "message": cl.message,
-               "iterations": cl.iterations, "warnings": cl.warnings}
-    else:
-        o = as_outcome(jam_fn(mu0), mu0)
-        rec = {"iteration": 0, "mu": mu0, "phi": o.phi, "phi_std": o.phi_std, "n_converged": o.n_converged,
-               "n_total": o.n_total, "residual": o.phi - target, "step": "start"}
-        if callback is not None:
-            callback(dict(rec))
-        out = {"mu_eqn13": mu0, "phi_sim": o.phi, "phi_sim_std": o.phi_std,
-               "within_tol": bool(abs(o.phi - target) <= tol), "tol": tol, "target_phi": target,
-               "iterations": [rec], "warnings": []}
-    desc = getattr(jam_fn, "description", None)
-    if desc:
-        out["simulator"] = desc
-    dsc = d.get("descriptors", {})
-    if desc and desc.startswith("monodisperse spheres") and dsc and \
-            (dsc.get("sphericity") != 1.0 or dsc.get("roughness") != 0.0):
-        out["warnings"].append("the simulation used spheres (chi_S = 1, chi_RH = 0), not grains with the given "
-                               "descriptors: it checks the spheres' phi_J(mu), not this grain type")
-    return _clean(out)
 
 
 def resolve_descriptors(sphericity: float | None = None, roundness: float | None = None,

@@ -1,6 +1,6 @@
 """The native pair kernel: eqns (1)-(2) over the neighbour list as one XLA FFI custom call on CPU.
 
-Why: on CPU, XLA compiles :func:`jamjax.compress.contact_forces` (the pure ``jax.numpy`` law)
+Why: on CPU, XLA compiles :func:`jamjax.engine.engine.contact_forces` (the pure ``jax.numpy`` law)
 into a dozen non-vectorised fusions over ``(M, 3)`` pair arrays that each recompute parts of the
 geometry, plus four scatters; that was about 95 % of a step, 3.8x (dense) to 13x (dilute) LAMMPS per
 particle-step (docs/benchmarks.md; native: 1.5x and 1.2x). The kernel in ``jamjax/csrc/hertz.cc``
@@ -16,7 +16,7 @@ jamjax differentiates through the engine).
 Build: the first use compiles the C++ source with the system C++ compiler (``$CXX`` or ``g++``)
 against the FFI headers shipped with jaxlib, into ``$JAMJAX_CACHE`` (default ``~/.cache/jamjax``),
 keyed by a hash of the source, the compiler and jaxlib's version. About 5 s, once per machine.
-``make install`` does it ahead of time (``python -m jamjax.native``).
+``make install`` does it ahead of time (``python -m jamjax.engine.native``).
 """
 from __future__ import annotations
 
@@ -118,7 +118,7 @@ def available() -> tuple[bool, str]:
 
 def contact_forces_native(displacement, s, vel, omega, box, idx, hist, radius, body_mass, law, dt: float,
                           friction: bool, active=None, offset=None):
-    """Drop-in for :func:`jamjax.compress.contact_forces` (same arguments and returns).
+    """Drop-in for :func:`jamjax.engine.engine.contact_forces` (same arguments and returns).
 
     ``displacement`` is not called: the kernel applies the minimum image of
     ``jax_md.space.periodic_general(fractional_coordinates=True)`` on a diagonal box itself.
@@ -147,7 +147,7 @@ def contact_forces_native(displacement, s, vel, omega, box, idx, hist, radius, b
     return f, tq, h_new, virial, contacts
 
 
-if __name__ == "__main__":  # `python -m jamjax.native`: build now (make install), print where
+if __name__ == "__main__":  # `python -m jamjax.engine.native`: build now (make install), print where
     ok, msg = available()
     print(("native pair kernel: " if ok else "native pair kernel NOT available: ") + msg)
     sys.exit(0 if ok else 1)

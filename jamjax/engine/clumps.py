@@ -2,7 +2,7 @@
 
 The grains of the paper are effectively rigid at p/E = 1e-5, so each one is a rigid body made of its
 subparticles (:class:`jamjax.grains.Grain`, principal body frame). :class:`ClumpModel` plugs into
-:class:`jamjax.compress.Engine` in place of the sphere model:
+:class:`jamjax.engine.engine.Engine` in place of the sphere model:
 
 * **contact spheres** are the *exposed* subparticles only (those an outside subparticle can touch);
   interior ones never take part (``tests/test_clumps.py`` shows that dropping them changes no force).
@@ -30,15 +30,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Sequence
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jax_md import dataclasses as jdc
 
-from .compress import Engine, JamResult, _wrap, random_insertion
-from .scene import DEFAULT_GRAIN_PROTOCOL, Effects, Scene
+from .engine import Engine, JamResult, _wrap, model_dtype, random_insertion
+from .config import DEFAULT_GRAIN_PROTOCOL, Effects, Scene
 
 __all__ = ["ClumpModel", "ClumpDof", "jam_library", "library_jam_function", "select_grains", "quat_rotate", "quat_multiply", "random_quaternions"]
 
@@ -107,7 +106,7 @@ class ClumpModel:
         if not sel or any(len(gs) != len(sel[0]) for gs in sel):
             raise ValueError("every realization needs the same number of grains")
         self.scene = scene
-        self.dtype = dtype
+        self.dtype = model_dtype(dtype)
         self.selection = sel
         self.G = len(sel[0])
         self.B = len(sel)
@@ -285,8 +284,8 @@ def jam_library(library, n_grains: int = 50, mu: float = 0.2, realizations: int 
                 kernel: str = "auto", **scene_kw) -> JamResult:
     """Jam ``realizations`` packings of ``n_grains`` rigid grains from a library (file or object).
 
-    Defaults: :data:`jamjax.scene.DEFAULT_GRAIN_PROTOCOL` (what ``jamjax jam --library`` runs).
-    ``kernel``: the pair kernel (:class:`jamjax.compress.Engine`).
+    Defaults: :data:`jamjax.engine.config.DEFAULT_GRAIN_PROTOCOL` (what ``jamjax jam --library`` runs).
+    ``kernel``: the pair kernel (:class:`jamjax.engine.engine.Engine`).
 
     Returns the engine's :class:`JamResult`; ``to_dict()`` adds ``phi_G``, ``subparticles``,
     ``exposed_subparticles`` and ``grains``.
@@ -304,11 +303,11 @@ def library_engine(library, scene: Scene, realizations: int, exposed_only: bool 
     grains from ``library`` (a GrainLibrary or its file); grains always rotate. ``engine_kw`` go to
     :class:`Engine` (e.g. ``kernel``)."""
     if isinstance(library, (str, Path)):
-        from .grains import GrainLibrary
+        from ..grains import GrainLibrary
 
         library = GrainLibrary.load(library)
     sel = select_grains(library, scene.n, realizations, scene.seed)
-    model = ClumpModel(scene, jnp.float64 if scene.dtype == "float64" else jnp.float32, sel,
+    model = ClumpModel(scene, scene.dtype, sel,
                        exposed_only=exposed_only)
     effects = Effects(friction=scene.mu > 0, rotation=True, damping=scene.gamma_n > 0)
     return model, Engine(scene, model=model, effects=effects, **engine_kw)
@@ -317,7 +316,7 @@ def library_engine(library, scene: Scene, realizations: int, exposed_only: bool 
 def library_jam_function(library, n_grains: int = 50, realizations: int = 5, seed: int = 0, **kw):
     """``f(mu) -> JamResult`` jamming ``library`` at friction mu (the calibration closed loop's hook)."""
     if isinstance(library, (str, Path)):
-        from .grains import GrainLibrary
+        from ..grains import GrainLibrary
 
         library = GrainLibrary.load(library)
 

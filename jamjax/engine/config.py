@@ -1,7 +1,7 @@
 """A jamming scene: what is simulated, in reduced units, and which effects that calls for.
 
 A :class:`Scene` is a frozen value. :meth:`Scene.paper` fills it from the paper's SI constants
-through :mod:`jamjax.units`. The compression step (:mod:`jamjax.compress`) is assembled from
+through :mod:`jamjax.engine.units`. The compression step (:mod:`jamjax.engine.engine`) is assembled from
 ``scene.effects`` before ``jit``: ``mu = 0`` means no tangential history, no tangential force and no
 rotational degrees of freedom in the compiled step.
 """
@@ -32,7 +32,7 @@ class Scene:
     """Monodisperse (or given-radii) frictional spheres in a periodic box, compressed to jamming.
 
     All quantities are reduced: lengths in sphere (subparticle) diameters, stresses in E, masses in
-    sphere masses. See :mod:`jamjax.units` for the conversion and README "Units".
+    sphere masses. See :mod:`jamjax.engine.units` for the conversion and README "Units".
     """
 
     n: int = 1000  #: number of spheres
@@ -185,7 +185,7 @@ FLOAT32_KE_FLOOR = 1e-12
 DEFAULT_PROTOCOL = dict(phi_init=0.1, rate=5e-5, ke_per_mass=1e-16, dt_frac=0.02)
 #: ``jamjax jam`` with no options: the default protocol on 400 spheres at mu = 0.2, 2 realizations.
 DEFAULT_SCENE = dict(n=400, mu=0.2, realizations=2, **DEFAULT_PROTOCOL)
-#: Rigid grains (``jamjax jam --library``, :func:`jamjax.clumps.jam_library`): the paper's dilute start
+#: Rigid grains (``jamjax jam --library``, :func:`jamjax.engine.clumps.jam_library`): the paper's dilute start
 #: phi 0.1, so that clusters form before jamming. Starting denser jams denser: 50 rough d_sp 0.2 grains
 #: jam at 0.527 +- 0.006 from phi 0.167 at 5e-5, at 0.498 +- 0.001 from 0.1 at 1e-4, and LAMMPS at the
 #: paper's 1e-6 from 0.1 gives 0.488 +- 0.007 on 10 grains (docs/benchmarks.md, time to jam). KE stop

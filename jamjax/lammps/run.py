@@ -1,7 +1,7 @@
 """Isostatic jams in LAMMPS, driven from Python with jamjax's own pressure controller (optional module).
 
 This is the LAMMPS half of the side-by-side benchmark (``scripts/bench_vs_lammps.py --jam``). It jams
-the *same* starting state that :class:`jamjax.compress.Engine` inserts (the same random positions,
+the *same* starting state that :class:`jamjax.engine.engine.Engine` inserts (the same random positions,
 orientations and box) under the *same* protocol, so that a difference in phi_J or time is the
 engine's, not the set-up's:
 
@@ -12,7 +12,7 @@ engine's, not the set-up's:
   (unit mass, diameter 1), ``fix rigid/small molecule`` with an ``infile`` giving each body the
   library grain's mass, COM and inertia tensor (the values LAMMPS would compute from those atoms),
   intra-grain pairs excluded from the neighbour list (``neigh_modify exclude molecule/intra all``),
-  and jamjax's body drag (``-M v / tau``, ``-I w / tau``, as :class:`jamjax.clumps.ClumpModel`) as
+  and jamjax's body drag (``-M v / tau``, ``-I w / tau``, as :class:`jamjax.engine.clumps.ClumpModel`) as
   per-atom ``fix viscous`` + ``fix viscous/sphere``, which sum to exactly that on a rigid body of unit
   subparticles. jamjax itself keeps only the exposed subparticles as contact spheres; interior ones
   never touch anything, so both codes compute the same forces, but LAMMPS carries the interior atoms
@@ -70,7 +70,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from .scene import Scene
+from ..engine.config import Scene
 
 __all__ = ["load_lammps", "lammps_available", "PressureController", "LammpsJamResult", "jam_spheres",
            "jam_grains", "sphere_start", "grain_start", "sphere_commands", "grain_commands", "write_sphere_data", "write_grain_data", "CONTROLLERS"]
@@ -99,7 +99,7 @@ def load_lammps():
     try:
         import lammps
     except ImportError as exc:
-        raise ImportError(f"jamjax.lammps_run needs the `lammps` python module ({exc}); {hint}") from exc
+        raise ImportError(f"jamjax.lammps.run needs the `lammps` python module ({exc}); {hint}") from exc
 
     def probe():
         lammps.lammps(cmdargs=list(_CMDARGS)).close()
@@ -167,7 +167,7 @@ class PressureController:
 
     @classmethod
     def from_engine(cls, engine, rule: str = "jamjax", total_mass: Optional[float] = None) -> "PressureController":
-        """The controller of a jamjax :class:`~jamjax.compress.Engine` (its scene, gain, KE stop)."""
+        """The controller of a jamjax :class:`~jamjax.engine.engine.Engine` (its scene, gain, KE stop)."""
         sc = engine.scene
         m = float(np.mean(engine.model.total_mass)) if total_mass is None else float(total_mass)
         return cls(p_target=sc.p_target, rate=sc.rate, band=sc.band, gain=float(engine.gain),
@@ -241,14 +241,14 @@ class LammpsJamResult:
 # ----------------------------------------------------------------------------------------------
 def _check_scene(scene: Scene) -> None:
     if not isinstance(scene, Scene):
-        raise ValueError(f"scene must be a jamjax.scene.Scene, got {type(scene).__name__}")
+        raise ValueError(f"scene must be a jamjax.engine.config.Scene, got {type(scene).__name__}")
     if scene.dtype != "float64":
         raise ValueError("LAMMPS runs in float64; use a Scene with dtype='float64'")
 
 
 def sphere_start(scene: Scene, realization: int = 0) -> dict:
     """Fractional positions and box of realization ``b`` as ``Engine(scene).init`` inserts them."""
-    from .compress import random_insertion
+    from ..engine.engine import random_insertion
 
     _check_scene(scene)
     if not (isinstance(realization, (int, np.integer)) and realization >= 0):
@@ -307,7 +307,7 @@ def write_grain_data(stem: Path, grains: Sequence, com: np.ndarray, quat: np.nda
     velocities and space-frame angular momenta (default 0, as jamjax starts). Returns the two paths
     and the body-frame offsets of the atoms written (``(n_atoms, 3)``, in atom order).
     """
-    from .lammps_export import quat_to_matrix
+    from .export import quat_to_matrix
 
     com = np.asarray(com, float)
     box = np.asarray(box, float)
@@ -468,7 +468,7 @@ def jam_spheres(scene: Scene, realization: int = 0, *, controller: str = "jamjax
     if controller not in CONTROLLERS:
         raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
     lammps = load_lammps()
-    from .compress import Engine
+    from ..engine.engine import Engine
 
     eng = Engine(scene)
     st = sphere_start(scene, realization) if state is None else state
@@ -534,7 +534,7 @@ def jam_grains(library, scene: Scene, realization: int = 0, *, controller: str =
                workdir: Optional[Path] = None, return_positions: bool = False):
     """Jam realization ``realization`` of ``scene.n`` rigid grains from ``library`` in LAMMPS.
 
-    The grains, their centres, orientations and box are those :func:`jamjax.clumps.jam_library` with
+    The grains, their centres, orientations and box are those :func:`jamjax.engine.clumps.jam_library` with
     the same scene would start realization ``realization`` from. ``return_positions`` also returns a
     dict with the final atom positions (unwrapped, id order), molecule IDs and the atoms' body-frame
     offsets, for rigidity checks.
@@ -545,7 +545,7 @@ def jam_grains(library, scene: Scene, realization: int = 0, *, controller: str =
     if not (isinstance(realization, (int, np.integer)) and realization >= 0):
         raise ValueError(f"realization must be an integer >= 0, got {realization!r}")
     lammps = load_lammps()
-    from .clumps import library_engine
+    from ..engine.clumps import library_engine
 
     model, eng = library_engine(library, scene, realization + 1)
     st = grain_start(model, realization)

@@ -2,7 +2,7 @@
 with a Coulomb cap.
 
 jamjax matches LAMMPS ``pair_style gran/hertz/history`` (the law the paper ran, LAMMPS 3 Nov 2022)
-term by term, in reduced units (see :mod:`jamjax.units`)::
+term by term, in reduced units (see :mod:`jamjax.engine.units`)::
 
     F = sqrt(delta R_eff) [ (k_n delta n - m_eff gamma_n v_n) - (k_t ds_t + m_eff gamma_t v_t) ]
 
@@ -20,8 +20,8 @@ term by term, in reduced units (see :mod:`jamjax.units`)::
   ``tau_j = -R_j n x fs``.
 * As in LAMMPS the damped normal force is not clipped at zero.
 
-Everything here is a pure per-pair function of plain arrays; :mod:`jamjax.compress` maps it over a
-``jax_md.partition`` neighbour list. ``jamjax/csrc/hertz.cc`` (:mod:`jamjax.native`) is the same
+Everything here is a pure per-pair function of plain arrays; :mod:`jamjax.engine.engine` maps it over a
+``jax_md.partition`` neighbour list. ``jamjax/csrc/hertz.cc`` (:mod:`jamjax.engine.native`) is the same
 law, operation for operation, as one C++ loop over the pair slots: the engine's fast path on CPU.
 Hard cases are made finite: coincident centres get a fixed normal, and ``sqrt(delta)`` is guarded so
 that the force and its gradient are exactly zero at ``delta = 0``.

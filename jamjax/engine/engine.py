@@ -3,11 +3,11 @@ kinetic-energy stop, many realizations batched with ``jax.vmap``.
 
 Structure (each piece a pure function chosen when the step is built, before ``jit``):
 
-* a **body model** (:class:`SphereModel` here, :class:`jamjax.clumps.ClumpModel` for rigid grains)
+* a **body model** (:class:`SphereModel` here, :class:`jamjax.engine.clumps.ClumpModel` for rigid grains)
   knows the degrees of freedom, how to place contact spheres, integrate and measure kinetic energy;
 * :func:`contact_forces` evaluates eqns (1)-(2) over a ``jax_md.partition`` OrderedSparse neighbour
   list; the friction term and the history array exist only when ``mu > 0``. It is the pure-JAX
-  reference; the engine runs :func:`jamjax.native.contact_forces_native` (the same law in one C++ XLA
+  reference; the engine runs :func:`jamjax.engine.native.contact_forces_native` (the same law in one C++ XLA
   FFI call, ``Engine(kernel=...)``) where it builds;
 * the **protocol** (this module) is shared: velocity-Verlet with half-step velocities in the
   velocity-dependent forces (as LAMMPS), a weak background drag so that rattlers come to rest, per-axis
@@ -32,7 +32,8 @@ from jax_md import dataclasses as jdc
 from jax_md import partition, space
 
 from .contact import ContactLaw, normal_force, pair_geometry, remap_history, tangential_force
-from .scene import Effects, Scene
+from .._x64 import require_x64
+from .config import Effects, Scene
 
 __all__ = ["JamState", "JamResult", "SphereModel", "Engine", "jam", "random_insertion", "contact_forces"]
 
@@ -54,7 +55,7 @@ def contact_forces(displacement: Callable, s: jnp.ndarray, vel: jnp.ndarray, ome
                    active: Optional[jnp.ndarray] = None, offset: Optional[jnp.ndarray] = None):
     """Eqns (1)-(2) summed per contact sphere: the pure ``jax.numpy`` reference of the pair kernel.
 
-    :func:`jamjax.native.contact_forces_native` computes the same in one C++ call (the default on
+    :func:`jamjax.engine.native.contact_forces_native` computes the same in one C++ call (the default on
     CPU, ``Engine(kernel=...)``); ``tests/test_native.py`` holds the two to rounding.
 
     Parameters
@@ -150,6 +151,17 @@ class JamState:
     rebuilds: jnp.ndarray  #: () batch-wide rebuild count
 
 
+def model_dtype(dtype):
+    """The JAX dtype of a system's arrays (``"float64"``/``"float32"`` or a dtype); float64 turns on x64."""
+    dt = np.dtype(dtype)
+    if dt == np.float64:
+        require_x64()
+        return jnp.float64
+    if dt == np.float32:
+        return jnp.float32
+    raise ValueError(f"dtype must be float64 or float32, got {dtype!r}")
+
+
 def _wrap(s):
     s = s - jnp.floor(s)
     return jnp.where(s >= 1.0, 0.0, s)
@@ -170,7 +182,7 @@ class SphereModel:
 
     def __init__(self, scene: Scene, dtype, rotation: Optional[bool] = None):
         self.scene = scene
-        self.dtype = dtype
+        self.dtype = model_dtype(dtype)
         self.radius = jnp.asarray(scene.radius_array(), dtype)
         self.mass = jnp.asarray(scene.mass_array(), dtype)
         self.inertia = 0.4 * self.mass * self.radius**2
@@ -293,13 +305,13 @@ class Engine:
                  kernel: str = "auto"):
         """``effects`` overrides ``scene.effects`` (e.g. the general frictional path at mu = 0, for tests).
 
-        ``kernel`` picks the pair-force implementation (the same law, :mod:`jamjax.native`): ``"native"``
+        ``kernel`` picks the pair-force implementation (the same law, :mod:`jamjax.engine.native`): ``"native"``
         (one C++ XLA FFI call, 2.5-11x faster per step on CPU; compiled on first use), ``"jax"`` (pure
         ``jax.numpy``, :func:`contact_forces`; differentiable) or ``"auto"``: native on CPU where it
         builds (otherwise jax with a warning saying why), jax on a GPU/TPU backend.
         ``Engine.kernel`` and every result (``scene["kernel"]``) record which one ran.
 
-        ``devices`` spreads the realizations over devices (:mod:`jamjax.devices`): ``None`` (auto) uses
+        ``devices`` spreads the realizations over devices (:mod:`jamjax.engine.devices`): ``None`` (auto) uses
         the largest number of local devices that divides the batch (one device: nothing changes), an
         ``int`` or a list of devices is used as given and refuses a batch it does not divide.
         """
@@ -309,7 +321,7 @@ class Engine:
         self.scene = scene
         self.kernel, self.pair_forces = _pick_kernel(kernel)
         self.effects = scene.effects if effects is None else effects
-        self.dtype = jnp.float64 if scene.dtype == "float64" else jnp.float32
+        self.dtype = model_dtype(scene.dtype)
         self.model = model if model is not None else SphereModel(scene, self.dtype, rotation=self.effects.rotation)
         self.law = scene.law
         self.friction = self.effects.friction

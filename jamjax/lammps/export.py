@@ -1,7 +1,7 @@
-"""BPM bonds within a grain and export to LAMMPS (Martin & Cooper 2025, Section 3.4).
+"""Export of grains and jammed packings to LAMMPS (Martin & Cooper 2025, Section 3.4).
 
-* :func:`bpm_bonds`: a bond network of mean coordination 12 inside each grain (the ``6 n`` shortest
-  subparticle pairs, i.e. every pair closer than the cutoff at which the mean coordination reaches 12).
+The bond network inside a grain is :func:`jamjax.grains.bpm_bonds`.
+
 * :func:`bond_coefficients`: ``bond_style bpm/rotational`` coefficients from ``E`` and ``nu``.
 * :func:`write_molecule`: one grain as a LAMMPS molecule file (template for ``fix pour``/``create_atoms``).
 * :func:`write_packing`: a jammed packing of grains (library grains per body, COM positions,
@@ -10,7 +10,7 @@
   ``fix nve/bpm/sphere`` (``mode="bpm"``, deformable grains for high-pressure compaction).
 
 Units: the files use LAMMPS ``units si``. jamjax lengths (subparticle diameters), stresses (E) and
-masses (subparticle masses) convert through :class:`jamjax.units.ReducedUnits` with the subparticle
+masses (subparticle masses) convert through :class:`jamjax.engine.units.ReducedUnits` with the subparticle
 diameter ``d_sp * grain_diameter_m`` metres (default grain diameter 1 m, the jamjax convention),
 ``E = 10 GPa`` and ``rho_sp = 1 kg/m^3`` (0.001 g/cm^3, Section 3.2). ``docs/grains.md`` tabulates
 the conversion and documents what the paper does not give (the bond-coefficient relationships).
@@ -24,46 +24,16 @@ from typing import Sequence
 
 import numpy as np
 
-from jamjax.grains import Grain
-from jamjax.units import PAPER, ReducedUnits
+from jamjax.grains import Grain, bpm_bonds
+from jamjax.engine.units import PAPER, ReducedUnits
 
-__all__ = ["bpm_bonds", "BondCoefficients", "bond_coefficients", "quat_to_matrix", "write_molecule",
+__all__ = ["BondCoefficients", "bond_coefficients", "quat_to_matrix", "write_molecule",
            "write_packing", "packing_positions", "export_units"]
 
 
 # ------------------------------------------------------------------------------------------------
-# Bonds
+# Bond coefficients
 # ------------------------------------------------------------------------------------------------
-def bpm_bonds(offsets: np.ndarray | Grain, coordination: float = 12.0) -> np.ndarray:
-    """Bonded pairs ``(n_bonds, 2)`` (i < j, sorted by length) with mean coordination ``coordination``.
-
-    The ``round(coordination * n / 2)`` shortest pairs are bonded, which is the same as bonding every
-    pair closer than a cutoff chosen so that the mean coordination is 12 (ties at the cutoff are
-    broken by index order). Raises ``ValueError`` when the grain has too few pairs (a grain of
-    ``n`` subparticles has at most ``n - 1`` bonds per subparticle).
-    """
-    from scipy.spatial import cKDTree
-
-    x = np.asarray(getattr(offsets, "offsets", offsets), dtype=np.float64)
-    n = x.shape[0]
-    if not (math.isfinite(coordination) and coordination > 0):
-        raise ValueError(f"coordination must be positive, got {coordination}")
-    n_bonds = int(round(coordination * n / 2.0))
-    if n_bonds > n * (n - 1) // 2:
-        raise ValueError(f"a grain of {n} subparticles cannot reach mean coordination {coordination} "
-                         f"(at most {n - 1})")
-    tree = cKDTree(x)
-    r = 1.5
-    while True:
-        pairs = tree.query_pairs(r, output_type="ndarray")
-        if pairs.shape[0] >= n_bonds or r > 4.0 * (n ** (1.0 / 3.0) + 1.0):
-            break
-        r *= 1.25
-    d = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
-    order = np.lexsort((pairs[:, 1], pairs[:, 0], d))[:n_bonds]
-    return pairs[order]
-
-
 @dataclasses.dataclass(frozen=True)
 class BondCoefficients:
     """``bond_style bpm/rotational`` coefficients, in the units they are given (SI in exports)."""
@@ -210,7 +180,7 @@ def write_packing(grains: Sequence[Grain], com: np.ndarray, quat: np.ndarray, bo
     box: (3,) periodic box sides, subparticle diameters (origin at 0).
     mode: ``"rigid"`` (``fix rigid/small molecule``, no bonds) or ``"bpm"`` (mean-coordination-12
         ``bpm/rotational`` bonds, ``fix nve/bpm/sphere``).
-    mu: intergranular friction of ``pair_style gran/hertz/history`` (the law of :mod:`jamjax.contact`).
+    mu: intergranular friction of ``pair_style gran/hertz/history`` (the law of :mod:`jamjax.engine.contact`).
     dt_frac: time step in units of ``t0 = sqrt(m_sp / (E d))``.
     run_steps: steps of the holding run the script ends with (edit to compact further).
 
@@ -255,7 +225,7 @@ def write_packing(grains: Sequence[Grain], com: np.ndarray, quat: np.ndarray, bo
         text += ["", "Bonds", ""] + [f"{k + 1} 1 {i + 1} {j + 1}" for k, (i, j) in enumerate(bonds_arr)]
     data.write_text("\n".join(text) + "\n")
 
-    from jamjax.contact import ContactLaw
+    from jamjax.engine.contact import ContactLaw
 
     law = ContactLaw.from_material(E=1.0, nu=nu, mu=mu)
     kn, kt = law.kn * E_pa, law.kt * E_pa  # pressure units for gran/hertz/history

@@ -1,6 +1,6 @@
 """Spreading the realizations of a batch over several devices (SPMD over the leading batch axis).
 
-Every :class:`jamjax.compress.JamState` array leads with the batch axis ``B`` except the two batch-wide
+Every :class:`jamjax.engine.engine.JamState` array leads with the batch axis ``B`` except the two batch-wide
 scalars ``overflow`` and ``rebuilds``. :class:`BatchPlacement` builds a one-axis
 :class:`jax.sharding.Mesh` (axis name ``"batch"``) over ``d`` devices and ``jax.device_put``s the state
 with a :class:`~jax.sharding.NamedSharding` that splits axis 0 of every array of rank >= 1 into ``d``
@@ -51,7 +51,7 @@ def devices_for_batch(n_available: int, batch: int) -> int:
 def _hint(platform: str) -> str:
     if platform == "cpu":
         return (f" (several CPU devices exist only when XLA_FLAGS={_FORCE_FLAG}=N is set before jax is imported; "
-                f"see jamjax.devices.forced_host_env)")
+                f"see jamjax.engine.devices.forced_host_env)")
     return ""
 
 

@@ -23,7 +23,6 @@ with the pixel ``(i, j)`` centred at ``x = j, y = i``.  Every choice the paper l
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Protocol

@@ -27,7 +27,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import pandas as pd
 
-from jamjax.dataset import donev_rows, load_dataset
+from jamjax._io import jsonable
+from jamjax.calibration.dataset import donev_rows, load_dataset
 
 __all__ = [
     "PAPER_EQN10", "PAPER_EQN11", "PAPER_EQN12", "PAPER_EQN13", "EQN13_TERMS", "EQN13_PAPER_EXPONENT",
@@ -124,23 +125,7 @@ class RegressionResult:
         d = asdict(self)
         for k in ("y", "fitted", "paper_pred", "sources"):
             d.pop(k)
-        return _jsonable(d)
-
-
-def _jsonable(x):
-    if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.bool_, bool)):
-        return bool(x)
-    if isinstance(x, (np.integer, int)):
-        return int(x)
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(float(x)) else None
-    return x
+        return jsonable(d)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -188,7 +173,7 @@ def eqn13_design(S, RD, RH, mu, exponent: float = EQN13_PAPER_EXPONENT) -> np.nd
 
 def eqn13_predict(df: pd.DataFrame, coefficients: Mapping[str, float] | Sequence[float] | None = None,
                   exponent: float | None = None) -> np.ndarray:
-    """Evaluate eqn (13) on dataset rows (numpy; the differentiable version is in :mod:`jamjax.calibrate`).
+    """Evaluate eqn (13) on dataset rows (numpy; the differentiable version is in :mod:`jamjax.calibration`).
 
     Parameters
     ----------
@@ -525,7 +510,7 @@ def fit_eqn12(df: pd.DataFrame | None = None,
              "r2_yuan_curve": r_squared(pt, _master(mu, yuan["mu_star"], yuan["alpha"])),
              "r2_paper_fit_curve": r_squared(pt, _master(mu, pf["mu_star"], pf["alpha"]))}
     phi_inf = data.groupby(["grain_type", "d_sp"], sort=False)["phi_inf"].first()
-    return _jsonable({"grain_types": list(grain_types), "data": data.to_dict("records"),
+    return jsonable({"grain_types": list(grain_types), "data": data.to_dict("records"),
                       "phi_inf": [{"grain_type": k[0], "d_sp": k[1], "phi_inf": v} for k, v in phi_inf.items()],
                       "nonlinear": nonlinear, "linearised": lin_d, "paper": paper})
 
@@ -820,7 +805,7 @@ def term_search(df: pd.DataFrame | None = None, candidates: Mapping[str, Callabl
     res = _ols(y, X, ["const"] + chosen)
     final = _result_from_ols("term_search", "greedy forward selection result", f"all {n} rows", res,
                              ["const"] + chosen, y).to_dict()
-    return _jsonable({"candidates": names, "start": list(start), "target_r2": target_r2, "greedy": greedy,
+    return jsonable({"candidates": names, "start": list(start), "target_r2": target_r2, "greedy": greedy,
                       "exhaustive": ex, "final_fit": final})
 
 

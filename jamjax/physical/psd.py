@@ -255,7 +255,7 @@ class GrainSize:
 
 
 def envelope_grain_size(envelope, n_directions: int = DEFAULT_N_DIRECTIONS) -> GrainSize:
-    """Eqn (4) size of a CT envelope (:class:`jamjax.ct.Envelope`, or any object with ``mask`` and
+    """Eqn (4) size of a CT envelope (:class:`jamjax.physical.ct.Envelope`, or any object with ``mask`` and
     ``voxel_size_um``). The envelope is its own reconstruction, so ``L_G / L_2D`` is the voxel size."""
     mask, vox = envelope.mask, float(envelope.voxel_size_um)
     area, _ = max_projected_area_mask(mask, n_directions)

@@ -695,8 +695,8 @@ def envelope_library(
     Parameters
     ----------
     segmentation : Segmentation
-    reference : jamjax.psd.ExperimentalPSD
-        Target PSD (e.g. the laboratory curve read with :func:`jamjax.psd.read_psd_csv`).
+    reference : jamjax.physical.psd.ExperimentalPSD
+        Target PSD (e.g. the laboratory curve read with :func:`jamjax.physical.psd.read_psd_csv`).
     basis : "mass" or "number"
         Basis of the library's cumulative curve.
     target_rmse, sample_size : float, int
@@ -705,7 +705,7 @@ def envelope_library(
         The greedy removal keeps at least this many grains (capped at n - 1); samples are drawn with
         replacement, so a library may be smaller than ``sample_size``.
     """
-    from jamjax import psd as _psd
+    from jamjax.physical import psd as _psd
 
     envs = segmentation.envelopes
     if len(envs) < 2:
@@ -728,7 +728,7 @@ def envelope_library(
     curves.update(extra_curves or {})
     _psd.plot_psd(out / "psd.png", [reference], curves, basis=basis,
                   title="PSD: reference vs CT envelopes (eqn 4)")
-    bpm = "not carved: rerun with --d-sp (jamjax.ct.bpm_library) to carve envelopes_selected.npz"
+    bpm = "not carved: rerun with --d-sp (jamjax.physical.ct.bpm_library) to carve envelopes_selected.npz"
     kept_set = set(kept.tolist())
     report = {
         "n_envelopes": len(envs), "n_selected": int(len(kept)), "voxel_size_um": segmentation.voxel_size_um,

@@ -6,7 +6,7 @@ jammed in ``realizations`` vmapped packings of ``n_grains`` grains) run under on
 
     <out>/study.json     preset, protocol and case list (a restart must match it)
     <out>/cases.jsonl    one JSON record per finished case: phi_J per realization, morphology, cost
-    <out>/results.csv    the dataset rows (jamjax.dataset columns): load_dataset(extra=<out>/results.csv)
+    <out>/results.csv    the dataset rows (jamjax.calibration.dataset columns): load_dataset(extra=<out>/results.csv)
     <out>/libraries/     the grain library of each (grain type, d_sp) and its morphology (cached)
     <out>/figures/       Fig. 12, 13, 14 and 16 analogues (:func:`plot_study`)
 
@@ -32,7 +32,6 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
@@ -40,9 +39,11 @@ from typing import Any
 
 import numpy as np
 
+from jamjax._io import TEMP_GLOB, jsonable, write_atomic
+
 __all__ = [
     "GRAIN_TYPES", "PRESETS", "Case", "Protocol", "CaseOutcome", "StudySpec", "preset", "table2_cases",
-    "run_study", "read_records", "results_frame", "default_case_fn", "plot_study", "write_atomic",
+    "run_study", "read_records", "results_frame", "default_case_fn", "plot_study",
     "write_xyz", "packing_spheres", "build_case_library", "case_morphology", "run_and_plot", "TABLE2",
 ]
 
@@ -99,7 +100,7 @@ class Case:
 
 @dataclasses.dataclass(frozen=True)
 class Protocol:
-    """How each case is jammed (:func:`jamjax.clumps.jam_library` arguments) and measured."""
+    """How each case is jammed (:func:`jamjax.engine.clumps.jam_library` arguments) and measured."""
 
     n_grains: int = 50  #: grains per realization (paper: 50)
     rate: float = 1e-6  #: max strain per increment (paper 1e-6)
@@ -196,27 +197,8 @@ def preset(name: str, *, grain_types: Sequence[str] | None = None, d_sps: Sequen
 # ----------------------------------------------------------------------------------------------
 # atomic files
 # ----------------------------------------------------------------------------------------------
-def write_atomic(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temp file in the same folder, fsync, then ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
 def _clean_stale_temps(folder: Path) -> None:
-    for p in folder.glob(".*.tmp"):  # left by a kill -9 during a write; never the live files
+    for p in folder.glob(TEMP_GLOB):  # left by a kill -9 during a write; never the live files
         try:
             p.unlink()
         except OSError:
@@ -247,23 +229,6 @@ def read_records(path: str | os.PathLike) -> dict[str, dict]:
     return out
 
 
-def _finite(x):
-    """JSON-safe: NaN/inf -> None, numpy scalars -> Python."""
-    if isinstance(x, dict):
-        return {str(k): _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _finite(x.tolist())
-    if isinstance(x, (np.bool_, bool)):
-        return bool(x)
-    if isinstance(x, (np.integer, int)):
-        return int(x)
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(x) else None
-    return x
-
-
 def _dataset_row(rec: Mapping) -> dict | None:
     if rec.get("status") != "ok":
         return None
@@ -275,10 +240,10 @@ def _dataset_row(rec: Mapping) -> dict | None:
 
 
 def results_frame(records: Mapping[str, Mapping] | Iterable[Mapping]):
-    """Dataset rows (validated by :func:`jamjax.dataset.validate_rows`) of the finished cases."""
+    """Dataset rows (validated by :func:`jamjax.calibration.dataset.validate_rows`) of the finished cases."""
     import pandas as pd
 
-    from jamjax.dataset import COLUMNS, validate_rows
+    from jamjax.calibration.dataset import COLUMNS, validate_rows
 
     recs = records.values() if isinstance(records, Mapping) else records
     rows = [r for r in (_dataset_row(x) for x in recs) if r is not None]
@@ -289,7 +254,7 @@ def results_frame(records: Mapping[str, Mapping] | Iterable[Mapping]):
 
 def _write_outputs(folder: Path, records: Mapping[str, Mapping]) -> None:
     """cases.jsonl (authoritative) then results.csv (derived), each atomically."""
-    write_atomic(folder / "cases.jsonl", "".join(json.dumps(_finite(r)) + "\n" for r in records.values()))
+    write_atomic(folder / "cases.jsonl", "".join(json.dumps(jsonable(r)) + "\n" for r in records.values()))
     df = results_frame(records)
     write_atomic(folder / "results.csv", df.to_csv(index=False, float_format="%.6g"))
 
@@ -336,7 +301,7 @@ def build_case_library(case: Case, protocol: Protocol, folder: Path, envelopes: 
         if envelopes is None:
             raise ValueError("irregular grains need CT envelopes: pass envelopes= (the envelopes_selected.npz "
                              "written by `jamjax ct library`)")
-        from jamjax.ct import bpm_library, load_envelopes
+        from jamjax.physical.ct import bpm_library, load_envelopes
 
         lib = bpm_library(load_envelopes(envelopes), case.d_sp, seed=protocol.seed, progress=progress)
     else:
@@ -357,15 +322,15 @@ def case_morphology(case: Case, protocol: Protocol, folder: Path, library) -> di
     m = {"sphericity": s["mean"]["sphericity"], "roundness": s["mean"]["roundness"],
          "roughness": s["mean"]["roughness"], "std": s["std"], "n_grains": s["n_grains"],
          "px_per_dsp": s["px_per_dsp"], "px_per_grain": protocol.px_per_grain}
-    write_atomic(path, json.dumps(_finite(m), indent=1) + "\n")
+    write_atomic(path, json.dumps(jsonable(m), indent=1) + "\n")
     return m
 
 
 def default_case_fn(envelopes: str | os.PathLike | None = None) -> CaseFn:
-    """The real case function: library (cached) -> morphology (cached) -> :func:`jamjax.clumps.jam_library`."""
+    """The real case function: library (cached) -> morphology (cached) -> :func:`jamjax.engine.clumps.jam_library`."""
 
     def fn(case: Case, protocol: Protocol, folder: Path) -> CaseOutcome:
-        from jamjax.clumps import jam_library
+        from jamjax.engine.clumps import jam_library
 
         lib = build_case_library(case, protocol, folder, envelopes)
         morph = case_morphology(case, protocol, folder, lib)
@@ -391,7 +356,7 @@ def _record(case: Case, out: CaseOutcome, wall: float) -> dict:
            "phi_j_std": (float(phis.std(ddof=1)) if phis.size > 1 else None) if ok else None,
            "morphology": out.morphology, "details": out.details, "wall_s": wall,
            "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
-    return _finite(rec)
+    return jsonable(rec)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -475,7 +440,7 @@ _LABEL = {"regular_rough": "regular (rough)", "regular_smooth": "regular (smooth
 
 
 def _paper_rows():
-    from jamjax.dataset import load_dataset
+    from jamjax.calibration.dataset import load_dataset
 
     df = load_dataset()
     return df[df["source"] == "this_work"]
@@ -498,7 +463,7 @@ def plot_study(results: str | os.PathLike, out_dir: str | os.PathLike | None = N
     import matplotlib.pyplot as plt  # the caller's backend (headless: matplotlib falls back to Agg)
     import pandas as pd
 
-    from jamjax.dataset import validate_rows
+    from jamjax.calibration.dataset import validate_rows
 
     results = Path(results)
     if results.is_dir():
@@ -584,7 +549,7 @@ def plot_study(results: str | os.PathLike, out_dir: str | os.PathLike | None = N
         written["fig14"] = "skipped: no regular rough or irregular grain"
 
     # Fig. 16: normalised phi_tilde (eqn 12) vs mu, needs mu = 0 and mu = 0.4 of a (type, d_sp)
-    from jamjax.stats import PAPER_EQN12, master_curve_data
+    from jamjax.calibration.regression import PAPER_EQN12, master_curve_data
 
     try:  # master_curve_data reads this work's rows: label ours as such for the computation only
         mc = master_curve_data(reg.assign(source="this_work"))
@@ -669,7 +634,7 @@ def run_and_plot(preset_name: str = "quick", out_dir: str | os.PathLike | None =
     done = [k for k in keys if k in records]
     df = results_frame(records)
     figs = plot_study(folder / "results.csv") if plot and len(df) else {}
-    return _finite({"preset": spec.name, "folder": str(folder), "results": str(folder / "results.csv"),
+    return jsonable({"preset": spec.name, "folder": str(folder), "results": str(folder / "results.csv"),
                     "cases": len(spec.cases), "done": len(done),
                     "ok": sum(records[k]["status"] == "ok" for k in done), "remaining": len(keys) - len(done),
                     "wall_s": time.perf_counter() - t0, "protocol": spec.protocol.to_dict(),

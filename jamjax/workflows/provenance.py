@@ -14,9 +14,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+from jamjax._io import write_json
+
 __all__ = ["machine_info", "load_results", "save_results"]
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def machine_info() -> dict:
@@ -69,8 +71,4 @@ def load_results(path: Path, proto: dict, fresh: bool) -> dict:
 
 def save_results(path: Path, doc: dict) -> None:
     """Write atomically: a kill mid-write never corrupts the file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    tmp.replace(path)
+    write_json(path, doc)

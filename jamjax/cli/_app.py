@@ -1,0 +1,44 @@
+"""The typer application every command module registers on, and the output helpers they share.
+
+stdout holds only a command's result (its text summary or, with ``--json``, its JSON); progress bars,
+logs and warnings go to stderr, so ``jamjax jam --json > result.json`` writes valid JSON.
+"""
+from __future__ import annotations
+
+import json
+
+import typer
+
+from jamjax._io import jsonable, write_atomic
+
+
+def report_json(rep: dict, out: str | None) -> str:
+    """The report as indented JSON, also written atomically to ``out`` (parent folders created) when given."""
+    text = json.dumps(jsonable(rep), indent=2)
+    if out is not None:
+        write_atomic(out, text + "\n")
+    return text
+
+
+def emit(rep: dict, out: str | None, json_out: bool, text: str) -> None:
+    """Write ``rep`` to ``out`` (if given) and print either its JSON or the human-readable ``text``."""
+    s = report_json(rep, out)
+    typer.echo(s if json_out else text)
+
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import version
+
+        typer.echo(f"jamjax {version('jamjax')}")
+        raise typer.Exit()
+
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="jamjax: jam granular packings, measure grain morphology, calibrate friction.")
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="Print the version and exit.")) -> None:
+    """jamjax: jam granular packings, measure grain morphology, calibrate friction."""

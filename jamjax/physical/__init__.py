@@ -1,0 +1,14 @@
+"""Physical grains (Sections 2-3.1): micro-CT stacks, synthetic stacks, particle-size distributions, lab bulk density.
+
+:mod:`~jamjax.physical.ct` segments a stack into grain envelopes, :mod:`~jamjax.physical.psd` sizes them by
+eqn (4) and selects a PSD-matched set, :mod:`~jamjax.physical.lab` reduces ASTM D7481 measurements, and
+:mod:`~jamjax.physical.synthetic` writes stacks with a known answer.
+"""
+from __future__ import annotations
+
+from jamjax.physical.ct import CTStack, read_stack, write_stack, segment_stack, Segmentation, envelope_library, bpm_library, save_envelopes, load_envelopes
+from jamjax.physical.psd import ExperimentalPSD, read_psd_csv, lognormal_psd, greedy_psd_match, sampling_check, plot_psd
+from jamjax.physical.lab import bulk_density, combine_trials, read_trials_csv, bed_height_from_image
+from jamjax.physical.synthetic import synthetic_stack, SyntheticStack
+
+__all__ = ["CTStack", "read_stack", "write_stack", "segment_stack", "Segmentation", "envelope_library", "bpm_library", "save_envelopes", "load_envelopes", "ExperimentalPSD", "read_psd_csv", "lognormal_psd", "greedy_psd_match", "sampling_check", "plot_psd", "bulk_density", "combine_trials", "read_trials_csv", "bed_height_from_image", "synthetic_stack", "SyntheticStack"]
