@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m jamjax.native || true  # build the native pair kernel now (needs g++; without it the engine warns and runs pure JAX)
 	touch $(STAMP)
 
-.PHONY: install jam test bench
+.PHONY: install jam test lint bench
 install: $(STAMP)
 
 jam: $(STAMP)
@@ -19,6 +19,10 @@ jam: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
+
+lint: $(STAMP)  # what CI and the pre-commit hooks run
+	$(BIN)/ruff check jamjax tests scripts notebooks
+	$(BIN)/ruff format --check jamjax tests scripts notebooks
 
 bench: $(STAMP)  # quick presets; see README "Benchmarks" (resumable, results under out/)
 	$(BIN)/python scripts/bench_spheres.py --preset quick

@@ -11,6 +11,7 @@ is cheap and has no side effects):
 * :mod:`jamjax.lammps`: export to LAMMPS and the side-by-side runner;
 * :mod:`jamjax.workflows`: studies and provenance.
 """
+
 from __future__ import annotations
 
 from jamjax._lazy import lazy_exports

@@ -5,6 +5,7 @@ Every result, library, packing, study file and cache entry jamjax writes goes th
 never share one), flushed and fsynced, then ``os.replace``d over the destination (atomic on POSIX).
 A reader therefore sees the old file or the new one, never a mixture.
 """
+
 from __future__ import annotations
 
 import contextlib

@@ -3,6 +3,7 @@
 A package lists ``{public name: defining module}``; a name is imported on first use. This keeps
 ``import jamjax`` and ``jamjax --help`` free of the jax-md import while ``jamjax.Engine`` still works.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -12,6 +13,7 @@ from typing import Any
 
 def lazy_exports(package: str, exports: Mapping[str, str]) -> tuple[Callable[[str], Any], Callable[[], list[str]]]:
     """``(__getattr__, __dir__)`` for ``package`` resolving each name of ``exports`` from its module."""
+
     def __getattr__(name: str) -> Any:
         module = exports.get(name)
         if module is None:

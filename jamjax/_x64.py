@@ -6,6 +6,7 @@ needs float64: an engine (or body model) built for a float64 system, whose kinet
 far below float32 round-off of the forces, and the eqn (13) solve, which converges to 1e-6. A float32
 system leaves the flag as the user set it.
 """
+
 from __future__ import annotations
 
 import jax

@@ -27,10 +27,10 @@ starred, adaptive squares) goes to
     .venv/bin/python scripts/accuracy_vs_time.py --only spheres --mu 0.2 --max-minutes 30
     .venv/bin/python scripts/accuracy_vs_time.py --plot-only
 """
+
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import sys
 import time
@@ -53,7 +53,10 @@ def is_default(rec: dict) -> bool:
     from jamjax.engine.config import DEFAULT_GRAIN_PROTOCOL, DEFAULT_PROTOCOL, Scene
 
     want = dict(DEFAULT_GRAIN_PROTOCOL if rec["family"] == "grains" else DEFAULT_PROTOCOL)
-    fill = lambda d: {k: d.get(k, getattr(Scene, k)) for k in set(d) | set(want)}
+
+    def fill(d):
+        return {k: d.get(k, getattr(Scene, k)) for k in set(d) | set(want)}
+
     return fill(rec["scene"]) == fill(want)
 
 
@@ -73,8 +76,11 @@ def sphere_cases(mu: float, n: int, R: int) -> list[dict]:
         ("dt_0.01", "dt 0.01 t_c", dict(dt_frac=0.01)),
         ("float32", "float32 (KE stop 1e-12)", dict(dtype="float32", ke_per_mass=1e-12)),
         ("float64_ke_1e-12", "float64, KE stop 1e-12", dict(ke_per_mass=1e-12)),
-        ("adaptive_phi0.1", "adaptive I <= 1e-2 from phi 0.1",
-         dict(protocol="adaptive", inertial=1e-2, rate=2e-4, phi_init=0.1)),
+        (
+            "adaptive_phi0.1",
+            "adaptive I <= 1e-2 from phi 0.1",
+            dict(protocol="adaptive", inertial=1e-2, rate=2e-4, phi_init=0.1),
+        ),
         ("band_0.03", "pressure band 3 %", dict(band=0.03)),
         ("adaptive_3e-4", "adaptive, I <= 3e-4", dict(protocol="adaptive", inertial=3e-4, rate=2e-4)),
         ("start_0.1", "cap 5e-5 from phi 0.1 (the paper's start)", dict(phi_init=0.1)),
@@ -83,25 +89,35 @@ def sphere_cases(mu: float, n: int, R: int) -> list[dict]:
     if mu == 0:  # frictionless jams settle 3x longer: the paper's rate from 0.1 (~1M steps) is out of reach here
         cases = [c for c in cases if c[0] != "rate_1e-5"]
         cases[1] = ("reference", "fixed cap 1e-5 (slowest affordable)", dict(rate=1e-5))
-    return [dict(family="spheres", key=f"spheres_mu{mu:g}_{k}", label=lab, mu=mu, n=n, R=R,
-                 knob=k, scene={**base, **o}) for k, lab, o in cases]
+    return [
+        dict(family="spheres", key=f"spheres_mu{mu:g}_{k}", label=lab, mu=mu, n=n, R=R, knob=k, scene={**base, **o})
+        for k, lab, o in cases
+    ]
 
 
 def grain_cases(mu: float, R: int, full: bool) -> list[dict]:
     base = dict(BASE, phi_init=GRAIN_PHI_INIT)
     d_sps = (0.2, 0.14, 0.1, 0.083) if full else (0.2, 0.14, 0.1)
-    cases = [("g10_d0.2", 10, 0.2, {}), ("g20_d0.2", 20, 0.2, {}),
-             ("g10_d0.2_reference", 10, 0.2, dict(rate=1e-5, phi_init=0.1)),
-             ("g10_d0.2_adaptive", 10, 0.2, dict(protocol="adaptive", inertial=1e-2, rate=2e-4)),
-             ("g10_d0.2_dt0.02", 10, 0.2, dict(dt_frac=0.02)), ("g10_d0.2_dt0.05", 10, 0.2, dict(dt_frac=0.05))]
+    cases = [
+        ("g10_d0.2", 10, 0.2, {}),
+        ("g20_d0.2", 20, 0.2, {}),
+        ("g10_d0.2_reference", 10, 0.2, dict(rate=1e-5, phi_init=0.1)),
+        ("g10_d0.2_adaptive", 10, 0.2, dict(protocol="adaptive", inertial=1e-2, rate=2e-4)),
+        ("g10_d0.2_dt0.02", 10, 0.2, dict(dt_frac=0.02)),
+        ("g10_d0.2_dt0.05", 10, 0.2, dict(dt_frac=0.05)),
+    ]
     cases += [(f"g10_d{d:g}", 10, d, {}) for d in d_sps[1:]]
     if full:
         cases += [("g50_d0.2", 50, 0.2, {}), ("g50_d0.2_reference", 50, 0.2, dict(rate=1e-5, phi_init=0.1))]
         # the reference with the sphere default's KE stop: does 1e-16 change a grain packing's phi_J?
-        cases += [(f"g{g}_d0.2_reference_ke_1e-16", g, 0.2, dict(rate=1e-5, phi_init=0.1, ke_per_mass=1e-16))
-                  for g in (10, 50)]
-    return [dict(family="grains", key=f"grains_mu{mu:g}_{k}", label=k, mu=mu, n=g, R=R, d_sp=d,
-                 knob=k, scene={**base, **o}) for k, g, d, o in cases]
+        cases += [
+            (f"g{g}_d0.2_reference_ke_1e-16", g, 0.2, dict(rate=1e-5, phi_init=0.1, ke_per_mass=1e-16))
+            for g in (10, 50)
+        ]
+    return [
+        dict(family="grains", key=f"grains_mu{mu:g}_{k}", label=k, mu=mu, n=g, R=R, d_sp=d, knob=k, scene={**base, **o})
+        for k, g, d, o in cases
+    ]
 
 
 def library(d_sp: float):
@@ -115,16 +131,17 @@ def library(d_sp: float):
     # without repetition at d_sp 0.1 (1,627 subparticles) would itself take longer than the study
     from jamjax.grains import subparticle_packing
 
-    lib = build_library(1, "sphere", d_sp=d_sp, surface="rough", seed=0, progress=False,
-                        packing=subparticle_packing(500, seed=0))
+    lib = build_library(
+        1, "sphere", d_sp=d_sp, surface="rough", seed=0, progress=False, packing=subparticle_packing(500, seed=0)
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     lib.save(path)
     return lib
 
 
 def run_case(case: dict, max_steps: int, progress: bool) -> dict:
-    from jamjax.engine.engine import jam
     from jamjax.engine.config import Scene
+    from jamjax.engine.engine import jam
 
     sc = dict(case["scene"], max_steps=max_steps)
     t0 = time.perf_counter()
@@ -136,8 +153,19 @@ def run_case(case: dict, max_steps: int, progress: bool) -> dict:
         lib = library(case["d_sp"])
         res = jam_library(lib, n_grains=case["n"], mu=case["mu"], realizations=case["R"], progress=progress, **sc)
     d = res.to_dict()
-    keep = ("phi_J", "phi_J_mean", "phi_J_std", "steps", "converged", "reason", "wall_s", "us_per_particle_step",
-            "contacts_per_particle", "rebuilds", "reallocations")
+    keep = (
+        "phi_J",
+        "phi_J_mean",
+        "phi_J_std",
+        "steps",
+        "converged",
+        "reason",
+        "wall_s",
+        "us_per_particle_step",
+        "contacts_per_particle",
+        "rebuilds",
+        "reallocations",
+    )
     return {**{k: d[k] for k in keep}, "elapsed_s": time.perf_counter() - t0}
 
 
@@ -158,8 +186,9 @@ def annotate(doc: dict) -> list[dict]:
         ref = reference_of(r, by_key)
         if ref is not None and all(ref["converged"]) and all(r["converged"]) and ref["key"] != r["key"]:
             r["error"] = abs(r["phi_J_mean"] - ref["phi_J_mean"])
-            r["error_sigma"] = math.hypot(r["phi_J_std"] / math.sqrt(len(r["phi_J"])),
-                                          ref["phi_J_std"] / math.sqrt(len(ref["phi_J"])))
+            r["error_sigma"] = math.hypot(
+                r["phi_J_std"] / math.sqrt(len(r["phi_J"])), ref["phi_J_std"] / math.sqrt(len(ref["phi_J"]))
+            )
             r["ref_phi"] = ref["phi_J_mean"]
             r["ref_std"] = ref["phi_J_std"]
             r["steps_vs_ref"] = max(r["steps"]) / max(ref["steps"])  # kernel-, load- and R-independent
@@ -178,23 +207,31 @@ def label_of(rec: dict) -> str:
 
 
 def table(recs: list[dict]) -> str:
-    lines = ["| case | family | mu | N | phi_J (mean ± std) | R | converged | steps (max) | wall (s) | "
-             "load | \\|phi_J − ref\\| (± σ) | steps vs ref | phi_J − Silbert |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| case | family | mu | N | phi_J (mean ± std) | R | converged | steps (max) | wall (s) | "
+        "load | \\|phi_J − ref\\| (± σ) | steps vs ref | phi_J − Silbert |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in recs:
-        err = f"{r['error']:.4f} ± {r['error_sigma']:.4f}" if "error" in r else ("(ref)" if "reference" in r["key"]
-                                                                                else "–")
+        err = (
+            f"{r['error']:.4f} ± {r['error_sigma']:.4f}"
+            if "error" in r
+            else ("(ref)" if "reference" in r["key"] else "–")
+        )
         sp = f"{r['steps_vs_ref']:.2f}×" if "steps_vs_ref" in r else "–"
         fam = r["family"] + (f" d_sp {r['d_sp']:g}" if r["family"] == "grains" else "")
-        silbert = (f"{r['phi_J_mean'] - SILBERT[r['mu']]:+.4f}" if r["family"] == "spheres" and r["mu"] in SILBERT
-                   else "–")
+        silbert = (
+            f"{r['phi_J_mean'] - SILBERT[r['mu']]:+.4f}" if r["family"] == "spheres" and r["mu"] in SILBERT else "–"
+        )
         label = label_of(r)
         phi = f"{r['phi_J_mean']:.4f} ± {r['phi_J_std']:.4f}"
         if not all(r["converged"]):  # never a phi_J as if it had jammed
             phi, silbert = f"**not jammed** (box at {r['phi_J_mean']:.4f} when the budget ran out)", "–"
-        lines.append(f"| {label}{' **(default)**' if is_default(r) else ''} | {fam} | {r['mu']:g} | {r['n']} | {phi} "
-                     f"| {len(r['phi_J'])} | {sum(r['converged'])}/{len(r['converged'])} | {max(r['steps']):,} | "
-                     f"{r['wall_s']:.0f} | {r['machine']['load_avg_1min']:.1f} | {err} | {sp} | {silbert} |")
+        lines.append(
+            f"| {label}{' **(default)**' if is_default(r) else ''} | {fam} | {r['mu']:g} | {r['n']} | {phi} "
+            f"| {len(r['phi_J'])} | {sum(r['converged'])}/{len(r['converged'])} | {max(r['steps']):,} | "
+            f"{r['wall_s']:.0f} | {r['machine']['load_avg_1min']:.1f} | {err} | {sp} | {silbert} |"
+        )
     return "\n".join(lines)
 
 
@@ -216,9 +253,10 @@ def plot(recs: list[dict], path: Path, machine: str) -> None:
     for col, (fam, mu) in enumerate(groups):
         rs = [r for r in recs if r["family"] == fam and r["mu"] == mu and "error" in r]
         ref = next((r for r in recs if r["family"] == fam and r["mu"] == mu and "reference" in r["key"]), None)
-        for row, xof, xlabel in ((0, lambda r: r["wall_s"], "wall time of the case (s)"),
-                                 (1, lambda r: max(r["steps"]) * r["n"],
-                                  "particle-steps per realization (max steps x N)")):
+        for row, xof, xlabel in (
+            (0, lambda r: r["wall_s"], "wall time of the case (s)"),
+            (1, lambda r: max(r["steps"]) * r["n"], "particle-steps per realization (max steps x N)"),
+        ):
             ax = axes[row][col]
             for r in rs:
                 mk, ms, c = "o", 6, "C0"
@@ -236,10 +274,13 @@ def plot(recs: list[dict], path: Path, machine: str) -> None:
             ax.set(xscale="log", xlabel=xlabel, ylabel="|phi_J - phi_J(reference)|", title=f"{fam}, mu = {mu:g}")
             ax.grid(alpha=0.3, which="both")
             ax.xaxis.set_minor_formatter(NullFormatter())
-    fig.suptitle("accuracy vs time: star = default protocol, square = adaptive, dotted = reference's time, "
-                 "dashed = reference's realization std;\nwall times mix the pure-JAX pair law under load and the "
-                 "native kernel (see the table); steps depend on neither"
-                 f"\n{machine}", fontsize=8)
+    fig.suptitle(
+        "accuracy vs time: star = default protocol, square = adaptive, dotted = reference's time, "
+        "dashed = reference's realization std;\nwall times mix the pure-JAX pair law under load and the "
+        "native kernel (see the table); steps depend on neither"
+        f"\n{machine}",
+        fontsize=8,
+    )
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
@@ -259,8 +300,13 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "accuracy_vs_time.json")
     ap.add_argument("--figure", type=Path, default=ROOT / "docs" / "figures" / "accuracy_vs_time.png")
     ap.add_argument("--plot-only", action="store_true")
-    ap.add_argument("--also", type=Path, nargs="+", default=[],
-                    help="more result files of this script (other --n/--realizations) to show in the table and plot")
+    ap.add_argument(
+        "--also",
+        type=Path,
+        nargs="+",
+        default=[],
+        help="more result files of this script (other --n/--realizations) to show in the table and plot",
+    )
     ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True)
     args = ap.parse_args(argv)
     if args.n < 16 or args.realizations < 1:
@@ -296,14 +342,18 @@ def main(argv=None) -> int:
             rec = {**c, **out, "machine": machine_info()}
             doc["records"].append(rec)
             save_results(args.out, doc)
-            print(f"    phi_J {out['phi_J_mean']:.4f} +- {out['phi_J_std']:.4f}  steps {max(out['steps']):,}  "
-                  f"wall {out['wall_s']:.0f} s  converged {sum(out['converged'])}/{len(out['converged'])}", flush=True)
+            print(
+                f"    phi_J {out['phi_J_mean']:.4f} +- {out['phi_J_std']:.4f}  steps {max(out['steps']):,}  "
+                f"wall {out['wall_s']:.0f} s  converged {sum(out['converged'])}/{len(out['converged'])}",
+                flush=True,
+            )
     import json
 
     merged = dict(doc, records=list(doc["records"]))
     for extra in args.also:
-        merged["records"] += [r for r in json.loads(extra.read_text())["records"]
-                              if r["key"] not in {q["key"] for q in merged["records"]}]
+        merged["records"] += [
+            r for r in json.loads(extra.read_text())["records"] if r["key"] not in {q["key"] for q in merged["records"]}
+        ]
     recs = annotate(merged)
     print(table(recs))
     if recs:

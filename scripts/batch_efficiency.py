@@ -43,6 +43,7 @@ Usage::
     nice -n 10 .venv/bin/python scripts/batch_efficiency.py --devices 2   # ~15 min on 2 cores at load 6
     ... --parts batch profile --steps 300 --batches 1 5 10 --reps 10
 """
+
 from __future__ import annotations
 
 import argparse
@@ -79,8 +80,12 @@ def parse_args(argv=None):
     p.add_argument("--devices", type=int, default=None, help="also time B realizations over N devices")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--kernel", choices=("native", "jax"), default="native", help="pair kernel (Engine(kernel=...))")
-    p.add_argument("--out", type=Path, default=None,
-                   help="results (default out/batch_efficiency_native.json; out/batch_efficiency.json with --kernel jax)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="results (default out/batch_efficiency_native.json; out/batch_efficiency.json with --kernel jax)",
+    )
     p.add_argument("--fresh", action="store_true", help="discard stored records")
     p.add_argument("--redo", nargs="+", choices=PARTS, default=[], help="discard the stored records of these parts")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -107,10 +112,22 @@ def parse_args(argv=None):
 
 
 def protocol(a) -> dict:
-    return {"n": a.n, "mu": a.mu, "steps": a.steps, "warmup": a.warmup, "repeats": a.repeats,
-            "batches": sorted(a.batches), "prep_rate": a.prep_rate, "prep_phi": a.prep_phi, "rate": RATE,
-            "reps": a.reps,
-            "jam_n": a.jam_n, "jam_max_steps": a.jam_max_steps, "seed": a.seed, "kernel": a.kernel}
+    return {
+        "n": a.n,
+        "mu": a.mu,
+        "steps": a.steps,
+        "warmup": a.warmup,
+        "repeats": a.repeats,
+        "batches": sorted(a.batches),
+        "prep_rate": a.prep_rate,
+        "prep_phi": a.prep_phi,
+        "rate": RATE,
+        "reps": a.reps,
+        "jam_n": a.jam_n,
+        "jam_max_steps": a.jam_max_steps,
+        "seed": a.seed,
+        "kernel": a.kernel,
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -127,8 +144,16 @@ def timing_scene(a):
 def jam_scene(a):
     from jamjax.engine.config import Scene
 
-    return Scene(n=a.jam_n, mu=0.2, phi_init=0.3, rate=5e-4, ke_per_mass=1e-14, gain=3e-5,
-                 max_steps=a.jam_max_steps, seed=a.seed + 1)
+    return Scene(
+        n=a.jam_n,
+        mu=0.2,
+        phi_init=0.3,
+        rate=5e-4,
+        ke_per_mass=1e-14,
+        gain=3e-5,
+        max_steps=a.jam_max_steps,
+        seed=a.seed + 1,
+    )
 
 
 def compressed_states(a, log) -> dict:
@@ -143,13 +168,12 @@ def compressed_states(a, log) -> dict:
     import numpy as np
     from rich.progress import Progress
 
-    from jamjax.engine.engine import Engine
     from jamjax.engine.config import Scene
+    from jamjax.engine.engine import Engine
 
     B = max(a.batches)
     path = a.out.with_name(a.out.stem + "_states.npz")
-    meta = json.dumps({"n": a.n, "mu": a.mu, "B": B, "prep_rate": a.prep_rate, "prep_phi": a.prep_phi,
-                       "seed": a.seed})
+    meta = json.dumps({"n": a.n, "mu": a.mu, "B": B, "prep_rate": a.prep_rate, "prep_phi": a.prep_phi, "seed": a.seed})
     if path.exists() and not a.fresh:
         z = np.load(path)
         if str(z["meta"]) == meta:
@@ -170,15 +194,25 @@ def compressed_states(a, log) -> dict:
             prog.update(task, completed=float(np.min(phi(st))))
             if k > 100_000:
                 raise RuntimeError(f"compressed states: phi {a.prep_phi} not reached within 100,000 increments")
-    info = {"steps": k, "prep_s": time.perf_counter() - t0, "phi": phi(st).tolist(),
-            "z": [2.0 * int(c) / a.n for c in np.asarray(st.contacts)],
-            "p_over_E": np.mean(np.asarray(st.pressure), axis=1).tolist()}
-    out = {"s": np.asarray(st.dof.s), "v": np.asarray(st.dof.v),
-           "w": np.asarray(st.dof.w) if st.dof.w is not None else np.zeros((B, a.n, 3)), "box": np.asarray(st.box)}
+    info = {
+        "steps": k,
+        "prep_s": time.perf_counter() - t0,
+        "phi": phi(st).tolist(),
+        "z": [2.0 * int(c) / a.n for c in np.asarray(st.contacts)],
+        "p_over_E": np.mean(np.asarray(st.pressure), axis=1).tolist(),
+    }
+    out = {
+        "s": np.asarray(st.dof.s),
+        "v": np.asarray(st.dof.v),
+        "w": np.asarray(st.dof.w) if st.dof.w is not None else np.zeros((B, a.n, 3)),
+        "box": np.asarray(st.box),
+    }
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez(path, meta=meta, info=json.dumps(info), **out)
-    log(f"compressed states: {k} increments, {info['prep_s']:.0f} s, phi {min(info['phi']):.3f}, "
-        f"z {np.mean(info['z']):.2f}, p/E {np.mean(info['p_over_E']):.2e}")
+    log(
+        f"compressed states: {k} increments, {info['prep_s']:.0f} s, phi {min(info['phi']):.3f}, "
+        f"z {np.mean(info['z']):.2f}, p/E {np.mean(info['p_over_E']):.2e}"
+    )
     return out | {"info": info}
 
 
@@ -190,8 +224,11 @@ def full_state(eng, states):
     from jamjax.engine.engine import SphereDof
 
     dt = eng.dtype
-    dof = SphereDof(jnp.asarray(states["s"], dt), jnp.asarray(states["v"], dt),
-                    jnp.asarray(states["w"], dt) if eng.model.rotation else None)
+    dof = SphereDof(
+        jnp.asarray(states["s"], dt),
+        jnp.asarray(states["v"], dt),
+        jnp.asarray(states["w"], dt) if eng.model.rotation else None,
+    )
     return eng.init(len(states["box"]), dof_batch=dof, box_batch=np.asarray(states["box"]))
 
 
@@ -244,16 +281,24 @@ class Chunk:
         B = self.st.box.shape[0]
         wall = min(self.walls)
         i = self.walls.index(wall)
-        return {"B": B, "steps": self.a.steps, "wall_s": wall, "walls_s": self.walls,
-                "warmup_incl_compile_s": self.compile_s, "rebuilds": self.rebuilds[i], "rebuilds_all": self.rebuilds,
-                "loads_1min": self.loads, "neighbor_capacity": int(self.st.nbrs.idx.shape[-1]),
-                "us_per_particle_step": 1e6 * wall / (self.a.steps * self.eng.model.n_contact * B)}
+        return {
+            "B": B,
+            "steps": self.a.steps,
+            "wall_s": wall,
+            "walls_s": self.walls,
+            "warmup_incl_compile_s": self.compile_s,
+            "rebuilds": self.rebuilds[i],
+            "rebuilds_all": self.rebuilds,
+            "loads_1min": self.loads,
+            "neighbor_capacity": int(self.st.nbrs.idx.shape[-1]),
+            "us_per_particle_step": 1e6 * wall / (self.a.steps * self.eng.model.n_contact * B),
+        }
 
 
 def timed_rounds(a, rec, cases: dict, extra: dict) -> None:
     """``repeats`` interleaved rounds over ``cases`` ({key: Chunk}); records written after each round."""
     for _ in range(a.repeats):
-        for key, c in cases.items():
+        for c in cases.values():
             c.timed()
         for key, c in cases.items():
             rec.add(key, {**extra[key], **c.record()})
@@ -285,16 +330,25 @@ class Recorder:
     def add(self, key: str, rec: dict) -> None:
         from jamjax.workflows.provenance import save_results
 
-        rec = {"key": key, **rec, "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-               "load_avg_1min": os.getloadavg()[0], "machine": self.machine}
+        rec = {
+            "key": key,
+            **rec,
+            "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "load_avg_1min": os.getloadavg()[0],
+            "machine": self.machine,
+        }
         self.doc["records"] = [r for r in self.doc["records"] if r.get("key") != key] + [rec]
         save_results(self.a.out, self.doc)
 
 
 def redo_parts(parts) -> set:
     """The record ``part`` names that ``--redo`` discards."""
-    names = {"batch": ("batch", "serial", "states"), "jam": ("jam_batch", "jam_serial"), "profile": ("profile",),
-             "devices": ("devices",)}
+    names = {
+        "batch": ("batch", "serial", "states"),
+        "jam": ("jam_batch", "jam_serial"),
+        "profile": ("profile",),
+        "devices": ("devices",),
+    }
     return {x for p in parts for x in names[p]}
 
 
@@ -316,8 +370,10 @@ def part_batch(a, rec, states):
     timed_rounds(a, rec, cases, extra)
     for key in cases:
         r = rec.get(key)
-        rec.log(f"{key}: {r['wall_s']:.2f} s, {r['us_per_particle_step']:.3f} us/particle-step per realization, "
-                f"{r['rebuilds']} rebuilds (compile+warm-up {r['warmup_incl_compile_s']:.1f} s)")
+        rec.log(
+            f"{key}: {r['wall_s']:.2f} s, {r['us_per_particle_step']:.3f} us/particle-step per realization, "
+            f"{r['rebuilds']} rebuilds (compile+warm-up {r['warmup_incl_compile_s']:.1f} s)"
+        )
 
 
 def part_jam(a, rec):
@@ -338,8 +394,18 @@ def part_jam(a, rec):
         dof = jax.tree_util.tree_map(lambda x: x[None], eng.model.init_dof(pos))
         res, _ = eng.run(state=eng.init(1, dof_batch=dof, box_batch=L[None]))
         wall = time.perf_counter() - t0
-        rec.add(key, {"part": "jam_serial", "realization": b, "wall_s": wall, "steps": res.steps[0],
-                      "phi_J": res.phi_J[0], "converged": res.converged[0], "rebuilds": res.rebuilds})
+        rec.add(
+            key,
+            {
+                "part": "jam_serial",
+                "realization": b,
+                "wall_s": wall,
+                "steps": res.steps[0],
+                "phi_J": res.phi_J[0],
+                "converged": res.converged[0],
+                "rebuilds": res.rebuilds,
+            },
+        )
         rec.log(f"jam serial realization {b}: {wall:.1f} s, {res.steps[0]} steps, phi_J {res.phi_J[0]:.5f}")
     for B in sorted(set(a.batches)):
         key = f"jam/batch/B={B}"
@@ -348,18 +414,29 @@ def part_jam(a, rec):
         t0 = time.perf_counter()
         res, _ = Engine(sc, devices=1, kernel=a.kernel).run(B)
         wall = time.perf_counter() - t0
-        rec.add(key, {"part": "jam_batch", "B": B, "wall_s": wall, "steps": res.steps, "phi_J": res.phi_J,
-                      "converged": res.converged, "rebuilds": res.rebuilds})
+        rec.add(
+            key,
+            {
+                "part": "jam_batch",
+                "B": B,
+                "wall_s": wall,
+                "steps": res.steps,
+                "phi_J": res.phi_J,
+                "converged": res.converged,
+                "rebuilds": res.rebuilds,
+            },
+        )
         rec.log(f"jam batched B={B}: {wall:.1f} s, steps max {max(res.steps)}, {res.rebuilds} rebuilds")
 
 
 def part_profile(a, rec, states):
-    import jax
-    import jax.numpy as jnp
     from functools import partial
 
-    from jamjax.engine.engine import Engine
+    import jax
+    import jax.numpy as jnp
+
     from jamjax.engine.contact import remap_history
+    from jamjax.engine.engine import Engine
 
     eng = Engine(timing_scene(a), devices=1, kernel=a.kernel)
     m, dt = eng.model, eng.dt
@@ -386,14 +463,27 @@ def part_profile(a, rec, states):
         return vm(partial(remap_history, n=m.n_contact))(old_idx, hist, new_idx)
 
     def forces(dof, box, idx, hist):
-        return vm(lambda d, b, i, h: eng.pair_forces(eng.displacement, d.s, d.v, d.w, b, i, h, m.radius, m.body_mass,
-                                                     eng.law, eng.dt, eng.friction)[:3])(dof, box, idx, hist)
+        return vm(
+            lambda d, b, i, h: eng.pair_forces(
+                eng.displacement, d.s, d.v, d.w, b, i, h, m.radius, m.body_mass, eng.law, eng.dt, eng.friction
+            )[:3]
+        )(dof, box, idx, hist)
 
     def measure(dof, box, idx, hist):
         return vm(eng._measure)(dof, box, idx, hist)
 
-    jit = {k: jax.jit(f) for k, f in dict(integrate_1=integrate_1, integrate_2=integrate_2, check=check,
-                                         update=update, remap=remap, forces=forces, measure=measure).items()}
+    jit = {
+        k: jax.jit(f)
+        for k, f in dict(
+            integrate_1=integrate_1,
+            integrate_2=integrate_2,
+            check=check,
+            update=update,
+            remap=remap,
+            forces=forces,
+            measure=measure,
+        ).items()
+    }
     step = jax.jit(lambda st: eng._step(jnp.asarray(1, jnp.int32), st))  # k = 1: not a pressure-read step
     floor = jax.jit(lambda st: jnp.sum(st.ke))
     for B in sorted(set(a.profile_batches)):
@@ -409,15 +499,17 @@ def part_profile(a, rec, states):
         keeps = int(step(fresh).rebuilds) == int(fresh.rebuilds)
         if not (keeps and int(step(stale).rebuilds) == int(stale.rebuilds) + 1):
             raise RuntimeError("profile: the prepared states do not (not) rebuild as intended")
-        calls = {"dispatch_floor": (floor, (st,)),
-                 "integrate_1": (jit["integrate_1"], (st,)),
-                 "rebuild_check": (jit["check"], (s_c, st.s_ref, box, st.box_ref)),
-                 "neighbor_update": (jit["update"], (s_c, box, st.nbrs)),
-                 "contact_forces": (jit["forces"], (dof, box, new.idx, st.hist)),
-                 "measure": (jit["measure"], (dof, box, new.idx, st.hist)),
-                 "integrate_2": (jit["integrate_2"], (dof, st.force)),
-                 "step_no_rebuild": (step, (fresh,)),
-                 "step_with_rebuild": (step, (stale,))}
+        calls = {
+            "dispatch_floor": (floor, (st,)),
+            "integrate_1": (jit["integrate_1"], (st,)),
+            "rebuild_check": (jit["check"], (s_c, st.s_ref, box, st.box_ref)),
+            "neighbor_update": (jit["update"], (s_c, box, st.nbrs)),
+            "contact_forces": (jit["forces"], (dof, box, new.idx, st.hist)),
+            "measure": (jit["measure"], (dof, box, new.idx, st.hist)),
+            "integrate_2": (jit["integrate_2"], (dof, st.force)),
+            "step_no_rebuild": (step, (fresh,)),
+            "step_with_rebuild": (step, (stale,)),
+        }
         if st.hist is not None:
             calls["history_remap"] = (jit["remap"], (st.nbrs.idx, st.hist, new.idx))
         ts = {name: [] for name in calls}
@@ -432,18 +524,29 @@ def part_profile(a, rec, states):
         t.setdefault("history_remap", 0.0)
         chunk = rec.get(f"batch/B={B}")
         rebuild_rate = sum(chunk["rebuilds_all"]) / (chunk["steps"] * len(chunk["rebuilds_all"])) if chunk else None
-        rec.add(key, {"part": "profile", "B": B, "n": a.n, "seconds_per_call": t, "rebuild_rate": rebuild_rate,
-                      "chunk_us_per_step": 1e6 * chunk["wall_s"] / chunk["steps"] if chunk else None})
-        rec.log(f"profile B={B}: step {1e6 * t['step_no_rebuild']:.0f} us without rebuild, "
-                f"{1e6 * t['step_with_rebuild']:.0f} us with")
+        rec.add(
+            key,
+            {
+                "part": "profile",
+                "B": B,
+                "n": a.n,
+                "seconds_per_call": t,
+                "rebuild_rate": rebuild_rate,
+                "chunk_us_per_step": 1e6 * chunk["wall_s"] / chunk["steps"] if chunk else None,
+            },
+        )
+        rec.log(
+            f"profile B={B}: step {1e6 * t['step_no_rebuild']:.0f} us without rebuild, "
+            f"{1e6 * t['step_with_rebuild']:.0f} us with"
+        )
 
 
 def part_devices(a, rec, states):
     import jax
     import numpy as np
 
-    from jamjax.engine.engine import Engine
     from jamjax.engine.devices import BatchPlacement, spread
+    from jamjax.engine.engine import Engine
 
     N = a.devices
     eng = Engine(timing_scene(a), devices=1, kernel=a.kernel)
@@ -461,9 +564,13 @@ def part_devices(a, rec, states):
                 if spread(st) != d:
                     raise RuntimeError(f"the state spans {spread(st)} devices, not {d}")
             cases[key] = Chunk(a, eng, st)
-            extra[key] = {"part": "devices", "forced_host_devices": N, "used_devices": d,
-                          "placement": place.describe(B) if d > 1 else {"devices": 1, "sharded": False},
-                          "visible_devices": [str(x) for x in jax.devices()]}
+            extra[key] = {
+                "part": "devices",
+                "forced_host_devices": N,
+                "used_devices": d,
+                "placement": place.describe(B) if d > 1 else {"devices": 1, "sharded": False},
+                "visible_devices": [str(x) for x in jax.devices()],
+            }
         timed_rounds(a, rec, cases, extra)
         ends = {d: np.asarray(cases[k].st.dof.s) for d, k in keys.items()}
         r = rec.get(keys[N])
@@ -472,8 +579,10 @@ def part_devices(a, rec, states):
         rec.add(keys[N], {k: v for k, v in r.items() if k not in ("key", "date", "load_avg_1min", "machine")})
         for d, k in keys.items():
             r = rec.get(k)
-            rec.log(f"B={B} on {d} device(s): {r['wall_s']:.2f} s, {r['us_per_particle_step']:.3f} us/particle-step "
-                    f"per realization (compile+warm-up {r['warmup_incl_compile_s']:.1f} s)")
+            rec.log(
+                f"B={B} on {d} device(s): {r['wall_s']:.2f} s, {r['us_per_particle_step']:.3f} us/particle-step "
+                f"per realization (compile+warm-up {r['warmup_incl_compile_s']:.1f} s)"
+            )
 
 
 def run_devices(a, rec, log):
@@ -486,14 +595,47 @@ def run_devices(a, rec, log):
         part_devices(a, rec, compressed_states(a, log))
         return
     if jax.default_backend() != "cpu":
-        raise SystemExit(f"--devices {a.devices}: only {jax.local_device_count()} {jax.default_backend()} "
-                         "device(s) here, and host devices can be forced on CPU only")
-    argv = [sys.executable, str(Path(__file__).resolve()), "--child", "--parts", "devices",
-            "--devices", str(a.devices), "--n", str(a.n), "--mu", repr(a.mu), "--steps", str(a.steps),
-            "--warmup", str(a.warmup), "--repeats", str(a.repeats), "--prep-rate", repr(a.prep_rate),
-            "--prep-phi", repr(a.prep_phi), "--reps", str(a.reps), "--jam-n", str(a.jam_n),
-            "--jam-max-steps", str(a.jam_max_steps), "--seed", str(a.seed), "--out", str(a.out), "--kernel", a.kernel,
-            "--batches", *map(str, a.batches)]
+        raise SystemExit(
+            f"--devices {a.devices}: only {jax.local_device_count()} {jax.default_backend()} "
+            "device(s) here, and host devices can be forced on CPU only"
+        )
+    argv = [
+        sys.executable,
+        str(Path(__file__).resolve()),
+        "--child",
+        "--parts",
+        "devices",
+        "--devices",
+        str(a.devices),
+        "--n",
+        str(a.n),
+        "--mu",
+        repr(a.mu),
+        "--steps",
+        str(a.steps),
+        "--warmup",
+        str(a.warmup),
+        "--repeats",
+        str(a.repeats),
+        "--prep-rate",
+        repr(a.prep_rate),
+        "--prep-phi",
+        repr(a.prep_phi),
+        "--reps",
+        str(a.reps),
+        "--jam-n",
+        str(a.jam_n),
+        "--jam-max-steps",
+        str(a.jam_max_steps),
+        "--seed",
+        str(a.seed),
+        "--out",
+        str(a.out),
+        "--kernel",
+        a.kernel,
+        "--batches",
+        *map(str, a.batches),
+    ]
     log(f"part devices: child process with {a.devices} forced CPU host devices")
     env = forced_host_env(a.devices)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
@@ -511,45 +653,69 @@ def tables(doc: dict) -> str:
     lines = []
     ms = doc.get("machines") or [{}]
     m = ms[-1]
-    lines.append(f"{m.get('date', '?')[:10]}, {m.get('cpu_model', '?')}, {m.get('cores', '?')} cores, "
-                 f"jax {m.get('jax_version', '?')} ({m.get('jax_backend', '?')}); n={pr['n']}, mu={pr['mu']}, "
-                 f"{pr['steps']} timed increments (fastest of {pr['repeats']}), 1-min load at start "
-                 f"{m.get('load_avg_1min', float('nan')):.1f}")
+    lines.append(
+        f"{m.get('date', '?')[:10]}, {m.get('cpu_model', '?')}, {m.get('cores', '?')} cores, "
+        f"jax {m.get('jax_version', '?')} ({m.get('jax_backend', '?')}); n={pr['n']}, mu={pr['mu']}, "
+        f"{pr['steps']} timed increments (fastest of {pr['repeats']}), 1-min load at start "
+        f"{m.get('load_avg_1min', float('nan')):.1f}"
+    )
     serial = sorted((r for r in R.values() if r.get("part") == "serial"), key=lambda r: r["realization"])
     batch = sorted((r for r in R.values() if r.get("part") == "batch"), key=lambda r: r["B"])
     if batch:
         sti = R.get("states", {})
-        desc = (f"phi {min(sti['phi']):.3f}, z {sum(sti['z']) / len(sti['z']):.2f}, p/E "
-                f"{sum(sti['p_over_E']) / len(sti['p_over_E']):.1e}" if sti else "")
-        lines += ["", f"**Fixed increments, compressed states ({desc})** (µs per particle-step per realization; the "
-                      "compile is not in the walls)", "",
-                  "| B | batched wall (s) | batched µs | serial wall, sum of B runs (s) | serial µs | speedup "
-                  "(serial / batched) | rebuilds batched / serial (sum) | load |",
-                  "|---|---|---|---|---|---|---|---|"]
+        desc = (
+            f"phi {min(sti['phi']):.3f}, z {sum(sti['z']) / len(sti['z']):.2f}, p/E "
+            f"{sum(sti['p_over_E']) / len(sti['p_over_E']):.1e}"
+            if sti
+            else ""
+        )
+        lines += [
+            "",
+            f"**Fixed increments, compressed states ({desc})** (µs per particle-step per realization; the "
+            "compile is not in the walls)",
+            "",
+            "| B | batched wall (s) | batched µs | serial wall, sum of B runs (s) | serial µs | speedup "
+            "(serial / batched) | rebuilds batched / serial (sum) | load |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         for r in batch:
             B = r["B"]
             ser = serial[:B] if len(serial) >= B else None
             if ser:
                 sw = sum(s["wall_s"] for s in ser)
                 sus = 1e6 * sw / (r["steps"] * pr["n"] * B)
-                lines.append(f"| {B} | {r['wall_s']:.2f} | {r['us_per_particle_step']:.3f} | {sw:.2f} | {sus:.3f} | "
-                             f"{sw / r['wall_s']:.2f} | {r['rebuilds']} / {sum(s['rebuilds'] for s in ser)} | "
-                             f"{r['load_avg_1min']:.1f} |")
+                lines.append(
+                    f"| {B} | {r['wall_s']:.2f} | {r['us_per_particle_step']:.3f} | {sw:.2f} | {sus:.3f} | "
+                    f"{sw / r['wall_s']:.2f} | {r['rebuilds']} / {sum(s['rebuilds'] for s in ser)} | "
+                    f"{r['load_avg_1min']:.1f} |"
+                )
             else:
-                lines.append(f"| {B} | {r['wall_s']:.2f} | {r['us_per_particle_step']:.3f} | — | — | — | "
-                             f"{r['rebuilds']} / — | {r['load_avg_1min']:.1f} |")
+                lines.append(
+                    f"| {B} | {r['wall_s']:.2f} | {r['us_per_particle_step']:.3f} | — | — | — | "
+                    f"{r['rebuilds']} / — | {r['load_avg_1min']:.1f} |"
+                )
         comp = ", ".join(f"B={r['B']}: {r['warmup_incl_compile_s']:.1f} s" for r in batch)
         lines += ["", f"Compile + {pr['warmup']} warm-up increments: {comp}."]
     js = sorted((r for r in R.values() if r.get("part") == "jam_serial"), key=lambda r: r["realization"])
     jb = sorted((r for r in R.values() if r.get("part") == "jam_batch"), key=lambda r: r["B"])
     if js:
-        lines += ["", f"**Full jam, n={pr['jam_n']}, mu=0.2** (compile included; serial = a fresh Engine per "
-                      "realization)", "",
-                  "| B | batched wall (s) | serial wall, sum (s) | speedup | steps batched (max) | steps serial "
-                  "(max) | max abs. phi_J difference | all jammed |",
-                  "|---|---|---|---|---|---|---|---|"]
-        rows = [{"B": 1, "wall_s": js[0]["wall_s"], "steps": [js[0]["steps"]], "phi_J": [js[0]["phi_J"]],
-                 "converged": [js[0]["converged"]]}] + jb
+        lines += [
+            "",
+            f"**Full jam, n={pr['jam_n']}, mu=0.2** (compile included; serial = a fresh Engine per realization)",
+            "",
+            "| B | batched wall (s) | serial wall, sum (s) | speedup | steps batched (max) | steps serial "
+            "(max) | max abs. phi_J difference | all jammed |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        rows = [
+            {
+                "B": 1,
+                "wall_s": js[0]["wall_s"],
+                "steps": [js[0]["steps"]],
+                "phi_J": [js[0]["phi_J"]],
+                "converged": [js[0]["converged"]],
+            }
+        ] + jb
         for r in rows:
             B = r["B"]
             if len(js) < B:
@@ -558,59 +724,77 @@ def tables(doc: dict) -> str:
             sw = sum(s["wall_s"] for s in ser)
             dphi = max(abs(p - s["phi_J"]) for p, s in zip(r["phi_J"], ser))
             ok = all(r["converged"]) and all(s["converged"] for s in ser)
-            lines.append(f"| {B} | {r['wall_s']:.1f} | {sw:.1f} | {sw / r['wall_s']:.2f} | {max(r['steps']):,} | "
-                         f"{max(s['steps'] for s in ser):,} | {dphi:.1e} | {ok} |")
+            lines.append(
+                f"| {B} | {r['wall_s']:.1f} | {sw:.1f} | {sw / r['wall_s']:.2f} | {max(r['steps']):,} | "
+                f"{max(s['steps'] for s in ser):,} | {dphi:.1e} | {ok} |"
+            )
     prof = sorted((r for r in R.values() if r.get("part") == "profile"), key=lambda r: r["B"])
     for r in prof:
         t = r["seconds_per_call"]
         f = r["rebuild_rate"]
         floor = t["dispatch_floor"]
-        net = lambda k: max(0.0, t[k] - floor)  # noqa: E731
-        rows = [("integration (half kicks, drift, contact positions, KE)", net("integrate_1") + net("integrate_2"), 1),
-                ("rebuild test", net("rebuild_check"), 1),
-                ("neighbour-list update", net("neighbor_update"), f),
-                ("history remap", net("history_remap"), f),
-                ("contact_forces", net("contact_forces"), 1),
-                ("rest of the measurement (drag, virial, pressure)",
-                 max(0.0, net("measure") - net("contact_forces")), 1)]
+        net = lambda k: max(0.0, t[k] - floor)  # noqa: E731, B023  (used within this iteration)
+        rows = [
+            ("integration (half kicks, drift, contact positions, KE)", net("integrate_1") + net("integrate_2"), 1),
+            ("rebuild test", net("rebuild_check"), 1),
+            ("neighbour-list update", net("neighbor_update"), f),
+            ("history remap", net("history_remap"), f),
+            ("contact_forces", net("contact_forces"), 1),
+            ("rest of the measurement (drag, virial, pressure)", max(0.0, net("measure") - net("contact_forces")), 1),
+        ]
         pieces = net("integrate_1") + net("integrate_2") + net("rebuild_check") + net("measure")
         rows.append(("remainder: whole step alone − pieces above", net("step_no_rebuild") - pieces, 1))
         step = net("step_no_rebuild") + (f or 0.0) * (t["step_with_rebuild"] - t["step_no_rebuild"])
         B = r["B"]
-        lines += ["", f"**One step, B={B}, n={r['n']}** (separately jitted pieces, median of {pr['reps']} calls, "
-                      f"dispatch floor {1e6 * floor:.0f} µs subtracted; rebuild rate "
-                      f"{f if f is not None else float('nan'):.3f} per step)", "",
-                  "| piece | µs per call | calls per step | µs per step | share |", "|---|---|---|---|---|"]
+        lines += [
+            "",
+            f"**One step, B={B}, n={r['n']}** (separately jitted pieces, median of {pr['reps']} calls, "
+            f"dispatch floor {1e6 * floor:.0f} µs subtracted; rebuild rate "
+            f"{f if f is not None else float('nan'):.3f} per step)",
+            "",
+            "| piece | µs per call | calls per step | µs per step | share |",
+            "|---|---|---|---|---|",
+        ]
         for name, sec, calls in rows:
             c = calls if calls is not None else float("nan")
             lines.append(f"| {name} | {1e6 * sec:.0f} | {c:.3f} | {1e6 * sec * c:.0f} | {100 * sec * c / step:.0f} % |")
-        lines.append(f"| whole step without rebuild / with rebuild | {1e6 * t['step_no_rebuild']:.0f} / "
-                     f"{1e6 * t['step_with_rebuild']:.0f} | | | |")
+        lines.append(
+            f"| whole step without rebuild / with rebuild | {1e6 * t['step_no_rebuild']:.0f} / "
+            f"{1e6 * t['step_with_rebuild']:.0f} | | | |"
+        )
         if r.get("chunk_us_per_step"):
             lines.append(f"| step in the compiled chunk (part batch) | | | {r['chunk_us_per_step']:.0f} | |")
-    dv = sorted((r for r in R.values() if r.get("part") == "devices"),
-                key=lambda r: (r["forced_host_devices"], r["B"], r["used_devices"]))
+    dv = sorted(
+        (r for r in R.values() if r.get("part") == "devices"),
+        key=lambda r: (r["forced_host_devices"], r["B"], r["used_devices"]),
+    )
     if dv:
-        lines += ["", "**Realizations spread over devices** (forced CPU host devices on the same cores)", "",
-                  "| B | devices | realizations per device | wall (s) | µs per particle-step per realization | "
-                  "speedup vs 1 device | max abs. position difference vs 1 device | compile + warm-up (s) |",
-                  "|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "**Realizations spread over devices** (forced CPU host devices on the same cores)",
+            "",
+            "| B | devices | realizations per device | wall (s) | µs per particle-step per realization | "
+            "speedup vs 1 device | max abs. position difference vs 1 device | compile + warm-up (s) |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         one = {(r["forced_host_devices"], r["B"]): r["wall_s"] for r in dv if r["used_devices"] == 1}
         for r in dv:
             base = one.get((r["forced_host_devices"], r["B"]))
             ds = r.get("max_abs_ds_vs_1_device")
-            lines.append(f"| {r['B']} | {r['used_devices']} | {r['B'] // r['used_devices']} | {r['wall_s']:.2f} | "
-                         f"{r['us_per_particle_step']:.3f} | {base / r['wall_s']:.2f} | "
-                         f"{'—' if ds is None else f'{ds:.1e}'} | {r['warmup_incl_compile_s']:.1f} |")
+            lines.append(
+                f"| {r['B']} | {r['used_devices']} | {r['B'] // r['used_devices']} | {r['wall_s']:.2f} | "
+                f"{r['us_per_particle_step']:.3f} | {base / r['wall_s']:.2f} | "
+                f"{'—' if ds is None else f'{ds:.1e}'} | {r['warmup_incl_compile_s']:.1f} |"
+            )
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     a = parse_args(argv)
     import jax  # noqa: F401  (jamjax enables float64 at import)
+    from rich.console import Console
 
     import jamjax  # noqa: F401
-    from rich.console import Console
 
     console = Console(stderr=True, width=140)
     log = lambda msg: console.log(msg)  # noqa: E731

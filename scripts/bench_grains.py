@@ -39,16 +39,12 @@ Usage::
     nice -n 10 .venv/bin/python scripts/bench_grains.py --preset quick
     .venv/bin/python scripts/bench_grains.py --preset paper --d-sp 0.2 --mu 0.2
 """
+
 from __future__ import annotations
 
 import argparse
 import csv
-import datetime as _dt
-import json
 import math
-import os
-import platform
-import subprocess
 import sys
 from pathlib import Path
 
@@ -59,19 +55,20 @@ MUS = (0.0, 0.2)
 COMPILE_S = 30.0  # compile + setup seen on this machine for one case (2026-12-13); used by the estimate
 
 
-from jamjax.workflows.provenance import load_results as load, machine_info, save_results as save  # noqa: E402
+from jamjax.workflows.provenance import load_results as load
+from jamjax.workflows.provenance import machine_info
+from jamjax.workflows.provenance import save_results as save
 
 
 def presets() -> dict:
     from jamjax.engine.units import ReducedUnits
 
     return {
-        "paper": dict(n_grains=50, phi_init=0.1, rate=1e-6, ke_per_mass=ReducedUnits().paper_ke_per_mass(),
-                      realizations=5),
+        "paper": dict(
+            n_grains=50, phi_init=0.1, rate=1e-6, ke_per_mass=ReducedUnits().paper_ke_per_mass(), realizations=5
+        ),
         "quick": dict(n_grains=50, phi_init=0.1, rate=1e-4, ke_per_mass=1e-18, realizations=2, max_steps=300_000),
     }
-
-
 
 
 def paper_values(path: Path = PAPER_CSV) -> dict:
@@ -84,7 +81,10 @@ def paper_values(path: Path = PAPER_CSV) -> dict:
             if row["source"] == "this_work" and row["grain_type"] == "regular_rough":
                 std = float(row["phi_j_std"]) if row["phi_j_std"] else None
                 out[(round(float(row["d_sp"]), 3), round(float(row["mu"]), 3))] = (
-                    float(row["phi_j"]), std, int(row["n_realizations"]))
+                    float(row["phi_j"]),
+                    std,
+                    int(row["n_realizations"]),
+                )
     return out
 
 
@@ -97,21 +97,31 @@ def _library_arg(text: str) -> tuple[float, Path]:
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--preset", choices=("paper", "quick"), default="quick")
     p.add_argument("--d-sp", type=float, nargs="+", default=list(D_SPS), help="subparticle sizes (default 0.2 0.1)")
     p.add_argument("--mu", type=float, nargs="+", default=list(MUS), help="friction values (default 0 0.2)")
-    p.add_argument("--library", type=_library_arg, action="append", default=[],
-                   help="D_SP=PATH, a library for that d_sp (default out/lib_rough_<d_sp>.npz)")
+    p.add_argument(
+        "--library",
+        type=_library_arg,
+        action="append",
+        default=[],
+        help="D_SP=PATH, a library for that d_sp (default out/lib_rough_<d_sp>.npz)",
+    )
     p.add_argument("--grains", "-G", type=int, default=None, help="grains per packing (preset: 50)")
     p.add_argument("--realizations", "-R", type=int, default=None, help="realizations per case (preset default)")
     p.add_argument("--phi-init", type=float, default=None)
     p.add_argument("--rate", type=float, default=None, help="strain per increment")
     p.add_argument("--ke-per-mass", type=float, default=None, help="KE stop (reduced)")
     p.add_argument("--max-steps", type=int, default=None, help="step budget per jam")
-    p.add_argument("--max-estimate-min", type=float, default=12.0,
-                   help="skip a case whose estimated time exceeds this many minutes (default 12; inf = never)")
+    p.add_argument(
+        "--max-estimate-min",
+        type=float,
+        default=12.0,
+        help="skip a case whose estimated time exceeds this many minutes (default 12; inf = never)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     p.add_argument("--out", type=Path, default=ROOT / "out" / "bench_grains.json")
@@ -139,8 +149,14 @@ def parse_args(argv=None) -> argparse.Namespace:
 def protocol(a: argparse.Namespace) -> dict:
     """The jam parameters shared by every case (the preset with CLI overrides)."""
     pr = dict(presets()[a.preset])
-    for key, arg in (("n_grains", "grains"), ("realizations", "realizations"), ("phi_init", "phi_init"),
-                     ("rate", "rate"), ("ke_per_mass", "ke_per_mass"), ("max_steps", "max_steps")):
+    for key, arg in (
+        ("n_grains", "grains"),
+        ("realizations", "realizations"),
+        ("phi_init", "phi_init"),
+        ("rate", "rate"),
+        ("ke_per_mass", "ke_per_mass"),
+        ("max_steps", "max_steps"),
+    ):
         v = getattr(a, arg)
         if v is not None:
             pr[key] = v
@@ -153,10 +169,6 @@ def library_path(a: argparse.Namespace, d_sp: float) -> Path:
         if abs(d - d_sp) < 1e-9:
             return path
     return ROOT / "out" / f"lib_rough_{d_sp:g}.npz"
-
-
-
-
 
 
 def _key(d_sp: float, mu: float) -> tuple:
@@ -188,8 +200,14 @@ def estimate(d_sp: float, mu: float, lib: Path, proto: dict, done: list) -> dict
     steps = max(max(r["steps"]) for r in same_mu)
     R, G = proto["realizations"], proto["n_grains"]
     s = COMPILE_S + cost * 1e-6 * steps * R * G * n_exp
-    return {"estimate_s": s, "us_per_exposed_step": cost, "steps": steps, "exposed_per_grain": n_exp,
-            "subparticles_per_grain": n, "library_for_estimate": used}
+    return {
+        "estimate_s": s,
+        "us_per_exposed_step": cost,
+        "steps": steps,
+        "exposed_per_grain": n_exp,
+        "subparticles_per_grain": n,
+        "library_for_estimate": used,
+    }
 
 
 def run_one(d_sp: float, mu: float, lib: Path, proto: dict, progress: bool) -> dict:
@@ -202,12 +220,35 @@ def run_one(d_sp: float, mu: float, lib: Path, proto: dict, progress: bool) -> d
     n_exp = [int(e) for e in res["exposed_subparticles"]]
     # every realization advances until the last one stops (vmapped), so the work is max(steps) x R
     work = max(steps) * sum(n_exp)
-    keep = ("phi_J", "phi_J_mean", "phi_J_std", "steps", "wall_s", "converged", "reason", "contacts_per_particle",
-            "pressure_over_E", "ke_per_mass", "rebuilds", "reallocations", "us_per_particle_step", "steps_per_s",
-            "realizations", "subparticles", "exposed_subparticles", "contact_slots", "phi_G", "grains")
-    rec = {"d_sp": d_sp, "mu": mu, "status": "done", "library": str(lib.relative_to(ROOT)
-                                                                    if lib.is_relative_to(ROOT) else lib),
-           **{k: res[k] for k in keep if k in res}}
+    keep = (
+        "phi_J",
+        "phi_J_mean",
+        "phi_J_std",
+        "steps",
+        "wall_s",
+        "converged",
+        "reason",
+        "contacts_per_particle",
+        "pressure_over_E",
+        "ke_per_mass",
+        "rebuilds",
+        "reallocations",
+        "us_per_particle_step",
+        "steps_per_s",
+        "realizations",
+        "subparticles",
+        "exposed_subparticles",
+        "contact_slots",
+        "phi_G",
+        "grains",
+    )
+    rec = {
+        "d_sp": d_sp,
+        "mu": mu,
+        "status": "done",
+        "library": str(lib.relative_to(ROOT) if lib.is_relative_to(ROOT) else lib),
+        **{k: res[k] for k in keep if k in res},
+    }
     rec["us_per_exposed_step"] = 1e6 * res["wall_s"] / work  # compile included
     rec["dt"] = res["scene"].get("dt")
     rec["machine"] = machine_info()
@@ -226,22 +267,28 @@ def _fmt_phi(r: dict) -> str:
 
 
 def table(records: list, paper: dict) -> str:
-    rows = ["| d_sp | mu | subparticles (exposed) per grain | R | jammed | steps (max) | wall (s) | "
-            "µs / step / exposed sp | phi_J jamjax | phi_J paper (Table 3, R=5) |",
-            "|---|---|---|---|---|---|---|---|---|---|"]
+    rows = [
+        "| d_sp | mu | subparticles (exposed) per grain | R | jammed | steps (max) | wall (s) | "
+        "µs / step / exposed sp | phi_J jamjax | phi_J paper (Table 3, R=5) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in sorted(records, key=lambda r: (-r["d_sp"], r["mu"])):
         ref = paper.get((round(r["d_sp"], 3), round(r["mu"], 3)))
         ref_s = f"{ref[0]:.3f} ± {ref[1]:.3f}" if ref and ref[1] is not None else (f"{ref[0]:.3f}" if ref else "—")
         if r["status"] == "skipped":
             e = r["estimate"]
-            rows.append(f"| {r['d_sp']:g} | {r['mu']:g} | {e['subparticles_per_grain']} ({e['exposed_per_grain']}) | "
-                        f"— | not run | ≈{e['steps']:,} (est.) | ≈{e['estimate_s']:.0f} (est.) | "
-                        f"≈{e['us_per_exposed_step']:.2f} (est.) | skipped: estimate > limit | {ref_s} |")
+            rows.append(
+                f"| {r['d_sp']:g} | {r['mu']:g} | {e['subparticles_per_grain']} ({e['exposed_per_grain']}) | "
+                f"— | not run | ≈{e['steps']:,} (est.) | ≈{e['estimate_s']:.0f} (est.) | "
+                f"≈{e['us_per_exposed_step']:.2f} (est.) | skipped: estimate > limit | {ref_s} |"
+            )
             continue
         G = r["grains"]
-        rows.append(f"| {r['d_sp']:g} | {r['mu']:g} | {r['subparticles'][0] // G} ({r['exposed_subparticles'][0] // G}) | "
-                    f"{r['realizations']} | {sum(r['converged'])}/{len(r['converged'])} | {max(r['steps']):,} | "
-                    f"{r['wall_s']:.0f} | {r['us_per_exposed_step']:.3f} | {_fmt_phi(r)} | {ref_s} |")
+        rows.append(
+            f"| {r['d_sp']:g} | {r['mu']:g} | {r['subparticles'][0] // G} ({r['exposed_subparticles'][0] // G}) | "
+            f"{r['realizations']} | {sum(r['converged'])}/{len(r['converged'])} | {max(r['steps']):,} | "
+            f"{r['wall_s']:.0f} | {r['us_per_exposed_step']:.3f} | {_fmt_phi(r)} | {ref_s} |"
+        )
     return "\n".join(rows)
 
 
@@ -259,7 +306,6 @@ def plot(records: list, paper: dict, path: Path, title: str) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(9.0, 3.8), dpi=130)
     d_sps = sorted({r["d_sp"] for r in records}, reverse=True)
@@ -267,29 +313,68 @@ def plot(records: list, paper: dict, path: Path, title: str) -> None:
         col = f"C{k}"
         pm = sorted((mu, v) for (dd, mu), v in paper.items() if abs(dd - d) < 1e-6)
         if pm:
-            ax.errorbar([m for m, _ in pm], [v[0] for _, v in pm], yerr=[v[1] or 0 for _, v in pm], fmt="s--",
-                        mfc="none", color=col, capsize=3, alpha=0.7, label=f"paper, d_sp={d:g}")
+            ax.errorbar(
+                [m for m, _ in pm],
+                [v[0] for _, v in pm],
+                yerr=[v[1] or 0 for _, v in pm],
+                fmt="s--",
+                mfc="none",
+                color=col,
+                capsize=3,
+                alpha=0.7,
+                label=f"paper, d_sp={d:g}",
+            )
         rs = sorted((r for r in records if r["d_sp"] == d and r["status"] == "done"), key=lambda r: r["mu"])
         ok = [r for r in rs if all(r["converged"])]
         if ok:
-            ax.errorbar([r["mu"] + 0.005 for r in ok], [r["phi_J_mean"] for r in ok],
-                        yerr=[r["phi_J_std"] for r in ok], fmt="o-", color=col, capsize=4,
-                        label=f"jamjax, d_sp={d:g}")
+            ax.errorbar(
+                [r["mu"] + 0.005 for r in ok],
+                [r["phi_J_mean"] for r in ok],
+                yerr=[r["phi_J_std"] for r in ok],
+                fmt="o-",
+                color=col,
+                capsize=4,
+                label=f"jamjax, d_sp={d:g}",
+            )
         for r in rs:
             if not all(r["converged"]):
-                ax.annotate("not jammed", (r["mu"], 0.05 + 0.07 * k), xycoords=("data", "axes fraction"),
-                            color=col, fontsize=7, ha="center")
+                ax.annotate(
+                    "not jammed",
+                    (r["mu"], 0.05 + 0.07 * k),
+                    xycoords=("data", "axes fraction"),
+                    color=col,
+                    fontsize=7,
+                    ha="center",
+                )
         if rs:
-            bx.bar([r["mu"] + 0.03 * (k - 0.5) for r in rs], [r["wall_s"] / 60 for r in rs], width=0.03, color=col,
-                   label=f"d_sp={d:g}")
+            bx.bar(
+                [r["mu"] + 0.03 * (k - 0.5) for r in rs],
+                [r["wall_s"] / 60 for r in rs],
+                width=0.03,
+                color=col,
+                label=f"d_sp={d:g}",
+            )
             for r in rs:
-                bx.annotate(f"{max(r['steps']) / 1000:.3g}k steps", (r["mu"] + 0.03 * (k - 0.5), r["wall_s"] / 60),
-                            fontsize=6, ha="center", va="bottom")
+                bx.annotate(
+                    f"{max(r['steps']) / 1000:.3g}k steps",
+                    (r["mu"] + 0.03 * (k - 0.5), r["wall_s"] / 60),
+                    fontsize=6,
+                    ha="center",
+                    va="bottom",
+                )
         for r in (r for r in records if r["d_sp"] == d and r["status"] == "skipped"):
             x, e = r["mu"] + 0.03 * (k - 0.5), r["estimate"]["estimate_s"] / 60
-            bx.bar([x], [e], width=0.03, facecolor="none", edgecolor=col, hatch="//",
-                   label=f"d_sp={d:g}, estimate (not run)" if r["mu"] == min(
-                       q["mu"] for q in records if q["d_sp"] == d and q["status"] == "skipped") else None)
+            bx.bar(
+                [x],
+                [e],
+                width=0.03,
+                facecolor="none",
+                edgecolor=col,
+                hatch="//",
+                label=f"d_sp={d:g}, estimate (not run)"
+                if r["mu"] == min(q["mu"] for q in records if q["d_sp"] == d and q["status"] == "skipped")
+                else None,
+            )
     ax.set_xlabel("friction coefficient μ")
     ax.set_ylabel("φ_J (eqn 9)")
     ax.set_xlim(-0.05, 0.45)
@@ -322,23 +407,34 @@ def main(argv=None) -> int:
             # the gate is for a new d_sp only: once one case of a d_sp ran, its other mu values run too
             gated = not any(r["status"] == "done" and abs(r["d_sp"] - d_sp) < 1e-9 for r in doc["records"])
             if est is not None and gated and est["estimate_s"] > limit_s:
-                print(f"d_sp = {d_sp:g}, mu = {mu:g}: estimated {est['estimate_s'] / 60:.0f} min "
-                      f"({est['us_per_exposed_step']:.2f} us x {est['steps']:,} steps x {proto['realizations']} x "
-                      f"{proto['n_grains']} x {est['exposed_per_grain']} exposed) > {a.max_estimate_min:g} min: "
-                      "not run", flush=True)
+                print(
+                    f"d_sp = {d_sp:g}, mu = {mu:g}: estimated {est['estimate_s'] / 60:.0f} min "
+                    f"({est['us_per_exposed_step']:.2f} us x {est['steps']:,} steps x {proto['realizations']} x "
+                    f"{proto['n_grains']} x {est['exposed_per_grain']} exposed) > {a.max_estimate_min:g} min: "
+                    "not run",
+                    flush=True,
+                )
                 rec = {"d_sp": d_sp, "mu": mu, "status": "skipped", "estimate": est, "machine": machine_info()}
             else:
                 if not lib.is_file():
-                    raise SystemExit(f"no library {lib}: build it with\n  jamjax grains build --envelope sphere "
-                                     f"--d-sp {d_sp:g} --surface rough --n-grains 1 --seed 0 --out {lib}")
+                    raise SystemExit(
+                        f"no library {lib}: build it with\n  jamjax grains build --envelope sphere "
+                        f"--d-sp {d_sp:g} --surface rough --n-grains 1 --seed 0 --out {lib}"
+                    )
                 if est is not None:
                     print(f"d_sp = {d_sp:g}, mu = {mu:g}: estimated {est['estimate_s'] / 60:.1f} min", flush=True)
-                print(f"d_sp = {d_sp:g}, mu = {mu:g}: jamming {proto['realizations']} x {proto['n_grains']} grains "
-                      f"of {lib.name} ({a.preset} preset)", flush=True)
+                print(
+                    f"d_sp = {d_sp:g}, mu = {mu:g}: jamming {proto['realizations']} x {proto['n_grains']} grains "
+                    f"of {lib.name} ({a.preset} preset)",
+                    flush=True,
+                )
                 rec = run_one(d_sp, mu, lib, proto, progress=not a.no_progress)
-                print(f"d_sp = {d_sp:g}, mu = {mu:g}: {sum(rec['converged'])}/{len(rec['converged'])} jammed, "
-                      f"phi_J {_fmt_phi(rec)}, {max(rec['steps']):,} steps, {rec['wall_s']:.0f} s, "
-                      f"{rec['us_per_exposed_step']:.3f} us/step/exposed subparticle", flush=True)
+                print(
+                    f"d_sp = {d_sp:g}, mu = {mu:g}: {sum(rec['converged'])}/{len(rec['converged'])} jammed, "
+                    f"phi_J {_fmt_phi(rec)}, {max(rec['steps']):,} steps, {rec['wall_s']:.0f} s, "
+                    f"{rec['us_per_exposed_step']:.3f} us/step/exposed subparticle",
+                    flush=True,
+                )
             doc["records"] = [r for r in doc["records"] if _key(r["d_sp"], r["mu"]) != _key(d_sp, mu)] + [rec]
             save(a.out, doc)
     want = {_key(d, m) for d in a.d_sp for m in a.mu}
@@ -347,18 +443,25 @@ def main(argv=None) -> int:
         return 0
     m = recs[-1]["machine"]
     ke = proto["ke_per_mass"]
-    print(f"\n{a.preset} preset: G={proto['n_grains']}, phi_init={proto['phi_init']}, rate={proto['rate']:g}, "
-          f"KE stop {ke:.2g}, R={proto['realizations']}, max_steps={proto.get('max_steps', 'Scene default')}, "
-          f"{proto['dtype']}; {m['date'][:10]}, {m['cpu_model']}, {m['cores']} cores, jax {m['jax_version']} "
-          f"{m['jax_backend']}, engine {m['engine_commit']}")
+    print(
+        f"\n{a.preset} preset: G={proto['n_grains']}, phi_init={proto['phi_init']}, rate={proto['rate']:g}, "
+        f"KE stop {ke:.2g}, R={proto['realizations']}, max_steps={proto.get('max_steps', 'Scene default')}, "
+        f"{proto['dtype']}; {m['date'][:10]}, {m['cpu_model']}, {m['cores']} cores, jax {m['jax_version']} "
+        f"{m['jax_backend']}, engine {m['engine_commit']}"
+    )
     for c in dict.fromkeys(r["machine"]["command"] for r in recs):
         print(f"command: {c}")
     print()
     print(table(recs, paper))
     for line in reasons(recs):
         print("  " + line)
-    plot(recs, paper, a.figure, f"G={proto['n_grains']} regular rough grains, {a.preset} preset "
-                                f"(φ0={proto['phi_init']}, rate {proto['rate']:g}, R={proto['realizations']})")
+    plot(
+        recs,
+        paper,
+        a.figure,
+        f"G={proto['n_grains']} regular rough grains, {a.preset} preset "
+        f"(φ0={proto['phi_init']}, rate {proto['rate']:g}, R={proto['realizations']})",
+    )
     print(f"\nwrote {a.out} and {a.figure}")
     return 0
 

@@ -22,14 +22,11 @@ Usage::
     nice -n 10 .venv/bin/python scripts/bench_spheres.py --preset quick
     .venv/bin/python scripts/bench_spheres.py --preset paper --mu 0 0.2 --realizations 3
 """
+
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
-import json
 import math
-import os
-import platform
 import sys
 from pathlib import Path
 
@@ -37,7 +34,9 @@ ROOT = Path(__file__).resolve().parents[1]
 MUS = (0.0, 0.1, 0.2, 0.5, 1.0)
 
 
-from jamjax.workflows.provenance import load_results as load, machine_info, save_results as save  # noqa: E402
+from jamjax.workflows.provenance import load_results as load
+from jamjax.workflows.provenance import machine_info
+from jamjax.workflows.provenance import save_results as save
 
 
 def presets() -> dict:
@@ -49,11 +48,10 @@ def presets() -> dict:
     }
 
 
-
-
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--preset", choices=("paper", "quick"), default="quick")
     p.add_argument("--n", type=int, default=1000, help="spheres per packing (default 1000)")
     p.add_argument("--mu", type=float, nargs="+", default=list(MUS), help="friction values (default 0 0.1 0.2 0.5 1)")
@@ -92,19 +90,29 @@ def protocol(a: argparse.Namespace) -> dict:
     return {"scene": pr, "realizations": a.realizations if a.realizations is not None else R}
 
 
-
-
-
-
 def run_one(mu: float, proto: dict, progress: bool) -> dict:
-    from jamjax.engine.engine import jam
     from jamjax.engine.config import Scene
+    from jamjax.engine.engine import jam
 
     scene = Scene(mu=mu, **proto["scene"])
     res = jam(scene, realizations=proto["realizations"], progress=progress).to_dict()
-    keep = ("phi_J", "phi_J_mean", "phi_J_std", "steps", "wall_s", "converged", "reason",
-            "contacts_per_particle", "pressure_over_E", "ke_per_mass", "rebuilds", "reallocations",
-            "us_per_particle_step", "steps_per_s", "realizations")
+    keep = (
+        "phi_J",
+        "phi_J_mean",
+        "phi_J_std",
+        "steps",
+        "wall_s",
+        "converged",
+        "reason",
+        "contacts_per_particle",
+        "pressure_over_E",
+        "ke_per_mass",
+        "rebuilds",
+        "reallocations",
+        "us_per_particle_step",
+        "steps_per_s",
+        "realizations",
+    )
     rec = {"mu": mu, **{k: res[k] for k in keep if k in res}}
     rec["dt"] = res["scene"].get("dt")
     rec["time_to_jam_s"] = res["wall_s"]  # all realizations at once, compile included
@@ -113,13 +121,17 @@ def run_one(mu: float, proto: dict, progress: bool) -> dict:
 
 
 def table(records: list) -> str:
-    rows = ["| mu | phi_J (mean ± std) | R | converged | steps (max) | z | wall (s) | steps/s | µs/particle-step |",
-            "|---|---|---|---|---|---|---|---|---|"]
+    rows = [
+        "| mu | phi_J (mean ± std) | R | converged | steps (max) | z | wall (s) | steps/s | µs/particle-step |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in sorted(records, key=lambda r: r["mu"]):
         z = sum(r["contacts_per_particle"]) / len(r["contacts_per_particle"])
-        rows.append(f"| {r['mu']:g} | {r['phi_J_mean']:.4f} ± {r['phi_J_std']:.4f} | {r['realizations']} | "
-                    f"{sum(r['converged'])}/{len(r['converged'])} | {max(r['steps']):,} | {z:.2f} | "
-                    f"{r['wall_s']:.0f} | {r['steps_per_s']:.0f} | {r['us_per_particle_step']:.3f} |")
+        rows.append(
+            f"| {r['mu']:g} | {r['phi_J_mean']:.4f} ± {r['phi_J_std']:.4f} | {r['realizations']} | "
+            f"{sum(r['converged'])}/{len(r['converged'])} | {max(r['steps']):,} | {z:.2f} | "
+            f"{r['wall_s']:.0f} | {r['steps_per_s']:.0f} | {r['us_per_particle_step']:.3f} |"
+        )
     return "\n".join(rows)
 
 
@@ -166,19 +178,28 @@ def main(argv=None) -> int:
         rec = run_one(mu, proto, progress=not a.no_progress)
         doc["records"] = [r for r in doc["records"] if r["mu"] != mu] + [rec]
         save(a.out, doc)
-        print(f"mu = {mu:g}: phi_J = {rec['phi_J_mean']:.4f} +- {rec['phi_J_std']:.4f}, "
-              f"{rec['wall_s']:.0f} s, {rec['us_per_particle_step']:.3f} us/particle-step", flush=True)
+        print(
+            f"mu = {mu:g}: phi_J = {rec['phi_J_mean']:.4f} +- {rec['phi_J_std']:.4f}, "
+            f"{rec['wall_s']:.0f} s, {rec['us_per_particle_step']:.3f} us/particle-step",
+            flush=True,
+        )
     recs = sorted(doc["records"], key=lambda r: r["mu"])  # table and figure show every stored mu
     if not recs:
         return 0
     m = recs[-1]["machine"]
     sc = proto["scene"]
-    print(f"\n{a.preset} preset: n={sc['n']}, phi_init={sc['phi_init']}, rate={sc['rate']:g}, "
-          f"KE stop {sc['ke_per_mass']:.2g}, {proto['realizations']} realizations, {sc['dtype']}; "
-          f"{m['date'][:10]}, {m['cpu_model']}, {m['cores']} cores, jax {m['jax_version']}\n")
+    print(
+        f"\n{a.preset} preset: n={sc['n']}, phi_init={sc['phi_init']}, rate={sc['rate']:g}, "
+        f"KE stop {sc['ke_per_mass']:.2g}, {proto['realizations']} realizations, {sc['dtype']}; "
+        f"{m['date'][:10]}, {m['cpu_model']}, {m['cores']} cores, jax {m['jax_version']}\n"
+    )
     print(table(recs))
-    plot(recs, a.figure, f"n={sc['n']} Hertz spheres, {a.preset} preset (φ0={sc['phi_init']}, "
-                         f"rate {sc['rate']:g}), R={proto['realizations']}")
+    plot(
+        recs,
+        a.figure,
+        f"n={sc['n']} Hertz spheres, {a.preset} preset (φ0={sc['phi_init']}, "
+        f"rate {sc['rate']:g}), R={proto['realizations']}",
+    )
     print(f"\nwrote {a.out} and {a.figure}")
     return 0
 

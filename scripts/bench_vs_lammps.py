@@ -57,6 +57,7 @@ A markdown table (phi_J mean +- std, steps, wall, time ratio jamjax / LAMMPS) is
     LD_LIBRARY_PATH=$PWD/.venv/lib nice -n 10 .venv/bin/python scripts/bench_vs_lammps.py --jam
     ... --jam --cases spheres --n 400 --codes jamjax
 """
+
 from __future__ import annotations
 
 import argparse
@@ -85,8 +86,13 @@ def parse_args(argv=None):
     p.add_argument("--states", nargs="+", choices=("dense", "dilute"), default=["dense", "dilute"])
     p.add_argument("--batches", type=int, nargs="+", default=[1, 4])
     p.add_argument("--dtypes", nargs="+", choices=("float64", "float32"), default=["float64", "float32"])
-    p.add_argument("--kernels", nargs="+", choices=("native", "jax"), default=["native", "jax"],
-                   help="jamjax pair kernels to time (step timing; --jam uses the default, native)")
+    p.add_argument(
+        "--kernels",
+        nargs="+",
+        choices=("native", "jax"),
+        default=["native", "jax"],
+        help="jamjax pair kernels to time (step timing; --jam uses the default, native)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=ROOT / "out" / "bench_vs_lammps.json")
     j = p.add_argument_group("--jam: time to jam in both codes")
@@ -98,10 +104,18 @@ def parse_args(argv=None):
     j.add_argument("--switch-grains", type=int, default=None, help="grains in the switch comparison (default --grains)")
     j.add_argument("--library", type=Path, default=ROOT / "out" / "lib_rough_0.2.npz")
     j.add_argument("--realizations", type=int, default=2)
-    j.add_argument("--like-rate", type=float, default=None,
-                   help="strain cap of the like-for-like runs (default: spheres 5e-5, grains 1e-4)")
-    j.add_argument("--lammps-controller", choices=("jamjax", "paper"), default="jamjax",
-                   help="controller rule of the LAMMPS runs (jamjax.lammps.run.PressureController)")
+    j.add_argument(
+        "--like-rate",
+        type=float,
+        default=None,
+        help="strain cap of the like-for-like runs (default: spheres 5e-5, grains 1e-4)",
+    )
+    j.add_argument(
+        "--lammps-controller",
+        choices=("jamjax", "paper"),
+        default="jamjax",
+        help="controller rule of the LAMMPS runs (jamjax.lammps.run.PressureController)",
+    )
     j.add_argument("--redo", action="store_true", help="rerun selected runs even if stored")
     j.add_argument("--no-progress", action="store_true")
     j.add_argument("--jam-out", type=Path, default=ROOT / "out" / "bench_vs_lammps_jam.json")
@@ -126,8 +140,17 @@ def timing_scene(a, dtype: str, phi_init: float):
     # band=1e-9: the box is never held, so no realization stops (and freezes) while timed;
     # gain=1e3: below p* the controller always sits at the rate cap, i.e. a constant 1e-6 strain
     # per increment like LAMMPS's fix deform. Neither changes dt or the per-step work.
-    return Scene(n=a.n, mu=a.mu, phi_init=phi_init, rate=RATE, band=1e-9, gain=1e3, seed=a.seed, dtype=dtype,
-                 ke_per_mass=FLOAT32_KE_FLOOR if dtype == "float32" else Scene().ke_per_mass)
+    return Scene(
+        n=a.n,
+        mu=a.mu,
+        phi_init=phi_init,
+        rate=RATE,
+        band=1e-9,
+        gain=1e3,
+        seed=a.seed,
+        dtype=dtype,
+        ke_per_mass=FLOAT32_KE_FLOOR if dtype == "float32" else Scene().ke_per_mass,
+    )
 
 
 def make_state(a, which: str) -> dict:
@@ -135,8 +158,8 @@ def make_state(a, which: str) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    from jamjax.engine.engine import Engine
     from jamjax.engine.config import Scene
+    from jamjax.engine.engine import Engine
 
     if which == "dilute":
         eng = Engine(timing_scene(a, "float64", 0.1))
@@ -154,13 +177,21 @@ def make_state(a, which: str) -> dict:
             st, k = new, int(kk)
             if k > 100_000:
                 raise RuntimeError("dense state: p/E did not reach 5e-6 within 100,000 increments")
-        info = {"phi": float(eng.model.solid_volume() / np.prod(np.asarray(st.box[0]))), "prep_steps": k,
-                "prep_s": time.perf_counter() - t0, "p_over_E": np.asarray(st.pressure[0]).tolist(),
-                "contacts_per_particle": 2.0 * int(st.contacts[0]) / a.n}
+        info = {
+            "phi": float(eng.model.solid_volume() / np.prod(np.asarray(st.box[0]))),
+            "prep_steps": k,
+            "prep_s": time.perf_counter() - t0,
+            "p_over_E": np.asarray(st.pressure[0]).tolist(),
+            "contacts_per_particle": 2.0 * int(st.contacts[0]) / a.n,
+        }
     d = st.dof
-    return {"s": np.asarray(d.s[0]), "v": np.asarray(d.v[0]),
-            "w": np.asarray(d.w[0]) if d.w is not None else np.zeros((a.n, 3)),
-            "box": np.asarray(st.box[0]), "info": info}
+    return {
+        "s": np.asarray(d.s[0]),
+        "v": np.asarray(d.v[0]),
+        "w": np.asarray(d.w[0]) if d.w is not None else np.zeros((a.n, 3)),
+        "box": np.asarray(st.box[0]),
+        "info": info,
+    }
 
 
 def time_jamjax(a, state: dict, which: str, dtype: str, B: int, kernel: str = "native") -> dict:
@@ -190,12 +221,23 @@ def time_jamjax(a, state: dict, which: str, dtype: str, B: int, kernel: str = "n
     steps = int(k2) - int(k)
     if bool(st.overflow) or steps != a.steps:
         raise RuntimeError(f"jamjax timing run invalid: overflow={bool(st.overflow)}, steps {steps}/{a.steps}")
-    return {"code": "jamjax", "kernel": kernel, "state": which, "dtype": dtype, "B": B, "steps": steps, "wall_s": wall,
-            "warmup_incl_compile_s": compile_s, "rebuilds": int(st.rebuilds) - r0,
-            "neighbor_capacity": int(st.nbrs.idx.shape[-1]), "dt": eng.dt,
-            "us_per_particle_step": 1e6 * wall / (steps * a.n * B),
-            "p_over_E_start": p0, "p_over_E_end": np.asarray(st.pressure[0]).tolist(),
-            "phi_end": float(eng.model.solid_volume() / np.prod(np.asarray(st.box[0])))}
+    return {
+        "code": "jamjax",
+        "kernel": kernel,
+        "state": which,
+        "dtype": dtype,
+        "B": B,
+        "steps": steps,
+        "wall_s": wall,
+        "warmup_incl_compile_s": compile_s,
+        "rebuilds": int(st.rebuilds) - r0,
+        "neighbor_capacity": int(st.nbrs.idx.shape[-1]),
+        "dt": eng.dt,
+        "us_per_particle_step": 1e6 * wall / (steps * a.n * B),
+        "p_over_E_start": p0,
+        "p_over_E_end": np.asarray(st.pressure[0]).tolist(),
+        "phi_end": float(eng.model.solid_volume() / np.prod(np.asarray(st.box[0]))),
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -213,10 +255,13 @@ def time_lammps(lmp_mod, a, state: dict, which: str) -> dict:
         lmp = lmp_mod.lammps(cmdargs=["-log", "none", "-screen", "none", "-nocite"])
         try:
             for c in sphere_commands(data, eng) + [
-                    f"fix comp all deform 1 x trate {trate!r} y trate {trate!r} z trate {trate!r} remap x",
-                    f"timestep {dt!r}", "compute pv all pressure NULL virial",
-                    "thermo_style custom step c_pv[1] c_pv[2] c_pv[3]", "thermo 1000000000",
-                    "run 0"]:
+                f"fix comp all deform 1 x trate {trate!r} y trate {trate!r} z trate {trate!r} remap x",
+                f"timestep {dt!r}",
+                "compute pv all pressure NULL virial",
+                "thermo_style custom step c_pv[1] c_pv[2] c_pv[3]",
+                "thermo 1000000000",
+                "run 0",
+            ]:
                 lmp.command(c)
             from lammps import LMP_STYLE_GLOBAL, LMP_TYPE_VECTOR
 
@@ -231,10 +276,21 @@ def time_lammps(lmp_mod, a, state: dict, which: str) -> dict:
             ver = lmp.version()
         finally:
             lmp.close()
-    return {"code": "lammps", "version": ver, "state": which, "dtype": "float64", "B": 1, "steps": a.steps,
-            "wall_s": wall, "dt": dt, "us_per_particle_step": 1e6 * wall / (a.steps * a.n),
-            "p_over_E_start": p0, "p_over_E_end": p1, "phi_end": eng.model.solid_volume() / vol,
-            "mpi_ranks": 1}
+    return {
+        "code": "lammps",
+        "version": ver,
+        "state": which,
+        "dtype": "float64",
+        "B": 1,
+        "steps": a.steps,
+        "wall_s": wall,
+        "dt": dt,
+        "us_per_particle_step": 1e6 * wall / (a.steps * a.n),
+        "p_over_E_start": p0,
+        "p_over_E_end": p1,
+        "phi_end": eng.model.solid_volume() / vol,
+        "mpi_ranks": 1,
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -244,15 +300,17 @@ def main(argv=None) -> int:
         return main_jam(a)
     import numpy as np
 
-    from jamjax.workflows.provenance import machine_info
-
     from jamjax.lammps.run import lammps_available
+    from jamjax.workflows.provenance import machine_info
 
     lmp_mod, why = lammps_available()
     if lmp_mod is None:
-        print(f"LAMMPS python module not importable ({why}).\n"
-              "Install it with `.venv/bin/pip install lammps mpich` and run with "
-              "LD_LIBRARY_PATH=$PWD/.venv/lib; timing jamjax only.", flush=True)
+        print(
+            f"LAMMPS python module not importable ({why}).\n"
+            "Install it with `.venv/bin/pip install lammps mpich` and run with "
+            "LD_LIBRARY_PATH=$PWD/.venv/lib; timing jamjax only.",
+            flush=True,
+        )
     rows, states = [], {}
     for which in a.states:
         print(f"[{which}] preparing the starting state ...", flush=True)
@@ -261,42 +319,64 @@ def main(argv=None) -> int:
         if lmp_mod is not None:
             r = time_lammps(lmp_mod, a, states[which], which)
             rows.append(r)
-            print(f"[{which}] LAMMPS {r['version']}: {r['us_per_particle_step']:.3f} us/particle-step "
-                  f"(p/E start {np.mean(r['p_over_E_start']):.3e})", flush=True)
+            print(
+                f"[{which}] LAMMPS {r['version']}: {r['us_per_particle_step']:.3f} us/particle-step "
+                f"(p/E start {np.mean(r['p_over_E_start']):.3e})",
+                flush=True,
+            )
         for kernel in a.kernels:
             for dtype in a.dtypes:
                 for B in a.batches:
                     r = time_jamjax(a, states[which], which, dtype, B, kernel)
                     rows.append(r)
-                    print(f"[{which}] jamjax {kernel} {dtype} B={B}: {r['us_per_particle_step']:.3f} us/particle-step "
-                          f"(warm-up+compile {r['warmup_incl_compile_s']:.1f} s, {r['rebuilds']} rebuilds, "
-                          f"p/E start {np.mean(r['p_over_E_start']):.3e})", flush=True)
+                    print(
+                        f"[{which}] jamjax {kernel} {dtype} B={B}: {r['us_per_particle_step']:.3f} us/particle-step "
+                        f"(warm-up+compile {r['warmup_incl_compile_s']:.1f} s, {r['rebuilds']} rebuilds, "
+                        f"p/E start {np.mean(r['p_over_E_start']):.3e})",
+                        flush=True,
+                    )
     ref = {r["state"]: r["us_per_particle_step"] for r in rows if r["code"] == "lammps"}
     for r in rows:
         r["ratio_to_lammps"] = r["us_per_particle_step"] / ref[r["state"]] if r["state"] in ref else None
-    doc = {"machine": machine_info(), "n": a.n, "mu": a.mu, "rate": RATE, "steps": a.steps, "warmup": a.warmup,
-           "states": {k: v["info"] for k, v in states.items()}, "lammps_error": why,
-           "issue_reference_lammps_us_per_particle_step": 0.18, "rows": rows}
+    doc = {
+        "machine": machine_info(),
+        "n": a.n,
+        "mu": a.mu,
+        "rate": RATE,
+        "steps": a.steps,
+        "warmup": a.warmup,
+        "states": {k: v["info"] for k, v in states.items()},
+        "lammps_error": why,
+        "issue_reference_lammps_us_per_particle_step": 0.18,
+        "rows": rows,
+    }
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(doc, indent=1))
     m = doc["machine"]
-    print(f"\n{m['date'][:10]}, {m['cpu_model']}, {m['cores']} cores, jax {m['jax_version']}; "
-          f"n={a.n}, mu={a.mu}, {a.steps} timed increments at {RATE:g} strain/increment\n")
+    print(
+        f"\n{m['date'][:10]}, {m['cpu_model']}, {m['cores']} cores, jax {m['jax_version']}; "
+        f"n={a.n}, mu={a.mu}, {a.steps} timed increments at {RATE:g} strain/increment\n"
+    )
     print("| state | code | dtype | B | µs/particle-step (per realization) | × LAMMPS | rebuilds |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         ratio = f"{r['ratio_to_lammps']:.2f}" if r["ratio_to_lammps"] is not None else "—"
         code = f"LAMMPS {r['version']}" if r["code"] == "lammps" else f"jamjax ({r['kernel']} kernel)"
-        print(f"| {r['state']} (φ={states[r['state']]['info']['phi']:.3f}) | {code} | {r['dtype']} | {r['B']} | "
-              f"{r['us_per_particle_step']:.3f} | {ratio} | {r.get('rebuilds', '—')} |")
+        print(
+            f"| {r['state']} (φ={states[r['state']]['info']['phi']:.3f}) | {code} | {r['dtype']} | {r['B']} | "
+            f"{r['us_per_particle_step']:.3f} | {ratio} | {r.get('rebuilds', '—')} |"
+        )
     print(f"\nwrote {a.out}")
     return 0
+
 
 # ----------------------------------------------------------------------------------------------
 # --jam: time to jam in both codes
 # ----------------------------------------------------------------------------------------------
-LIKE = {"spheres": dict(phi_init=0.3, rate=5e-5, ke_per_mass=1e-20),
-        "grains": dict(phi_init=0.1, rate=1e-4, ke_per_mass=1e-18, max_steps=300_000)}
+LIKE = {
+    "spheres": dict(phi_init=0.3, rate=5e-5, ke_per_mass=1e-20),
+    "grains": dict(phi_init=0.1, rate=1e-4, ke_per_mass=1e-18, max_steps=300_000),
+}
 
 
 def paper_protocol() -> dict:
@@ -355,11 +435,14 @@ def run_plan(a, library) -> list[dict]:
                 if case == "grains" and code == "jamjax" and library is not None:
                     cap = grain_phi_cap(library)
                     if proto["phi_init"] > cap:
-                        note = (f"phi_init {proto['phi_init']:g} capped at {cap:.3f}, the densest random "
-                                f"insertion of these grains")
+                        note = (
+                            f"phi_init {proto['phi_init']:g} capped at {cap:.3f}, the densest random "
+                            f"insertion of these grains"
+                        )
                         proto["phi_init"] = round(cap, 3)
-                plans.append(dict(case=case, part=part, code=code, protocol_name=pname, protocol=proto,
-                                  size=size, note=note))
+                plans.append(
+                    dict(case=case, part=part, code=code, protocol_name=pname, protocol=proto, size=size, note=note)
+                )
     return plans
 
 
@@ -367,8 +450,19 @@ def run_key(a, plan: dict) -> str:
     import json as _json
 
     ctl = a.lammps_controller if plan["code"] == "lammps" else "jamjax"
-    return _json.dumps(dict(case=plan["case"], code=plan["code"], size=plan["size"], mu=a.mu, seed=a.seed,
-                            realizations=a.realizations, protocol=plan["protocol"], controller=ctl), sort_keys=True)
+    return _json.dumps(
+        dict(
+            case=plan["case"],
+            code=plan["code"],
+            size=plan["size"],
+            mu=a.mu,
+            seed=a.seed,
+            realizations=a.realizations,
+            protocol=plan["protocol"],
+            controller=ctl,
+        ),
+        sort_keys=True,
+    )
 
 
 def scene_for(a, plan: dict):
@@ -387,12 +481,27 @@ def run_jamjax(a, plan: dict, library) -> dict:
         from jamjax.engine.clumps import jam_library
 
         kw = {k: v for k, v in plan["protocol"].items()}
-        res = jam_library(library, n_grains=plan["size"], mu=a.mu, realizations=a.realizations, seed=a.seed,
-                          progress=not a.no_progress, **kw)
+        res = jam_library(
+            library,
+            n_grains=plan["size"],
+            mu=a.mu,
+            realizations=a.realizations,
+            seed=a.seed,
+            progress=not a.no_progress,
+            **kw,
+        )
     d = res.to_dict()
-    return dict(phi_J=d["phi_J"], steps=d["steps"], wall_s=d["wall_s"], converged=d["converged"],
-                reason=d["reason"], pressure_over_E=d["pressure_over_E"], ke_per_mass=d["ke_per_mass"],
-                dt=d["scene"]["dt"], note="wall: all realizations in one vmapped call, compile included")
+    return dict(
+        phi_J=d["phi_J"],
+        steps=d["steps"],
+        wall_s=d["wall_s"],
+        converged=d["converged"],
+        reason=d["reason"],
+        pressure_over_E=d["pressure_over_E"],
+        ke_per_mass=d["ke_per_mass"],
+        dt=d["scene"]["dt"],
+        note="wall: all realizations in one vmapped call, compile included",
+    )
 
 
 def run_lammps(a, plan: dict, library, partial: list, checkpoint) -> dict:
@@ -410,21 +519,31 @@ def run_lammps(a, plan: dict, library, partial: list, checkpoint) -> dict:
             r = lammps_run.jam_spheres(sc, b, controller=a.lammps_controller, progress=not a.no_progress)
         else:
             r = lammps_run.jam_grains(library, sc, b, controller=a.lammps_controller, progress=not a.no_progress)
-        print(f"  LAMMPS realization {b}: phi_J {r.phi_J:.4f}, {r.steps:,} steps, {r.wall_s:.0f} s, "
-              f"first held at step {r.first_hold_step}, {r.hold_releases} hold releases, {r.reason}", flush=True)
+        print(
+            f"  LAMMPS realization {b}: phi_J {r.phi_J:.4f}, {r.steps:,} steps, {r.wall_s:.0f} s, "
+            f"first held at step {r.first_hold_step}, {r.hold_releases} hold releases, {r.reason}",
+            flush=True,
+        )
         partial.append(r.to_dict())
         checkpoint()
-    out = partial[:a.realizations]
-    return dict(phi_J=[r["phi_J"] for r in out], steps=[r["steps"] for r in out],
-                wall_s=sum(r["wall_s"] + r["setup_s"] for r in out), converged=[r["converged"] for r in out],
-                reason=[r["reason"] for r in out], pressure_over_E=[r["pressure_over_E"] for r in out],
-                ke_per_mass=[r["ke_per_mass"] for r in out], dt=out[0]["scene"]["dt"],
-                lammps_version=out[0]["lammps_version"], n_atoms=out[0]["n_atoms"],
-                us_per_atom_step=[r["us_per_atom_step"] for r in out],
-                first_hold_step=[r.get("first_hold_step") for r in out],
-                phi_at_first_hold=[r.get("phi_at_first_hold") for r in out],
-                hold_releases=[r.get("hold_releases") for r in out],
-                note="wall: realizations run one after the other on 1 MPI rank, set-up included")
+    out = partial[: a.realizations]
+    return dict(
+        phi_J=[r["phi_J"] for r in out],
+        steps=[r["steps"] for r in out],
+        wall_s=sum(r["wall_s"] + r["setup_s"] for r in out),
+        converged=[r["converged"] for r in out],
+        reason=[r["reason"] for r in out],
+        pressure_over_E=[r["pressure_over_E"] for r in out],
+        ke_per_mass=[r["ke_per_mass"] for r in out],
+        dt=out[0]["scene"]["dt"],
+        lammps_version=out[0]["lammps_version"],
+        n_atoms=out[0]["n_atoms"],
+        us_per_atom_step=[r["us_per_atom_step"] for r in out],
+        first_hold_step=[r.get("first_hold_step") for r in out],
+        phi_at_first_hold=[r.get("phi_at_first_hold") for r in out],
+        hold_releases=[r.get("hold_releases") for r in out],
+        note="wall: realizations run one after the other on 1 MPI rank, set-up included",
+    )
 
 
 def _stats(phi: list) -> tuple[float, float]:
@@ -436,8 +555,11 @@ def _stats(phi: list) -> tuple[float, float]:
 def jam_table(a, plans: list[dict], store: dict) -> str:
     import math as _m
 
-    rows = ["| case | comparison | code | protocol | phi_J (mean ± std) | jammed | steps (per realization) | "
-            "wall (s) | time ratio jamjax / LAMMPS |", "|---|---|---|---|---|---|---|---|---|"]
+    rows = [
+        "| case | comparison | code | protocol | phi_J (mean ± std) | jammed | steps (per realization) | "
+        "wall (s) | time ratio jamjax / LAMMPS |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     verdicts = []
     for case in a.cases:
         for part in a.parts:
@@ -451,8 +573,7 @@ def jam_table(a, plans: list[dict], store: dict) -> str:
                 if p is None:
                     continue
                 pr = p["protocol"]
-                proto = (f"{p['protocol_name']}: φ0 {pr['phi_init']:g}, {pr['rate']:g}/incr, "
-                         f"KE {pr['ke_per_mass']:.2g}")
+                proto = f"{p['protocol_name']}: φ0 {pr['phi_init']:g}, {pr['rate']:g}/incr, KE {pr['ke_per_mass']:.2g}"
                 if code == "lammps":
                     proto += f", {a.lammps_controller} rule"
                 label = f"{case} ({p['size']}{' grains' if case == 'grains' else ''})"
@@ -464,27 +585,48 @@ def jam_table(a, plans: list[dict], store: dict) -> str:
                 if ratio is not None and code == "jamjax":
                     # a run cut by its step budget makes the ratio a bound, not a measurement
                     jam_ok, lmp_ok = all(recs["jamjax"]["converged"]), all(recs["lammps"]["converged"])
-                    rt = (f"**{ratio:.2f}**" if jam_ok and lmp_ok else
-                          f"< {ratio:.2f} (LAMMPS not jammed)" if jam_ok else
-                          f"> {ratio:.2f} (jamjax not jammed)" if lmp_ok else f"{ratio:.2f} (neither jammed)")
+                    rt = (
+                        f"**{ratio:.2f}**"
+                        if jam_ok and lmp_ok
+                        else f"< {ratio:.2f} (LAMMPS not jammed)"
+                        if jam_ok
+                        else f"> {ratio:.2f} (jamjax not jammed)"
+                        if lmp_ok
+                        else f"{ratio:.2f} (neither jammed)"
+                    )
                 name = "jamjax" if code == "jamjax" else f"LAMMPS {r.get('lammps_version', '')}"
-                phi = f"{m:.4f} ± {sd:.4f}" if all(r["converged"]) else "not all jammed: " + ", ".join(
-                    f"{x:.4f} ({'jammed' if c else 'step budget'})" for x, c in zip(r["phi_J"], r["converged"]))
-                rows.append(f"| {label} | {part} | {name} | {proto} | {phi} | "
-                            f"{sum(r['converged'])}/{len(r['converged'])} | {', '.join(f'{s:,}' for s in r['steps'])} | "
-                            f"{r['wall_s']:.0f} | {rt} |")
-            if part == "switch" and ratio is not None and not (all(recs["jamjax"]["converged"])
-                                                              and all(recs["lammps"]["converged"])):
-                verdicts.append(f"{case}: goal not assessed: a run did not jam inside its step budget "
-                                f"(time ratio {ratio:.3f} is a bound)")
+                phi = (
+                    f"{m:.4f} ± {sd:.4f}"
+                    if all(r["converged"])
+                    else "not all jammed: "
+                    + ", ".join(
+                        f"{x:.4f} ({'jammed' if c else 'step budget'})" for x, c in zip(r["phi_J"], r["converged"])
+                    )
+                )
+                rows.append(
+                    f"| {label} | {part} | {name} | {proto} | {phi} | "
+                    f"{sum(r['converged'])}/{len(r['converged'])} | {', '.join(f'{s:,}' for s in r['steps'])} | "
+                    f"{r['wall_s']:.0f} | {rt} |"
+                )
+            if (
+                part == "switch"
+                and ratio is not None
+                and not (all(recs["jamjax"]["converged"]) and all(recs["lammps"]["converged"]))
+            ):
+                verdicts.append(
+                    f"{case}: goal not assessed: a run did not jam inside its step budget "
+                    f"(time ratio {ratio:.3f} is a bound)"
+                )
             elif part == "switch" and ratio is not None:
                 mj, sj = _stats(recs["jamjax"]["phi_J"])
                 ml, sl = _stats(recs["lammps"]["phi_J"])
                 spread = _m.sqrt(sj**2 + sl**2)
                 ok = ratio <= 0.5 and abs(mj - ml) <= spread
-                verdicts.append(f"{case}: time ratio {ratio:.3f} (goal <= 0.5), phi_J {mj:.4f} vs {ml:.4f} "
-                                f"(difference {abs(mj - ml):.4f}, realization spread {spread:.4f}): "
-                                f"goal {'met' if ok else 'NOT met'}")
+                verdicts.append(
+                    f"{case}: time ratio {ratio:.3f} (goal <= 0.5), phi_J {mj:.4f} vs {ml:.4f} "
+                    f"(difference {abs(mj - ml):.4f}, realization spread {spread:.4f}): "
+                    f"goal {'met' if ok else 'NOT met'}"
+                )
     return "\n".join(rows + [""] + verdicts)
 
 
@@ -521,25 +663,35 @@ def main_jam(a) -> int:
                 partial.clear()
             rec = run_lammps(a, plan, library, partial, lambda: save_results(a.jam_out, doc))
             doc["partial"].pop(key, None)
-        rec.update(case=plan["case"], code=plan["code"], protocol_name=plan["protocol_name"],
-                   protocol=plan["protocol"], size=plan["size"], mu=a.mu, seed=a.seed, realizations=a.realizations,
-                   controller=a.lammps_controller if plan["code"] == "lammps" else "jamjax",
-                   protocol_note=plan["note"], machine=machine_info(),
-                   affinity_cores=len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None)
+        rec.update(
+            case=plan["case"],
+            code=plan["code"],
+            protocol_name=plan["protocol_name"],
+            protocol=plan["protocol"],
+            size=plan["size"],
+            mu=a.mu,
+            seed=a.seed,
+            realizations=a.realizations,
+            controller=a.lammps_controller if plan["code"] == "lammps" else "jamjax",
+            protocol_note=plan["note"],
+            machine=machine_info(),
+            affinity_cores=len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        )
         store[key] = rec
         save_results(a.jam_out, doc)
         m, sd = _stats(rec["phi_J"])
         print(f"{tag} phi_J {m:.4f} +- {sd:.4f}, steps {rec['steps']}, wall {rec['wall_s']:.0f} s", flush=True)
     mi = machine_info()
-    print(f"\n{mi['date'][:10]}, {mi['cpu_model']}, {mi['cores']} cores (load {mi['load_avg_1min']}), "
-          f"jax {mi['jax_version']}; mu={a.mu}, {a.realizations} realizations, seed {a.seed}\n")
+    print(
+        f"\n{mi['date'][:10]}, {mi['cpu_model']}, {mi['cores']} cores (load {mi['load_avg_1min']}), "
+        f"jax {mi['jax_version']}; mu={a.mu}, {a.realizations} realizations, seed {a.seed}\n"
+    )
     print(jam_table(a, plans, store))
     notes = sorted({p["note"] for p in plans if p["note"]})
     for n in notes:
         print(f"note: {n}")
     print(f"\nwrote {a.jam_out}")
     return 0
-
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@
 Writes ``<out>/stack.tif``, ``<out>/library/`` (``jamjax.physical.ct.envelope_library`` outputs: envelopes, psd.png,
 library.json) and ``<out>/demo.json`` (recovery, timings, peak RSS, date, machine).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -49,23 +50,44 @@ def main() -> None:
         rel.append(e.equivalent_diameter_um / s.diameters_um[lab - 1] - 1)
     ref = psd.lognormal_psd(200.0, 0.2, name="log-normal D50 = 200 um, sigma = 0.2 (number)")
     t0 = time.perf_counter()
-    rep = ct.envelope_library(seg, ref, out / "library", basis="number", seed=a.seed,
-                              extra_curves={"ground truth (whole grains, d_eq)": s.interior_diameters_um})
+    rep = ct.envelope_library(
+        seg,
+        ref,
+        out / "library",
+        basis="number",
+        seed=a.seed,
+        extra_curves={"ground truth (whole grains, d_eq)": s.interior_diameters_um},
+    )
     t_lib = time.perf_counter() - t0
     demo = {
         "command": f"scripts/ct_library_demo.py --size {a.size} --seed {a.seed} --min-separation-um "
-                   f"{a.min_separation_um}",
-        "date": date.today().isoformat(), "machine": f"{platform.machine()} {platform.processor()} "
-                                                     f"{platform.system()} (2 shared cores)",
-        "stack_shape": list(s.image.shape), "voxel_size_um": s.voxel_size_um,
-        "packing_fraction": s.packing_fraction, "n_true_whole": int((~s.cut).sum()),
-        "n_segmented": len(seg.envelopes), "n_dropped_border": seg.n_border,
-        "iou_median": float(np.median(ious)), "iou_min": float(np.min(ious)),
-        "d_eq_rel_error_median": float(np.median(rel)), "d_eq_rel_error_max_abs": float(np.max(np.abs(rel))),
+        f"{a.min_separation_um}",
+        "date": date.today().isoformat(),
+        "machine": f"{platform.machine()} {platform.processor()} {platform.system()} (2 shared cores)",
+        "stack_shape": list(s.image.shape),
+        "voxel_size_um": s.voxel_size_um,
+        "packing_fraction": s.packing_fraction,
+        "n_true_whole": int((~s.cut).sum()),
+        "n_segmented": len(seg.envelopes),
+        "n_dropped_border": seg.n_border,
+        "iou_median": float(np.median(ious)),
+        "iou_min": float(np.min(ious)),
+        "d_eq_rel_error_median": float(np.median(rel)),
+        "d_eq_rel_error_max_abs": float(np.max(np.abs(rel))),
         "seconds": {"synthetic": t_synth, "segment": t_seg, "library": t_lib},
         "peak_rss_increase_bytes_per_voxel": (rss1 - rss0) * 1024 / s.image.size,
-        "library": {k: rep[k] for k in ("n_envelopes", "n_selected", "rmse_initial_pct", "rmse_final_pct",
-                                        "converged", "sampling_check", "bpm_library")},
+        "library": {
+            k: rep[k]
+            for k in (
+                "n_envelopes",
+                "n_selected",
+                "rmse_initial_pct",
+                "rmse_final_pct",
+                "converged",
+                "sampling_check",
+                "bpm_library",
+            )
+        },
     }
     (out / "demo.json").write_text(json.dumps(demo, indent=2) + "\n")
     print(json.dumps(demo, indent=2))

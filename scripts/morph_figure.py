@@ -8,6 +8,7 @@ Writes out/morph/table.json, out/morph/table.md and out/morph/fig10.png (the fir
 The synthetic grains are random-sequential-addition packings of unit spheres in a sphere of diameter
 1/d_sp, shell first (a stand-in for the paper's wall-smoothed regular grains until a BPM library exists).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -47,8 +48,12 @@ def main() -> None:
     params = M.MorphologyParams.preset(a.preset)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    meta = {"date": datetime.date.today().isoformat(), "machine": f"{platform.machine()} {platform.processor()}",
-            "preset": a.preset, "px_per_grain": a.px_per_grain}
+    meta = {
+        "date": datetime.date.today().isoformat(),
+        "machine": f"{platform.machine()} {platform.processor()}",
+        "preset": a.preset,
+        "px_per_grain": a.px_per_grain,
+    }
     rows = []
     if a.image:
         m = M.measure_image(a.image, pixel_size_um=a.pixel_size, params=params)
@@ -67,12 +72,16 @@ def main() -> None:
     for r in rows:
         if "mean" in r:
             mu, sd = r["mean"], r["std"]
-            lines.append(f"| {r['source']} ({r['n_grains']} grains) | {r['px_per_dsp']['mean']:.1f} | "
-                         + " | ".join(f"{mu[k]:.3f} +- {sd[k]:.3f}" for k in ("sphericity", "roundness", "roughness"))
-                         + " |")
+            lines.append(
+                f"| {r['source']} ({r['n_grains']} grains) | {r['px_per_dsp']['mean']:.1f} | "
+                + " | ".join(f"{mu[k]:.3f} +- {sd[k]:.3f}" for k in ("sphericity", "roundness", "roughness"))
+                + " |"
+            )
         else:
             pxd = "" if r["px_per_dsp"] is None else f"{r['px_per_dsp']:.1f}"
-            lines.append(f"| {r['name']} | {pxd} | {r['sphericity']:.3f} | {r['roundness']:.3f} | {r['roughness']:.3f} |")
+            lines.append(
+                f"| {r['name']} | {pxd} | {r['sphericity']:.3f} | {r['roundness']:.3f} | {r['roughness']:.3f} |"
+            )
     (out / "table.md").write_text("\n".join(lines) + f"\n\n{meta}\n")
     print("\n".join(lines))
     M.plot_morphology(grains[min(a.grain, len(grains) - 1)], out / "fig10.png")

@@ -13,6 +13,7 @@ once): the notebooks write nothing outside ``--out``. Exit status 1 if any noteb
 failing cell's error is printed). ``tests/test_notebooks.py`` runs every notebook through
 :func:`execute_notebook`.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -65,12 +66,19 @@ class NotebookRun:
 
 def count_figures(nb) -> int:
     """Number of ``image/png`` outputs of a notebook's code cells."""
-    return sum(1 for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
-               if "image/png" in o.get("data", {}))
+    return sum(
+        1 for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if "image/png" in o.get("data", {})
+    )
 
 
-def execute_notebook(path: str | Path, out_dir: str | Path, *, files_dir: str | Path | None = None,
-                     cache_dir: str | Path | None = None, timeout: int = 900) -> NotebookRun:
+def execute_notebook(
+    path: str | Path,
+    out_dir: str | Path,
+    *,
+    files_dir: str | Path | None = None,
+    cache_dir: str | Path | None = None,
+    timeout: int = 900,
+) -> NotebookRun:
     """Execute one notebook in a fresh ``python3`` kernel and write the executed copy to ``out_dir``.
 
     The kernel's working directory is ``out_dir``; its environment is this process's plus
@@ -98,8 +106,15 @@ def execute_notebook(path: str | Path, out_dir: str | Path, *, files_dir: str | 
     cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
     executed = out / path.name
     nbformat.write(nb, executed)
-    return NotebookRun(notebook=path.name, status=status, wall_s=round(wall, 1), cpu_s=round(cpu, 1),
-                       figures=count_figures(nb), executed=str(executed), error=error)
+    return NotebookRun(
+        notebook=path.name,
+        status=status,
+        wall_s=round(wall, 1),
+        cpu_s=round(cpu, 1),
+        figures=count_figures(nb),
+        executed=str(executed),
+        error=error,
+    )
 
 
 def main(argv=None) -> int:
@@ -136,8 +151,10 @@ def main(argv=None) -> int:
         rec["machine"] = machine_info()  # date and load at the end of this notebook
         doc["records"].append(rec)
         save_results(summary_path, doc)
-        print(f"{p.name:32s} {run.status:6s} {run.wall_s:7.1f} s wall {run.cpu_s:7.1f} s CPU  {run.figures} figure(s)",
-              flush=True)
+        print(
+            f"{p.name:32s} {run.status:6s} {run.wall_s:7.1f} s wall {run.cpu_s:7.1f} s CPU  {run.figures} figure(s)",
+            flush=True,
+        )
     return 1 if failed else 0
 
 

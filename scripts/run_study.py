@@ -9,6 +9,7 @@ Kill it at any time (Ctrl-C or kill -9) and rerun the same command: finished cas
 (``<out>/cases.jsonl`` and ``<out>/results.csv`` are rewritten atomically after each case).
 See docs/studies.md.
 """
+
 import sys
 
 from jamjax.cli import app

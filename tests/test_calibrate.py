@@ -1,4 +1,5 @@
 """Tests for the eqn (13) mu solver, its uncertainty, the closed loop and the `jamjax calibrate` CLI."""
+
 from __future__ import annotations
 
 import json
@@ -12,7 +13,6 @@ from typer.testing import CliRunner
 from jamjax import calibration as cal
 from jamjax.calibration import regression as st
 from jamjax.cli import app
-
 
 
 @pytest.fixture(scope="module")
@@ -114,12 +114,18 @@ def test_unreachable_target_reports_range(refit):
     assert "none" in cal.format_report(rep)
 
 
-@pytest.mark.parametrize("kw, match", [
-    ({"sphericity": -0.1}, "sphericity"), ({"sphericity": float("nan")}, "finite"),
-    ({"roundness": 0.0}, "roundness"), ({"roughness": -0.01}, "roughness"),
-    ({"roughness": float("inf")}, "finite"), ({"target_phi": 1.2}, "target_phi"),
-    ({"target_phi": float("nan")}, "finite"),
-])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"sphericity": -0.1}, "sphericity"),
+        ({"sphericity": float("nan")}, "finite"),
+        ({"roundness": 0.0}, "roundness"),
+        ({"roughness": -0.01}, "roughness"),
+        ({"roughness": float("inf")}, "finite"),
+        ({"target_phi": 1.2}, "target_phi"),
+        ({"target_phi": float("nan")}, "finite"),
+    ],
+)
 def test_bad_inputs_raise(kw, match):
     args = {"sphericity": 0.9, "roundness": 0.8, "roughness": 0.03, "target_phi": 0.55}
     args.update(kw)
@@ -285,8 +291,16 @@ def test_cli_morphology_json(tmp_path):
     assert json.loads(r.output)["mu"] == pytest.approx(json.loads(runner.invoke(app, ARGS + ["--json"]).output)["mu"])
 
 
-@pytest.mark.parametrize("extra", [["--sphericity", "-1"], ["--roughness", "nan"], ["--coefficients", "x"],
-                                   ["--iterate"], ["--verify", "--library", "lib.json"]])
+@pytest.mark.parametrize(
+    "extra",
+    [
+        ["--sphericity", "-1"],
+        ["--roughness", "nan"],
+        ["--coefficients", "x"],
+        ["--iterate"],
+        ["--verify", "--library", "lib.json"],
+    ],
+)
 def test_cli_bad_input_is_a_bad_parameter(extra):
     args = list(ARGS)
     if extra[0] in args:
@@ -304,14 +318,33 @@ def test_cli_verify_iterate_with_fake_engine(monkeypatch):
         return f
 
     monkeypatch.setattr(cal, "sphere_jam_function", fake_factory)
-    r = runner.invoke(app, ["calibrate", "--sphericity", "1", "--roundness", "1", "--roughness", "0",
-                            "--target-phi", "0.58", "--verify", "--iterate", "--tol", "1e-4", "--json"])
+    r = runner.invoke(
+        app,
+        [
+            "calibrate",
+            "--sphericity",
+            "1",
+            "--roundness",
+            "1",
+            "--roughness",
+            "0",
+            "--target-phi",
+            "0.58",
+            "--verify",
+            "--iterate",
+            "--tol",
+            "1e-4",
+            "--json",
+        ],
+    )
     assert r.exit_code == 0, r.output
     v = json.loads(r.output)["verify"]
     assert v["converged"] and abs(v["phi_sim_at_mu_sim"] - 0.58) <= 1e-4
     assert v["iterations"][0]["mu"] == pytest.approx(json.loads(r.output)["mu"])
-    r = runner.invoke(app, ["calibrate", "--sphericity", "1", "--roundness", "1", "--roughness", "0",
-                            "--target-phi", "0.58", "--verify"])
+    r = runner.invoke(
+        app,
+        ["calibrate", "--sphericity", "1", "--roundness", "1", "--roughness", "0", "--target-phi", "0.58", "--verify"],
+    )
     assert r.exit_code == 0 and "sim 0: mu = " in r.output and "verify: phi_J at the eqn (13) mu" in r.output
 
 
@@ -338,7 +371,12 @@ def test_regression_report_script_reports_computed_values(tmp_path, capsys):
     loo = rep["report_extra"]["eqn10_loo"]
     assert loo["dropped_row"]["sphericity"] == 0.667 and loo["r2_printed"] > 0.95 and loo["n"] == 20
     assert {r["source"] for r in rep["report_extra"]["per_source"]} == {
-        "this_work", "donev_2004", "farrell_2010", "silbert_2010", "clemmer_2024"}
+        "this_work",
+        "donev_2004",
+        "farrell_2010",
+        "silbert_2010",
+        "clemmer_2024",
+    }
 
 
 def test_calibrate_mu_table_script(tmp_path):

@@ -1,4 +1,5 @@
 """Rigid clumps in the engine: rotations, conservation, exposed-only contacts, eqn (9), CLI."""
+
 import json
 
 import jax
@@ -6,12 +7,19 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jamjax.engine.clumps import (ClumpModel, jam_library, quat_exp, quat_multiply, quat_rotate, random_quaternions,
-                           select_grains)
-from jamjax.engine.engine import Engine
-from jamjax.engine.contact import hertz_energy, pair_geometry
-from jamjax.grains import GrainLibrary, build_grain, lattice_packing
+from jamjax.engine.clumps import (
+    ClumpModel,
+    jam_library,
+    quat_exp,
+    quat_multiply,
+    quat_rotate,
+    random_quaternions,
+    select_grains,
+)
 from jamjax.engine.config import Effects, Scene
+from jamjax.engine.contact import hertz_energy, pair_geometry
+from jamjax.engine.engine import Engine
+from jamjax.grains import GrainLibrary, build_grain, lattice_packing
 
 
 @pytest.fixture(scope="module")
@@ -67,6 +75,7 @@ def two_grain_setup(grains, mu=0.0, gamma_n=0.0, L=40.0, gap=-0.05, q=None, spin
 
 def _replace(dof, **kw):
     import dataclasses
+
     return dataclasses.replace(dof, **kw)
 
 
@@ -96,8 +105,12 @@ def test_force_rotates_with_the_scene(grains):
     R = rotmat(qr)
     c = np.asarray(box) / 2
     com = (np.asarray(dof.s) * np.asarray(box) - c) @ R.T + c
-    dof_r = _replace(dof, s=jnp.asarray(com / np.asarray(box)),
-                     q=quat_multiply(jnp.asarray(qr)[None], dof.q), v=jnp.asarray(np.asarray(dof.v) @ R.T))
+    dof_r = _replace(
+        dof,
+        s=jnp.asarray(com / np.asarray(box)),
+        q=quat_multiply(jnp.asarray(qr)[None], dof.q),
+        v=jnp.asarray(np.asarray(dof.v) @ R.T),
+    )
     F2, T2, _, nt2, _ = forces_of(eng, model, dof_r, box)
     assert nt2 == nt
     np.testing.assert_allclose(np.asarray(F2), np.asarray(F) @ R.T, rtol=1e-7, atol=1e-14)
@@ -115,15 +128,19 @@ def test_two_grain_collision_conserves_momentum_and_energy(grains):
     def energy(dof):
         ke, _ = model.kinetic(dof)
         x = np.asarray(model.contact_positions(dof, box)) * np.asarray(box)
-        a, b = x[: model.P][np.asarray(dof.active[: model.P])], x[model.P:][np.asarray(dof.active[model.P:])]
+        a, b = x[: model.P][np.asarray(dof.active[: model.P])], x[model.P :][np.asarray(dof.active[model.P :])]
         dr = (a[:, None] - b[None]).reshape(-1, 3)
         dr = jnp.asarray(dr - np.round(dr / np.asarray(box)) * np.asarray(box))
         e = jnp.sum(hertz_energy(pair_geometry(dr, 0.5, 0.5), eng.law))
         return float(ke) + float(e)
 
     dt = eng.dt
-    nbrs, _ = eng.allocate(model.contact_positions(dof, box)[None], box[None], capacity_multiplier=50.0,
-                           dof_batch=jax.tree_util.tree_map(lambda x: x[None], dof))
+    nbrs, _ = eng.allocate(
+        model.contact_positions(dof, box)[None],
+        box[None],
+        capacity_multiplier=50.0,
+        dof_batch=jax.tree_util.tree_map(lambda x: x[None], dof),
+    )
     nbrs = jax.tree_util.tree_map(lambda x: x[0], nbrs)
 
     @jax.jit
@@ -158,8 +175,18 @@ def test_two_grain_collision_conserves_momentum_and_energy(grains):
 @pytest.fixture(scope="module")
 def compressed(grains):
     lib = GrainLibrary(grains)
-    res, st, eng = jam_library(lib, n_grains=8, mu=0.2, realizations=2, rate=5e-4, phi_init=0.12,
-                               ke_per_mass=1e-14, max_steps=2500, return_state=True, gain=3e-4)
+    res, st, eng = jam_library(
+        lib,
+        n_grains=8,
+        mu=0.2,
+        realizations=2,
+        rate=5e-4,
+        phi_init=0.12,
+        ke_per_mass=1e-14,
+        max_steps=2500,
+        return_state=True,
+        gain=3e-4,
+    )
     return lib, res, st, eng
 
 
@@ -169,7 +196,7 @@ def test_exposed_only_forces_equal_all_subparticles(compressed):
     model_all = ClumpModel(eng.scene, jnp.float64, eng.model.selection, exposed_only=False)
     eng_all = Engine(eng.scene, model=model_all, effects=eng.effects)
     for b in range(2):
-        dof = jax.tree_util.tree_map(lambda x: x[b], st.dof)
+        dof = jax.tree_util.tree_map(lambda x, b=b: x[b], st.dof)
         F, T, vir, nt, _ = forces_of(eng, eng.model, dof, st.box[b])
         dof_all = _replace(dof, off=jnp.zeros((model_all.n_contact, 3)), active=jnp.zeros(model_all.n_contact, bool))
         full = model_all.init_dof((np.asarray(dof.s), np.asarray(dof.q)), b)
@@ -216,8 +243,25 @@ def test_cli_jam_library(tmp_path, grains):
     lib = tmp_path / "lib.npz"
     GrainLibrary(grains[:1]).save(lib)
     out = tmp_path / "r.json"
-    r = CliRunner().invoke(app, ["jam", "--library", str(lib), "--grains", "8", "--realizations", "2",
-                                 "--max-steps", "300", "--phi-init", "0.12", "--no-progress", "--out", str(out)])
+    r = CliRunner().invoke(
+        app,
+        [
+            "jam",
+            "--library",
+            str(lib),
+            "--grains",
+            "8",
+            "--realizations",
+            "2",
+            "--max-steps",
+            "300",
+            "--phi-init",
+            "0.12",
+            "--no-progress",
+            "--out",
+            str(out),
+        ],
+    )
     assert r.exit_code == 3, r.output
     d = json.loads(out.read_text())
     assert len(d["phi_J"]) == 2 and d["grains"] == 8 and d["converged"] == [False, False]

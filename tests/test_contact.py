@@ -1,13 +1,13 @@
 """Contact law (eqns 1-2) against analytic values, and its hard cases."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax_md import space
 
+from jamjax.engine.contact import ContactLaw, hertz_energy, normal_force, pair_geometry, remap_history, tangential_force
 from jamjax.engine.engine import contact_forces
-from jamjax.engine.contact import (ContactLaw, hertz_energy, normal_force, pair_geometry, remap_history,
-                            tangential_force)
 
 LAW = ContactLaw.from_material(E=1.0, nu=0.3, gamma_n=0.0, mu=0.5)
 DISP, _ = space.periodic_general(jnp.ones(3), fractional_coordinates=True)
@@ -46,7 +46,10 @@ def test_two_sphere_hertz_force(r, delta):
 
 def test_force_is_minus_energy_gradient():
     dist = 0.97
-    geom_fn = lambda x: hertz_energy(pair_geometry(jnp.array([x, 0.0, 0.0]), 0.5, 0.5), LAW)
+
+    def geom_fn(x):
+        return hertz_energy(pair_geometry(jnp.array([x, 0.0, 0.0]), 0.5, 0.5), LAW)
+
     grad = jax.grad(geom_fn)(dist)
     f, *_ = two_spheres([dist, 0, 0])
     np.testing.assert_allclose(float(f[1, 0]), -float(grad), rtol=1e-9)
@@ -143,7 +146,9 @@ def _verlet(x, v, f, dt, force):
 # --- hard cases ---------------------------------------------------------------------------------
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_exact_touching_is_zero_with_zero_gradient(dtype):
-    e = lambda x: hertz_energy(pair_geometry(jnp.stack([x, 0 * x, 0 * x]), 0.5, 0.5), LAW)
+    def e(x):
+        return hertz_energy(pair_geometry(jnp.stack([x, 0 * x, 0 * x]), 0.5, 0.5), LAW)
+
     x = jnp.asarray(1.0, dtype)
     assert float(e(x)) == 0.0
     g = jax.grad(e)(x)
@@ -166,8 +171,7 @@ def test_coincident_centres_finite():
 @pytest.mark.parametrize("delta", [0.9, 0.5, 1e-12])
 def test_huge_overlaps_and_extreme_friction_finite(mu, delta):
     law = ContactLaw.from_material(mu=mu, gamma_n=1.0)
-    f, tq, hist, *_ = two_spheres([1 - delta, 0.0, 0], v=[[0, 1.0, 0], [0, -1, 0]], w=[[0, 0, 5.0], [1, 0, 0]],
-                                  law=law)
+    f, tq, hist, *_ = two_spheres([1 - delta, 0.0, 0], v=[[0, 1.0, 0], [0, -1, 0]], w=[[0, 0, 5.0], [1, 0, 0]], law=law)
     for a in (f, tq, hist):
         assert bool(jnp.all(jnp.isfinite(a)))
     fn = abs(float(f[1, 0]))
@@ -183,8 +187,20 @@ def test_very_stiff_contact_finite():
 def test_padding_slots_do_nothing():
     s = jnp.array([[0.1, 0.1, 0.1], [0.15, 0.1, 0.1]])
     idx = jnp.array([[0, 2], [1, 2]])  # second slot is padding (index n = 2)
-    f, tq, hist, *_ = contact_forces(DISP, s, jnp.zeros((2, 3)), jnp.zeros((2, 3)), BOX, idx, jnp.ones((2, 3)),
-                                     jnp.full(2, 0.5), jnp.ones(2), LAW, 0.1, True)
+    f, tq, hist, *_ = contact_forces(
+        DISP,
+        s,
+        jnp.zeros((2, 3)),
+        jnp.zeros((2, 3)),
+        BOX,
+        idx,
+        jnp.ones((2, 3)),
+        jnp.full(2, 0.5),
+        jnp.ones(2),
+        LAW,
+        0.1,
+        True,
+    )
     assert bool(jnp.all(hist[1] == 0)) and bool(jnp.all(jnp.isfinite(f)))
 
 
@@ -218,8 +234,7 @@ def test_jax_vmapped_matvec_sum_not_miscompiled():
     want = np.einsum("gij,gkj->gi", R, x)
     np.testing.assert_allclose(np.asarray(f(jnp.asarray(R), jnp.asarray(x))), want, rtol=1e-10, atol=1e-12)
     g = jax.jit(lambda R, x: jnp.sum(jax.vmap(jnp.matmul)(R, x[:, 0, :])))
-    np.testing.assert_allclose(float(g(jnp.asarray(R), jnp.asarray(x))), np.einsum("gij,gj->", R, x[:, 0]),
-                               rtol=1e-10)
+    np.testing.assert_allclose(float(g(jnp.asarray(R), jnp.asarray(x))), np.einsum("gij,gj->", R, x[:, 0]), rtol=1e-10)
 
 
 @pytest.mark.parametrize("dt_frac", [0.02, 0.05])

@@ -1,4 +1,5 @@
 """CT stack input and segmentation (jamjax.physical.ct) on small synthetic stacks with known grains."""
+
 import math
 
 import numpy as np
@@ -76,7 +77,7 @@ def test_single_sphere_exact_diameter():
     """An isolated digitised sphere of diameter 21 voxels: one envelope, equivalent diameter ~21 voxels."""
     n = 40
     z, y, x = np.mgrid[:n, :n, :n] - (n - 1) / 2
-    ball = (z ** 2 + y ** 2 + x ** 2) <= 10.5 ** 2
+    ball = (z**2 + y**2 + x**2) <= 10.5**2
     img = np.where(ball, 200, 40).astype(np.uint8)
     seg = ct.segment_stack(img, 10.0, presmooth_sigma_vox=0)
     assert len(seg.envelopes) == 1 and seg.n_border == 0
@@ -137,20 +138,21 @@ def test_envelope_save_load(tmp_path, seg):
         assert np.array_equal(a.mask, b.mask) and a.origin == b.origin and a.label == b.label
         assert b.voxel_size_um == a.voxel_size_um
     assert back[0].equivalent_diameter_um == pytest.approx(
-        (6 * back[0].n_voxels / math.pi) ** (1 / 3) * back[0].voxel_size_um)
+        (6 * back[0].n_voxels / math.pi) ** (1 / 3) * back[0].voxel_size_um
+    )
 
 
 def test_bpm_library_from_envelopes(tmp_path, seg):
     """Selected CT envelopes carve into rigid grains (one per envelope) through jamjax.grains."""
-    from jamjax.physical.ct import bpm_library
     from jamjax.grains import GrainLibrary, lattice_packing
+    from jamjax.physical.ct import bpm_library
 
     envs = seg.envelopes[:3]
     pk = lattice_packing(cells=8, kind="fcc", jitter=0.05, seed=0)
     lib = bpm_library(envs, 0.25, tmp_path / "lib.npz", packing=pk)
     assert len(lib) == 3
     back = GrainLibrary.load(tmp_path / "lib.npz")
-    for g, e in zip(back, envs):
+    for g in back:
         # equivalent diameter 1/d_sp = 4 subparticle diameters: about 0.74 * 4^3 subparticles (fcc)
         assert 15 < g.n < 80
         assert g.phi_G == pytest.approx(pk.phi, rel=1e-9) and g.n_exposed <= g.n

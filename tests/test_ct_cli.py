@@ -1,4 +1,5 @@
 """CLI of the physical-grains stage: `jamjax ct synth|segment|library` and `jamjax lab`."""
+
 import json
 from pathlib import Path
 
@@ -13,8 +14,7 @@ runner = CliRunner()
 
 def test_lab_single_trial_json():
     # Trial 1 of Table 1: height implied by 1.532 g/cm^3 (24.937 mm)
-    r = runner.invoke(app, ["lab", "--mass-g", "29.2085", "--diameter-mm", "31.20", "--height-mm", "24.937",
-                            "--json"])
+    r = runner.invoke(app, ["lab", "--mass-g", "29.2085", "--diameter-mm", "31.20", "--height-mm", "24.937", "--json"])
     assert r.exit_code == 0, r.output
     rep = json.loads(r.output)
     assert rep["density_g_cm3"] == pytest.approx(1.532, abs=5e-4)
@@ -39,8 +39,9 @@ def test_ct_synth_segment_library(tmp_path):
     r = runner.invoke(app, ["ct", "synth", str(stack), "--shape", "48", "48", "48", "--json"])
     assert r.exit_code == 0, r.output
     n_whole = json.loads(r.output)["n_whole"]
-    r = runner.invoke(app, ["ct", "segment", str(stack), "--min-separation-um", "78", "--out",
-                            str(tmp_path / "seg"), "--json"])
+    r = runner.invoke(
+        app, ["ct", "segment", str(stack), "--min-separation-um", "78", "--out", str(tmp_path / "seg"), "--json"]
+    )
     assert r.exit_code == 0, r.output
     rep = json.loads(r.output)
     assert rep["voxel_size_um"] == pytest.approx(13.0)  # read from the TIFF tags
@@ -48,8 +49,24 @@ def test_ct_synth_segment_library(tmp_path):
     assert len(rep["equivalent_diameter_um"]) == rep["n_grains"]
     assert (tmp_path / "seg" / "envelopes.npz").is_file()
     assert json.loads((tmp_path / "seg" / "segmentation.json").read_text())["n_grains"] == rep["n_grains"]
-    r = runner.invoke(app, ["ct", "library", str(stack), "--out", str(tmp_path / "lib"), "--min-separation-um",
-                            "78", "--ref-lognormal", "200", "0.2", "--basis", "number", "--json"])
+    r = runner.invoke(
+        app,
+        [
+            "ct",
+            "library",
+            str(stack),
+            "--out",
+            str(tmp_path / "lib"),
+            "--min-separation-um",
+            "78",
+            "--ref-lognormal",
+            "200",
+            "0.2",
+            "--basis",
+            "number",
+            "--json",
+        ],
+    )
     assert r.exit_code == 0, r.output
     lib = json.loads(r.output)
     assert lib["n_envelopes"] == rep["n_grains"] and 1 <= lib["n_selected"] <= lib["n_envelopes"]

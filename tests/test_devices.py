@@ -1,5 +1,6 @@
 """Realizations spread over devices (jamjax.engine.devices): the placement rule, clear refusals, and a
 2-device run (forced CPU host devices, in a subprocess) that must equal the single-device run."""
+
 import json
 import subprocess
 import sys
@@ -10,16 +11,17 @@ import jax
 import numpy as np
 import pytest
 
-from jamjax.engine.engine import Engine
-from jamjax.engine.devices import BatchPlacement, devices_for_batch, forced_host_env
 from jamjax.engine.config import Scene
+from jamjax.engine.devices import BatchPlacement, devices_for_batch, forced_host_env
+from jamjax.engine.engine import Engine
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = dict(n=48, mu=0.2, phi_init=0.3, rate=2e-4, ke_per_mass=1e-14, max_steps=1000, seed=3)
 
 
-@pytest.mark.parametrize("n_dev, batch, want", [(1, 10, 1), (2, 4, 2), (2, 5, 1), (2, 10, 2), (4, 6, 3),
-                                                (8, 10, 5), (4, 2, 2), (3, 1, 1)])
+@pytest.mark.parametrize(
+    "n_dev, batch, want", [(1, 10, 1), (2, 4, 2), (2, 5, 1), (2, 10, 2), (4, 6, 3), (8, 10, 5), (4, 2, 2), (3, 1, 1)]
+)
 def test_auto_rule_largest_divisor(n_dev, batch, want):
     assert devices_for_batch(n_dev, batch) == want
 
@@ -97,11 +99,17 @@ CHILD = textwrap.dedent("""
 @pytest.fixture(scope="module")
 def two_devices():
     """Compiles the 48-sphere scene's chunk three times (one device, 2 devices, after reallocation): ~40 s."""
-    r = subprocess.run([sys.executable, "-c", CHILD, json.dumps(SMALL)], capture_output=True, text=True,
-                       env={**forced_host_env(2), "PYTHONPATH": str(ROOT)}, cwd=ROOT, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-c", CHILD, json.dumps(SMALL)],
+        capture_output=True,
+        text=True,
+        env={**forced_host_env(2), "PYTHONPATH": str(ROOT)},
+        cwd=ROOT,
+        timeout=300,
+    )
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
     assert r.returncode == 0 and lines, r.stderr[-3000:]
-    return json.loads(lines[-1][len("RESULT "):])
+    return json.loads(lines[-1][len("RESULT ") :])
 
 
 @pytest.mark.slow

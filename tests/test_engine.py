@@ -1,4 +1,5 @@
 """Compression engine: protocol, batching, neighbour-list recovery, effects, hard cases (small scenes)."""
+
 import json
 
 import jax
@@ -6,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jamjax.engine.engine import Engine, jam, random_insertion
-from jamjax.engine.contact import pair_keys
 from jamjax.engine.config import Effects, Scene
+from jamjax.engine.contact import pair_keys
+from jamjax.engine.engine import Engine, jam, random_insertion
 
 # A small fast scene: the controller gain is raised above the automatic (conservative) value.
 FAST = dict(n=64, phi_init=0.3, rate=5e-4, ke_per_mass=1e-14, gain=3e-5, max_steps=60000, seed=1)
@@ -113,7 +114,10 @@ def test_frictionless_scene_compiles_no_friction_state():
     general = Engine(sc, effects=Effects(friction=True, rotation=True, damping=True))
     st_g = general.init(1)
     assert st_g.hist is not None and st_g.dof.w is not None
-    n_leaves = lambda s: len(jax.tree_util.tree_leaves(s))
+
+    def n_leaves(s):
+        return len(jax.tree_util.tree_leaves(s))
+
     assert n_leaves(st) < n_leaves(st_g)
     # same physics: run both 1500 steps from the same insertion
     a, _ = eng._chunk_fn(st, jnp.asarray(0, jnp.int32), jnp.asarray(1500, jnp.int32))
@@ -149,11 +153,24 @@ def test_huge_initial_overlaps_stay_finite():
     assert np.all(np.asarray(st.box) > L_dense)  # the controller expands an over-pressured box
 
 
-@pytest.mark.parametrize("bad", [dict(n=1), dict(mu=-0.1), dict(mu=float("nan")), dict(p_target=0.0),
-                                 dict(phi_init=0.7), dict(dtype="float16"), dict(rate=0.5),
-                                 dict(radii=(0.5, -1.0), n=2), dict(dtype="float32", ke_per_mass=1e-29),
-                                 dict(gain=-1.0), dict(protocol="fast"), dict(inertial=0.0),
-                                 dict(inertial=float("inf"))])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(n=1),
+        dict(mu=-0.1),
+        dict(mu=float("nan")),
+        dict(p_target=0.0),
+        dict(phi_init=0.7),
+        dict(dtype="float16"),
+        dict(rate=0.5),
+        dict(radii=(0.5, -1.0), n=2),
+        dict(dtype="float32", ke_per_mass=1e-29),
+        dict(gain=-1.0),
+        dict(protocol="fast"),
+        dict(inertial=0.0),
+        dict(inertial=float("inf")),
+    ],
+)
 def test_scene_rejects_bad_input(bad):
     with pytest.raises(ValueError):
         Scene(**bad)
@@ -170,8 +187,27 @@ def test_cli_jam_json(tmp_path):
     from jamjax.cli import app
 
     out = tmp_path / "r.json"
-    r = CliRunner().invoke(app, ["jam", "--n", "64", "--mu", "0.1", "--realizations", "1", "--rate", "5e-4",
-                                 "--ke-stop", "1e-14", "--max-steps", "500", "--no-progress", "--out", str(out)])
+    r = CliRunner().invoke(
+        app,
+        [
+            "jam",
+            "--n",
+            "64",
+            "--mu",
+            "0.1",
+            "--realizations",
+            "1",
+            "--rate",
+            "5e-4",
+            "--ke-stop",
+            "1e-14",
+            "--max-steps",
+            "500",
+            "--no-progress",
+            "--out",
+            str(out),
+        ],
+    )
     assert r.exit_code == 3, r.output  # budget too small: "not jammed", not a wrong phi_J
     d = json.loads(out.read_text())
     assert d["converged"] == [False] and "not jammed" in d["reason"][0]
@@ -188,7 +224,11 @@ def test_adaptive_cap_bounds_the_inertial_number():
         sc = Scene(mu=0.2, protocol=protocol, inertial=1e-2, read_every=1, **{**FAST, "max_steps": 6000})
         eng = Engine(sc, chunk=500)
         rows = []
-        eng.run(1, callback=lambda k, st: rows.append((np.asarray(st.strain[0]), np.asarray(st.pressure[0]))))
+
+        def record(k, st, rows=rows):
+            rows.append((np.asarray(st.strain[0]), np.asarray(st.pressure[0])))
+
+        eng.run(1, callback=record)
         pr = np.array([p.mean() / sc.p_target for _, p in rows])
         strain = np.array([np.abs(e).max() for e, _ in rows])
         seen[protocol] = (pr, strain, eng)

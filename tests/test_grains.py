@@ -3,6 +3,7 @@
 No test runs the jamming engine (tens of seconds even for 300 spheres); carving is exercised on
 lattice point sets whose packing fraction is known exactly.
 """
+
 from __future__ import annotations
 
 import math
@@ -10,8 +11,21 @@ import math
 import numpy as np
 import pytest
 
-from jamjax.grains import (V_SP, Grain, GrainLibrary, Packing, SDFEnvelope, SphereEnvelope, VoxelEnvelope,
-                           build_grain, build_library, carve, exposed_mask, lattice_packing, monte_carlo_phi)
+from jamjax.grains import (
+    V_SP,
+    Grain,
+    GrainLibrary,
+    Packing,
+    SDFEnvelope,
+    SphereEnvelope,
+    VoxelEnvelope,
+    build_grain,
+    build_library,
+    carve,
+    exposed_mask,
+    lattice_packing,
+    monte_carlo_phi,
+)
 
 
 def _random_rotation(seed: int) -> np.ndarray:
@@ -233,8 +247,28 @@ def test_cli_build_and_info(tmp_path, monkeypatch):
     pk.save(tmp_path / "cache" / "packings" / f"n{pk.n}_seed0.npz")
     out = tmp_path / "lib.npz"
     run = CliRunner().invoke
-    r = run(app, ["grains", "build", "--envelope", "sphere", "--d-sp", "0.25", "--surface", "rough",
-                  "--n-grains", "1", "--seed", "0", "--packing-n", str(pk.n), "--out", str(out), "--no-progress"])
+    r = run(
+        app,
+        [
+            "grains",
+            "build",
+            "--envelope",
+            "sphere",
+            "--d-sp",
+            "0.25",
+            "--surface",
+            "rough",
+            "--n-grains",
+            "1",
+            "--seed",
+            "0",
+            "--packing-n",
+            str(pk.n),
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+    )
     assert r.exit_code == 0, r.output
     lib = GrainLibrary.load(out)
     assert len(lib) == 1 and lib[0].phi_G == pytest.approx(pk.phi)

@@ -1,4 +1,5 @@
 """ASTM D7481 reduction (jamjax.physical.lab): Table 1 of the paper, uncertainty propagation, Canny bed height."""
+
 import math
 from pathlib import Path
 
@@ -21,10 +22,10 @@ def table1():
 def test_table1_average_density_and_phi(table1):
     s = lab.combine_trials(table1.mass_g, table1.density_g_cm3, table1.density_uncertainty_g_cm3)
     assert s.n == 5
-    assert round(s.mean_mass_g, 4) == 28.5388          # Table 1 "Average" mass
-    assert round(s.mean_density_g_cm3, 3) == 1.567     # Table 1 / Section 2
-    assert round(s.mean_unc_g_cm3, 3) == 0.033         # mean of the per-trial uncertainties
-    assert round(s.phi, 3) == 0.591                    # phi_J with rho_s = 2.65
+    assert round(s.mean_mass_g, 4) == 28.5388  # Table 1 "Average" mass
+    assert round(s.mean_density_g_cm3, 3) == 1.567  # Table 1 / Section 2
+    assert round(s.mean_unc_g_cm3, 3) == 0.033  # mean of the per-trial uncertainties
+    assert round(s.phi, 3) == 0.591  # phi_J with rho_s = 2.65
     # the scatter of the five densities is smaller than the quoted uncertainty (hand-computed 0.0244)
     assert s.std_density_g_cm3 == pytest.approx(0.02441, abs=2e-4)
 
@@ -41,8 +42,9 @@ def test_table1_round_trip_through_heights(table1):
 
 def test_bulk_density_analytic_and_uncertainty():
     # m = pi g into D = 20 mm, H = 10 mm: V = pi * 1 * 1 = pi cm^3 -> rho = 1 g/cm^3 exactly
-    b = lab.bulk_density(math.pi, 20.0, 10.0, mass_unc_g=0.0, diameter_unc_mm=0.1, height_unc_mm=0.05,
-                         solid_density_g_cm3=2.0)
+    b = lab.bulk_density(
+        math.pi, 20.0, 10.0, mass_unc_g=0.0, diameter_unc_mm=0.1, height_unc_mm=0.05, solid_density_g_cm3=2.0
+    )
     assert b.volume_cm3 == pytest.approx(math.pi)
     assert b.density_g_cm3 == pytest.approx(1.0)
     assert b.phi == pytest.approx(0.5)
@@ -57,8 +59,10 @@ def test_bulk_density_analytic_and_uncertainty():
     assert rho.std() == pytest.approx(b.density_unc_g_cm3, rel=0.02)
 
 
-@pytest.mark.parametrize("kw", [dict(mass_g=0), dict(diameter_mm=-1), dict(height_mm=float("nan")),
-                                dict(height_mm=1.0), dict(mass_unc_g=-0.1)])
+@pytest.mark.parametrize(
+    "kw",
+    [dict(mass_g=0), dict(diameter_mm=-1), dict(height_mm=float("nan")), dict(height_mm=1.0), dict(mass_unc_g=-0.1)],
+)
 def test_bulk_density_bad_input(kw):
     args = dict(mass_g=28.0, diameter_mm=31.2, height_mm=24.0) | kw
     with pytest.raises(ValueError):

@@ -3,6 +3,7 @@
 The LAMMPS run test is optional: it needs the ``lammps`` extra (``pip install lammps mpich``) and
 is skipped when the module is not installed.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -17,8 +18,14 @@ import numpy as np
 import pytest
 
 from jamjax.grains import Grain, SphereEnvelope, build_grain, lattice_packing
-from jamjax.lammps.export import (bond_coefficients, bpm_bonds, packing_positions, quat_to_matrix,
-                                  write_molecule, write_packing)
+from jamjax.lammps.export import (
+    bond_coefficients,
+    bpm_bonds,
+    packing_positions,
+    quat_to_matrix,
+    write_molecule,
+    write_packing,
+)
 
 
 @pytest.fixture(scope="module")
@@ -82,8 +89,7 @@ def test_packing_positions_rigid_and_centred(grain):
         p = pos[body == k]
         p = p - box * np.round((p - com[k]) / box)  # unwrap about the COM
         np.testing.assert_allclose(p.mean(axis=0), com[k], atol=1e-9)
-        np.testing.assert_allclose(np.linalg.norm(p - com[k], axis=1), np.linalg.norm(grain.offsets, axis=1),
-                                   atol=1e-9)
+        np.testing.assert_allclose(np.linalg.norm(p - com[k], axis=1), np.linalg.norm(grain.offsets, axis=1), atol=1e-9)
     with pytest.raises(ValueError, match="com"):
         packing_positions(grains, com[:3], q, box)
     with pytest.raises(ValueError, match="quat"):
@@ -169,8 +175,14 @@ def test_lammps_runs_and_holds_the_packing(grain, tmp_path, mode):
     data, inp = write_packing(grains, com, q, box, tmp_path / "pack", mode=mode, mu=0.2, run_steps=200)
     env = dict(os.environ)
     env["LD_LIBRARY_PATH"] = os.path.join(sys.prefix, "lib") + os.pathsep + env.get("LD_LIBRARY_PATH", "")
-    r = subprocess.run([sys.executable, "-c", _RUN, inp.name, "200"], cwd=tmp_path, env=env,
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-c", _RUN, inp.name, "200"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     if r.returncode != 0 and ("libmpi" in r.stderr or "liblammps" in r.stderr):
         pytest.skip(f"LAMMPS shared library not loadable: {r.stderr.strip().splitlines()[-1]}")
     assert r.returncode == 0, r.stderr[-2000:]

@@ -4,6 +4,7 @@ LAMMPS jams of a tiny sphere scene and a tiny grain packing.
 The LAMMPS tests are skipped when the ``lammps`` module (extra ``lammps``: ``pip install lammps
 mpich``) is missing or cannot load its library.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -12,8 +13,8 @@ import math
 import numpy as np
 import pytest
 
-from jamjax.lammps.run import PressureController
 from jamjax.engine.config import Scene
+from jamjax.lammps.run import PressureController
 
 P = 1e-5
 
@@ -78,8 +79,8 @@ def test_controller_rejects_bad_input():
 
 
 def test_starting_state_is_jamjax_insertion():
-    from jamjax.lammps.run import sphere_start
     from jamjax.engine.engine import random_insertion
+    from jamjax.lammps.run import sphere_start
 
     sc = Scene(n=20, phi_init=0.2, seed=3)
     st = sphere_start(sc, 1)
@@ -163,10 +164,11 @@ def test_lammps_grain_drag_is_jamjax_drag():
     import tempfile
     from pathlib import Path
 
-    from jamjax.grains import GrainLibrary, SphereEnvelope, build_grain, lattice_packing
-    from jamjax.engine.clumps import library_engine
-    from jamjax.lammps.run import grain_commands, grain_start, load_lammps, write_grain_data
     from lammps import LMP_STYLE_LOCAL, LMP_TYPE_ARRAY
+
+    from jamjax.engine.clumps import library_engine
+    from jamjax.grains import GrainLibrary, SphereEnvelope, build_grain, lattice_packing
+    from jamjax.lammps.run import grain_commands, grain_start, load_lammps, write_grain_data
 
     g = build_grain(SphereEnvelope(), 0.2, packing=lattice_packing(5, "fcc", jitter=0.05, seed=1))
     sc = Scene(n=3, mu=0.2, phi_init=0.02, seed=0)  # dilute: no contacts
@@ -176,13 +178,17 @@ def test_lammps_grain_drag_is_jamjax_drag():
     L0 = np.array([[0.05, -0.02, 0.03]] * 3)
     n = 400
     with tempfile.TemporaryDirectory() as tmp:
-        data, infile, _ = write_grain_data(Path(tmp) / "s", st["grains"], st["com"], st["quat"], st["box"],
-                                           vcm=v0, angmom=L0)
+        data, infile, _ = write_grain_data(
+            Path(tmp) / "s", st["grains"], st["com"], st["quat"], st["box"], vcm=v0, angmom=L0
+        )
         lmp = load_lammps().lammps(cmdargs=["-log", "none", "-screen", "none", "-nocite"])
         try:
             for c in grain_commands(data, infile, st["grains"], eng) + [
-                    "compute rl all rigid/local integ vx vy vz angmomx angmomy angmomz",
-                    "thermo_style custom step", "thermo 1000000", f"run {n}"]:
+                "compute rl all rigid/local integ vx vy vz angmomx angmomy angmomz",
+                "thermo_style custom step",
+                "thermo 1000000",
+                f"run {n}",
+            ]:
                 lmp.command(c)
             out = np.array(lmp.numpy.extract_compute("rl", LMP_STYLE_LOCAL, LMP_TYPE_ARRAY), float)
         finally:

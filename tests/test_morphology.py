@@ -3,6 +3,7 @@
 Every expected value below is the continuum value from the note's table (or a closed form written
 next to it); tolerances allow for rasterisation at >= 150 px radius, where errors scale like 1/R.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -49,8 +50,12 @@ def ngon(n: int, R: float, rot: float = 0.0) -> np.ndarray:
 
 def rounded_rect(L: float, W: float, rc: float, rot: float = 0.0, n: int = 400) -> np.ndarray:
     pts = []
-    for cx, cy, a0 in [(L / 2 - rc, W / 2 - rc, 0.0), (-L / 2 + rc, W / 2 - rc, np.pi / 2),
-                       (-L / 2 + rc, -W / 2 + rc, np.pi), (L / 2 - rc, -W / 2 + rc, 1.5 * np.pi)]:
+    for cx, cy, a0 in [
+        (L / 2 - rc, W / 2 - rc, 0.0),
+        (-L / 2 + rc, W / 2 - rc, np.pi / 2),
+        (-L / 2 + rc, -W / 2 + rc, np.pi),
+        (L / 2 - rc, -W / 2 + rc, 1.5 * np.pi),
+    ]:
         t = a0 + np.linspace(0, np.pi / 2, n)
         pts.append(np.c_[cx + rc * np.cos(t), cy + rc * np.sin(t)])
     return rotate(np.vstack(pts), rot)
@@ -83,15 +88,18 @@ def test_circle_descriptors(disc):
 
 
 # ---------------------------------------------------------------- sphericity ---------------------
-@pytest.mark.parametrize("pts, expected", [
-    (ellipse(300, 150), 0.5),
-    (ngon(3, 200), (3 / (2 * np.pi)) * np.sin(2 * np.pi / 3)),       # 0.41350
-    (ngon(4, 150 * np.sqrt(2)), 2 / np.pi),                          # 0.63662
-    (ngon(6, 170), (6 / (2 * np.pi)) * np.sin(2 * np.pi / 6)),       # 0.82699
-    (rounded_rect(400, 200, 1e-3), 4 * 400 * 200 / (np.pi * (400 ** 2 + 200 ** 2))),  # 0.50930
-    (rounded_rect(300, 100, 50), 0.39405),                          # stadium
-    (rounded_rect(300, 150, 30), 0.56279),
-])
+@pytest.mark.parametrize(
+    "pts, expected",
+    [
+        (ellipse(300, 150), 0.5),
+        (ngon(3, 200), (3 / (2 * np.pi)) * np.sin(2 * np.pi / 3)),  # 0.41350
+        (ngon(4, 150 * np.sqrt(2)), 2 / np.pi),  # 0.63662
+        (ngon(6, 170), (6 / (2 * np.pi)) * np.sin(2 * np.pi / 6)),  # 0.82699
+        (rounded_rect(400, 200, 1e-3), 4 * 400 * 200 / (np.pi * (400**2 + 200**2))),  # 0.50930
+        (rounded_rect(300, 100, 50), 0.39405),  # stadium
+        (rounded_rect(300, 150, 30), 0.56279),
+    ],
+)
 def test_sphericity_analytic(pts, expected):
     m = M.measure_mask(poly_mask(pts))
     assert m.sphericity == pytest.approx(expected, rel=0.015)
@@ -185,7 +193,7 @@ def test_rounded_square_roundness_is_2rc_over_s(rounded_squares, rc):
     assert p.roundness >= w.roundness - 0.02
     # sphericity from the note's closed form (s^2-(4-pi) rc^2)/(pi((s/2-rc) sqrt2 + rc)^2)
     s = 200.0
-    exp = (s ** 2 - (4 - np.pi) * rc ** 2) / (np.pi * ((s / 2 - rc) * np.sqrt(2) + rc) ** 2)
+    exp = (s**2 - (4 - np.pi) * rc**2) / (np.pi * ((s / 2 - rc) * np.sqrt(2) + rc) ** 2)
     assert w.sphericity == pytest.approx(exp, rel=0.015)
 
 
@@ -232,8 +240,7 @@ def test_sinusoidal_roughness_is_eps_over_sqrt2():
 
 # ---------------------------------------------------------------- invariances --------------------
 def test_rotation_invariance():
-    res = [M.measure_mask(poly_mask(rounded_rect(300, 150, 30, rot=a)), params=WADELL)
-           for a in (0.0, 0.45, 1.1)]
+    res = [M.measure_mask(poly_mask(rounded_rect(300, 150, 30, rot=a)), params=WADELL) for a in (0.0, 0.45, 1.1)]
     for key, tol in (("sphericity", 0.01), ("roundness", 0.04), ("roughness", 0.003)):
         v = [getattr(m, key) for m in res]
         assert max(v) - min(v) < tol, (key, v)
@@ -309,7 +316,7 @@ def test_projection_plane_has_the_largest_area():
     p = M.project_grain(g, px_per_dsp=8)
     assert p.mask.sum() == pytest.approx(area[0], rel=0.01)
     one = M.rasterize_discs(np.zeros((1, 2)), radius=0.5, px_per_unit=200)
-    assert one.sum() == pytest.approx(np.pi * 100 ** 2, rel=0.002)
+    assert one.sum() == pytest.approx(np.pi * 100**2, rel=0.002)
 
 
 class _FakeGrain:

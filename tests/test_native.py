@@ -1,4 +1,5 @@
 """The native pair kernel (jamjax/csrc/hertz.cc) against the pure-JAX law it replaces."""
+
 import dataclasses
 
 import jax
@@ -8,9 +9,9 @@ import pytest
 from jax_md import space
 
 from jamjax.engine import native
-from jamjax.engine.engine import Engine, contact_forces, random_insertion
-from jamjax.engine.contact import ContactLaw
 from jamjax.engine.config import Scene
+from jamjax.engine.contact import ContactLaw
+from jamjax.engine.engine import Engine, contact_forces, random_insertion
 
 pytestmark = pytest.mark.skipif(not native.available()[0], reason=f"native kernel: {native.available()[1]}")
 
@@ -32,16 +33,35 @@ def dense_pairs(n=80, phi=0.62, seed=0, dtype=jnp.float64):
     idx = jnp.asarray(np.stack([np.r_[i, np.full(pad, n)], np.r_[j, np.full(pad, n)]]), jnp.int32)
     m = idx.shape[1]
     cast = lambda a: jnp.asarray(a, dtype)  # noqa: E731
-    return dict(s=cast(s), vel=cast(rng.normal(0, 0.05, (n, 3))), omega=cast(rng.normal(0, 0.2, (n, 3))), box=box,
-                idx=idx, hist=cast(rng.normal(0, 0.02, (m, 3))), radius=cast(radii),
-                body_mass=cast(rng.uniform(0.5, 2.0, n)))
+    return dict(
+        s=cast(s),
+        vel=cast(rng.normal(0, 0.05, (n, 3))),
+        omega=cast(rng.normal(0, 0.2, (n, 3))),
+        box=box,
+        idx=idx,
+        hist=cast(rng.normal(0, 0.02, (m, 3))),
+        radius=cast(radii),
+        body_mass=cast(rng.uniform(0.5, 2.0, n)),
+    )
 
 
 def both(args, law=LAW, dt=0.01, friction=True, **kw):
     disp, _ = space.periodic_general(jnp.ones(3), fractional_coordinates=True)  # what the engine uses
-    call = lambda fn: fn(disp, args["s"], args["vel"], args["omega"], args["box"], args["idx"],  # noqa: E731
-                         args["hist"] if friction else None, args["radius"], args["body_mass"], law, dt,
-                         friction, **kw)
+    call = lambda fn: fn(  # noqa: E731
+        disp,
+        args["s"],
+        args["vel"],
+        args["omega"],
+        args["box"],
+        args["idx"],
+        args["hist"] if friction else None,
+        args["radius"],
+        args["body_mass"],
+        law,
+        dt,
+        friction,
+        **kw,
+    )
     return call(contact_forces), jax.jit(lambda: call(native.contact_forces_native))()
 
 
@@ -83,8 +103,9 @@ def test_native_offsets_active_mask_and_vmap():
     def one(s, v, w, box, idx, hist, r, bm):
         return native.contact_forces_native(None, s, v, w, box, idx, hist, r, bm, LAW, 0.01, True)
 
-    batched = jax.jit(jax.vmap(one))(*(stack[k] for k in ("s", "vel", "omega", "box", "idx", "hist", "radius",
-                                                          "body_mass")))
+    batched = jax.jit(jax.vmap(one))(
+        *(stack[k] for k in ("s", "vel", "omega", "box", "idx", "hist", "radius", "body_mass"))
+    )
     for b, st in enumerate(states):
         ref, _ = both(st)
         assert_same(ref, [x[b] for x in batched], 1e-11)
@@ -92,13 +113,23 @@ def test_native_offsets_active_mask_and_vmap():
 
 @pytest.mark.parametrize("case", ["coincident", "touching", "huge_overlap", "mu0", "mu10", "stiff"])
 def test_native_hard_cases_finite_and_equal(case):
-    law = {"mu0": dataclasses.replace(LAW, mu=0.0), "mu10": dataclasses.replace(LAW, mu=10.0),
-           "stiff": ContactLaw.from_material(E=1e7, nu=0.3, gamma_n=0.3, mu=0.4)}.get(case, LAW)
+    law = {
+        "mu0": dataclasses.replace(LAW, mu=0.0),
+        "mu10": dataclasses.replace(LAW, mu=10.0),
+        "stiff": ContactLaw.from_material(E=1e7, nu=0.3, gamma_n=0.3, mu=0.4),
+    }.get(case, LAW)
     gap = {"coincident": 0.0, "touching": 1.0, "huge_overlap": 0.05}.get(case, 0.97)
     s = jnp.array([[0.5, 0.5, 0.5], [0.5 + gap / 8.0, 0.5, 0.5]])
-    args = dict(s=s, vel=jnp.array([[0.0, 0.1, 0.0], [0.0, -0.1, 0.2]]), omega=jnp.array([[1.0, 0, 0], [0, 0, 2.0]]),
-                box=jnp.full(3, 8.0), idx=jnp.array([[0], [1]], jnp.int32), hist=jnp.array([[0.0, 0.01, 0.0]]),
-                radius=jnp.array([0.5, 0.5]), body_mass=jnp.ones(2))
+    args = dict(
+        s=s,
+        vel=jnp.array([[0.0, 0.1, 0.0], [0.0, -0.1, 0.2]]),
+        omega=jnp.array([[1.0, 0, 0], [0, 0, 2.0]]),
+        box=jnp.full(3, 8.0),
+        idx=jnp.array([[0], [1]], jnp.int32),
+        hist=jnp.array([[0.0, 0.01, 0.0]]),
+        radius=jnp.array([0.5, 0.5]),
+        body_mass=jnp.ones(2),
+    )
     ref, out = both(args, law=law)
     assert_same(ref, out, 1e-12)
     if case == "touching":

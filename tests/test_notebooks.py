@@ -6,6 +6,7 @@ notebook whose working directory and ``JAMJAX_NB_OUT`` are a temporary folder; `
 temporary folder for the whole session, so the subparticle packing is built once (by the first notebook
 that needs it). About 6 minutes on 2 shared cores (README "Studies and notebooks").
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -60,15 +61,22 @@ def test_there_are_notebooks():
 def test_committed_without_outputs(path):
     nb = nbformat.read(path, as_version=4)
     nbformat.validate(nb)
-    stale = [i for i, c in enumerate(nb.cells) if c.cell_type == "code"
-             and (c.get("outputs") or c.get("execution_count") is not None or "execution" in c.metadata)]
-    assert not stale, (f"{path.name}: code cells {stale} carry outputs or execution counts; commit it stripped "
-                       "(executed copies belong in out/notebooks/, see scripts/run_notebooks.py)")
+    stale = [
+        i
+        for i, c in enumerate(nb.cells)
+        if c.cell_type == "code"
+        and (c.get("outputs") or c.get("execution_count") is not None or "execution" in c.metadata)
+    ]
+    assert not stale, (
+        f"{path.name}: code cells {stale} carry outputs or execution counts; commit it stripped "
+        "(executed copies belong in out/notebooks/, see scripts/run_notebooks.py)"
+    )
 
 
 def test_a_failing_cell_is_reported(tmp_path):
-    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell("x = 1"),
-                                         nbformat.v4.new_code_cell("raise ValueError('boom in cell 2')")])
+    nb = nbformat.v4.new_notebook(
+        cells=[nbformat.v4.new_code_cell("x = 1"), nbformat.v4.new_code_cell("raise ValueError('boom in cell 2')")]
+    )
     src = tmp_path / "bad.ipynb"
     nbformat.write(nb, src)
     run = runner.execute_notebook(src, tmp_path / "out", timeout=60)
@@ -83,8 +91,9 @@ def test_notebook_executes(path, tmp_path, packing_cache):
     before = _repo_files()
     run = runner.execute_notebook(path, tmp_path, cache_dir=packing_cache, timeout=600)
     if run.status != "ok":
-        pytest.fail(f"{path.name} failed after {run.wall_s} s (executed copy: {run.executed}):\n{run.error}",
-                    pytrace=False)
+        pytest.fail(
+            f"{path.name} failed after {run.wall_s} s (executed copy: {run.executed}):\n{run.error}", pytrace=False
+        )
     assert run.figures >= 1, f"{path.name} shows no figure inline"
     after = _repo_files()
     changed = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))

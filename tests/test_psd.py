@@ -1,4 +1,5 @@
 """Grain size by eqn (4), PSD, RMSE, greedy PSD matching and the 30-grain sampling check (jamjax.physical.psd)."""
+
 import math
 
 import numpy as np
@@ -11,14 +12,15 @@ def _ball(d):
     n = int(math.ceil(d)) + 2
     c = (n - 1) / 2
     z, y, x = np.mgrid[:n, :n, :n] - c
-    return (z ** 2 + y ** 2 + x ** 2) <= (d / 2) ** 2
+    return (z**2 + y**2 + x**2) <= (d / 2) ** 2
 
 
 def test_feret_of_voxel_bodies():
     assert psd.feret_diameter_mask(np.ones((1, 1, 1), bool)) == pytest.approx(1.0)
     n = 5
     assert psd.feret_diameter_mask(np.ones((n, n, n), bool), 2.0) == pytest.approx(
-        2.0 * math.sqrt(n ** 2 + 2 * (n - 1) ** 2))
+        2.0 * math.sqrt(n**2 + 2 * (n - 1) ** 2)
+    )
     assert psd.feret_diameter_mask(_ball(20.0)) == pytest.approx(20.0, abs=1.0)
     # union of spheres: centre distance + sphere diameter
     assert psd.feret_diameter_points(np.array([[0, 0, 0], [3.0, 4.0, 0]]), 1.0) == pytest.approx(6.0)
@@ -95,7 +97,7 @@ def test_rmse_zero_for_exact_distribution():
     sizes = [2.0, 3.0, 3.0, 4.0]
     assert psd.psd_rmse(sizes, ref, basis="number") == pytest.approx(0.0)
     # all grains at the largest size: finer = 0 at 1, 2, 3 -> errors (0, 25, 75, 0)
-    assert psd.psd_rmse([4.0] * 4, ref, basis="number") == pytest.approx(math.sqrt((25 ** 2 + 75 ** 2) / 4))
+    assert psd.psd_rmse([4.0] * 4, ref, basis="number") == pytest.approx(math.sqrt((25**2 + 75**2) / 4))
 
 
 def test_greedy_match_removes_contaminants():

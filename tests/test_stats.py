@@ -1,4 +1,5 @@
-"""Tests for the dataset loader and the Section 7 regressions (jamjax.calibration.dataset, jamjax.calibration.regression)."""
+"""The dataset loader and the Section 7 regressions (jamjax.calibration.dataset and .regression)."""
+
 from __future__ import annotations
 
 import os
@@ -37,17 +38,33 @@ def test_donev_subsets(df):
 
 
 def _row(**kw):
-    r = {"source": "jamjax", "grain_type": "test", "sphericity": 0.9, "roundness": 0.8, "roughness": 0.03,
-         "mu": 0.2, "phi_j": 0.55}
+    r = {
+        "source": "jamjax",
+        "grain_type": "test",
+        "sphericity": 0.9,
+        "roundness": 0.8,
+        "roughness": 0.03,
+        "mu": 0.2,
+        "phi_j": 0.55,
+    }
     r.update(kw)
     return r
 
 
-@pytest.mark.parametrize("bad, match", [
-    ({"mu": -0.1}, "mu"), ({"sphericity": 1.2}, "sphericity"), ({"phi_j": float("nan")}, "phi_j"),
-    ({"roughness": -1e-3}, "roughness"), ({"phi_j": "abc"}, "not a number"), ({"source": " "}, "empty label"),
-    ({"n_realizations": 2.5}, "n_realizations"), ({"d_sp": 0.0}, "d_sp"), ({"mu": float("inf")}, "mu"),
-])
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        ({"mu": -0.1}, "mu"),
+        ({"sphericity": 1.2}, "sphericity"),
+        ({"phi_j": float("nan")}, "phi_j"),
+        ({"roughness": -1e-3}, "roughness"),
+        ({"phi_j": "abc"}, "not a number"),
+        ({"source": " "}, "empty label"),
+        ({"n_realizations": 2.5}, "n_realizations"),
+        ({"d_sp": 0.0}, "d_sp"),
+        ({"mu": float("inf")}, "mu"),
+    ],
+)
 def test_validate_rejects_bad_rows(bad, match):
     with pytest.raises(ValueError, match=match):
         ds.validate_rows(_row(**bad))
@@ -166,9 +183,18 @@ def test_eqn12_fit_recovers_exact_master_curve(df):
     f = lambda m: 1 / (1 + (m / 0.1635) ** 1.07)  # noqa: E731
     for i, (p0, pinf) in enumerate([(0.62, 0.47), (0.60, 0.50), (0.58, 0.45)]):
         for m in (0.0, 0.2, 0.4):
-            rows.append({"source": "this_work", "grain_type": "regular_rough", "d_sp": 0.1 + 0.01 * i,
-                         "sphericity": 0.9, "roundness": 0.8, "roughness": 0.03, "mu": m,
-                         "phi_j": pinf + (p0 - pinf) * f(m)})
+            rows.append(
+                {
+                    "source": "this_work",
+                    "grain_type": "regular_rough",
+                    "d_sp": 0.1 + 0.01 * i,
+                    "sphericity": 0.9,
+                    "roundness": 0.8,
+                    "roughness": 0.03,
+                    "mu": m,
+                    "phi_j": pinf + (p0 - pinf) * f(m),
+                }
+            )
     fake = ds.validate_rows(rows)
     r = st.fit_eqn12(fake)
     assert r["nonlinear"]["mu_star"] == pytest.approx(0.1635, rel=1e-4)

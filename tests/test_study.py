@@ -2,6 +2,7 @@
 
 No real simulation runs here: case functions are fakes with values known in closed form.
 """
+
 from __future__ import annotations
 
 import json
@@ -17,8 +18,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from jamjax.workflows import study
 from jamjax.calibration.dataset import N_PAPER_ROWS, load_dataset
+from jamjax.workflows import study
 from jamjax.workflows.study import Case, CaseOutcome, Protocol, StudySpec
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -80,14 +81,22 @@ def test_quick_preset():
     assert study.preset("quick", n_grains=20, seed=None).protocol.n_grains == 20
 
 
-@pytest.mark.parametrize("make", [
-    lambda: Case("spheroid", 0.1, 0.0, 2), lambda: Case("regular_rough", 1.5, 0.0, 2),
-    lambda: Case("regular_rough", 0.1, -0.1, 2), lambda: Case("regular_rough", 0.1, float("nan"), 2),
-    lambda: Case("regular_rough", 0.1, 0.0, 0), lambda: Protocol(n_grains=1), lambda: Protocol(rate=0.0),
-    lambda: Protocol(phi_init=0.7), lambda: study.preset("nope"),
-    lambda: study.preset("paper", d_sps=[0.3]),
-    lambda: StudySpec("dup", [Case("regular_rough", 0.1, 0.0, 2)] * 2, Protocol()),
-])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: Case("spheroid", 0.1, 0.0, 2),
+        lambda: Case("regular_rough", 1.5, 0.0, 2),
+        lambda: Case("regular_rough", 0.1, -0.1, 2),
+        lambda: Case("regular_rough", 0.1, float("nan"), 2),
+        lambda: Case("regular_rough", 0.1, 0.0, 0),
+        lambda: Protocol(n_grains=1),
+        lambda: Protocol(rate=0.0),
+        lambda: Protocol(phi_init=0.7),
+        lambda: study.preset("nope"),
+        lambda: study.preset("paper", d_sps=[0.3]),
+        lambda: StudySpec("dup", [Case("regular_rough", 0.1, 0.0, 2)] * 2, Protocol()),
+    ],
+)
 def test_bad_input_raises_valueerror(make):
     with pytest.raises(ValueError):
         make()
@@ -225,8 +234,12 @@ def _spawn(tmp_path, folder, calls, sleep, n):
     script = tmp_path / "child.py"
     script.write_text(textwrap.dedent(_CHILD))
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    return subprocess.Popen([sys.executable, str(script), str(folder), str(calls), str(sleep), str(n)],
-                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    return subprocess.Popen(
+        [sys.executable, str(script), str(folder), str(calls), str(sleep), str(n)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
 
 
 def _check_consistent(folder: Path) -> dict:
@@ -292,8 +305,9 @@ def _png(path) -> bool:
 
 
 def test_plots_from_results(tmp_path):
-    cases = [Case(gt, d, m, 2) for gt in ("regular_rough", "regular_smooth") for d in (0.1, 0.2)
-             for m in (0.0, 0.2, 0.4)] + [Case("irregular", 0.1, m, 2) for m in (0.0, 0.2)]
+    cases = [
+        Case(gt, d, m, 2) for gt in ("regular_rough", "regular_smooth") for d in (0.1, 0.2) for m in (0.0, 0.2, 0.4)
+    ] + [Case("irregular", 0.1, m, 2) for m in (0.0, 0.2)]
     study.run_study(StudySpec("plots", cases, Protocol(n_grains=4)), tmp_path, Recorder(), progress=False)
     figs = study.plot_study(tmp_path)
     assert set(figs) == {"fig12", "fig13", "fig14", "fig16"}
@@ -339,8 +353,11 @@ def test_packing_spheres_drops_padding_and_scales():
 
     import jax
 
-    jax.tree_util.register_pytree_node(SimpleNamespace, lambda n: (list(vars(n).values()), list(vars(n))),
-                                       lambda k, v: SimpleNamespace(**dict(zip(k, v))))
+    jax.tree_util.register_pytree_node(
+        SimpleNamespace,
+        lambda n: (list(vars(n).values()), list(vars(n))),
+        lambda k, v: SimpleNamespace(**dict(zip(k, v))),
+    )
     pos, box, ids = study.packing_spheres(state, M(), 0)
     assert pos.shape == (5, 3) and np.allclose(pos[0], [0.2, 0.8, 2.4]) and list(ids) == [0, 0, 0, 1, 1]
     assert np.allclose(box, [2, 4, 8])

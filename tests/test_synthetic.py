@@ -1,4 +1,5 @@
 """Synthetic CT stacks (jamjax.physical.synthetic): ground truth consistency, shapes, determinism."""
+
 import math
 
 import numpy as np

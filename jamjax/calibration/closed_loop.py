@@ -7,6 +7,7 @@ A *jam function* ``f(mu)`` returns the simulated phi_J at friction ``mu`` (a flo
 ``iterate=True``, :func:`closed_loop` refines it by a safeguarded secant until the simulated phi_J is
 within a tolerance of the target.
 """
+
 from __future__ import annotations
 
 import math
@@ -22,8 +23,16 @@ from jamjax._io import jsonable
 if TYPE_CHECKING:
     from jamjax.calibration.eqn13 import Calibration
 
-__all__ = ["JamOutcome", "as_outcome", "JamFunction", "sphere_jam_function", "library_jam_function",
-           "ClosedLoopResult", "closed_loop", "verify"]
+__all__ = [
+    "JamOutcome",
+    "as_outcome",
+    "JamFunction",
+    "sphere_jam_function",
+    "library_jam_function",
+    "ClosedLoopResult",
+    "closed_loop",
+    "verify",
+]
 
 
 @dataclass
@@ -83,8 +92,13 @@ def as_outcome(x, mu: float = float("nan")) -> JamOutcome:
         good = phis[conv]
         if good.size == 0:
             raise ValueError(f"no realization jammed at mu = {mu:g} ({phis.size} run): cannot measure phi_J")
-        out = JamOutcome(float(good.mean()), float(good.std(ddof=1)) if good.size > 1 else None,
-                         int(good.size), int(phis.size), jsonable(det))
+        out = JamOutcome(
+            float(good.mean()),
+            float(good.std(ddof=1)) if good.size > 1 else None,
+            int(good.size),
+            int(phis.size),
+            jsonable(det),
+        )
     if not math.isfinite(out.phi):
         raise ValueError(f"jam function at mu = {mu:g} returned a non-finite phi_J {out.phi}")
     return out
@@ -94,8 +108,14 @@ JamFunction = Callable[[float], object]
 """A jam function maps mu to phi_J: a float, a ``JamResult``-like object or a :class:`JamOutcome`."""
 
 
-def sphere_jam_function(n: int = 200, realizations: int = 2, seed: int = 0, jam: Callable | None = None,
-                        scene_factory: Callable | None = None, **scene_kw) -> JamFunction:
+def sphere_jam_function(
+    n: int = 200,
+    realizations: int = 2,
+    seed: int = 0,
+    jam: Callable | None = None,
+    scene_factory: Callable | None = None,
+    **scene_kw,
+) -> JamFunction:
     """Jam function for monodisperse frictional spheres with the engine (:mod:`jamjax.engine.engine`).
 
     ``f(mu)`` builds ``Scene(n=n, mu=mu, seed=seed, **scene_kw)`` and returns
@@ -117,8 +137,8 @@ def sphere_jam_function(n: int = 200, realizations: int = 2, seed: int = 0, jam:
         nonlocal jam, scene_factory
         if jam is None or scene_factory is None:
             try:
-                from jamjax.engine.engine import jam as _jam
                 from jamjax.engine.config import Scene as _Scene
+                from jamjax.engine.engine import jam as _jam
             except ImportError as exc:  # engine not installed / not committed yet
                 raise ValueError(f"the jamming engine is not available: {exc}") from exc
             jam = jam or _jam
@@ -138,10 +158,12 @@ def library_jam_function(library: str | os.PathLike, **kw) -> JamFunction:
         When the clump engine cannot be imported or the library cannot be read.
     """
     try:
-        from jamjax.engine import clumps  # noqa: F401
+        from jamjax.engine import clumps
     except ImportError:
-        raise ValueError(f"cannot verify with grain library {str(library)!r}: jamjax has no clump engine yet "
-                         "(jamjax.engine.clumps); use --verify without --library to check against spheres") from None
+        raise ValueError(
+            f"cannot verify with grain library {str(library)!r}: jamjax has no clump engine yet "
+            "(jamjax.engine.clumps); use --verify without --library to check against spheres"
+        ) from None
     fn = getattr(clumps, "library_jam_function", None)
     if fn is None:
         raise ValueError("jamjax.engine.clumps has no library_jam_function(library, **kw) -> f(mu) yet")
@@ -180,9 +202,16 @@ class ClosedLoopResult:
         return jsonable(asdict(self))
 
 
-def closed_loop(simulate_phi: JamFunction, target: float, mu0: float, tol: float = 2e-3,
-                mu1: float | None = None, max_iter: int = 12, mu_max: float = 10.0,
-                callback: Callable[[dict], None] | None = None) -> ClosedLoopResult:
+def closed_loop(
+    simulate_phi: JamFunction,
+    target: float,
+    mu0: float,
+    tol: float = 2e-3,
+    mu1: float | None = None,
+    max_iter: int = 12,
+    mu_max: float = 10.0,
+    callback: Callable[[dict], None] | None = None,
+) -> ClosedLoopResult:
     """Refine mu against a simulator: safeguarded secant on f(mu) = phi_sim(mu) - target.
 
     Plain secant steps; once two evaluations bracket the target (opposite signs of f), any step that
@@ -237,8 +266,7 @@ def closed_loop(simulate_phi: JamFunction, target: float, mu0: float, tol: float
         mu1 = mu0 + max(0.05, 0.25 * mu0)
         if mu1 > mu_max:
             mu1 = max(mu0 - max(0.05, 0.25 * mu0), 0.0)
-    if not (isinstance(mu1, (int, float, np.floating)) and math.isfinite(mu1) and 0 <= mu1 <= mu_max) \
-            or mu1 == mu0:
+    if not (isinstance(mu1, (int, float, np.floating)) and math.isfinite(mu1) and 0 <= mu1 <= mu_max) or mu1 == mu0:
         raise ValueError(f"mu1 must be a finite number in [0, {mu_max}] different from mu0, got {mu1}")
 
     its: list[dict] = []
@@ -246,12 +274,22 @@ def closed_loop(simulate_phi: JamFunction, target: float, mu0: float, tol: float
 
     def evaluate(mu: float, step: str) -> float:
         o = as_outcome(simulate_phi(float(mu)), float(mu))
-        rec = {"iteration": len(its), "mu": float(mu), "phi": o.phi, "phi_std": o.phi_std,
-               "n_converged": o.n_converged, "n_total": o.n_total, "residual": o.phi - target, "step": step}
+        rec = {
+            "iteration": len(its),
+            "mu": float(mu),
+            "phi": o.phi,
+            "phi_std": o.phi_std,
+            "n_converged": o.n_converged,
+            "n_total": o.n_total,
+            "residual": o.phi - target,
+            "step": step,
+        }
         its.append(rec)
         if o.phi_std is not None and o.phi_std / math.sqrt(o.n_converged) > tol and not warns:
-            warns.append(f"standard error of simulated phi_J ({o.phi_std / math.sqrt(o.n_converged):.2g} at "
-                         f"mu = {mu:g}) exceeds tol = {tol:g}: use more realizations/particles or a larger tol")
+            warns.append(
+                f"standard error of simulated phi_J ({o.phi_std / math.sqrt(o.n_converged):.2g} at "
+                f"mu = {mu:g}) exceeds tol = {tol:g}: use more realizations/particles or a larger tol"
+            )
         if callback is not None:
             callback(dict(rec))
         return o.phi - target
@@ -291,15 +329,23 @@ def closed_loop(simulate_phi: JamFunction, target: float, mu0: float, tol: float
             if any(r["mu"] == x2 for r in its):
                 edge = "0" if x2 == 0 else f"mu_max = {mu_max:g}"
                 at = next(r for r in its if r["mu"] == x2)
-                return done(f"the target lies beyond mu = {edge}: phi_J there is {at['phi']:.4g}, the closest "
-                            "reachable", False)
+                return done(
+                    f"the target lies beyond mu = {edge}: phi_J there is {at['phi']:.4g}, the closest reachable", False
+                )
         x0, f0 = x1, f1
         x1 = x2
         f1 = evaluate(x1, step)
 
 
-def verify(calibration: "Calibration | Mapping", jam_fn: JamFunction, tol: float = 5e-3, iterate: bool = False,
-           max_iter: int = 8, mu_max: float = 10.0, callback: Callable[[dict], None] | None = None) -> dict:
+def verify(
+    calibration: Calibration | Mapping,
+    jam_fn: JamFunction,
+    tol: float = 5e-3,
+    iterate: bool = False,
+    max_iter: int = 8,
+    mu_max: float = 10.0,
+    callback: Callable[[dict], None] | None = None,
+) -> dict:
     """Closed loop for one calibration: jam at the calibrated mu, and optionally iterate to the target.
 
     Parameters
@@ -327,30 +373,58 @@ def verify(calibration: "Calibration | Mapping", jam_fn: JamFunction, tol: float
     if not tol > 0:
         raise ValueError(f"tol must be > 0, got {tol}")
     if iterate:
-        cl = closed_loop(jam_fn, target, min(mu0, mu_max), tol=tol, max_iter=max_iter, mu_max=mu_max,
-                         callback=callback)
+        cl = closed_loop(jam_fn, target, min(mu0, mu_max), tol=tol, max_iter=max_iter, mu_max=mu_max, callback=callback)
         first = cl.iterations[0]
-        out = {"mu_eqn13": mu0, "phi_sim": first["phi"], "phi_sim_std": first["phi_std"],
-               "within_tol": bool(abs(first["residual"]) <= tol), "tol": tol, "target_phi": target,
-               "mu_sim": cl.mu, "phi_sim_at_mu_sim": cl.phi, "converged": cl.converged, "message": cl.message,
-               "iterations": cl.iterations, "warnings": cl.warnings}
+        out = {
+            "mu_eqn13": mu0,
+            "phi_sim": first["phi"],
+            "phi_sim_std": first["phi_std"],
+            "within_tol": bool(abs(first["residual"]) <= tol),
+            "tol": tol,
+            "target_phi": target,
+            "mu_sim": cl.mu,
+            "phi_sim_at_mu_sim": cl.phi,
+            "converged": cl.converged,
+            "message": cl.message,
+            "iterations": cl.iterations,
+            "warnings": cl.warnings,
+        }
     else:
         o = as_outcome(jam_fn(mu0), mu0)
-        rec = {"iteration": 0, "mu": mu0, "phi": o.phi, "phi_std": o.phi_std, "n_converged": o.n_converged,
-               "n_total": o.n_total, "residual": o.phi - target, "step": "start"}
+        rec = {
+            "iteration": 0,
+            "mu": mu0,
+            "phi": o.phi,
+            "phi_std": o.phi_std,
+            "n_converged": o.n_converged,
+            "n_total": o.n_total,
+            "residual": o.phi - target,
+            "step": "start",
+        }
         if callback is not None:
             callback(dict(rec))
-        out = {"mu_eqn13": mu0, "phi_sim": o.phi, "phi_sim_std": o.phi_std,
-               "within_tol": bool(abs(o.phi - target) <= tol), "tol": tol, "target_phi": target,
-               "iterations": [rec], "warnings": []}
+        out = {
+            "mu_eqn13": mu0,
+            "phi_sim": o.phi,
+            "phi_sim_std": o.phi_std,
+            "within_tol": bool(abs(o.phi - target) <= tol),
+            "tol": tol,
+            "target_phi": target,
+            "iterations": [rec],
+            "warnings": [],
+        }
     desc = getattr(jam_fn, "description", None)
     if desc:
         out["simulator"] = desc
     dsc = d.get("descriptors", {})
-    if desc and desc.startswith("monodisperse spheres") and dsc and \
-            (dsc.get("sphericity") != 1.0 or dsc.get("roughness") != 0.0):
-        out["warnings"].append("the simulation used spheres (chi_S = 1, chi_RH = 0), not grains with the given "
-                               "descriptors: it checks the spheres' phi_J(mu), not this grain type")
+    if (
+        desc
+        and desc.startswith("monodisperse spheres")
+        and dsc
+        and (dsc.get("sphericity") != 1.0 or dsc.get("roughness") != 0.0)
+    ):
+        out["warnings"].append(
+            "the simulation used spheres (chi_S = 1, chi_RH = 0), not grains with the given "
+            "descriptors: it checks the spheres' phi_J(mu), not this grain type"
+        )
     return jsonable(out)
-
-

@@ -28,6 +28,7 @@ Rows produced by jamjax's own studies can be added with :func:`append_rows` (in 
 :func:`append_to_csv` (to a CSV of your own, written atomically), and read back with
 ``load_dataset(extra=path)``.
 """
+
 from __future__ import annotations
 
 import os
@@ -56,8 +57,16 @@ __all__ = [
 
 #: Column names of the dataset, in file order.
 COLUMNS: tuple[str, ...] = (
-    "source", "grain_type", "d_sp", "sphericity", "roundness", "roughness",
-    "mu", "phi_j", "phi_j_std", "n_realizations",
+    "source",
+    "grain_type",
+    "d_sp",
+    "sphericity",
+    "roundness",
+    "roughness",
+    "mu",
+    "phi_j",
+    "phi_j_std",
+    "n_realizations",
 )
 #: The four predictors of eqn (13): chi_S, chi_RD, chi_RH, mu.
 DESCRIPTOR_COLUMNS: tuple[str, ...] = ("sphericity", "roundness", "roughness", "mu")
@@ -194,8 +203,11 @@ def validate_rows(rows: pd.DataFrame | Mapping | Iterable[Mapping]) -> pd.DataFr
     return df
 
 
-def append_rows(rows: pd.DataFrame | Mapping | Iterable[Mapping], base: pd.DataFrame | None = None,
-                out_path: str | os.PathLike | None = None) -> pd.DataFrame:
+def append_rows(
+    rows: pd.DataFrame | Mapping | Iterable[Mapping],
+    base: pd.DataFrame | None = None,
+    out_path: str | os.PathLike | None = None,
+) -> pd.DataFrame:
     """Append validated rows (e.g. from a jamjax study) to a dataset frame.
 
     Parameters
@@ -295,5 +307,5 @@ def donev_rows(df: pd.DataFrame | None = None, subset: str = "all") -> pd.DataFr
         hits = np.flatnonzero(np.isclose(dv["sphericity"].to_numpy(), DONEV_PAPER_FIRST_SPHERICITY))
         if len(hits) == 0:
             raise ValueError(f"no Donev row with sphericity {DONEV_PAPER_FIRST_SPHERICITY}")
-        return dv.iloc[hits[0]:]
+        return dv.iloc[hits[0] :]
     raise ValueError(f"subset must be 'all' or 'paper', got {subset!r}")

@@ -13,7 +13,8 @@ The reachable range over mu in [0, inf) follows in closed form from that structu
 2. Adam (optax, cosine-decayed step) on (phi(softplus(z)) - target)^2, so mu = softplus(z) >= 0;
 3. safeguarded Newton steps on mu inside the bracket until |phi(mu) - target| < :data:`RESIDUAL_TOL`.
 
-Uncertainty on mu comes from the eqn (13) fit (:func:`jamjax.calibration.regression.fit_eqn13`): the delta method with the
+Uncertainty on mu comes from the eqn (13) fit (:func:`jamjax.calibration.regression.fit_eqn13`): the delta
+method with the
 coefficient covariance (default), by sampling coefficients from a normal with that covariance, or by a
 case-resampling bootstrap of the 71 rows (:func:`bootstrap_thetas`), re-solving for each draw. The paper
 publishes no covariance, so for ``coefficients="paper"`` the refit's covariance / bootstrap spread (same 8
@@ -24,6 +25,7 @@ Closed loop: :func:`verify` jams at the calibrated mu with a *jam function* ``f(
 in through :func:`library_jam_function`) and, with ``iterate=True``, refines mu by :func:`closed_loop`
 (safeguarded secant) until the simulated phi_J is within a tolerance of the target.
 """
+
 from __future__ import annotations
 
 import functools
@@ -45,11 +47,30 @@ from jamjax.calibration.dataset import ROUNDNESS_MAX
 from jamjax.calibration.regression import EQN13_TERMS, PAPER_EQN13
 
 __all__ = [
-    "RESIDUAL_TOL", "MU_GRID", "ADAM_STEPS", "ADAM_LR", "NEWTON_STEPS", "MU_SUPPORTED_MAX", "DATA_RANGES",
-    "UNCERTAINTY_METHODS", "BOOT_EXPONENT_GRID", "bootstrap_thetas",
-    "Eqn13Coefficients", "paper_coefficients", "refit_coefficients", "get_coefficients",
-    "phi_eqn13", "dphi_dmu", "phi_range", "solve_mu", "Calibration", "calibrate",
-    "load_morphology_json", "resolve_descriptors", "calibrate_report", "format_report",
+    "RESIDUAL_TOL",
+    "MU_GRID",
+    "ADAM_STEPS",
+    "ADAM_LR",
+    "NEWTON_STEPS",
+    "MU_SUPPORTED_MAX",
+    "DATA_RANGES",
+    "UNCERTAINTY_METHODS",
+    "BOOT_EXPONENT_GRID",
+    "bootstrap_thetas",
+    "Eqn13Coefficients",
+    "paper_coefficients",
+    "refit_coefficients",
+    "get_coefficients",
+    "phi_eqn13",
+    "dphi_dmu",
+    "phi_range",
+    "solve_mu",
+    "Calibration",
+    "calibrate",
+    "load_morphology_json",
+    "resolve_descriptors",
+    "calibrate_report",
+    "format_report",
 ]
 
 #: Required |phi(mu) - target| for a solve to count as converged.
@@ -98,9 +119,13 @@ class Eqn13Coefficients:
         """Coefficients by term name, the exponent, their standard errors, R^2 and the note."""
         se = np.sqrt(np.clip(np.diag(self.cov), 0, None))
         names = list(EQN13_TERMS) + ["c"]
-        return {"name": self.name, "values": dict(zip(names, map(float, self.theta))),
-                "std_errors": dict(zip(names, map(float, se))), "r2_on_dataset": float(self.r2),
-                "note": self.note}
+        return {
+            "name": self.name,
+            "values": dict(zip(names, map(float, self.theta))),
+            "std_errors": dict(zip(names, map(float, se))),
+            "r2_on_dataset": float(self.r2),
+            "note": self.note,
+        }
 
 
 def _fit_to_theta(fit) -> tuple[np.ndarray, np.ndarray]:
@@ -141,10 +166,14 @@ def refit_coefficients(df=None, exponent: float | str = "profile") -> Eqn13Coeff
         fit = fit_eqn13(df, exponent)
         theta, cov = _fit_to_theta(fit)
         r2, n = fit.rsquared, fit.n
-    how = "c profiled, covariance of all 9 from the nonlinear LS Jacobian" if exponent == "profile" else \
-        f"c fixed at {float(exponent):g}, OLS covariance of the 8 coefficients"
-    return Eqn13Coefficients("refit", theta.copy(), cov.copy(), float(r2),
-                             f"OLS refit of the 8 terms of eqn (13) on {n} rows ({how})")
+    how = (
+        "c profiled, covariance of all 9 from the nonlinear LS Jacobian"
+        if exponent == "profile"
+        else f"c fixed at {float(exponent):g}, OLS covariance of the 8 coefficients"
+    )
+    return Eqn13Coefficients(
+        "refit", theta.copy(), cov.copy(), float(r2), f"OLS refit of the 8 terms of eqn (13) on {n} rows ({how})"
+    )
 
 
 def paper_coefficients() -> Eqn13Coefficients:
@@ -161,9 +190,14 @@ def paper_coefficients() -> Eqn13Coefficients:
     theta = np.append([PAPER_EQN13["coefficients"][t] for t in EQN13_TERMS], PAPER_EQN13["exponent"])
     r2 = r_squared(df["phi_j"].to_numpy(float), eqn13_predict(df))
     _, cov, _, _ = _default_refit("profile")
-    return Eqn13Coefficients("paper", theta, cov.copy(), float(r2),
-                             "coefficients as printed in eqn (13); the paper gives no covariance, so the refit's "
-                             "covariance (same terms, same 71 rows) is used for mu_std")
+    return Eqn13Coefficients(
+        "paper",
+        theta,
+        cov.copy(),
+        float(r2),
+        "coefficients as printed in eqn (13); the paper gives no covariance, so the refit's "
+        "covariance (same terms, same 71 rows) is used for mu_std",
+    )
 
 
 def get_coefficients(which: str | Eqn13Coefficients) -> Eqn13Coefficients:
@@ -253,8 +287,16 @@ def phi_eqn13(theta, S, RD, RH, mu):
     b = theta[:8]
     c = theta[8]
     S2 = S * S
-    return (b[0] * S2 + b[1] * S2 / (1 + RH) + b[2] / (1 + RH) + b[3] * S2 / (1 + c * mu)
-            + b[4] * S * RD * RH * mu + b[5] * S + b[6] * RH + b[7])
+    return (
+        b[0] * S2
+        + b[1] * S2 / (1 + RH)
+        + b[2] / (1 + RH)
+        + b[3] * S2 / (1 + c * mu)
+        + b[4] * S * RD * RH * mu
+        + b[5] * S
+        + b[6] * RH
+        + b[7]
+    )
 
 
 def dphi_dmu(theta, S, RD, RH, mu):
@@ -354,9 +396,17 @@ def _solve_one(theta, S, RD, RH, target):
     resid = jnp.abs(f(mu))
     lo, hi = phi_range(theta, S, RD, RH)
     reachable = (target >= lo - RESIDUAL_TOL) & (target <= hi + RESIDUAL_TOL)
-    return {"mu": mu, "residual": resid, "converged": resid < RESIDUAL_TOL, "reachable": reachable,
-            "phi_lo": lo, "phi_hi": hi, "phi_at_mu": f(mu) + target, "phi_at_mu0": fg[0] + target,
-            "bracketed": has}
+    return {
+        "mu": mu,
+        "residual": resid,
+        "converged": resid < RESIDUAL_TOL,
+        "reachable": reachable,
+        "phi_lo": lo,
+        "phi_hi": hi,
+        "phi_at_mu": f(mu) + target,
+        "phi_at_mu0": fg[0] + target,
+        "bracketed": has,
+    }
 
 
 _solve_batch = jax.jit(jax.vmap(_solve_one, in_axes=(None, 0, 0, 0, 0)))
@@ -386,7 +436,9 @@ def _validate_inputs(S, RD, RH, target) -> tuple[np.ndarray, ...]:
     if np.any((s <= 0) | (s > 1)):
         raise ValueError(f"sphericity must lie in (0, 1], got {s[(s <= 0) | (s > 1)][:3].tolist()}")
     if np.any((rd <= 0) | (rd > ROUNDNESS_MAX)):
-        raise ValueError(f"roundness must lie in (0, {ROUNDNESS_MAX}], got {rd[(rd <= 0) | (rd > ROUNDNESS_MAX)][:3].tolist()}")
+        raise ValueError(
+            f"roundness must lie in (0, {ROUNDNESS_MAX}], got {rd[(rd <= 0) | (rd > ROUNDNESS_MAX)][:3].tolist()}"
+        )
     if np.any(rh < 0):
         raise ValueError(f"roughness must be >= 0, got {rh[rh < 0][:3].tolist()}")
     if np.any((t <= 0) | (t >= 1)):
@@ -394,8 +446,9 @@ def _validate_inputs(S, RD, RH, target) -> tuple[np.ndarray, ...]:
     return s, rd, rh, t
 
 
-def solve_mu(sphericity, roundness, roughness, target_phi,
-             coefficients: str | Eqn13Coefficients = "refit") -> dict[str, np.ndarray]:
+def solve_mu(
+    sphericity, roundness, roughness, target_phi, coefficients: str | Eqn13Coefficients = "refit"
+) -> dict[str, np.ndarray]:
     """Solve eqn (13) for mu >= 0, vmapped over grain types (low-level, arrays in and out).
 
     Parameters
@@ -490,9 +543,17 @@ def _fin(x: float) -> float | None:
     return float(x) if math.isfinite(float(x)) else None
 
 
-def calibrate(sphericity, roundness, roughness, target_phi, coefficients: str | Eqn13Coefficients = "refit",
-              uncertainty: str = "delta", n_samples: int = 1000, seed: int = 0,
-              target_std: float = 0.0) -> list[Calibration]:
+def calibrate(
+    sphericity,
+    roundness,
+    roughness,
+    target_phi,
+    coefficients: str | Eqn13Coefficients = "refit",
+    uncertainty: str = "delta",
+    n_samples: int = 1000,
+    seed: int = 0,
+    target_std: float = 0.0,
+) -> list[Calibration]:
     """Effective mu (with uncertainty) for one or many grain types.
 
     Parameters
@@ -532,8 +593,15 @@ def calibrate(sphericity, roundness, roughness, target_phi, coefficients: str | 
     std = np.full(len(s), np.nan)
     sample_info: list = [None] * len(s)
     if uncertainty == "delta":
-        std = _delta_std(jnp.asarray(co.theta), co.cov, jnp.asarray(s), jnp.asarray(rd), jnp.asarray(rh),
-                         jnp.asarray(mu_safe), target_std)
+        std = _delta_std(
+            jnp.asarray(co.theta),
+            co.cov,
+            jnp.asarray(s),
+            jnp.asarray(rd),
+            jnp.asarray(rh),
+            jnp.asarray(mu_safe),
+            target_std,
+        )
     elif uncertainty in ("sample", "bootstrap"):
         rng = np.random.default_rng(seed)
         if uncertainty == "sample":
@@ -555,10 +623,14 @@ def calibrate(sphericity, roundness, roughness, target_phi, coefficients: str | 
             good = np.asarray(r["reachable"] & r["converged"])
             mus = np.asarray(r["mu"])[good]
             std[k] = float(np.std(mus, ddof=1)) if mus.size > 1 else np.inf
-            sample_info[k] = {"method": uncertainty, "n": int(len(thetas)), "n_reachable": int(good.sum()),
-                              "seed": int(seed),
-                              "mu_mean": float(mus.mean()) if mus.size else None,
-                              "mu_p16_p84": np.percentile(mus, [16, 84]).tolist() if mus.size else None}
+            sample_info[k] = {
+                "method": uncertainty,
+                "n": int(len(thetas)),
+                "n_reachable": int(good.sum()),
+                "seed": int(seed),
+                "mu_mean": float(mus.mean()) if mus.size else None,
+                "mu_p16_p84": np.percentile(mus, [16, 84]).tolist() if mus.size else None,
+            }
     out = []
     for k in range(len(s)):
         warns = []
@@ -571,24 +643,57 @@ def calibrate(sphericity, roundness, roughness, target_phi, coefficients: str | 
         if ok[k]:
             mu_k = float(sol["mu"][k])
             if mu_k > MU_SUPPORTED_MAX:
-                warns.append(f"mu = {mu_k:.3g} > {MU_SUPPORTED_MAX:g}: 70 of the 71 fitted rows have mu <= 1, "
-                             "so this is extrapolation")
+                warns.append(
+                    f"mu = {mu_k:.3g} > {MU_SUPPORTED_MAX:g}: 70 of the 71 fitted rows have mu <= 1, "
+                    "so this is extrapolation"
+                )
             if uncertainty != "none" and not math.isfinite(std[k]):
                 warns.append("mu_std is unbounded (dphi/dmu = 0 at the solution or too few reachable samples)")
-            out.append(Calibration(mu_k, _fin(std[k]) if uncertainty != "none" else None,
-                                   float(sol["phi_at_mu"][k]), True, (_fin(lo), _fin(hi)), phi0, float(t[k]),
-                                   {"sphericity": float(s[k]), "roundness": float(rd[k]), "roughness": float(rh[k])},
-                                   co.name, uncertainty, float(sol["residual"][k]), warns, sample_info[k]))
+            out.append(
+                Calibration(
+                    mu_k,
+                    _fin(std[k]) if uncertainty != "none" else None,
+                    float(sol["phi_at_mu"][k]),
+                    True,
+                    (_fin(lo), _fin(hi)),
+                    phi0,
+                    float(t[k]),
+                    {"sphericity": float(s[k]), "roundness": float(rd[k]), "roughness": float(rh[k])},
+                    co.name,
+                    uncertainty,
+                    float(sol["residual"][k]),
+                    warns,
+                    sample_info[k],
+                )
+            )
         else:
             if sol["reachable"][k]:
-                warns.append(f"target is within the range but the solve did not converge (residual "
-                             f"{float(sol['residual'][k]):.2e}); the root lies beyond mu = {MU_GRID[-1]:g}")
+                warns.append(
+                    f"target is within the range but the solve did not converge (residual "
+                    f"{float(sol['residual'][k]):.2e}); the root lies beyond mu = {MU_GRID[-1]:g}"
+                )
             else:
-                warns.append(f"no mu >= 0 gives phi_J = {t[k]:g}: eqn (13) ({co.name}) reaches "
-                             f"[{_fmt(lo)}, {_fmt(hi)}] for these descriptors")
-            out.append(Calibration(None, None, None, False, (_fin(lo), _fin(hi)), phi0, float(t[k]),
-                                   {"sphericity": float(s[k]), "roundness": float(rd[k]), "roughness": float(rh[k])},
-                                   co.name, uncertainty, None, warns, None))
+                warns.append(
+                    f"no mu >= 0 gives phi_J = {t[k]:g}: eqn (13) ({co.name}) reaches "
+                    f"[{_fmt(lo)}, {_fmt(hi)}] for these descriptors"
+                )
+            out.append(
+                Calibration(
+                    None,
+                    None,
+                    None,
+                    False,
+                    (_fin(lo), _fin(hi)),
+                    phi0,
+                    float(t[k]),
+                    {"sphericity": float(s[k]), "roundness": float(rd[k]), "roughness": float(rh[k])},
+                    co.name,
+                    uncertainty,
+                    None,
+                    warns,
+                    None,
+                )
+            )
     return out
 
 
@@ -631,8 +736,10 @@ def load_morphology_json(path: str | os.PathLike) -> dict[str, float]:
         src = data["mean"]
     missing = [k for k in _KEYS if k not in src]
     if missing:
-        raise ValueError(f"morphology file {str(p)!r} lacks {missing} (looked at the top level and under 'mean'; "
-                         f"found keys {sorted(src)[:12]})")
+        raise ValueError(
+            f"morphology file {str(p)!r} lacks {missing} (looked at the top level and under 'mean'; "
+            f"found keys {sorted(src)[:12]})"
+        )
     out = {}
     for k in _KEYS:
         v = src[k]
@@ -642,9 +749,17 @@ def load_morphology_json(path: str | os.PathLike) -> dict[str, float]:
     return out
 
 
-def calibrate_report(sphericity: float, roundness: float, roughness: float, target_phi: float,
-                     coefficients: str = "refit", uncertainty: str = "delta", n_samples: int = 1000,
-                     seed: int = 0, target_std: float = 0.0) -> dict:
+def calibrate_report(
+    sphericity: float,
+    roundness: float,
+    roughness: float,
+    target_phi: float,
+    coefficients: str = "refit",
+    uncertainty: str = "delta",
+    n_samples: int = 1000,
+    seed: int = 0,
+    target_std: float = 0.0,
+) -> dict:
     """One calibration as the JSON the CLI prints (``jamjax calibrate --json``).
 
     Returns
@@ -668,14 +783,19 @@ def format_report(rep: Mapping) -> str:
     co = rep["coefficients"]
     lo, hi = rep["phi_range"]
     rng = f"[{'-inf' if lo is None else f'{lo:.4f}'}, {'inf' if hi is None else f'{hi:.4f}'}]"
-    lines = [f"grain: sphericity {dsc['sphericity']:g}, roundness {dsc['roundness']:g}, roughness {dsc['roughness']:g}",
-             f"target phi_J = {rep['target_phi']:g}" + (f" +- {rep['target_std']:g}" if rep.get("target_std") else ""),
-             f"eqn (13) coefficients: {co['name']} (R^2 on the 71-point dataset {co['r2_on_dataset']:.3f}); "
-             f"exponent c = {co['values']['c']:.4g}"]
+    lines = [
+        f"grain: sphericity {dsc['sphericity']:g}, roundness {dsc['roundness']:g}, roughness {dsc['roughness']:g}",
+        f"target phi_J = {rep['target_phi']:g}" + (f" +- {rep['target_std']:g}" if rep.get("target_std") else ""),
+        f"eqn (13) coefficients: {co['name']} (R^2 on the 71-point dataset {co['r2_on_dataset']:.3f}); "
+        f"exponent c = {co['values']['c']:.4g}",
+    ]
     if rep["reachable"]:
         std = rep["mu_std"]
-        std_s = "" if rep["uncertainty"] == "none" else (
-            f" +- {std:.3g} (1 sd, {rep['uncertainty']})" if std is not None else " +- unbounded")
+        std_s = (
+            ""
+            if rep["uncertainty"] == "none"
+            else (f" +- {std:.3g} (1 sd, {rep['uncertainty']})" if std is not None else " +- unbounded")
+        )
         lines.append(f"effective mu = {rep['mu']:.4g}{std_s}")
         lines.append(f"phi_pred at that mu = {rep['phi_pred']:.6f} (residual {rep['residual']:.1e})")
     else:
@@ -687,9 +807,12 @@ def format_report(rep: Mapping) -> str:
     return "\n".join(lines)
 
 
-
-def resolve_descriptors(sphericity: float | None = None, roundness: float | None = None,
-                        roughness: float | None = None, morphology: str | os.PathLike | None = None) -> dict:
+def resolve_descriptors(
+    sphericity: float | None = None,
+    roundness: float | None = None,
+    roughness: float | None = None,
+    morphology: str | os.PathLike | None = None,
+) -> dict:
     """Descriptors from command-line values and/or a morphology JSON (:func:`load_morphology_json`).
 
     Each descriptor must come from exactly one place: giving it both on the command line and through

@@ -16,6 +16,7 @@ printed eqn (13) gives R^2 ~ 0.73, not the stated 0.943 (see docs/calibration.md
 
 Symbols: S = chi_S (sphericity), RD = chi_RD (roundness), RH = chi_RH (roughness), mu = friction.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -31,11 +32,29 @@ from jamjax._io import jsonable
 from jamjax.calibration.dataset import donev_rows, load_dataset
 
 __all__ = [
-    "PAPER_EQN10", "PAPER_EQN11", "PAPER_EQN12", "PAPER_EQN13", "EQN13_TERMS", "EQN13_PAPER_EXPONENT",
-    "EXPONENT_BOUNDS", "R2_TARGET", "RegressionResult",
-    "r_squared", "eqn13_design", "eqn13_predict", "diagnostics", "descriptor_collinearity",
-    "fit_polynomial", "fit_eqn10", "fit_eqn11", "master_curve_data", "fit_eqn12", "fit_eqn13",
-    "candidate_terms", "term_search", "regression_report",
+    "PAPER_EQN10",
+    "PAPER_EQN11",
+    "PAPER_EQN12",
+    "PAPER_EQN13",
+    "EQN13_TERMS",
+    "EQN13_PAPER_EXPONENT",
+    "EXPONENT_BOUNDS",
+    "R2_TARGET",
+    "RegressionResult",
+    "r_squared",
+    "eqn13_design",
+    "eqn13_predict",
+    "diagnostics",
+    "descriptor_collinearity",
+    "fit_polynomial",
+    "fit_eqn10",
+    "fit_eqn11",
+    "master_curve_data",
+    "fit_eqn12",
+    "fit_eqn13",
+    "candidate_terms",
+    "term_search",
+    "regression_report",
 ]
 
 # ---------------------------------------------------------------------------------------------------
@@ -44,21 +63,27 @@ __all__ = [
 #: eqn (10): phi = -0.542 S^2 + 0.684 S + 0.498, stated R^2 = 0.975 (Donev rows).
 PAPER_EQN10: dict = {"coefficients": {"S^2": -0.542, "S": 0.684, "const": 0.498}, "r2_claimed": 0.975}
 #: eqn (11): quartic in RD, stated R^2 = 0.752 (Donev rows).
-PAPER_EQN11: dict = {"coefficients": {"RD^4": -11.614, "RD^3": 24.704, "RD^2": -17.668, "RD": 4.994,
-                                      "const": 0.225}, "r2_claimed": 0.752}
+PAPER_EQN11: dict = {
+    "coefficients": {"RD^4": -11.614, "RD^3": 24.704, "RD^2": -17.668, "RD": 4.994, "const": 0.225},
+    "r2_claimed": 0.752,
+}
 #: eqn (12): Yuan et al.'s master curve parameters (used to get phi_J(mu=inf)) and the paper's refit.
-PAPER_EQN12: dict = {"yuan": {"mu_star": 0.1635, "alpha": 1.07}, "paper_fit": {"mu_star": 3.7, "alpha": 1.0},
-                     "mu_ref": 0.4}
+PAPER_EQN12: dict = {
+    "yuan": {"mu_star": 0.1635, "alpha": 1.07},
+    "paper_fit": {"mu_star": 3.7, "alpha": 1.0},
+    "mu_ref": 0.4,
+}
 #: Names of the 8 terms of eqn (13), in the printed order; ``c`` is the nonlinear exponent.
-EQN13_TERMS: tuple[str, ...] = ("S^2", "S^2/(1+RH)", "1/(1+RH)", "S^2/(1+c*mu)", "S*RD*RH*mu", "S", "RH",
-                                "const")
+EQN13_TERMS: tuple[str, ...] = ("S^2", "S^2/(1+RH)", "1/(1+RH)", "S^2/(1+c*mu)", "S*RD*RH*mu", "S", "RH", "const")
 #: The exponent printed in eqn (13).
 EQN13_PAPER_EXPONENT: float = 3.025
 #: eqn (13) as printed: 7.250 S^2 - (7.936 S^2 - 73.273)/(1+RH) + 0.103 S^2/(1+3.025 mu)
 #: - 3.552 S RD RH mu + 0.762 S + 62.274 RH - 72.785; stated R^2 = 0.943, P = 9.04e-37.
 PAPER_EQN13: dict = {
     "coefficients": dict(zip(EQN13_TERMS, (7.250, -7.936, 73.273, 0.103, -3.552, 0.762, 62.274, -72.785))),
-    "exponent": EQN13_PAPER_EXPONENT, "r2_claimed": 0.943, "p_claimed": 9.04e-37,
+    "exponent": EQN13_PAPER_EXPONENT,
+    "r2_claimed": 0.943,
+    "p_claimed": 9.04e-37,
 }
 #: Search interval for the eqn (13) exponent c (the profile is flat at the ends; c -> 0 or inf makes the
 #: term collinear with S^2 or with the S^2 indicator of mu = 0).
@@ -167,12 +192,14 @@ def eqn13_design(S, RD, RH, mu, exponent: float = EQN13_PAPER_EXPONENT) -> np.nd
     ndarray, shape (n, 8)
     """
     S, RD, RH, mu = (np.asarray(v, float) for v in (S, RD, RH, mu))
-    return np.column_stack([S**2, S**2 / (1 + RH), 1 / (1 + RH), S**2 / (1 + exponent * mu),
-                            S * RD * RH * mu, S, RH, np.ones_like(S)])
+    return np.column_stack(
+        [S**2, S**2 / (1 + RH), 1 / (1 + RH), S**2 / (1 + exponent * mu), S * RD * RH * mu, S, RH, np.ones_like(S)]
+    )
 
 
-def eqn13_predict(df: pd.DataFrame, coefficients: Mapping[str, float] | Sequence[float] | None = None,
-                  exponent: float | None = None) -> np.ndarray:
+def eqn13_predict(
+    df: pd.DataFrame, coefficients: Mapping[str, float] | Sequence[float] | None = None, exponent: float | None = None
+) -> np.ndarray:
     """Evaluate eqn (13) on dataset rows (numpy; the differentiable version is in :mod:`jamjax.calibration`).
 
     Parameters
@@ -191,8 +218,7 @@ def eqn13_predict(df: pd.DataFrame, coefficients: Mapping[str, float] | Sequence
     """
     if coefficients is None:
         coefficients = PAPER_EQN13["coefficients"]
-    b = np.array([coefficients[t] for t in EQN13_TERMS] if isinstance(coefficients, Mapping) else coefficients,
-                 float)
+    b = np.array([coefficients[t] for t in EQN13_TERMS] if isinstance(coefficients, Mapping) else coefficients, float)
     if b.shape != (8,):
         raise ValueError(f"eqn (13) needs 8 coefficients, got shape {b.shape}")
     c = EQN13_PAPER_EXPONENT if exponent is None else float(exponent)
@@ -265,8 +291,13 @@ def diagnostics(res, names: Sequence[str]) -> dict:
         # (0.15), so the t test on the n - skip recursive residuals is done here.
         rr = smd.recursive_olsresiduals(res, skip=skip, order_by=order)[3][skip:]
         r = sps.ttest_1samp(rr, 0.0)
-        return {"statistic": float(r.statistic), "pvalue": float(r.pvalue), "order": "fitted value",
-                "skip": int(skip), "n_recursive": int(len(rr))}
+        return {
+            "statistic": float(r.statistic),
+            "pvalue": float(r.pvalue),
+            "order": "fitted value",
+            "skip": int(skip),
+            "n_recursive": int(len(rr)),
+        }
 
     def rainbow():
         f, pv = smd.linear_rainbow(res)
@@ -286,8 +317,10 @@ def diagnostics(res, names: Sequence[str]) -> dict:
 
     out["linearity"]["harvey_collier"] = _safe(hc)
     out["linearity"]["rainbow"] = _safe(rainbow)
-    out["multicollinearity"] = {"vif": _safe(lambda: _vif(X, list(names))),
-                                "condition_number": float(np.linalg.cond(X))}
+    out["multicollinearity"] = {
+        "vif": _safe(lambda: _vif(X, list(names))),
+        "condition_number": float(np.linalg.cond(X)),
+    }
     out["normality"]["jarque_bera"] = _safe(jb)
     out["normality"]["shapiro_wilk"] = _safe(shapiro)
     out["autocorrelation"] = {"durbin_watson": float(durbin_watson(resid)), "order": "table order"}
@@ -308,8 +341,10 @@ def descriptor_collinearity(df: pd.DataFrame | None = None) -> dict:
     names = ["S", "RD", "RH", "mu"]
     X = np.column_stack(_descriptors(df))
     corr = np.corrcoef(X, rowvar=False)
-    return {"vif": _vif(X, names),
-            "correlation": {a: {b: float(corr[i, j]) for j, b in enumerate(names)} for i, a in enumerate(names)}}
+    return {
+        "vif": _vif(X, names),
+        "correlation": {a: {b: float(corr[i, j]) for j, b in enumerate(names)} for i, a in enumerate(names)},
+    }
 
 
 def _ols(y: np.ndarray, X: np.ndarray, names: Sequence[str]):
@@ -320,25 +355,42 @@ def _ols(y: np.ndarray, X: np.ndarray, names: Sequence[str]):
     return sm.OLS(y, X).fit()
 
 
-def _result_from_ols(name, description, rows, res, names, y, paper_coefs=None, paper_pred=None,
-                     r2_claimed=None, sources=None, **extra) -> RegressionResult:
+def _result_from_ols(
+    name, description, rows, res, names, y, paper_coefs=None, paper_pred=None, r2_claimed=None, sources=None, **extra
+) -> RegressionResult:
     names = list(names)
     paper = {}
     if paper_pred is not None:
-        paper = {"coefficients": dict(paper_coefs), "r2_claimed": r2_claimed,
-                 "r2_on_rows": r_squared(y, paper_pred), "bias": float(np.mean(paper_pred - y)),
-                 "rmse": float(np.sqrt(np.mean((paper_pred - y) ** 2)))}
+        paper = {
+            "coefficients": dict(paper_coefs),
+            "r2_claimed": r2_claimed,
+            "r2_on_rows": r_squared(y, paper_pred),
+            "bias": float(np.mean(paper_pred - y)),
+            "rmse": float(np.sqrt(np.mean((paper_pred - y) ** 2))),
+        }
     has_const = "const" in names
     return RegressionResult(
-        name=name, description=description, rows=rows, n=int(len(y)), terms=names,
-        params=dict(zip(names, map(float, res.params))), bse=dict(zip(names, map(float, res.bse))),
-        pvalues=dict(zip(names, map(float, res.pvalues))), rsquared=float(res.rsquared),
+        name=name,
+        description=description,
+        rows=rows,
+        n=int(len(y)),
+        terms=names,
+        params=dict(zip(names, map(float, res.params))),
+        bse=dict(zip(names, map(float, res.bse))),
+        pvalues=dict(zip(names, map(float, res.pvalues))),
+        rsquared=float(res.rsquared),
         rsquared_adj=float(res.rsquared_adj),
         fvalue=float(res.fvalue) if has_const else float("nan"),
         f_pvalue=float(res.f_pvalue) if has_const else float("nan"),
-        resid_std=float(np.sqrt(res.scale)), diagnostics=diagnostics(res, names), paper=paper, extra=dict(extra),
-        y=np.asarray(y, float), fitted=np.asarray(res.fittedvalues, float),
-        paper_pred=None if paper_pred is None else np.asarray(paper_pred, float), sources=sources)
+        resid_std=float(np.sqrt(res.scale)),
+        diagnostics=diagnostics(res, names),
+        paper=paper,
+        extra=dict(extra),
+        y=np.asarray(y, float),
+        fitted=np.asarray(res.fittedvalues, float),
+        paper_pred=None if paper_pred is None else np.asarray(paper_pred, float),
+        sources=sources,
+    )
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -375,11 +427,24 @@ def _fit_donev_poly(name, var, col, degree, paper_spec, df, subset) -> Regressio
     res, names, X = fit_polynomial(x, y, degree, var)
     pc = paper_spec["coefficients"]
     paper_pred = X @ np.array([pc[n] for n in names])
-    desc = {"all": "all 21 Donev 2004 rows (smooth frictionless ellipsoids)",
-            "paper": f"last {len(rows)} Donev 2004 rows, from the one with chi_S = 0.952 on (table order)"}[subset]
-    return _result_from_ols(name, f"phi_J = polynomial of degree {degree} in {var} ({col})",
-                            desc, res, names, y, pc, paper_pred, paper_spec["r2_claimed"],
-                            sources=list(rows["source"]), subset=subset, x=x.tolist())
+    desc = {
+        "all": "all 21 Donev 2004 rows (smooth frictionless ellipsoids)",
+        "paper": f"last {len(rows)} Donev 2004 rows, from the one with chi_S = 0.952 on (table order)",
+    }[subset]
+    return _result_from_ols(
+        name,
+        f"phi_J = polynomial of degree {degree} in {var} ({col})",
+        desc,
+        res,
+        names,
+        y,
+        pc,
+        paper_pred,
+        paper_spec["r2_claimed"],
+        sources=list(rows["source"]),
+        subset=subset,
+        x=x.tolist(),
+    )
 
 
 def fit_eqn10(df: pd.DataFrame | None = None, subset: str = "paper") -> RegressionResult:
@@ -412,10 +477,13 @@ def _master(mu, mu_star, alpha):
     return 1.0 / (1.0 + (np.asarray(mu, float) / mu_star) ** alpha)
 
 
-def master_curve_data(df: pd.DataFrame | None = None,
-                      grain_types: Sequence[str] = ("regular_rough", "regular_smooth"),
-                      mu_star: float = PAPER_EQN12["yuan"]["mu_star"], alpha: float = PAPER_EQN12["yuan"]["alpha"],
-                      mu_ref: float = PAPER_EQN12["mu_ref"]) -> pd.DataFrame:
+def master_curve_data(
+    df: pd.DataFrame | None = None,
+    grain_types: Sequence[str] = ("regular_rough", "regular_smooth"),
+    mu_star: float = PAPER_EQN12["yuan"]["mu_star"],
+    alpha: float = PAPER_EQN12["yuan"]["alpha"],
+    mu_ref: float = PAPER_EQN12["mu_ref"],
+) -> pd.DataFrame:
     """Normalised jamming fraction of eqn (12) for this work's BPM grain types.
 
     For each (grain_type, d_sp) with rows at mu = 0 and mu = ``mu_ref``, phi_J(mu = inf) is obtained by
@@ -452,15 +520,23 @@ def master_curve_data(df: pd.DataFrame | None = None,
         phi0 = float(g0["phi_j"].iloc[0])
         phi_inf = (float(gr["phi_j"].iloc[0]) - f * phi0) / (1 - f)
         for _, r in g.iterrows():
-            out.append({"grain_type": gt, "d_sp": dsp, "mu": r["mu"], "phi_j": r["phi_j"], "phi0": phi0,
-                        "phi_inf": phi_inf, "phi_tilde": (r["phi_j"] - phi_inf) / (phi0 - phi_inf)})
+            out.append(
+                {
+                    "grain_type": gt,
+                    "d_sp": dsp,
+                    "mu": r["mu"],
+                    "phi_j": r["phi_j"],
+                    "phi0": phi0,
+                    "phi_inf": phi_inf,
+                    "phi_tilde": (r["phi_j"] - phi_inf) / (phi0 - phi_inf),
+                }
+            )
     if not out:
         raise ValueError(f"no grain type in {list(grain_types)} has rows at both mu = 0 and mu = {mu_ref}")
     return pd.DataFrame(out)
 
 
-def fit_eqn12(df: pd.DataFrame | None = None,
-              grain_types: Sequence[str] = ("regular_rough", "regular_smooth")) -> dict:
+def fit_eqn12(df: pd.DataFrame | None = None, grain_types: Sequence[str] = ("regular_rough", "regular_smooth")) -> dict:
     """eqn (12): fit phi_tilde = 1 / (1 + (mu/mu*)^alpha) to this work's BPM data (Fig. 16).
 
     Two fits of (mu*, alpha) on :func:`master_curve_data`:
@@ -485,34 +561,59 @@ def fit_eqn12(df: pd.DataFrame | None = None,
     def resid(p):
         return _master(mu, np.exp(p[0]), p[1]) - pt
 
-    sol = least_squares(resid, x0=[np.log(PAPER_EQN12["yuan"]["mu_star"]), PAPER_EQN12["yuan"]["alpha"]],
-                        bounds=([np.log(1e-4), 0.05], [np.log(1e3), 10.0]))
+    sol = least_squares(
+        resid,
+        x0=[np.log(PAPER_EQN12["yuan"]["mu_star"]), PAPER_EQN12["yuan"]["alpha"]],
+        bounds=([np.log(1e-4), 0.05], [np.log(1e3), 10.0]),
+    )
     n, p = len(pt), 2
     s2 = float(np.sum(sol.fun**2)) / max(n - p, 1)
     cov_log = s2 * np.linalg.pinv(sol.jac.T @ sol.jac)
     ms, al = float(np.exp(sol.x[0])), float(sol.x[1])
-    nonlinear = {"mu_star": ms, "mu_star_se": ms * float(np.sqrt(cov_log[0, 0])), "alpha": al,
-                 "alpha_se": float(np.sqrt(cov_log[1, 1])), "r2": r_squared(pt, _master(mu, ms, al)),
-                 "n": n, "converged": bool(sol.success)}
+    nonlinear = {
+        "mu_star": ms,
+        "mu_star_se": ms * float(np.sqrt(cov_log[0, 0])),
+        "alpha": al,
+        "alpha_se": float(np.sqrt(cov_log[1, 1])),
+        "r2": r_squared(pt, _master(mu, ms, al)),
+        "n": n,
+        "converged": bool(sol.success),
+    }
     pos = (mu > 0) & (pt > 0) & (pt < 1)
     if pos.sum() < 4:
         raise ValueError("too few rows with mu > 0 and 0 < phi_tilde < 1 for the linearised fit")
     yl = np.log(1 / pt[pos] - 1)
     res, names, X = fit_polynomial(np.log(mu[pos]), yl, 1, "log_mu")
-    lin = _result_from_ols("eqn12_linearised", "log(1/phi_tilde - 1) = alpha log(mu) - alpha log(mu*)",
-                           f"this_work {list(grain_types)} rows with mu > 0", res, names, yl)
+    lin = _result_from_ols(
+        "eqn12_linearised",
+        "log(1/phi_tilde - 1) = alpha log(mu) - alpha log(mu*)",
+        f"this_work {list(grain_types)} rows with mu > 0",
+        res,
+        names,
+        yl,
+    )
     a_lin = lin.params["log_mu"]
     lin_d = lin.to_dict()
     lin_d["mu_star"] = float(np.exp(-lin.params["const"] / a_lin))
     lin_d["alpha"] = float(a_lin)
     yuan, pf = PAPER_EQN12["yuan"], PAPER_EQN12["paper_fit"]
-    paper = {"yuan": dict(yuan), "paper_fit": dict(pf),
-             "r2_yuan_curve": r_squared(pt, _master(mu, yuan["mu_star"], yuan["alpha"])),
-             "r2_paper_fit_curve": r_squared(pt, _master(mu, pf["mu_star"], pf["alpha"]))}
+    paper = {
+        "yuan": dict(yuan),
+        "paper_fit": dict(pf),
+        "r2_yuan_curve": r_squared(pt, _master(mu, yuan["mu_star"], yuan["alpha"])),
+        "r2_paper_fit_curve": r_squared(pt, _master(mu, pf["mu_star"], pf["alpha"])),
+    }
     phi_inf = data.groupby(["grain_type", "d_sp"], sort=False)["phi_inf"].first()
-    return jsonable({"grain_types": list(grain_types), "data": data.to_dict("records"),
-                      "phi_inf": [{"grain_type": k[0], "d_sp": k[1], "phi_inf": v} for k, v in phi_inf.items()],
-                      "nonlinear": nonlinear, "linearised": lin_d, "paper": paper})
+    return jsonable(
+        {
+            "grain_types": list(grain_types),
+            "data": data.to_dict("records"),
+            "phi_inf": [{"grain_type": k[0], "d_sp": k[1], "phi_inf": v} for k, v in phi_inf.items()],
+            "nonlinear": nonlinear,
+            "linearised": lin_d,
+            "paper": paper,
+        }
+    )
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -525,8 +626,9 @@ def _rss_at(y, S, RD, RH, mu, c):
     return float(r @ r)
 
 
-def fit_eqn13(df: pd.DataFrame | None = None, exponent: float | str = "profile",
-              grid_points: int = 81) -> RegressionResult:
+def fit_eqn13(
+    df: pd.DataFrame | None = None, exponent: float | str = "profile", grid_points: int = 81
+) -> RegressionResult:
     """eqn (13): the paper's 8 terms refitted by OLS, with the exponent c fixed or profiled.
 
     Parameters
@@ -567,8 +669,9 @@ def fit_eqn13(df: pd.DataFrame | None = None, exponent: float | str = "profile",
         rss = np.array([_rss_at(y, S, RD, RH, mu, np.exp(g)) for g in grid])
         k = int(np.argmin(rss))
         a, b = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
-        opt = minimize_scalar(lambda g: _rss_at(y, S, RD, RH, mu, np.exp(g)), bounds=(a, b), method="bounded",
-                              options={"xatol": 1e-10})
+        opt = minimize_scalar(
+            lambda g: _rss_at(y, S, RD, RH, mu, np.exp(g)), bounds=(a, b), method="bounded", options={"xatol": 1e-10}
+        )
         c = float(np.exp(opt.x))
         if k in (0, len(grid) - 1):
             extra["warning"] = f"exponent at the edge of the search interval {EXPONENT_BOUNDS}"
@@ -597,15 +700,21 @@ def fit_eqn13(df: pd.DataFrame | None = None, exponent: float | str = "profile",
             ends.append(brentq(prof, g_opt, out_pts[0], xtol=1e-10) if out_pts else g_end)
         ci = [float(np.exp(ends[0])), float(np.exp(ends[1]))]
         names9 = list(EQN13_TERMS) + ["c"]
-        extra.update({
-            "exponent": c, "exponent_fitted": True, "exponent_se": float(se[-1]),
-            "cov_full": cov.tolist(), "cov_full_terms": names9,
-            "bse_full": dict(zip(names9, map(float, se))), "pvalues_full": dict(zip(names9, map(float, pfull))),
-            "exponent_ci95_profile": ci,
-            "exponent_ci95_profile_open": [bool(ends[0] == lo), bool(ends[1] == hi)],
-            "profile": {"c": np.exp(grid).tolist(), "r2": (1 - rss / ss_tot).tolist()},
-            "dof_full": dof,
-        })
+        extra.update(
+            {
+                "exponent": c,
+                "exponent_fitted": True,
+                "exponent_se": float(se[-1]),
+                "cov_full": cov.tolist(),
+                "cov_full_terms": names9,
+                "bse_full": dict(zip(names9, map(float, se))),
+                "pvalues_full": dict(zip(names9, map(float, pfull))),
+                "exponent_ci95_profile": ci,
+                "exponent_ci95_profile_open": [bool(ends[0] == lo), bool(ends[1] == hi)],
+                "profile": {"c": np.exp(grid).tolist(), "r2": (1 - rss / ss_tot).tolist()},
+                "dof_full": dof,
+            }
+        )
         desc = "eqn (13): 8 terms OLS with the exponent c profiled (fitted)"
     else:
         c = float(exponent)
@@ -619,8 +728,19 @@ def fit_eqn13(df: pd.DataFrame | None = None, exponent: float | str = "profile",
     extra["descriptor_collinearity"] = descriptor_collinearity(df)
     pc = PAPER_EQN13["coefficients"]
     paper_pred = eqn13_predict(df)
-    out = _result_from_ols("eqn13", desc, f"all {n} rows of the augmented dataset", res, EQN13_TERMS, y,
-                           pc, paper_pred, PAPER_EQN13["r2_claimed"], sources=list(df["source"]), **extra)
+    out = _result_from_ols(
+        "eqn13",
+        desc,
+        f"all {n} rows of the augmented dataset",
+        res,
+        EQN13_TERMS,
+        y,
+        pc,
+        paper_pred,
+        PAPER_EQN13["r2_claimed"],
+        sources=list(df["source"]),
+        **extra,
+    )
     out.paper["exponent"] = PAPER_EQN13["exponent"]
     out.paper["p_claimed"] = PAPER_EQN13["p_claimed"]
     return out
@@ -651,26 +771,36 @@ def candidate_terms() -> dict[str, Callable[[pd.DataFrame], np.ndarray]]:
     dict name -> function(DataFrame) -> ndarray of shape (n,)
     """
     col = {"S": "sphericity", "RD": "roundness", "RH": "roughness", "mu": "mu"}
-    g = lambda k: (lambda d: d[col[k]].to_numpy(float))  # noqa: E731
+    g = lambda k: lambda d: d[col[k]].to_numpy(float)  # noqa: E731
     atoms = {
-        "S": ("S", g("S")), "S^2": ("S", lambda d: g("S")(d) ** 2), "RD": ("RD", g("RD")), "RH": ("RH", g("RH")),
-        "mu": ("mu", g("mu")), "1/(1+mu)": ("mu", lambda d: 1 / (1 + g("mu")(d))),
+        "S": ("S", g("S")),
+        "S^2": ("S", lambda d: g("S")(d) ** 2),
+        "RD": ("RD", g("RD")),
+        "RH": ("RH", g("RH")),
+        "mu": ("mu", g("mu")),
+        "1/(1+mu)": ("mu", lambda d: 1 / (1 + g("mu")(d))),
         "1/(1+RH)": ("RH", lambda d: 1 / (1 + g("RH")(d))),
     }
     terms: dict = {k: f for k, (_, f) in atoms.items()}
-    terms.update({"RD^2": lambda d: g("RD")(d) ** 2, "RH^2": lambda d: g("RH")(d) ** 2,
-                  "mu^2": lambda d: g("mu")(d) ** 2, "exp(-mu)": lambda d: np.exp(-g("mu")(d)),
-                  "yuan(mu)": lambda d: _yuan(g("mu")(d))})
+    terms.update(
+        {
+            "RD^2": lambda d: g("RD")(d) ** 2,
+            "RH^2": lambda d: g("RH")(d) ** 2,
+            "mu^2": lambda d: g("mu")(d) ** 2,
+            "exp(-mu)": lambda d: np.exp(-g("mu")(d)),
+            "yuan(mu)": lambda d: _yuan(g("mu")(d)),
+        }
+    )
     keys = list(atoms)
     for i, a in enumerate(keys):
-        for b in keys[i + 1:]:
+        for b in keys[i + 1 :]:
             (va, fa), (vb, fb) = atoms[a], atoms[b]
             if va == vb:
                 continue
             name = f"{a}*{b}"
             if b.startswith("1/"):
                 name = f"{a}/{b[2:]}"
-            terms[name] = (lambda fa, fb: (lambda d: fa(d) * fb(d)))(fa, fb)
+            terms[name] = (lambda fa, fb: lambda d: fa(d) * fb(d))(fa, fb)  # noqa: B023  (bound by the outer lambda)
     terms["S*RD*RH*mu"] = lambda d: g("S")(d) * g("RD")(d) * g("RH")(d) * g("mu")(d)
     return terms
 
@@ -688,9 +818,15 @@ def _batched_r2(y: np.ndarray, Xs: np.ndarray) -> np.ndarray:
     return np.where(ok, r2, -np.inf)
 
 
-def term_search(df: pd.DataFrame | None = None, candidates: Mapping[str, Callable] | None = None,
-                start: Sequence[str] = ("S", "S^2"), target_r2: float = R2_TARGET, max_terms: int = 12,
-                exhaustive_max_fits: int = 250_000, chunk: int = 20_000) -> dict:
+def term_search(
+    df: pd.DataFrame | None = None,
+    candidates: Mapping[str, Callable] | None = None,
+    start: Sequence[str] = ("S", "S^2"),
+    target_r2: float = R2_TARGET,
+    max_terms: int = 12,
+    exhaustive_max_fits: int = 250_000,
+    chunk: int = 20_000,
+) -> dict:
     """Reproducible version of the paper's "add and combine terms until R^2 >= 0.90" procedure.
 
     1. Greedy forward selection: start from ``start`` + intercept (the paper starts from eqn (10)'s
@@ -748,8 +884,16 @@ def term_search(df: pd.DataFrame | None = None, candidates: Mapping[str, Callabl
     # 1. greedy
     chosen = list(start)
     r2_now = float(_batched_r2(y, np.stack([np.column_stack(base)]))[0])
-    path = [{"step": 0, "added": None, "terms": ["const"] + chosen, "n_terms": len(chosen) + 1, "r2": r2_now,
-             "r2_adj": r2_adj(r2_now, len(chosen) + 1)}]
+    path = [
+        {
+            "step": 0,
+            "added": None,
+            "terms": ["const"] + chosen,
+            "n_terms": len(chosen) + 1,
+            "r2": r2_now,
+            "r2_adj": r2_adj(r2_now, len(chosen) + 1),
+        }
+    ]
     while r2_now < target_r2 and len(chosen) + 1 < max_terms:
         rest = [k for k in pool if k not in chosen]
         if not rest:
@@ -762,10 +906,23 @@ def term_search(df: pd.DataFrame | None = None, candidates: Mapping[str, Callabl
             break
         chosen.append(rest[j])
         r2_now = float(r2s[j])
-        path.append({"step": len(path), "added": rest[j], "terms": ["const"] + chosen, "n_terms": len(chosen) + 1,
-                     "r2": r2_now, "r2_adj": r2_adj(r2_now, len(chosen) + 1)})
-    greedy = {"path": path, "terms": ["const"] + chosen, "n_terms": len(chosen) + 1, "r2": r2_now,
-              "reached": bool(r2_now >= target_r2)}
+        path.append(
+            {
+                "step": len(path),
+                "added": rest[j],
+                "terms": ["const"] + chosen,
+                "n_terms": len(chosen) + 1,
+                "r2": r2_now,
+                "r2_adj": r2_adj(r2_now, len(chosen) + 1),
+            }
+        )
+    greedy = {
+        "path": path,
+        "terms": ["const"] + chosen,
+        "n_terms": len(chosen) + 1,
+        "r2": r2_now,
+        "reached": bool(r2_now >= target_r2),
+    }
 
     # 2. exhaustive
     ex = {"k_checked": 0, "fewest_terms": None, "best": [], "n_reaching": 0, "budget": exhaustive_max_fits}
@@ -787,7 +944,7 @@ def term_search(df: pd.DataFrame | None = None, candidates: Mapping[str, Callabl
             Xs[:, :, : len(base)] = np.column_stack(base)[None]
             P = np.stack([cols[k_] for k_ in pool], axis=1)  # (n, len(pool))
             idx = np.array(block)
-            Xs[:, :, len(base):] = np.transpose(P[:, idx], (1, 0, 2))
+            Xs[:, :, len(base) :] = np.transpose(P[:, idx], (1, 0, 2))
             r2s = _batched_r2(y, Xs)
             n_reach += int(np.sum(r2s >= target_r2))
             j = int(np.argmax(r2s))
@@ -803,10 +960,19 @@ def term_search(df: pd.DataFrame | None = None, candidates: Mapping[str, Callabl
 
     X = np.column_stack([np.ones(n)] + [cols[s] for s in chosen])
     res = _ols(y, X, ["const"] + chosen)
-    final = _result_from_ols("term_search", "greedy forward selection result", f"all {n} rows", res,
-                             ["const"] + chosen, y).to_dict()
-    return jsonable({"candidates": names, "start": list(start), "target_r2": target_r2, "greedy": greedy,
-                      "exhaustive": ex, "final_fit": final})
+    final = _result_from_ols(
+        "term_search", "greedy forward selection result", f"all {n} rows", res, ["const"] + chosen, y
+    ).to_dict()
+    return jsonable(
+        {
+            "candidates": names,
+            "start": list(start),
+            "target_r2": target_r2,
+            "greedy": greedy,
+            "exhaustive": ex,
+            "final_fit": final,
+        }
+    )
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
 Each command imports its stage when it runs, so ``jamjax --help`` does not pay for jax-md.
 """
+
 from __future__ import annotations
 
 from jamjax.cli import calibrate, grains, jam, morph, physical, study  # noqa: F401  (they register commands)

@@ -3,6 +3,7 @@
 stdout holds only a command's result (its text summary or, with ``--json``, its JSON); progress bars,
 logs and warnings go to stderr, so ``jamjax jam --json > result.json`` writes valid JSON.
 """
+
 from __future__ import annotations
 
 import json
@@ -34,11 +35,17 @@ def _version(value: bool) -> None:
         raise typer.Exit()
 
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="jamjax: jam granular packings, measure grain morphology, calibrate friction.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="jamjax: jam granular packings, measure grain morphology, calibrate friction.",
+)
 
 
 @app.callback()
-def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
-                                       help="Print the version and exit.")) -> None:
+def _root(
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
+) -> None:
     """jamjax: jam granular packings, measure grain morphology, calibrate friction."""

@@ -1,4 +1,5 @@
 """``jamjax grains``: build and inspect BPM grain libraries."""
+
 from __future__ import annotations
 
 import typer
@@ -51,9 +52,10 @@ def grains_build_cmd(
             packings.append(_g.subparticle_packing(n_pack, seed=seed + k, progress=progress))
         from rich.progress import track
 
-        grains = [_g.build_grain(envs[k], d_sp, surface, seed=seed + k, packing=packings[k], name=f"grain_{k}")
-                  for k in track(range(n_grains), description=f"building {surface} grains",
-                                 disable=not progress)]
+        grains = [
+            _g.build_grain(envs[k], d_sp, surface, seed=seed + k, packing=packings[k], name=f"grain_{k}")
+            for k in track(range(n_grains), description=f"building {surface} grains", disable=not progress)
+        ]
         lib = _g.GrainLibrary(grains)
         lib.save(out)
     except ValueError as exc:

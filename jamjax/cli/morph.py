@@ -1,4 +1,5 @@
 """``jamjax morph``: sphericity, roundness and roughness of a grain image or a library."""
+
 from __future__ import annotations
 
 import typer
@@ -35,8 +36,9 @@ def morph_cmd(
             sel: str | int = int(select) if select.lstrip("-").isdigit() else select
             if isinstance(sel, int) and sel < 0:
                 raise ValueError(f"--select must be single, largest or a rank >= 0, got {select}")
-            res = _m.measure_image(image, pixel_size_um=pixel_size, threshold=threshold,
-                                   foreground=foreground, select=sel, params=params)  # type: ignore[arg-type]
+            res = _m.measure_image(
+                image, pixel_size_um=pixel_size, threshold=threshold, foreground=foreground, select=sel, params=params
+            )  # type: ignore[arg-type]
             rep = res.to_dict()
             drawn = res
         else:
@@ -44,9 +46,14 @@ def morph_cmd(
                 raise ValueError("--pixel-size applies to an IMAGE, not to --library")
             if orientation not in ("pca", "max_area"):
                 raise ValueError(f"--orientation must be pca or max_area, got {orientation!r}")
-            lib = _m.measure_library(_m.load_library(library), px_per_grain=px_per_grain,
-                                     px_per_dsp=px_per_dsp, orientation=orientation,  # type: ignore[arg-type]
-                                     params=params, progress=not json_out)
+            lib = _m.measure_library(
+                _m.load_library(library),
+                px_per_grain=px_per_grain,
+                px_per_dsp=px_per_dsp,
+                orientation=orientation,  # type: ignore[arg-type]
+                params=params,
+                progress=not json_out,
+            )
             if not (0 <= grain < len(lib.grains)):
                 raise ValueError(f"--grain {grain} is out of range: the library has {len(lib.grains)} grains")
             rep = lib.to_dict()
@@ -64,10 +71,12 @@ def morph_cmd(
     if json_out:
         typer.echo(text)
     elif library is None:
-        typer.echo(f"{image}: sphericity {rep['sphericity']:.4f}  roundness {rep['roundness']:.4f}  "
-                   f"roughness {rep['roughness']:.4f}  D_2D {rep['d2d_px']:.1f} px"
-                   + (f" = {rep['d2d_um']:.1f} um" if rep["d2d_um"] is not None else "")
-                   + ("" if rep["roundness_status"] == "ok" else "  (no corner circle fitted: roundness 0)"))
+        typer.echo(
+            f"{image}: sphericity {rep['sphericity']:.4f}  roundness {rep['roundness']:.4f}  "
+            f"roughness {rep['roughness']:.4f}  D_2D {rep['d2d_px']:.1f} px"
+            + (f" = {rep['d2d_um']:.1f} um" if rep["d2d_um"] is not None else "")
+            + ("" if rep["roundness_status"] == "ok" else "  (no corner circle fitted: roundness 0)")
+        )
     else:
         mu, sd = rep["mean"], rep["std"]
         typer.echo(f"{library}: {rep['n_grains']} grains at {rep['px_per_dsp']['mean']:.1f} px/d_sp")

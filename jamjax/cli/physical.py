@@ -1,22 +1,38 @@
 """``jamjax ct`` and ``jamjax lab``: micro-CT stacks and ASTM bulk density."""
+
 from __future__ import annotations
 
 import typer
 
 from jamjax.cli._app import app, emit
 
-ct_app = typer.Typer(no_args_is_help=True, help="Micro-CT stacks: synthetic stacks, segmentation, PSD-matched envelope libraries.")
+ct_app = typer.Typer(
+    no_args_is_help=True, help="Micro-CT stacks: synthetic stacks, segmentation, PSD-matched envelope libraries."
+)
 app.add_typer(ct_app, name="ct")
 
 
-def _pg_segment(stack: str, voxel_um: float | None, min_separation_um: float, threshold: str, dark_grains: bool,
-                presmooth: float, min_voxels: int):
+def _pg_segment(
+    stack: str,
+    voxel_um: float | None,
+    min_separation_um: float,
+    threshold: str,
+    dark_grains: bool,
+    presmooth: float,
+    min_voxels: int,
+):
     from jamjax.physical import ct as _ct
 
     st = _ct.read_stack(stack, voxel_um, progress=True)
     thr: str | float = threshold if threshold.lower() == "otsu" else float(threshold)
-    return _ct.segment_stack(st, threshold=thr, grains_bright=not dark_grains, presmooth_sigma_vox=presmooth,
-                             min_separation_um=min_separation_um, min_grain_voxels=min_voxels)
+    return _ct.segment_stack(
+        st,
+        threshold=thr,
+        grains_bright=not dark_grains,
+        presmooth_sigma_vox=presmooth,
+        min_separation_um=min_separation_um,
+        min_grain_voxels=min_voxels,
+    )
 
 
 def _pg_reference(psd_csv: str | None, lognormal: tuple[float, float] | None):
@@ -57,16 +73,34 @@ def ct_synth_cmd(
     from jamjax.physical import synthetic as _syn
 
     try:
-        s = _syn.synthetic_stack(shape, voxel_size_um=voxel_um, d50_um=d50_um, sigma_ln=sigma_ln,
-                                 roughness=roughness, noise_std=noise, n_candidates=64, seed=seed)
+        s = _syn.synthetic_stack(
+            shape,
+            voxel_size_um=voxel_um,
+            d50_um=d50_um,
+            sigma_ln=sigma_ln,
+            roughness=roughness,
+            noise_std=noise,
+            n_candidates=64,
+            seed=seed,
+        )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     p = _ct.write_stack(out, s.image, voxel_um)
     _np.savez_compressed(str(p) + ".truth.npz", labels=s.labels, diameters_um=s.diameters_um, cut=s.cut)
-    rep = {"stack": str(p), "truth": str(p) + ".truth.npz", "n_grains": int(s.labels.max()),
-           "n_whole": int((~s.cut).sum()), "packing_fraction": s.packing_fraction, "voxel_size_um": voxel_um}
-    emit(rep, None, json_out, f"wrote {p}: {rep['n_grains']} grains ({rep['n_whole']} whole), "
-                   f"phi = {s.packing_fraction:.3f}")
+    rep = {
+        "stack": str(p),
+        "truth": str(p) + ".truth.npz",
+        "n_grains": int(s.labels.max()),
+        "n_whole": int((~s.cut).sum()),
+        "packing_fraction": s.packing_fraction,
+        "voxel_size_um": voxel_um,
+    }
+    emit(
+        rep,
+        None,
+        json_out,
+        f"wrote {p}: {rep['n_grains']} grains ({rep['n_whole']} whole), phi = {s.packing_fraction:.3f}",
+    )
 
 
 @ct_app.command("segment")
@@ -74,8 +108,11 @@ def ct_segment_cmd(
     stack: str = typer.Argument(..., help="3D TIFF stack or folder of 2D TIFF slices."),
     voxel_um: float | None = typer.Option(None, "--voxel-um", help="Voxel size (um); default from TIFF tags."),
     out: str | None = typer.Option(None, "--out", help="Directory for envelopes.npz and segmentation.json."),
-    min_separation_um: float = _PG_SEP, threshold: str = _PG_THR, dark_grains: bool = _PG_DARK,
-    presmooth: float = _PG_SMOOTH, min_voxels: int = _PG_MINV,
+    min_separation_um: float = _PG_SEP,
+    threshold: str = _PG_THR,
+    dark_grains: bool = _PG_DARK,
+    presmooth: float = _PG_SMOOTH,
+    min_voxels: int = _PG_MINV,
     json_out: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
     """Section 3.1: threshold, distance transform, peaks, watershed -> grain envelopes."""
@@ -95,10 +132,14 @@ def ct_segment_cmd(
             rep["envelopes_file"] = str(_ct.save_envelopes(_Path(out) / "envelopes.npz", seg.envelopes))
         json_path = str(_Path(out) / "segmentation.json")
     d = rep["mean_equivalent_diameter_um"]
-    emit(rep, json_path, json_out,
-                   f"{rep['n_grains']} grains (dropped: {rep['n_dropped_border']} cut by the border, "
-                   f"{rep['n_dropped_small']} small); mean equivalent diameter "
-                   f"{'-' if d is None else f'{d:.1f}'} um")
+    emit(
+        rep,
+        json_path,
+        json_out,
+        f"{rep['n_grains']} grains (dropped: {rep['n_dropped_border']} cut by the border, "
+        f"{rep['n_dropped_small']} small); mean equivalent diameter "
+        f"{'-' if d is None else f'{d:.1f}'} um",
+    )
 
 
 @ct_app.command("library")
@@ -108,14 +149,22 @@ def ct_library_cmd(
     voxel_um: float | None = typer.Option(None, "--voxel-um", help="Voxel size (um); default from TIFF tags."),
     psd_csv: str | None = typer.Option(None, "--psd", help="Reference PSD CSV (size + % finer or frequency)."),
     ref_lognormal: tuple[float, float] | None = typer.Option(
-        None, "--ref-lognormal", help="Reference log-normal PSD: D50_UM SIGMA_LN (instead of --psd)."),
+        None, "--ref-lognormal", help="Reference log-normal PSD: D50_UM SIGMA_LN (instead of --psd)."
+    ),
     basis: str = typer.Option("mass", "--basis", help="PSD basis: mass | number."),
     target_rmse: float = typer.Option(3.0, "--target-rmse", help="Greedy removal stops below this RMSE (%)."),
-    min_separation_um: float = _PG_SEP, threshold: str = _PG_THR, dark_grains: bool = _PG_DARK,
-    presmooth: float = _PG_SMOOTH, min_voxels: int = _PG_MINV,
+    min_separation_um: float = _PG_SEP,
+    threshold: str = _PG_THR,
+    dark_grains: bool = _PG_DARK,
+    presmooth: float = _PG_SMOOTH,
+    min_voxels: int = _PG_MINV,
     seed: int = typer.Option(0, "--seed", help="Seed of the 30-grain sampling check."),
-    d_sp: float | None = typer.Option(None, "--d-sp", help="Also carve the selected envelopes into BPM grains "
-                                      "at this d_sp (paper: 0.1, 0.083); writes DIR/bpm_library.npz."),
+    d_sp: float | None = typer.Option(
+        None,
+        "--d-sp",
+        help="Also carve the selected envelopes into BPM grains "
+        "at this d_sp (paper: 0.1, 0.083); writes DIR/bpm_library.npz.",
+    ),
     json_out: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
     """CT stack -> envelopes -> eqn (4) sizes -> PSD-matched selection (RMSE < 3 %) + PSD plot."""
@@ -135,11 +184,15 @@ def ct_library_cmd(
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     chk = rep["sampling_check"]
-    emit(rep, None, json_out,
-                   f"{rep['n_envelopes']} envelopes -> {rep['n_selected']} PSD-matched (RMSE "
-                   f"{rep['rmse_initial_pct']:.2f} -> {rep['rmse_final_pct']:.2f} %); samples of {chk['n']}: "
-                   f"{100 * chk['fraction_below']:.0f} % below {chk['threshold']:g} %\n"
-                   f"BPM library: {rep['bpm_library']}\nwrote {out}/library.json, psd.png, envelopes_*.npz")
+    emit(
+        rep,
+        None,
+        json_out,
+        f"{rep['n_envelopes']} envelopes -> {rep['n_selected']} PSD-matched (RMSE "
+        f"{rep['rmse_initial_pct']:.2f} -> {rep['rmse_final_pct']:.2f} %); samples of {chk['n']}: "
+        f"{100 * chk['fraction_below']:.0f} % below {chk['threshold']:g} %\n"
+        f"BPM library: {rep['bpm_library']}\nwrote {out}/library.json, psd.png, envelopes_*.npz",
+    )
 
 
 @app.command("lab")
@@ -153,9 +206,12 @@ def lab_cmd(
     solid_density: float = typer.Option(2.65, "--solid-density", help="Solid density (g/cm^3)."),
     mass_unc_g: float = typer.Option(0.0001, "--mass-unc-g", help="Mass uncertainty (g)."),
     diameter_unc_mm: float = typer.Option(0.2, "--diameter-unc-mm", help="Diameter uncertainty (mm)."),
-    height_unc_mm: float | None = typer.Option(None, "--height-unc-mm",
-                                               help="Height uncertainty (mm); default 0, or from the image."),
-    trials: str | None = typer.Option(None, "--trials", help="CSV of trials (mass_g, density_g_cm3[, ...]) to average."),
+    height_unc_mm: float | None = typer.Option(
+        None, "--height-unc-mm", help="Height uncertainty (mm); default 0, or from the image."
+    ),
+    trials: str | None = typer.Option(
+        None, "--trials", help="CSV of trials (mass_g, density_g_cm3[, ...]) to average."
+    ),
     json_out: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
     """ASTM D7481 Method A: bulk density, its uncertainty and phi from mass and cylinder dimensions."""
@@ -164,11 +220,14 @@ def lab_cmd(
     try:
         if trials is not None:
             t = _lab.read_trials_csv(trials)
-            s = _lab.combine_trials(t["mass_g"], t["density_g_cm3"], t.get("density_uncertainty_g_cm3"),
-                                    solid_density_g_cm3=solid_density)
+            s = _lab.combine_trials(
+                t["mass_g"], t["density_g_cm3"], t.get("density_uncertainty_g_cm3"), solid_density_g_cm3=solid_density
+            )
             rep = s.to_dict()
-            text = (f"{s.n} trials: density {s.mean_density_g_cm3:.3f} +- {s.mean_unc_g_cm3:.3f} g/cm^3 "
-                    f"(std {s.std_density_g_cm3:.3f}), phi = {s.phi:.3f}")
+            text = (
+                f"{s.n} trials: density {s.mean_density_g_cm3:.3f} +- {s.mean_unc_g_cm3:.3f} g/cm^3 "
+                f"(std {s.std_density_g_cm3:.3f}), phi = {s.phi:.3f}"
+            )
         else:
             if mass_g is None:
                 raise ValueError("give --mass-g (or --trials CSV)")
@@ -182,14 +241,22 @@ def lab_cmd(
                     height_unc_mm = bed.height_unc_mm
             if height_mm is None:
                 raise ValueError("give --height-mm or --image")
-            b = _lab.bulk_density(mass_g, diameter_mm, height_mm, solid_density_g_cm3=solid_density,
-                                  mass_unc_g=mass_unc_g, diameter_unc_mm=diameter_unc_mm,
-                                  height_unc_mm=0.0 if height_unc_mm is None else height_unc_mm)
+            b = _lab.bulk_density(
+                mass_g,
+                diameter_mm,
+                height_mm,
+                solid_density_g_cm3=solid_density,
+                mass_unc_g=mass_unc_g,
+                diameter_unc_mm=diameter_unc_mm,
+                height_unc_mm=0.0 if height_unc_mm is None else height_unc_mm,
+            )
             rep = b.to_dict()
             if bed is not None:
                 rep["bed_height"] = bed.to_dict()
-            text = (f"density {b.density_g_cm3:.4f} +- {b.density_unc_g_cm3:.4f} g/cm^3, "
-                    f"phi = {b.phi:.4f} +- {b.phi_unc:.4f} (H = {b.height_mm:.3f} mm)")
+            text = (
+                f"density {b.density_g_cm3:.4f} +- {b.density_unc_g_cm3:.4f} g/cm^3, "
+                f"phi = {b.phi:.4f} +- {b.phi_unc:.4f} (H = {b.height_mm:.3f} mm)"
+            )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     emit(rep, None, json_out, text)

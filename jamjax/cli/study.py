@@ -1,4 +1,5 @@
 """``jamjax study``: resumable studies of grain type x d_sp x mu."""
+
 from __future__ import annotations
 
 import typer
@@ -37,25 +38,45 @@ def study_cmd(
         tl = [t.strip() for t in types.split(",") if t.strip()] if types else None
         if max_cases is not None and max_cases < 1:
             raise ValueError(f"--max-cases must be >= 1, got {max_cases}")
-        rep = _study.run_and_plot(preset, out, grain_types=tl, d_sps=d_sp or None, mus=mu or None,
-                                  realizations=realizations, envelopes=envelopes, retry_failed=retry_failed,
-                                  max_cases=max_cases, plot=plot, run=not plot_only, progress=progress,
-                                  log=None if json_out else typer.echo, n_grains=grains, rate=rate,
-                                  ke_per_mass=ke_stop, phi_init=phi_init, max_steps=max_steps, seed=seed)
+        rep = _study.run_and_plot(
+            preset,
+            out,
+            grain_types=tl,
+            d_sps=d_sp or None,
+            mus=mu or None,
+            realizations=realizations,
+            envelopes=envelopes,
+            retry_failed=retry_failed,
+            max_cases=max_cases,
+            plot=plot,
+            run=not plot_only,
+            progress=progress,
+            log=None if json_out else typer.echo,
+            n_grains=grains,
+            rate=rate,
+            ke_per_mass=ke_stop,
+            phi_init=phi_init,
+            max_steps=max_steps,
+            seed=seed,
+        )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     except KeyboardInterrupt:
         typer.echo("interrupted: finished cases are saved; rerun the same command to resume", err=True)
-        raise typer.Exit(130)
+        raise typer.Exit(130) from None
     if json_out:
         typer.echo(_json.dumps(rep, indent=2))
     else:
-        typer.echo(f"{rep['done']}/{rep['cases']} cases done ({rep['ok']} jammed) in {rep['folder']}; "
-                   f"results: {rep['results']}")
+        typer.echo(
+            f"{rep['done']}/{rep['cases']} cases done ({rep['ok']} jammed) in {rep['folder']}; "
+            f"results: {rep['results']}"
+        )
         for r in rep["rows"]:
-            typer.echo(f"  {r['grain_type']:15s} d_sp {r['d_sp']:.3f} mu {r['mu']:.2f}: phi_J {r['phi_j']:.4f}"
-                       + (f" +- {r['phi_j_std']:.4f}" if r["phi_j_std"] is not None else "")
-                       + f"  (S {r['sphericity']:.3f}, RD {r['roundness']:.3f}, RH {r['roughness']:.3f})")
+            typer.echo(
+                f"  {r['grain_type']:15s} d_sp {r['d_sp']:.3f} mu {r['mu']:.2f}: phi_J {r['phi_j']:.4f}"
+                + (f" +- {r['phi_j_std']:.4f}" if r["phi_j_std"] is not None else "")
+                + f"  (S {r['sphericity']:.3f}, RD {r['roundness']:.3f}, RH {r['roughness']:.3f})"
+            )
         for k, v in rep["figures"].items():
             typer.echo(f"  {k}: {v}")
     if rep["remaining"]:

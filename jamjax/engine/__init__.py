@@ -1,4 +1,5 @@
 """The compression engine (Sections 3.2, 5): frictional Hertz spheres and rigid clumps jammed isostatically."""
+
 from __future__ import annotations
 
 from jamjax._lazy import lazy_exports

@@ -25,21 +25,31 @@ subparticles (:class:`jamjax.grains.Grain`, principal body frame). :class:`Clump
 Units are those of the engine with the *subparticle* as the unit: length in subparticle diameters,
 mass in subparticle masses.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import jax.numpy as jnp
 import numpy as np
 from jax_md import dataclasses as jdc
 
-from .engine import Engine, JamResult, _wrap, model_dtype, random_insertion
 from .config import DEFAULT_GRAIN_PROTOCOL, Effects, Scene
+from .engine import Engine, JamResult, _wrap, model_dtype, random_insertion
 
-__all__ = ["ClumpModel", "ClumpDof", "jam_library", "library_jam_function", "select_grains", "quat_rotate", "quat_multiply", "random_quaternions"]
+__all__ = [
+    "ClumpModel",
+    "ClumpDof",
+    "jam_library",
+    "library_jam_function",
+    "select_grains",
+    "quat_rotate",
+    "quat_multiply",
+    "random_quaternions",
+]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -48,10 +58,15 @@ __all__ = ["ClumpModel", "ClumpDof", "jam_library", "library_jam_function", "sel
 def quat_multiply(a, b):
     aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return jnp.stack([aw * bw - ax * bx - ay * by - az * bz,
-                      aw * bx + ax * bw + ay * bz - az * by,
-                      aw * by - ax * bz + ay * bw + az * bx,
-                      aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+    return jnp.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
 
 
 def quat_rotate(q, v):
@@ -78,8 +93,15 @@ def quat_exp(phi):
 def random_quaternions(n: int, rng: np.random.Generator) -> np.ndarray:
     """Uniformly distributed random rotations (Shoemake), ``[w, x, y, z]``."""
     u1, u2, u3 = rng.random((3, n))
-    q = np.stack([np.sqrt(u1) * np.cos(2 * np.pi * u3), np.sqrt(1 - u1) * np.sin(2 * np.pi * u2),
-                  np.sqrt(1 - u1) * np.cos(2 * np.pi * u2), np.sqrt(u1) * np.sin(2 * np.pi * u3)], axis=1)
+    q = np.stack(
+        [
+            np.sqrt(u1) * np.cos(2 * np.pi * u3),
+            np.sqrt(1 - u1) * np.sin(2 * np.pi * u2),
+            np.sqrt(1 - u1) * np.cos(2 * np.pi * u2),
+            np.sqrt(u1) * np.sin(2 * np.pi * u3),
+        ],
+        axis=1,
+    )
     return q
 
 
@@ -121,8 +143,8 @@ class ClumpModel:
         for b, gs in enumerate(sel):
             for k, g in enumerate(gs):
                 o = np.asarray(g.offsets)[use(g)]
-                off[b, k * P:k * P + len(o)] = o
-                act[b, k * P:k * P + len(o)] = True
+                off[b, k * P : k * P + len(o)] = o
+                act[b, k * P : k * P + len(o)] = True
         self._off, self._act = off, act
         self._mass = np.array([[g.mass for g in gs] for gs in sel], float)
         self._inertia = np.array([[np.asarray(g.inertia, float) for g in gs] for gs in sel])
@@ -137,10 +159,14 @@ class ClumpModel:
         n_sub = [int(sum(g.n for g in gs)) for gs in sel]
         n_exp = [int(sum(g.n_exposed for g in gs)) for gs in sel]
         self.result_extra = dict(
-            grains=G, phi_G=[float(np.mean([g.phi_G for g in gs])) for gs in sel],
-            subparticles=n_sub, exposed_subparticles=n_exp, contact_slots=G * P,
+            grains=G,
+            phi_G=[float(np.mean([g.phi_G for g in gs])) for gs in sel],
+            subparticles=n_sub,
+            exposed_subparticles=n_exp,
+            contact_slots=G * P,
             d_sp=float(np.mean([g.d_sp for gs in sel for g in gs])),
-            contacts_per_particle_note="subparticle contacts per grain (2 x touching subparticle pairs / grains)")
+            contacts_per_particle_note="subparticle contacts per grain (2 x touching subparticle pairs / grains)",
+        )
 
         def mask(idx):
             body_i = (jnp.arange(idx.shape[0]) // P)[:, None]
@@ -185,9 +211,11 @@ class ClumpModel:
         bound_vol = float(np.sum(4 / 3 * np.pi * self._bound[b] ** 3))
         phi_bound = sc.phi_init * bound_vol / self._volume[b]
         if phi_bound > 0.35:
-            raise ValueError(f"phi_init={sc.phi_init} is too dense to insert these grains at random "
-                             f"(bounding spheres would fill {phi_bound:.2f}); use phi_init <= "
-                             f"{0.35 * self._volume[b] / bound_vol:.3f}")
+            raise ValueError(
+                f"phi_init={sc.phi_init} is too dense to insert these grains at random "
+                f"(bounding spheres would fill {phi_bound:.2f}); use phi_init <= "
+                f"{0.35 * self._volume[b] / bound_vol:.3f}"
+            )
         pos, L = random_insertion(self._bound[b], phi_bound, rng)
         q = random_quaternions(self.G, rng)
         return (pos, q), L
@@ -196,9 +224,16 @@ class ClumpModel:
         pos, q = p
         z = jnp.zeros((self.G, 3), self.dtype)
         dt = self.dtype
-        return ClumpDof(s=jnp.asarray(pos, dt), v=z, q=jnp.asarray(q, dt), L=z, off=jnp.asarray(self._off[b], dt),
-                        active=jnp.asarray(self._act[b]), mass=jnp.asarray(self._mass[b], dt),
-                        inertia=jnp.asarray(self._inertia[b], dt))
+        return ClumpDof(
+            s=jnp.asarray(pos, dt),
+            v=z,
+            q=jnp.asarray(q, dt),
+            L=z,
+            off=jnp.asarray(self._off[b], dt),
+            active=jnp.asarray(self._act[b]),
+            mass=jnp.asarray(self._mass[b], dt),
+            inertia=jnp.asarray(self._inertia[b], dt),
+        )
 
     def _world_offsets(self, dof: ClumpDof):
         q = jnp.repeat(dof.q, self.P, axis=0)
@@ -234,8 +269,21 @@ class ClumpModel:
         v_c = jnp.repeat(dof.v, P, axis=0) + jnp.cross(om_c, r)
         m_c = jnp.repeat(dof.mass, P, axis=0)
         f, tq, hist, virial, contacts = engine.pair_forces(
-            engine.displacement, s_c, v_c, om_c, box, idx, hist, self.radius, m_c, engine.law, engine.dt,
-            engine.friction, active=dof.active, offset=r)
+            engine.displacement,
+            s_c,
+            v_c,
+            om_c,
+            box,
+            idx,
+            hist,
+            self.radius,
+            m_c,
+            engine.law,
+            engine.dt,
+            engine.friction,
+            active=dof.active,
+            offset=r,
+        )
         tau = jnp.cross(r, f)
         if tq is not None:
             tau = tau + tq
@@ -272,16 +320,30 @@ def select_grains(library, n_grains: int, realizations: int, seed: int = 0) -> l
     if len(grains) == 1:
         return [[grains[0]] * n_grains for _ in range(realizations)]
     rng = np.random.default_rng([seed, 7919])
-    return [[grains[k] for k in rng.choice(len(grains), n_grains, replace=len(grains) < n_grains)]
-            for _ in range(realizations)]
+    return [
+        [grains[k] for k in rng.choice(len(grains), n_grains, replace=len(grains) < n_grains)]
+        for _ in range(realizations)
+    ]
 
 
-def jam_library(library, n_grains: int = 50, mu: float = 0.2, realizations: int = 5, seed: int = 0,
-                rate: float = DEFAULT_GRAIN_PROTOCOL["rate"], phi_init: float = DEFAULT_GRAIN_PROTOCOL["phi_init"],
-                p_target: float = 1e-5, ke_per_mass: float = DEFAULT_GRAIN_PROTOCOL["ke_per_mass"],
-                dtype: str = "float64", max_steps: int = 2_000_000,
-                progress: bool = False, exposed_only: bool = True, return_state: bool = False,
-                kernel: str = "auto", **scene_kw) -> JamResult:
+def jam_library(
+    library,
+    n_grains: int = 50,
+    mu: float = 0.2,
+    realizations: int = 5,
+    seed: int = 0,
+    rate: float = DEFAULT_GRAIN_PROTOCOL["rate"],
+    phi_init: float = DEFAULT_GRAIN_PROTOCOL["phi_init"],
+    p_target: float = 1e-5,
+    ke_per_mass: float = DEFAULT_GRAIN_PROTOCOL["ke_per_mass"],
+    dtype: str = "float64",
+    max_steps: int = 2_000_000,
+    progress: bool = False,
+    exposed_only: bool = True,
+    return_state: bool = False,
+    kernel: str = "auto",
+    **scene_kw,
+) -> JamResult:
     """Jam ``realizations`` packings of ``n_grains`` rigid grains from a library (file or object).
 
     Defaults: :data:`jamjax.engine.config.DEFAULT_GRAIN_PROTOCOL` (what ``jamjax jam --library`` runs).
@@ -290,8 +352,17 @@ def jam_library(library, n_grains: int = 50, mu: float = 0.2, realizations: int 
     Returns the engine's :class:`JamResult`; ``to_dict()`` adds ``phi_G``, ``subparticles``,
     ``exposed_subparticles`` and ``grains``.
     """
-    kw = dict(n=n_grains, mu=mu, rate=rate, phi_init=phi_init, p_target=p_target, dtype=dtype,
-              max_steps=max_steps, seed=seed, ke_per_mass=ke_per_mass)
+    kw = dict(
+        n=n_grains,
+        mu=mu,
+        rate=rate,
+        phi_init=phi_init,
+        p_target=p_target,
+        dtype=dtype,
+        max_steps=max_steps,
+        seed=seed,
+        ke_per_mass=ke_per_mass,
+    )
     kw.update(scene_kw)
     _, eng = library_engine(library, Scene(**kw), realizations, exposed_only=exposed_only, kernel=kernel)
     res, st = eng.run(realizations, progress=progress)
@@ -307,8 +378,7 @@ def library_engine(library, scene: Scene, realizations: int, exposed_only: bool 
 
         library = GrainLibrary.load(library)
     sel = select_grains(library, scene.n, realizations, scene.seed)
-    model = ClumpModel(scene, scene.dtype, sel,
-                       exposed_only=exposed_only)
+    model = ClumpModel(scene, scene.dtype, sel, exposed_only=exposed_only)
     effects = Effects(friction=scene.mu > 0, rotation=True, damping=scene.gamma_n > 0)
     return model, Engine(scene, model=model, effects=effects, **engine_kw)
 

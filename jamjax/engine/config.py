@@ -5,6 +5,7 @@ through :mod:`jamjax.engine.units`. The compression step (:mod:`jamjax.engine.en
 ``scene.effects`` before ``jit``: ``mu = 0`` means no tangential history, no tangential force and no
 rotational degrees of freedom in the compiled step.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -62,8 +63,19 @@ class Scene:
                 raise ValueError(f"Scene: {msg}")
 
         need(isinstance(self.n, (int, np.integer)) and self.n >= 2, f"n must be an integer >= 2, got {self.n!r}")
-        for name in ("mu", "gamma_n", "p_target", "ke_per_mass", "phi_init", "rate", "band", "dt_frac",
-                     "damping_time", "skin", "nu"):
+        for name in (
+            "mu",
+            "gamma_n",
+            "p_target",
+            "ke_per_mass",
+            "phi_init",
+            "rate",
+            "band",
+            "dt_frac",
+            "damping_time",
+            "skin",
+            "nu",
+        ):
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v), f"{name} must be a finite number, got {v!r}")
         need(self.mu >= 0, f"mu must be >= 0, got {self.mu}")
@@ -76,23 +88,29 @@ class Scene:
         need(0 < self.band < 0.5, f"band must be in (0, 0.5), got {self.band}")
         need(0 < self.dt_frac <= 0.2, f"dt_frac must be in (0, 0.2] for a stable Verlet step, got {self.dt_frac}")
         need(self.damping_time > 0, "damping_time must be > 0")
-        need(self.gain is None or (isinstance(self.gain, (int, float)) and math.isfinite(self.gain) and self.gain > 0),
-             f"gain must be None or a positive finite number, got {self.gain!r}")
+        need(
+            self.gain is None or (isinstance(self.gain, (int, float)) and math.isfinite(self.gain) and self.gain > 0),
+            f"gain must be None or a positive finite number, got {self.gain!r}",
+        )
         need(0 < self.skin <= 2.0, f"skin must be in (0, 2] diameters, got {self.skin}")
         need(self.max_steps >= 1, "max_steps must be >= 1")
         need(self.dtype in ("float32", "float64"), f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
         need(self.protocol in ("fixed", "adaptive"), f"protocol must be 'fixed' or 'adaptive', got {self.protocol!r}")
-        need(isinstance(self.inertial, (int, float)) and math.isfinite(self.inertial) and 0 < self.inertial <= 1,
-             f"inertial (the inertial-number bound) must be in (0, 1], got {self.inertial!r}")
+        need(
+            isinstance(self.inertial, (int, float)) and math.isfinite(self.inertial) and 0 < self.inertial <= 1,
+            f"inertial (the inertial-number bound) must be in (0, 1], got {self.inertial!r}",
+        )
         if self.radii is not None:
             r = np.asarray(self.radii, dtype=float)
             need(r.shape == (self.n,), f"radii must have n={self.n} entries, got shape {r.shape}")
             need(bool(np.all(np.isfinite(r)) and np.all(r > 0)), "radii must be positive and finite")
         if self.dtype == "float32":
             # float32 positions carry ~1e-7 relative noise: the paper's KE stop is unreachable.
-            need(self.ke_per_mass >= FLOAT32_KE_FLOOR,
-                 f"ke_per_mass={self.ke_per_mass:.3g} is below what float32 can resolve "
-                 f"(>= {FLOAT32_KE_FLOOR:.0e}); use dtype='float64' or a larger ke_per_mass")
+            need(
+                self.ke_per_mass >= FLOAT32_KE_FLOOR,
+                f"ke_per_mass={self.ke_per_mass:.3g} is below what float32 can resolve "
+                f"(>= {FLOAT32_KE_FLOOR:.0e}); use dtype='float64' or a larger ke_per_mass",
+            )
 
     # --- derived values ------------------------------------------------------------------------
     @property
@@ -155,14 +173,22 @@ class Scene:
         return float(np.sum(4.0 / 3.0 * math.pi * self.radius_array() ** 3))
 
     @classmethod
-    def paper(cls, n: int = 1000, mu: float = 0.0, diameter_m: float = 1.0, **overrides) -> "Scene":
+    def paper(cls, n: int = 1000, mu: float = 0.0, diameter_m: float = 1.0, **overrides) -> Scene:
         """The paper's protocol (Sections 3.2-3.3, 5) converted to reduced units.
 
         ``diameter_m`` is the SI sphere diameter (the paper does not state it; 1 m by default).
         """
         u = ReducedUnits(diameter_m=diameter_m)
-        base = dict(n=n, mu=mu, gamma_n=u.paper_gamma(), ke_per_mass=u.paper_ke_per_mass(),
-                    p_target=PAPER.p_over_E, phi_init=0.1, rate=1e-6, read_every=5)
+        base = dict(
+            n=n,
+            mu=mu,
+            gamma_n=u.paper_gamma(),
+            ke_per_mass=u.paper_ke_per_mass(),
+            p_target=PAPER.p_over_E,
+            phi_init=0.1,
+            rate=1e-6,
+            read_every=5,
+        )
         base.update(overrides)
         return cls(**base)
 

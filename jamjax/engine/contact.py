@@ -26,6 +26,7 @@ law, operation for operation, as one C++ loop over the pair slots: the engine's 
 Hard cases are made finite: coincident centres get a fixed normal, and ``sqrt(delta)`` is guarded so
 that the force and its gradient are exactly zero at ``delta = 0``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -34,8 +35,16 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-__all__ = ["ContactLaw", "PairGeometry", "pair_geometry", "normal_force", "tangential_force",
-           "hertz_energy", "remap_history", "pair_keys"]
+__all__ = [
+    "ContactLaw",
+    "PairGeometry",
+    "pair_geometry",
+    "normal_force",
+    "tangential_force",
+    "hertz_energy",
+    "remap_history",
+    "pair_keys",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,8 +58,9 @@ class ContactLaw:
     mu: float
 
     @classmethod
-    def from_material(cls, E: float = 1.0, nu: float = 0.3, gamma_n: float = 0.0, mu: float = 0.0,
-                      gamma_t: float | None = None) -> "ContactLaw":
+    def from_material(
+        cls, E: float = 1.0, nu: float = 0.3, gamma_n: float = 0.0, mu: float = 0.0, gamma_t: float | None = None
+    ) -> ContactLaw:
         """Stiffnesses from Young's modulus and Poisson's ratio (LAMMPS conventions, see module doc)."""
         for name, v in (("E", E), ("gamma_n", gamma_n), ("mu", mu)):
             if not math.isfinite(v) or v < 0 or (name == "E" and v == 0):
@@ -58,8 +68,13 @@ class ContactLaw:
         if not (-1.0 < nu < 0.5):
             raise ValueError(f"Poisson's ratio nu must lie in (-1, 0.5), got {nu}")
         G = E / (2.0 * (1.0 + nu))
-        return cls(kn=4.0 * G / (3.0 * (1.0 - nu)), kt=4.0 * G / (2.0 - nu), gamma_n=gamma_n,
-                   gamma_t=gamma_n / 2.0 if gamma_t is None else gamma_t, mu=mu)
+        return cls(
+            kn=4.0 * G / (3.0 * (1.0 - nu)),
+            kt=4.0 * G / (2.0 - nu),
+            gamma_n=gamma_n,
+            gamma_t=gamma_n / 2.0 if gamma_t is None else gamma_t,
+            mu=mu,
+        )
 
     @property
     def frictional(self) -> bool:
@@ -74,8 +89,9 @@ class PairGeometry(NamedTuple):
     poly: jnp.ndarray  #: sqrt(delta r_eff), zero where not touching
 
 
-def pair_geometry(dr: jnp.ndarray, radius_i: jnp.ndarray, radius_j: jnp.ndarray,
-                  valid: jnp.ndarray | bool = True) -> PairGeometry:
+def pair_geometry(
+    dr: jnp.ndarray, radius_i: jnp.ndarray, radius_j: jnp.ndarray, valid: jnp.ndarray | bool = True
+) -> PairGeometry:
     """Normal, overlap and Hertz prefactor for pairs with separation ``dr = r_i - r_j``.
 
     Coincident centres (``|dr| = 0``) get the normal ``+x`` so that the force stays finite; at
@@ -104,8 +120,15 @@ def normal_force(geom: PairGeometry, vn: jnp.ndarray, m_eff: jnp.ndarray, law: C
     return jnp.where(geom.touching, fn, 0.0)
 
 
-def tangential_force(geom: PairGeometry, shear: jnp.ndarray, vtr: jnp.ndarray, fn: jnp.ndarray,
-                     m_eff: jnp.ndarray, law: ContactLaw, dt: float):
+def tangential_force(
+    geom: PairGeometry,
+    shear: jnp.ndarray,
+    vtr: jnp.ndarray,
+    fn: jnp.ndarray,
+    m_eff: jnp.ndarray,
+    law: ContactLaw,
+    dt: float,
+):
     """Tangential force on i and the updated spring ``ds_t`` (LAMMPS gran/hertz/history order).
 
     Parameters

@@ -24,10 +24,12 @@ An explicit choice (``int`` >= 2 or a sequence) refuses a batch that its device 
 devices exist only when ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` is set before jax is
 first imported (:func:`forced_host_env` builds such an environment for a subprocess).
 """
+
 from __future__ import annotations
 
 import os
-from typing import Any, Optional, Sequence, Union
+from collections.abc import Sequence
+from typing import Any
 
 import jax
 import numpy as np
@@ -38,7 +40,7 @@ __all__ = ["BATCH_AXIS", "BatchPlacement", "devices_for_batch", "forced_host_env
 BATCH_AXIS = "batch"
 _FORCE_FLAG = "--xla_force_host_platform_device_count"
 
-DeviceSpec = Union[None, int, Sequence[Any]]
+DeviceSpec = None | int | Sequence[Any]
 
 
 def devices_for_batch(n_available: int, batch: int) -> int:
@@ -50,8 +52,10 @@ def devices_for_batch(n_available: int, batch: int) -> int:
 
 def _hint(platform: str) -> str:
     if platform == "cpu":
-        return (f" (several CPU devices exist only when XLA_FLAGS={_FORCE_FLAG}=N is set before jax is imported; "
-                f"see jamjax.engine.devices.forced_host_env)")
+        return (
+            f" (several CPU devices exist only when XLA_FLAGS={_FORCE_FLAG}=N is set before jax is imported; "
+            f"see jamjax.engine.devices.forced_host_env)"
+        )
     return ""
 
 
@@ -76,9 +80,11 @@ class BatchPlacement:
             if devices < 1:
                 raise ValueError(f"devices must be >= 1, got {devices}")
             if devices > len(local):
-                raise ValueError(f"devices={devices} but only {len(local)} {local[0].platform} device(s) "
-                                 f"are available{_hint(local[0].platform)}")
-            self.devices = tuple(local[:int(devices)])
+                raise ValueError(
+                    f"devices={devices} but only {len(local)} {local[0].platform} device(s) "
+                    f"are available{_hint(local[0].platform)}"
+                )
+            self.devices = tuple(local[: int(devices)])
             self.auto = False
         elif isinstance(devices, (str, bytes)) or not hasattr(devices, "__iter__"):
             raise ValueError(f"devices must be None, a device count or a list of devices, got {devices!r}")
@@ -94,7 +100,7 @@ class BatchPlacement:
                 raise ValueError(f"devices: all devices must share one platform, got {devs!r}")
             self.devices = devs
             self.auto = False
-        self._meshes: dict[int, Optional[Mesh]] = {}
+        self._meshes: dict[int, Mesh | None] = {}
 
     def count(self, batch: int) -> int:
         """How many devices a batch of ``batch`` realizations is spread over (raises if not evenly)."""
@@ -107,10 +113,11 @@ class BatchPlacement:
             raise ValueError(
                 f"{batch} realizations cannot be split evenly over {n} devices: use a multiple of {n} "
                 f"realizations, an explicit device count that divides {batch}, or devices=None "
-                f"(auto: the largest device count that divides the batch)")
+                f"(auto: the largest device count that divides the batch)"
+            )
         return n
 
-    def mesh(self, batch: int) -> Optional[Mesh]:
+    def mesh(self, batch: int) -> Mesh | None:
         """The one-axis mesh for ``batch`` realizations; ``None`` when nothing is to be placed."""
         if batch not in self._meshes:
             d = self.count(batch)
@@ -143,9 +150,14 @@ class BatchPlacement:
         """JSON-ready summary: platform, device ids used for ``batch`` and realizations per device."""
         mesh = self.mesh(batch)
         devs = list(mesh.devices.flat) if mesh is not None else [jax.local_devices()[0]]
-        return {"spec": "auto" if self.auto else repr(self.spec), "platform": devs[0].platform,
-                "device_ids": [int(d.id) for d in devs], "devices": len(devs),
-                "realizations_per_device": batch // len(devs), "sharded": mesh is not None}
+        return {
+            "spec": "auto" if self.auto else repr(self.spec),
+            "platform": devs[0].platform,
+            "device_ids": [int(d.id) for d in devs],
+            "devices": len(devs),
+            "realizations_per_device": batch // len(devs),
+            "sharded": mesh is not None,
+        }
 
 
 def spread(tree) -> int:
@@ -165,7 +177,7 @@ def shard_rows(x: jax.Array) -> dict:
     return out
 
 
-def forced_host_env(n: int, env: Optional[dict] = None) -> dict:
+def forced_host_env(n: int, env: dict | None = None) -> dict:
     """A copy of ``env`` (default ``os.environ``) whose ``XLA_FLAGS`` force ``n`` CPU host devices.
 
     For a *subprocess*: the flag only acts if set before jax is first imported. An existing

@@ -15,14 +15,16 @@ Structure (each piece a pure function chosen when the step is built, before ``ji
   a batch-wide neighbour-list rebuild decision (one ``lax.cond`` outside the ``vmap``), and overflow
   recovery in Python (reallocate at the batch maximum, replay the chunk).
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
 import time
 import warnings
+from collections.abc import Callable
 from functools import partial
-from typing import Any, Callable, Optional
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -31,9 +33,9 @@ from jax import lax
 from jax_md import dataclasses as jdc
 from jax_md import partition, space
 
-from .contact import ContactLaw, normal_force, pair_geometry, remap_history, tangential_force
 from .._x64 import require_x64
 from .config import Effects, Scene
+from .contact import ContactLaw, normal_force, pair_geometry, remap_history, tangential_force
 
 __all__ = ["JamState", "JamResult", "SphereModel", "Engine", "jam", "random_insertion", "contact_forces"]
 
@@ -41,18 +43,32 @@ __all__ = ["JamState", "JamResult", "SphereModel", "Engine", "jam", "random_inse
 # from jax 0.10.1 on every allocation, harmless with the pinned versions; pyproject pins both).
 warnings.filterwarnings("ignore", message="scatter inputs have incompatible types", category=FutureWarning)
 
-_OVERFLOW_BITS = int(partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW
-                     | partition.PartitionErrorCode.CELL_LIST_OVERFLOW
-                     | partition.PartitionErrorCode.CELL_SIZE_TOO_SMALL)
+_OVERFLOW_BITS = int(
+    partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW
+    | partition.PartitionErrorCode.CELL_LIST_OVERFLOW
+    | partition.PartitionErrorCode.CELL_SIZE_TOO_SMALL
+)
 
 
 # ----------------------------------------------------------------------------------------------
 # contact forces over a neighbour list (one realization)
 # ----------------------------------------------------------------------------------------------
-def contact_forces(displacement: Callable, s: jnp.ndarray, vel: jnp.ndarray, omega: Optional[jnp.ndarray],
-                   box: jnp.ndarray, idx: jnp.ndarray, hist: Optional[jnp.ndarray], radius: jnp.ndarray,
-                   body_mass: jnp.ndarray, law: ContactLaw, dt: float, friction: bool,
-                   active: Optional[jnp.ndarray] = None, offset: Optional[jnp.ndarray] = None):
+def contact_forces(
+    displacement: Callable,
+    s: jnp.ndarray,
+    vel: jnp.ndarray,
+    omega: jnp.ndarray | None,
+    box: jnp.ndarray,
+    idx: jnp.ndarray,
+    hist: jnp.ndarray | None,
+    radius: jnp.ndarray,
+    body_mass: jnp.ndarray,
+    law: ContactLaw,
+    dt: float,
+    friction: bool,
+    active: jnp.ndarray | None = None,
+    offset: jnp.ndarray | None = None,
+):
     """Eqns (1)-(2) summed per contact sphere: the pure ``jax.numpy`` reference of the pair kernel.
 
     :func:`jamjax.engine.native.contact_forces_native` computes the same in one C++ call (the default on
@@ -112,8 +128,10 @@ def _pick_kernel(kernel: str):
     backend = jax.default_backend()
     if backend != "cpu":  # the native kernel is a CPU custom call; XLA's fused law suits accelerators
         if kernel == "native":
-            raise ValueError(f"kernel='native' runs on CPU only (the default backend here is {backend!r}); "
-                             "use kernel='jax' or 'auto'")
+            raise ValueError(
+                f"kernel='native' runs on CPU only (the default backend here is {backend!r}); "
+                "use kernel='jax' or 'auto'"
+            )
         return "jax", contact_forces
     if kernel == "native":
         native.load()  # raises NativeBuildError with the reason and the way out
@@ -121,8 +139,12 @@ def _pick_kernel(kernel: str):
     ok, why = native.available()
     if ok:
         return "native", native.contact_forces_native
-    warnings.warn(f"jamjax: the native pair kernel is not available, using the pure-JAX law "
-                  f"(same results, 2.5-11x slower per step on CPU): {why}", RuntimeWarning, stacklevel=3)
+    warnings.warn(
+        f"jamjax: the native pair kernel is not available, using the pure-JAX law "
+        f"(same results, 2.5-11x slower per step on CPU): {why}",
+        RuntimeWarning,
+        stacklevel=3,
+    )
     return "jax", contact_forces
 
 
@@ -135,7 +157,7 @@ class JamState:
 
     dof: Any  #: model degrees of freedom (pytree)
     force: Any  #: generalised forces at the current positions (pytree like the model's momenta)
-    hist: Optional[jnp.ndarray]  #: (B, M, 3) tangential springs; None without friction
+    hist: jnp.ndarray | None  #: (B, M, 3) tangential springs; None without friction
     nbrs: partition.NeighborList  #: batched neighbour lists of the contact spheres
     box: jnp.ndarray  #: (B, 3) box side lengths
     s_ref: jnp.ndarray  #: (B, Nc, 3) contact-sphere positions at the last rebuild
@@ -174,13 +196,13 @@ def _wrap(s):
 class SphereDof:
     s: jnp.ndarray  #: (N, 3) fractional
     v: jnp.ndarray  #: (N, 3)
-    w: Optional[jnp.ndarray]  #: (N, 3) angular velocity; None without rotation
+    w: jnp.ndarray | None  #: (N, 3) angular velocity; None without rotation
 
 
 class SphereModel:
     """Frictional spheres: translation always, rotation only when the scene has friction."""
 
-    def __init__(self, scene: Scene, dtype, rotation: Optional[bool] = None):
+    def __init__(self, scene: Scene, dtype, rotation: bool | None = None):
         self.scene = scene
         self.dtype = model_dtype(dtype)
         self.radius = jnp.asarray(scene.radius_array(), dtype)
@@ -207,10 +229,21 @@ class SphereModel:
     def drift(self, dof: SphereDof, dt: float, box) -> SphereDof:
         return dataclasses.replace(dof, s=_wrap(dof.s + dt * dof.v / box))
 
-    def forces(self, engine: "Engine", dof: SphereDof, box, idx, hist, tau_drag: float):
+    def forces(self, engine: Engine, dof: SphereDof, box, idx, hist, tau_drag: float):
         f, tq, hist, virial, contacts = engine.pair_forces(
-            engine.displacement, dof.s, dof.v, dof.w, box, idx, hist, self.radius, self.body_mass,
-            engine.law, engine.dt, engine.friction)
+            engine.displacement,
+            dof.s,
+            dof.v,
+            dof.w,
+            box,
+            idx,
+            hist,
+            self.radius,
+            self.body_mass,
+            engine.law,
+            engine.dt,
+            engine.friction,
+        )
         f = f - self.mass[:, None] * dof.v / tau_drag
         if self.rotation:
             tq = tq - self.inertia[:, None] * dof.w / tau_drag
@@ -262,20 +295,25 @@ class JamResult:
     def summary(self) -> str:
         """Human-readable lines: phi_J mean +- std, per-realization outcome, cost."""
         sc = self.scene
-        about = (f"({len(self.phi_J)} realizations, n={sc.get('n')}, mu={sc.get('mu')}, "
-                 f"p/E target {sc.get('p_target'):.1e})")
+        about = (
+            f"({len(self.phi_J)} realizations, n={sc.get('n')}, mu={sc.get('mu')}, p/E target {sc.get('p_target'):.1e})"
+        )
         if all(self.converged):
             lines = [f"phi_J = {self.phi_J_mean:.4f} +- {self.phi_J_std:.4f}  {about}"]
         else:  # never a phi_J headline for a packing that did not jam
-            lines = [f"NOT JAMMED: {sum(self.converged)} of {len(self.converged)} realizations jammed {about}; "
-                     f"phi below is where each one stopped"]
-        for b, (phi, st, z, why) in enumerate(zip(self.phi_J, self.steps, self.contacts_per_particle,
-                                                   self.reason)):
-            lines.append(f"  realization {b}: {'phi_J' if why == 'jammed' else 'phi'} {phi:.4f}  steps {st:,}  "
-                         f"z {z:.2f}  {why}")
+            lines = [
+                f"NOT JAMMED: {sum(self.converged)} of {len(self.converged)} realizations jammed {about}; "
+                f"phi below is where each one stopped"
+            ]
+        for b, (phi, st, z, why) in enumerate(zip(self.phi_J, self.steps, self.contacts_per_particle, self.reason)):
+            lines.append(
+                f"  realization {b}: {'phi_J' if why == 'jammed' else 'phi'} {phi:.4f}  steps {st:,}  z {z:.2f}  {why}"
+            )
         d = self.to_dict()
-        lines.append(f"wall {self.wall_s:.1f} s (incl. compile), {d['us_per_particle_step']:.3f} us/particle-step, "
-                     f"{self.rebuilds} rebuilds, {self.reallocations} reallocations")
+        lines.append(
+            f"wall {self.wall_s:.1f} s (incl. compile), {d['us_per_particle_step']:.3f} us/particle-step, "
+            f"{self.rebuilds} rebuilds, {self.reallocations} reallocations"
+        )
         return "\n".join(lines)
 
     def to_dict(self) -> dict:
@@ -286,8 +324,9 @@ class JamResult:
         d["realizations"] = len(self.phi_J)
         total_steps = int(np.max(self.steps)) * len(self.steps)
         d["steps_per_s"] = float(np.max(self.steps)) / self.wall_s if self.wall_s > 0 else None
-        d["us_per_particle_step"] = (1e6 * self.wall_s / (total_steps * self.scene.get("n_contact", 1))
-                                     if total_steps else None)
+        d["us_per_particle_step"] = (
+            1e6 * self.wall_s / (total_steps * self.scene.get("n_contact", 1)) if total_steps else None
+        )
         return d
 
 
@@ -300,9 +339,17 @@ class Engine:
     Built once per (scene, model, batch size); :meth:`run` drives it in chunks from Python.
     """
 
-    def __init__(self, scene: Scene, model=None, chunk: int = 2000, capacity_multiplier: float = 1.3,
-                 phi_alloc: float = 0.72, effects: Optional[Effects] = None, devices=None,
-                 kernel: str = "auto"):
+    def __init__(
+        self,
+        scene: Scene,
+        model=None,
+        chunk: int = 2000,
+        capacity_multiplier: float = 1.3,
+        phi_alloc: float = 0.72,
+        effects: Effects | None = None,
+        devices=None,
+        kernel: str = "auto",
+    ):
         """``effects`` overrides ``scene.effects`` (e.g. the general frictional path at mu = 0, for tests).
 
         ``kernel`` picks the pair-force implementation (the same law, :mod:`jamjax.engine.native`): ``"native"``
@@ -366,10 +413,15 @@ class Engine:
     def _neighbor_fn(self, capacity_multiplier: float):
         """jax-md OrderedSparse list on fractional coordinates; the model's mask drops same-body pairs."""
         return partition.neighbor_list(
-            self.displacement, jnp.ones(3), self.r_cut, dr_threshold=0.0,
-            capacity_multiplier=capacity_multiplier, fractional_coordinates=True,
+            self.displacement,
+            jnp.ones(3),
+            self.r_cut,
+            dr_threshold=0.0,
+            capacity_multiplier=capacity_multiplier,
+            fractional_coordinates=True,
             format=partition.NeighborListFormat.OrderedSparse,
-            custom_mask_function=getattr(self.model, "mask_function", None))
+            custom_mask_function=getattr(self.model, "mask_function", None),
+        )
 
     def allocate(self, s_batch, box_batch, hist=None, old_idx=None, capacity_multiplier=None, dof_batch=None):
         """Allocate batched neighbour lists sized for the dense state (Python, not jittable).
@@ -386,21 +438,25 @@ class Engine:
         if box_alloc < 2 * self.r_cut:
             raise ValueError(
                 f"the box would shrink to {box_alloc:.2f} diameters, less than twice the neighbour cutoff "
-                f"({self.r_cut:.2f}): use more particles (n={self.scene.n} is too few for a periodic box)")
+                f"({self.r_cut:.2f}): use more particles (n={self.scene.n} is too few for a periodic box)"
+            )
         nf = self.neighbor_fn if capacity_multiplier is None else self._neighbor_fn(capacity_multiplier)
         b_alloc = jnp.full(3, box_alloc, self.dtype)
-        s_alloc = s_batch if dof_batch is None else np.asarray(
-            jax.vmap(lambda d: self.model.contact_positions(d, b_alloc))(dof_batch))
+        s_alloc = (
+            s_batch
+            if dof_batch is None
+            else np.asarray(jax.vmap(lambda d: self.model.contact_positions(d, b_alloc))(dof_batch))
+        )
         lists = [nf.allocate(jnp.asarray(s), box=b_alloc) for s in s_alloc]
         best = max(lists, key=lambda nb: nb.idx.shape[1])
-        cell_lists = lists if dof_batch is None else lists + [nf.allocate(jnp.asarray(s), box=b_alloc)
-                                                              for s in s_batch]
+        cell_lists = lists if dof_batch is None else lists + [nf.allocate(jnp.asarray(s), box=b_alloc) for s in s_batch]
         caps = [nb.cell_list_capacity for nb in cell_lists if nb.cell_list_capacity is not None]
         if caps:
             best = dataclasses.replace(best, cell_list_capacity=max(caps))
         template = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (len(lists),) + x.shape), best)
         nbrs = jax.vmap(lambda s, b, nb: nb.update(s, box=b))(
-            jnp.asarray(s_batch, self.dtype), jnp.asarray(box_batch, self.dtype), template)
+            jnp.asarray(s_batch, self.dtype), jnp.asarray(box_batch, self.dtype), template
+        )
         if bool(np.any(np.asarray(nbrs.error.code) & _OVERFLOW_BITS)):
             raise RuntimeError("neighbour list overflowed right after allocation (increase capacity_multiplier)")
         if hist is not None:
@@ -416,12 +472,17 @@ class Engine:
         if dof_batch is None:
             pos, box = [], []
             for b in range(realizations):
-                p, L = self.model.insertion(b) if hasattr(self.model, "insertion") else \
-                    random_insertion(sc.radius_array(), sc.phi_init, np.random.default_rng([sc.seed, b]))
+                p, L = (
+                    self.model.insertion(b)
+                    if hasattr(self.model, "insertion")
+                    else random_insertion(sc.radius_array(), sc.phi_init, np.random.default_rng([sc.seed, b]))
+                )
                 pos.append(p)
                 box.append(L)
-            dofs = [self.model.init_dof(p, b) if hasattr(self.model, "insertion") else self.model.init_dof(p)
-                    for b, p in enumerate(pos)]
+            dofs = [
+                self.model.init_dof(p, b) if hasattr(self.model, "insertion") else self.model.init_dof(p)
+                for b, p in enumerate(pos)
+            ]
             dof_batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *dofs)
             box_batch = np.stack(box)
         box_batch = jnp.asarray(box_batch, self.dtype)
@@ -429,11 +490,24 @@ class Engine:
         nbrs, hist = self.allocate(s_c, box_batch, dof_batch=dof_batch)
         B = box_batch.shape[0]
         force = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), self.model.zero_force())
-        st = JamState(dof=dof_batch, force=force, hist=hist, nbrs=nbrs, box=box_batch, s_ref=s_c,
-                      box_ref=box_batch, strain=jnp.full((B, 3), sc.rate, self.dtype),
-                      pressure=jnp.zeros((B, 3), self.dtype), ke=jnp.zeros(B, self.dtype),
-                      contacts=jnp.zeros(B, jnp.int32), steps=jnp.zeros(B, jnp.int32),
-                      done=jnp.zeros(B, bool), hold=jnp.zeros(B, bool), overflow=jnp.zeros((), bool), rebuilds=jnp.zeros((), jnp.int32))
+        st = JamState(
+            dof=dof_batch,
+            force=force,
+            hist=hist,
+            nbrs=nbrs,
+            box=box_batch,
+            s_ref=s_c,
+            box_ref=box_batch,
+            strain=jnp.full((B, 3), sc.rate, self.dtype),
+            pressure=jnp.zeros((B, 3), self.dtype),
+            ke=jnp.zeros(B, self.dtype),
+            contacts=jnp.zeros(B, jnp.int32),
+            steps=jnp.zeros(B, jnp.int32),
+            done=jnp.zeros(B, bool),
+            hold=jnp.zeros(B, bool),
+            overflow=jnp.zeros((), bool),
+            rebuilds=jnp.zeros((), jnp.int32),
+        )
         return self.placement.put(jax.jit(self._refresh)(st), B)  # realizations spread over the devices
 
     # one realization's measurements ----------------------------------------------------------
@@ -487,8 +561,9 @@ class Engine:
         aerr = jnp.abs(err)
         read = (k % sc.read_every) == 0
         g = self.gain * jnp.maximum(pr, 1e-3) ** (-5.0 / 6.0)
-        hold = jnp.where(read, jnp.where(st.hold, jnp.all(aerr <= sc.band, axis=1),
-                                         jnp.all(aerr <= 0.5 * sc.band, axis=1)), st.hold)
+        hold = jnp.where(
+            read, jnp.where(st.hold, jnp.all(aerr <= sc.band, axis=1), jnp.all(aerr <= 0.5 * sc.band, axis=1)), st.hold
+        )
         if sc.protocol == "adaptive":  # fast while dilute; near p* the inertial number stays <= inertial * p*/p
             cap = jnp.minimum(sc.rate, self.rate_q * jnp.sqrt(1.0 / jnp.maximum(jnp.mean(pr, axis=1), 1e-12)))[:, None]
         else:
@@ -496,10 +571,24 @@ class Engine:
         new_strain = jnp.where((aerr <= 0.5 * sc.band) | hold[:, None], 0.0, jnp.clip(g * err, -cap, cap))
         strain = jnp.where(read, new_strain, st.strain)
         jammed = hold & jnp.all(aerr <= sc.band, axis=1) & (ke <= sc.ke_per_mass * m.total_mass)
-        new = JamState(dof=dof, force=f, hist=hist, nbrs=nbrs, box=box, s_ref=s_ref, box_ref=box_ref,
-                       strain=strain.astype(st.strain.dtype), pressure=p, ke=ke, contacts=c,
-                       steps=st.steps + 1, done=jammed, hold=hold, overflow=overflow,
-                       rebuilds=st.rebuilds + need.astype(jnp.int32))
+        new = JamState(
+            dof=dof,
+            force=f,
+            hist=hist,
+            nbrs=nbrs,
+            box=box,
+            s_ref=s_ref,
+            box_ref=box_ref,
+            strain=strain.astype(st.strain.dtype),
+            pressure=p,
+            ke=ke,
+            contacts=c,
+            steps=st.steps + 1,
+            done=jammed,
+            hold=hold,
+            overflow=overflow,
+            rebuilds=st.rebuilds + need.astype(jnp.int32),
+        )
         # realizations that were already jammed stay frozen (one realization: the loop simply stops)
         if st.done.shape[0] == 1:
             return new
@@ -512,8 +601,21 @@ class Engine:
             return jnp.where(keep.reshape(shape), b, a)
 
         # the neighbour list of a frozen realization is rebuilt from frozen positions: no need to select it
-        batched = ("dof", "force", "hist", "box", "s_ref", "box_ref", "strain", "pressure", "ke",
-                   "contacts", "steps", "done", "hold")
+        batched = (
+            "dof",
+            "force",
+            "hist",
+            "box",
+            "s_ref",
+            "box_ref",
+            "strain",
+            "pressure",
+            "ke",
+            "contacts",
+            "steps",
+            "done",
+            "hold",
+        )
         out = {name: jax.tree_util.tree_map(sel, getattr(new, name), getattr(st, name)) for name in batched}
         return JamState(**out, nbrs=new.nbrs, overflow=overflow, rebuilds=new.rebuilds)
 
@@ -530,8 +632,13 @@ class Engine:
         return st, k
 
     # driver ----------------------------------------------------------------------------------
-    def run(self, realizations: int = 1, progress: bool = False, state: Optional[JamState] = None,
-            callback: Optional[Callable] = None) -> tuple[JamResult, JamState]:
+    def run(
+        self,
+        realizations: int = 1,
+        progress: bool = False,
+        state: JamState | None = None,
+        callback: Callable | None = None,
+    ) -> tuple[JamResult, JamState]:
         sc = self.scene
         t0 = time.perf_counter()
         st = state if state is not None else self.init(realizations)
@@ -548,17 +655,24 @@ class Engine:
                     reallocs += 1
                     mult *= 1.5
                     s_c = jax.vmap(self.model.contact_positions)(st.dof, st.box)
-                    nbrs, hist = self.allocate(s_c, st.box, hist=st.hist, old_idx=st.nbrs.idx,
-                                               capacity_multiplier=mult, dof_batch=st.dof)
-                    st = self.placement.put(dataclasses.replace(st, nbrs=nbrs, hist=hist, s_ref=s_c, box_ref=st.box),
-                                            st.box.shape[0])
+                    nbrs, hist = self.allocate(
+                        s_c, st.box, hist=st.hist, old_idx=st.nbrs.idx, capacity_multiplier=mult, dof_batch=st.dof
+                    )
+                    st = self.placement.put(
+                        dataclasses.replace(st, nbrs=nbrs, hist=hist, s_ref=s_c, box_ref=st.box), st.box.shape[0]
+                    )
                     if reallocs > 20:
                         raise RuntimeError("neighbour list keeps overflowing after 20 reallocations")
                     continue
                 st, k = new, int(k_new)
                 phi = self.model.solid_volume() / np.prod(np.asarray(st.box), axis=1)
-                bar.update(k, float(np.mean(phi)), float(np.mean(np.asarray(st.pressure))) / sc.p_target,
-                           int(np.sum(np.asarray(st.done))), len(phi))
+                bar.update(
+                    k,
+                    float(np.mean(phi)),
+                    float(np.mean(np.asarray(st.pressure))) / sc.p_target,
+                    int(np.sum(np.asarray(st.done))),
+                    len(phi),
+                )
                 if callback is not None:
                     callback(k, st)
         wall = time.perf_counter() - t0
@@ -591,11 +705,18 @@ class Engine:
         scene_d["kernel"] = self.kernel
         return JamResult(
             extra=dict(getattr(self.model, "result_extra", {})),
-            phi_J=[float(x) for x in phi], pressure_over_E=pressure.tolist(), ke_per_mass=ke.tolist(),
+            phi_J=[float(x) for x in phi],
+            pressure_over_E=pressure.tolist(),
+            ke_per_mass=ke.tolist(),
             steps=[int(x) for x in np.asarray(st.steps)],
             contacts_per_particle=[2.0 * int(c) / n_bodies for c in np.asarray(st.contacts)],
-            converged=[bool(x) for x in done], reason=reasons, wall_s=wall, rebuilds=int(st.rebuilds),
-            reallocations=reallocs, scene=scene_d)
+            converged=[bool(x) for x in done],
+            reason=reasons,
+            wall_s=wall,
+            rebuilds=int(st.rebuilds),
+            reallocations=reallocs,
+            scene=scene_d,
+        )
 
 
 class _Progress:
@@ -606,9 +727,17 @@ class _Progress:
         self.total = total
         if enabled:
             from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-            self.p = Progress(TextColumn("[bold]jamming"), BarColumn(), TextColumn("step {task.completed:,}"),
-                              TextColumn("phi {task.fields[phi]:.4f}"), TextColumn("p/p* {task.fields[pr]:.3f}"),
-                              TextColumn("jammed {task.fields[done]}"), TimeElapsedColumn(), transient=False)
+
+            self.p = Progress(
+                TextColumn("[bold]jamming"),
+                BarColumn(),
+                TextColumn("step {task.completed:,}"),
+                TextColumn("phi {task.fields[phi]:.4f}"),
+                TextColumn("p/p* {task.fields[pr]:.3f}"),
+                TextColumn("jammed {task.fields[done]}"),
+                TimeElapsedColumn(),
+                transient=False,
+            )
             self.task = None
 
     def __enter__(self):

@@ -18,6 +18,7 @@ against the FFI headers shipped with jaxlib, into ``$JAMJAX_CACHE`` (default ``~
 keyed by a hash of the source, the compiler and jaxlib's version. About 5 s, once per machine.
 ``make install`` does it ahead of time (``python -m jamjax.engine.native``).
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -38,8 +39,12 @@ import numpy as np
 __all__ = ["available", "build", "load", "contact_forces_native", "NativeBuildError"]
 
 _SRC = Path(__file__).with_name("csrc") / "hertz.cc"
-_TARGETS = {(False, "float64"): "JamjaxHertzF64", (False, "float32"): "JamjaxHertzF32",
-            (True, "float64"): "JamjaxHertzHistoryF64", (True, "float32"): "JamjaxHertzHistoryF32"}
+_TARGETS = {
+    (False, "float64"): "JamjaxHertzF64",
+    (False, "float32"): "JamjaxHertzF32",
+    (True, "float64"): "JamjaxHertzHistoryF64",
+    (True, "float32"): "JamjaxHertzHistoryF32",
+}
 
 
 class NativeBuildError(RuntimeError):
@@ -49,9 +54,11 @@ class NativeBuildError(RuntimeError):
 def _compiler() -> str:
     cxx = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++") or shutil.which("clang++")
     if not cxx:
-        raise NativeBuildError("no C++ compiler found (set $CXX, or install g++: `apt install g++`); "
-                               "or run the pure-JAX law with Engine(..., kernel='jax') / `--kernel jax` "
-                               "(2.5-11x slower per step on CPU)")
+        raise NativeBuildError(
+            "no C++ compiler found (set $CXX, or install g++: `apt install g++`); "
+            "or run the pure-JAX law with Engine(..., kernel='jax') / `--kernel jax` "
+            "(2.5-11x slower per step on CPU)"
+        )
     return cxx
 
 
@@ -70,25 +77,42 @@ def build(cache_dir: Path | None = None) -> Path:
 
     cxx = _compiler()
     src = _SRC.read_bytes()
-    key = hashlib.sha256(src + cxx.encode() + " ".join(_arch_flags()).encode() + jaxlib.__version__.encode()
-                         + sys.platform.encode()).hexdigest()[:16]
+    key = hashlib.sha256(
+        src + cxx.encode() + " ".join(_arch_flags()).encode() + jaxlib.__version__.encode() + sys.platform.encode()
+    ).hexdigest()[:16]
     lib = (_cache_dir() if cache_dir is None else Path(cache_dir)) / key / "libjamjax_hertz.so"
     if lib.exists():
         return lib
     lib.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
         out = Path(tmp) / lib.name
-        cmd = [cxx, "-O3", "-std=c++17", "-shared", "-fPIC", "-Wno-attributes", "-Wno-return-type", *_arch_flags(),
-               f"-I{jax.ffi.include_dir()}", str(_SRC), "-o", str(out)]
+        cmd = [
+            cxx,
+            "-O3",
+            "-std=c++17",
+            "-shared",
+            "-fPIC",
+            "-Wno-attributes",
+            "-Wno-return-type",
+            *_arch_flags(),
+            f"-I{jax.ffi.include_dir()}",
+            str(_SRC),
+            "-o",
+            str(out),
+        ]
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True)
         except OSError as e:
-            raise NativeBuildError(f"cannot run the C++ compiler {cxx!r} ({e}); set $CXX or install g++, or use "
-                                   "Engine(..., kernel='jax') / `--kernel jax`") from e
+            raise NativeBuildError(
+                f"cannot run the C++ compiler {cxx!r} ({e}); set $CXX or install g++, or use "
+                "Engine(..., kernel='jax') / `--kernel jax`"
+            ) from e
         if proc.returncode != 0:
-            raise NativeBuildError(f"compiling the native pair kernel failed ({' '.join(cmd)}):\n"
-                                   f"{proc.stderr[-3000:]}\nUse Engine(..., kernel='jax') / `--kernel jax` "
-                                   "to run the pure-JAX law instead.")
+            raise NativeBuildError(
+                f"compiling the native pair kernel failed ({' '.join(cmd)}):\n"
+                f"{proc.stderr[-3000:]}\nUse Engine(..., kernel='jax') / `--kernel jax` "
+                "to run the pure-JAX law instead."
+            )
         os.replace(out, lib)  # atomic: concurrent first uses never load a half-written file
     return lib
 
@@ -116,8 +140,22 @@ def available() -> tuple[bool, str]:
         return False, str(e)
 
 
-def contact_forces_native(displacement, s, vel, omega, box, idx, hist, radius, body_mass, law, dt: float,
-                          friction: bool, active=None, offset=None):
+def contact_forces_native(
+    displacement,
+    s,
+    vel,
+    omega,
+    box,
+    idx,
+    hist,
+    radius,
+    body_mass,
+    law,
+    dt: float,
+    friction: bool,
+    active=None,
+    offset=None,
+):
     """Drop-in for :func:`jamjax.engine.engine.contact_forces` (same arguments and returns).
 
     ``displacement`` is not called: the kernel applies the minimum image of
@@ -134,14 +172,32 @@ def contact_forces_native(displacement, s, vel, omega, box, idx, hist, radius, b
     box = jnp.broadcast_to(jnp.asarray(box, dtype), (3,))
     one = jnp.zeros((1,), dtype)  # placeholder for an absent array
     sds = jax.ShapeDtypeStruct
-    out = (sds((n, 3), dtype), sds((n, 3) if friction else (1,), dtype), sds((m, 3) if friction else (1,), dtype),
-           sds((3,), dtype), sds((), jnp.int32))
+    out = (
+        sds((n, 3), dtype),
+        sds((n, 3) if friction else (1,), dtype),
+        sds((m, 3) if friction else (1,), dtype),
+        sds((3,), dtype),
+        sds((), jnp.int32),
+    )
     call = jax.ffi.ffi_call(_TARGETS[(bool(friction), name)], out, vmap_method="broadcast_all")
     f, tq, h_new, virial, contacts = call(
-        s, vel, omega if friction else one, box, idx.astype(jnp.int32), hist if friction else one, radius,
-        body_mass, active, one if offset is None else jnp.asarray(offset, dtype),
-        kn=np.float64(law.kn), kt=np.float64(law.kt), gamma_n=np.float64(law.gamma_n),
-        gamma_t=np.float64(law.gamma_t), mu=np.float64(law.mu), dt=np.float64(dt))
+        s,
+        vel,
+        omega if friction else one,
+        box,
+        idx.astype(jnp.int32),
+        hist if friction else one,
+        radius,
+        body_mass,
+        active,
+        one if offset is None else jnp.asarray(offset, dtype),
+        kn=np.float64(law.kn),
+        kt=np.float64(law.kt),
+        gamma_n=np.float64(law.gamma_n),
+        gamma_t=np.float64(law.gamma_t),
+        mu=np.float64(law.mu),
+        dt=np.float64(dt),
+    )
     if not friction:
         return f, None, hist, virial, contacts
     return f, tq, h_new, virial, contacts

@@ -18,6 +18,7 @@ we take the grain diameter as 1 m, i.e. a subparticle diameter of ``d_sp`` metre
 sphere scene). Both are parameters here, so another reading reproduces exactly through
 :class:`ReducedUnits`.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -109,8 +110,14 @@ class ReducedUnits:
         return value * self._unit(kind)
 
     _KINDS = {
-        "length": "length_m", "mass": "mass_kg", "stress": "stress_pa", "force": "force_n",
-        "energy": "energy_j", "time": "time_s", "velocity": "velocity_m_s", "gamma": "gamma_si",
+        "length": "length_m",
+        "mass": "mass_kg",
+        "stress": "stress_pa",
+        "force": "force_n",
+        "energy": "energy_j",
+        "time": "time_s",
+        "velocity": "velocity_m_s",
+        "gamma": "gamma_si",
         "energy_per_mass": None,
     }
 

@@ -20,11 +20,41 @@ and diameter 1, overlaps are not subtracted), as everywhere in :mod:`jamjax.engi
 ``d_sp`` is the ratio subparticle diameter / grain diameter (Table 2), so a sphere grain has
 diameter ``D = 1 / d_sp`` subparticle diameters. ``docs/grains.md`` documents every rule.
 """
+
 from __future__ import annotations
 
-from jamjax.grains.packing import Packing, subparticle_packing, default_packing_size, lattice_packing, check_dsp, V_SP
-from jamjax.grains.carve import SphereEnvelope, VoxelEnvelope, SDFEnvelope, Envelope, carve, smooth_with_wall, monte_carlo_phi
-from jamjax.grains.library import exposed_mask, Grain, GrainLibrary, build_grain, build_library, LIBRARY_FORMAT
 from jamjax.grains.bonds import bpm_bonds
+from jamjax.grains.carve import (
+    Envelope,
+    SDFEnvelope,
+    SphereEnvelope,
+    VoxelEnvelope,
+    carve,
+    monte_carlo_phi,
+    smooth_with_wall,
+)
+from jamjax.grains.library import LIBRARY_FORMAT, Grain, GrainLibrary, build_grain, build_library, exposed_mask
+from jamjax.grains.packing import V_SP, Packing, check_dsp, default_packing_size, lattice_packing, subparticle_packing
 
-__all__ = ["Packing", "subparticle_packing", "default_packing_size", "lattice_packing", "check_dsp", "V_SP", "SphereEnvelope", "VoxelEnvelope", "SDFEnvelope", "Envelope", "carve", "smooth_with_wall", "monte_carlo_phi", "exposed_mask", "Grain", "GrainLibrary", "build_grain", "build_library", "LIBRARY_FORMAT", "bpm_bonds"]
+__all__ = [
+    "Packing",
+    "subparticle_packing",
+    "default_packing_size",
+    "lattice_packing",
+    "check_dsp",
+    "V_SP",
+    "SphereEnvelope",
+    "VoxelEnvelope",
+    "SDFEnvelope",
+    "Envelope",
+    "carve",
+    "smooth_with_wall",
+    "monte_carlo_phi",
+    "exposed_mask",
+    "Grain",
+    "GrainLibrary",
+    "build_grain",
+    "build_library",
+    "LIBRARY_FORMAT",
+    "bpm_bonds",
+]

@@ -3,6 +3,7 @@
 LAMMPS's ``bond_style bpm/rotational`` export (:mod:`jamjax.lammps`) writes these bonds; the rigid
 clumps the engine jams do not need them.
 """
+
 from __future__ import annotations
 
 import math
@@ -16,7 +17,7 @@ if TYPE_CHECKING:
 __all__ = ["bpm_bonds"]
 
 
-def bpm_bonds(offsets: "np.ndarray | Grain", coordination: float = 12.0) -> np.ndarray:
+def bpm_bonds(offsets: np.ndarray | Grain, coordination: float = 12.0) -> np.ndarray:
     """Bonded pairs ``(n_bonds, 2)`` (i < j, sorted by length) with mean coordination ``coordination``.
 
     The ``round(coordination * n / 2)`` shortest pairs are bonded, which is the same as bonding every
@@ -32,8 +33,7 @@ def bpm_bonds(offsets: "np.ndarray | Grain", coordination: float = 12.0) -> np.n
         raise ValueError(f"coordination must be positive, got {coordination}")
     n_bonds = int(round(coordination * n / 2.0))
     if n_bonds > n * (n - 1) // 2:
-        raise ValueError(f"a grain of {n} subparticles cannot reach mean coordination {coordination} "
-                         f"(at most {n - 1})")
+        raise ValueError(f"a grain of {n} subparticles cannot reach mean coordination {coordination} (at most {n - 1})")
     tree = cKDTree(x)
     r = 1.5
     while True:

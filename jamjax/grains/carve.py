@@ -6,11 +6,12 @@ that an envelope larger than the box is still filled. :func:`smooth_with_wall` i
 treatment (a damped oscillation of a spherical wall), and :func:`monte_carlo_phi` the grain's solid
 fraction phi_G where eqn (3) does not apply.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -24,11 +25,15 @@ from jamjax.grains.packing import V_SP, Packing, check_dsp
 class SphereEnvelope:
     """The regular-shaped envelope: a sphere of diameter ``D = 1/d_sp`` subparticle diameters."""
 
-    def scaled(self, d_sp: float) -> "_Scaled":
+    def scaled(self, d_sp: float) -> _Scaled:
         D = 1.0 / check_dsp(d_sp)
         R = D / 2.0
-        return _Scaled(lambda x: np.linalg.norm(x, axis=-1) - R, np.full(3, R), math.pi / 6.0 * D**3,
-                       dict(kind="sphere", diameter=D))
+        return _Scaled(
+            lambda x: np.linalg.norm(x, axis=-1) - R,
+            np.full(3, R),
+            math.pi / 6.0 * D**3,
+            dict(kind="sphere", diameter=D),
+        )
 
     def describe(self) -> dict:
         return {"kind": "sphere"}
@@ -67,7 +72,7 @@ class VoxelEnvelope:
         """Equivalent-sphere diameter of the mask volume, um."""
         return (6.0 * self.mask.sum() * self.voxel_size**3 / math.pi) ** (1.0 / 3.0)
 
-    def scaled(self, d_sp: float) -> "_Scaled":
+    def scaled(self, d_sp: float) -> _Scaled:
         d = check_dsp(d_sp)
         m = self.mask
         n_vox = int(m.sum())
@@ -89,15 +94,29 @@ class VoxelEnvelope:
         lo = (-0.5 - centroid) * s
         hi = (shape - 0.5 - centroid) * s
         half = np.maximum(np.abs(lo), np.abs(hi))
-        return _Scaled(None, half, n_vox * s**3,
-                       dict(kind="voxel", shape=list(m.shape), voxel_size_um=self.voxel_size,
-                            n_voxels=n_vox, d_eq_um=self.equivalent_diameter_um,
-                            diameter=1.0 / d, um_per_subparticle=d * self.equivalent_diameter_um),
-                       inside_fn=inside)
+        return _Scaled(
+            None,
+            half,
+            n_vox * s**3,
+            dict(
+                kind="voxel",
+                shape=list(m.shape),
+                voxel_size_um=self.voxel_size,
+                n_voxels=n_vox,
+                d_eq_um=self.equivalent_diameter_um,
+                diameter=1.0 / d,
+                um_per_subparticle=d * self.equivalent_diameter_um,
+            ),
+            inside_fn=inside,
+        )
 
     def describe(self) -> dict:
-        return {"kind": "voxel", "shape": list(self.mask.shape), "voxel_size_um": self.voxel_size,
-                "n_voxels": int(self.mask.sum())}
+        return {
+            "kind": "voxel",
+            "shape": list(self.mask.shape),
+            "voxel_size_um": self.voxel_size,
+            "n_voxels": int(self.mask.sum()),
+        }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,7 +140,7 @@ class SDFEnvelope:
         if not (np.all(np.isfinite(h)) and np.all(h > 0)):
             raise ValueError(f"half_extent must be positive, got {self.half_extent!r}")
 
-    def scaled(self, d_sp: float) -> "_Scaled":
+    def scaled(self, d_sp: float) -> _Scaled:
         D = 1.0 / check_dsp(d_sp)
         h = np.broadcast_to(np.asarray(self.half_extent, dtype=np.float64), (3,)) * D
 
@@ -153,8 +172,9 @@ class _Scaled:
 Envelope = SphereEnvelope | VoxelEnvelope | SDFEnvelope
 
 
-def carve(packing: Packing, envelope: Envelope, d_sp: float, centre: Sequence[float] | None = None
-          ) -> tuple[np.ndarray, dict]:
+def carve(
+    packing: Packing, envelope: Envelope, d_sp: float, centre: Sequence[float] | None = None
+) -> tuple[np.ndarray, dict]:
     """Subparticle centres inside ``envelope`` scaled for ``d_sp``, relative to the envelope centre.
 
     The envelope is centred at ``centre`` (default: the box centre) and the packing is tiled with its
@@ -174,20 +194,33 @@ def carve(packing: Packing, envelope: Envelope, d_sp: float, centre: Sequence[fl
     keep = sc.inside(pts)
     pts = pts[keep]
     if pts.shape[0] == 0:
-        raise ValueError(f"no subparticle centre lies inside the envelope {sc.info} at d_sp={d_sp}; "
-                         "use a smaller d_sp or a larger envelope")
-    info = dict(sc.info, envelope_volume=sc.volume, images=int(shifts.shape[0]),
-                phi_carved=pts.shape[0] * V_SP / sc.volume)
+        raise ValueError(
+            f"no subparticle centre lies inside the envelope {sc.info} at d_sp={d_sp}; "
+            "use a smaller d_sp or a larger envelope"
+        )
+    info = dict(
+        sc.info, envelope_volume=sc.volume, images=int(shifts.shape[0]), phi_carved=pts.shape[0] * V_SP / sc.volume
+    )
     return pts, info
 
 
 # ------------------------------------------------------------------------------------------------
 # 3. Smoothing: damped oscillation of a spherical wall
 # ------------------------------------------------------------------------------------------------
-def smooth_with_wall(points: np.ndarray, wall_radius: float, *, amplitude: float = 0.5,
-                     periods: int = 4, decay_per_period: float = 0.25, period: float = 60.0,
-                     relax: float = 100.0, damping_time: float = 5.0, dt: float = 0.05,
-                     nu: float = 0.3, rebuild_every: int = 50) -> np.ndarray:
+def smooth_with_wall(
+    points: np.ndarray,
+    wall_radius: float,
+    *,
+    amplitude: float = 0.5,
+    periods: int = 4,
+    decay_per_period: float = 0.25,
+    period: float = 60.0,
+    relax: float = 100.0,
+    damping_time: float = 5.0,
+    dt: float = 0.05,
+    nu: float = 0.3,
+    rebuild_every: int = 50,
+) -> np.ndarray:
     """Rearrange the carved subparticles by a spherical wall of stiffness E (Section 3.3).
 
     Frictionless unit spheres (Hertz, ``ContactLaw.from_material(E=1)``) inside a spherical wall of
@@ -247,6 +280,7 @@ def smooth_with_wall(points: np.ndarray, wall_radius: float, *, amplitude: float
             f = forces(x, i, j, valid, t + dt)
             v = (v + 0.5 * dt * f) * math.exp(-dt / damping_time)
             return x, v, f
+
         f0 = forces(x, i, j, valid, t0)
         return jax.lax.fori_loop(0, rebuild_every, body, (x, v, f0))[:2]
 
@@ -262,14 +296,21 @@ def smooth_with_wall(points: np.ndarray, wall_radius: float, *, amplitude: float
         idx = np.zeros((cap, 2), dtype=np.int64)
         idx[:m] = pairs
         valid = np.arange(cap) < m
-        xn, vn = chunk(jnp.asarray(x), jnp.asarray(v), step * dt, jnp.asarray(idx[:, 0]),
-                       jnp.asarray(idx[:, 1]), jnp.asarray(valid))
+        xn, vn = chunk(
+            jnp.asarray(x),
+            jnp.asarray(v),
+            step * dt,
+            jnp.asarray(idx[:, 0]),
+            jnp.asarray(idx[:, 1]),
+            jnp.asarray(valid),
+        )
         xn = np.asarray(xn)
         if not np.all(np.isfinite(xn)):
             raise ValueError("wall smoothing diverged (non-finite positions); lower dt")
         if np.max(np.linalg.norm(xn - x, axis=1)) > 0.25:
-            raise ValueError("wall smoothing moved a subparticle more than 0.25 d between pair rebuilds; "
-                             "lower dt or rebuild_every")
+            raise ValueError(
+                "wall smoothing moved a subparticle more than 0.25 d between pair rebuilds; lower dt or rebuild_every"
+            )
         x, v = xn, np.asarray(vn)
         step += rebuild_every
     return x
@@ -289,5 +330,3 @@ def monte_carlo_phi(points: np.ndarray, radius: float, n_points: int = 1_000_000
     q = u * (radius * rng.uniform(size=(n_points, 1)) ** (1.0 / 3.0))
     d, _ = cKDTree(np.asarray(points)).query(q, k=1, distance_upper_bound=0.5)
     return float(np.mean(d <= 0.5))
-
-

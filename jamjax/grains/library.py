@@ -20,18 +20,28 @@ and diameter 1, overlaps are not subtracted), as everywhere in :mod:`jamjax.engi
 ``d_sp`` is the ratio subparticle diameter / grain diameter (Table 2), so a sphere grain has
 diameter ``D = 1 / d_sp`` subparticle diameters. ``docs/grains.md`` documents every rule.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import json
 import math
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
 from jamjax._io import atomic_open
-from jamjax.grains.carve import Envelope, SDFEnvelope, SphereEnvelope, VoxelEnvelope, carve, monte_carlo_phi, smooth_with_wall
+from jamjax.grains.carve import (
+    Envelope,
+    SDFEnvelope,
+    SphereEnvelope,
+    VoxelEnvelope,
+    carve,
+    monte_carlo_phi,
+    smooth_with_wall,
+)
 from jamjax.grains.packing import V_SP, Packing, check_dsp, default_packing_size, subparticle_packing
 
 LIBRARY_FORMAT: str = "jamjax-grains-v1"
@@ -156,8 +166,15 @@ class Grain:
     provenance: dict
 
     @classmethod
-    def from_points(cls, points: np.ndarray, d_sp: float, phi_G: float, provenance: dict | None = None,
-                    exposed: np.ndarray | None = None, **exposed_kw: Any) -> "Grain":
+    def from_points(
+        cls,
+        points: np.ndarray,
+        d_sp: float,
+        phi_G: float,
+        provenance: dict | None = None,
+        exposed: np.ndarray | None = None,
+        **exposed_kw: Any,
+    ) -> Grain:
         """Grain from subparticle centres (any frame): computes COM, principal frame, inertia, exposed."""
         x = np.asarray(points, dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != 3 or x.shape[0] == 0:
@@ -172,8 +189,16 @@ class Grain:
         ex = exposed_mask(off, **exposed_kw) if exposed is None else np.asarray(exposed, dtype=bool)
         if ex.shape != (x.shape[0],):
             raise ValueError(f"exposed must be a ({x.shape[0]},) bool array, got shape {ex.shape}")
-        return cls(offsets=off, d_sp=d, mass=m, inertia=w, exposed=ex, phi_G=float(phi_G),
-                   volume=float(x.shape[0] * V_SP / phi_G), provenance=dict(provenance or {}))
+        return cls(
+            offsets=off,
+            d_sp=d,
+            mass=m,
+            inertia=w,
+            exposed=ex,
+            phi_G=float(phi_G),
+            volume=float(x.shape[0] * V_SP / phi_G),
+            provenance=dict(provenance or {}),
+        )
 
     @property
     def n(self) -> int:
@@ -194,12 +219,21 @@ class Grain:
         return self.provenance.get("name")
 
     def summary(self) -> dict:
-        return dict(name=self.name, n=self.n, n_exposed=self.n_exposed, d_sp=self.d_sp, mass=self.mass,
-                    I1=float(self.inertia[0]), I2=float(self.inertia[1]), I3=float(self.inertia[2]),
-                    phi_G=self.phi_G, volume=self.volume,
-                    surface=self.provenance.get("surface"),
-                    envelope=(self.provenance.get("envelope") or {}).get("kind"),
-                    seed=self.provenance.get("seed"))
+        return dict(
+            name=self.name,
+            n=self.n,
+            n_exposed=self.n_exposed,
+            d_sp=self.d_sp,
+            mass=self.mass,
+            I1=float(self.inertia[0]),
+            I2=float(self.inertia[1]),
+            I3=float(self.inertia[2]),
+            phi_G=self.phi_G,
+            volume=self.volume,
+            surface=self.provenance.get("surface"),
+            envelope=(self.provenance.get("envelope") or {}).get("kind"),
+            seed=self.provenance.get("seed"),
+        )
 
 
 class GrainLibrary:
@@ -255,24 +289,29 @@ class GrainLibrary:
         gs = self.grains
         with atomic_open(path, "wb") as fh:
             np.savez_compressed(
-                fh, format=np.array(LIBRARY_FORMAT), n_grains=np.int64(len(gs)),
+                fh,
+                format=np.array(LIBRARY_FORMAT),
+                n_grains=np.int64(len(gs)),
                 counts=np.array([g.n for g in gs], dtype=np.int64),
                 offsets=np.concatenate([g.offsets for g in gs]).astype(np.float64),
                 exposed=np.concatenate([g.exposed for g in gs]).astype(bool),
-                d_sp=np.array([g.d_sp for g in gs]), mass=np.array([g.mass for g in gs]),
-                phi_G=np.array([g.phi_G for g in gs]), volume=np.array([g.volume for g in gs]),
+                d_sp=np.array([g.d_sp for g in gs]),
+                mass=np.array([g.mass for g in gs]),
+                phi_G=np.array([g.phi_G for g in gs]),
+                volume=np.array([g.volume for g in gs]),
                 inertia=np.stack([np.asarray(g.inertia, dtype=np.float64) for g in gs]),
-                provenance=np.array(json.dumps([g.provenance for g in gs], default=_json_default)))
+                provenance=np.array(json.dumps([g.provenance for g in gs], default=_json_default)),
+            )
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "GrainLibrary":
+    def load(cls, path: str | Path) -> GrainLibrary:
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"grain library file not found: {path}")
         try:
             z = np.load(path, allow_pickle=False)
-        except Exception as exc:  # noqa: BLE001 - any unreadable file
+        except Exception as exc:
             raise ValueError(f"{path} is not a readable .npz grain library ({exc})") from exc
         with z:
             if "format" not in z or str(z["format"]) != LIBRARY_FORMAT:
@@ -282,10 +321,19 @@ class GrainLibrary:
             offs = np.split(z["offsets"], splits)
             exps = np.split(z["exposed"], splits)
             prov = json.loads(str(z["provenance"]))
-            gs = [Grain(offsets=offs[i], d_sp=float(z["d_sp"][i]), mass=float(z["mass"][i]),
-                        inertia=np.array(z["inertia"][i]), exposed=exps[i].astype(bool),
-                        phi_G=float(z["phi_G"][i]), volume=float(z["volume"][i]), provenance=prov[i])
-                  for i in range(int(z["n_grains"]))]
+            gs = [
+                Grain(
+                    offsets=offs[i],
+                    d_sp=float(z["d_sp"][i]),
+                    mass=float(z["mass"][i]),
+                    inertia=np.array(z["inertia"][i]),
+                    exposed=exps[i].astype(bool),
+                    phi_G=float(z["phi_G"][i]),
+                    volume=float(z["volume"][i]),
+                    provenance=prov[i],
+                )
+                for i in range(int(z["n_grains"]))
+            ]
         return cls(gs)
 
 
@@ -297,10 +345,19 @@ def _json_default(o: Any):
     raise TypeError(f"cannot store {type(o).__name__} in grain provenance")
 
 
-def build_grain(envelope: Envelope | str = "sphere", d_sp: float = 0.2, surface: str = "rough",
-                seed: int = 0, packing: Packing | None = None, *, centre: Sequence[float] | None = None,
-                mc_points: int = 1_000_000, progress: bool = False, name: str | None = None,
-                smooth_kw: dict | None = None) -> Grain:
+def build_grain(
+    envelope: Envelope | str = "sphere",
+    d_sp: float = 0.2,
+    surface: str = "rough",
+    seed: int = 0,
+    packing: Packing | None = None,
+    *,
+    centre: Sequence[float] | None = None,
+    mc_points: int = 1_000_000,
+    progress: bool = False,
+    name: str | None = None,
+    smooth_kw: dict | None = None,
+) -> Grain:
     """Build one BPM grain: carve ``envelope`` out of a jammed packing, optionally smooth it.
 
     Parameters
@@ -319,8 +376,9 @@ def build_grain(envelope: Envelope | str = "sphere", d_sp: float = 0.2, surface:
             raise ValueError(f"envelope name must be 'sphere' (or pass an envelope object), got {envelope!r}")
         envelope = SphereEnvelope()
     if not isinstance(envelope, (SphereEnvelope, VoxelEnvelope, SDFEnvelope)):
-        raise ValueError(f"envelope must be a SphereEnvelope, VoxelEnvelope or SDFEnvelope, got "
-                         f"{type(envelope).__name__}")
+        raise ValueError(
+            f"envelope must be a SphereEnvelope, VoxelEnvelope or SDFEnvelope, got {type(envelope).__name__}"
+        )
     if surface not in ("rough", "smooth"):
         raise ValueError(f"surface must be 'rough' or 'smooth', got {surface!r}")
     if surface == "smooth" and not isinstance(envelope, SphereEnvelope):
@@ -328,9 +386,14 @@ def build_grain(envelope: Envelope | str = "sphere", d_sp: float = 0.2, surface:
     if packing is None:
         packing = subparticle_packing(default_packing_size(d), seed=seed, progress=progress)
     pts, info = carve(packing, envelope, d, centre=centre)
-    prov = dict(envelope=dict(envelope.describe(), **info), d_sp=d, surface=surface, seed=int(seed),
-                packing=dict(packing.meta, n=packing.n, box=packing.box.tolist(), phi=packing.phi),
-                phi_rule="eqn3_packing_fraction")
+    prov = dict(
+        envelope=dict(envelope.describe(), **info),
+        d_sp=d,
+        surface=surface,
+        seed=int(seed),
+        packing=dict(packing.meta, n=packing.n, box=packing.box.tolist(), phi=packing.phi),
+        phi_rule="eqn3_packing_fraction",
+    )
     if name is not None:
         prov["name"] = name
     if surface == "rough":
@@ -340,14 +403,25 @@ def build_grain(envelope: Envelope | str = "sphere", d_sp: float = 0.2, surface:
         pts = smooth_with_wall(pts, D / 2.0 + 0.5, **(smooth_kw or {}))
         com = pts.mean(axis=0)
         phi_G = monte_carlo_phi(pts - com, D / 2.0 - 0.5, n_points=mc_points, seed=seed)
-        prov.update(phi_rule="monte_carlo_sphere_D/2-1/2", mc_points=int(mc_points),
-                    wall_radius=D / 2.0 + 0.5, smooth=dict(smooth_kw or {}))
+        prov.update(
+            phi_rule="monte_carlo_sphere_D/2-1/2",
+            mc_points=int(mc_points),
+            wall_radius=D / 2.0 + 0.5,
+            smooth=dict(smooth_kw or {}),
+        )
     return Grain.from_points(pts, d, phi_G, provenance=prov)
 
 
-def build_library(n_grains: int = 1, envelope: Envelope | Sequence[Envelope] | str = "sphere",
-                  d_sp: float = 0.2, surface: str = "rough", seed: int = 0,
-                  packing: Packing | None = None, progress: bool = False, **kw: Any) -> GrainLibrary:
+def build_library(
+    n_grains: int = 1,
+    envelope: Envelope | Sequence[Envelope] | str = "sphere",
+    d_sp: float = 0.2,
+    surface: str = "rough",
+    seed: int = 0,
+    packing: Packing | None = None,
+    progress: bool = False,
+    **kw: Any,
+) -> GrainLibrary:
     """``n_grains`` grains; grain ``k`` uses packing seed ``seed + k`` (or, with one given ``packing``,
     a different random carving centre per grain). A sequence of envelopes gives one grain each."""
     if not (isinstance(n_grains, (int, np.integer)) and n_grains >= 1):
@@ -365,7 +439,8 @@ def build_library(n_grains: int = 1, envelope: Envelope | Sequence[Envelope] | s
         centres = [rng.uniform(0, 1, 3) * packing.box if n_grains > 1 else None for _ in range(int(n_grains))]
     from rich.progress import track
 
-    grains = [build_grain(envs[k], d_sp, surface, seed=seed + k, packing=packs[k], centre=centres[k],
-                          name=f"grain_{k}", **kw)
-              for k in track(range(int(n_grains)), description="building grains", disable=not progress)]
+    grains = [
+        build_grain(envs[k], d_sp, surface, seed=seed + k, packing=packs[k], centre=centres[k], name=f"grain_{k}", **kw)
+        for k in track(range(int(n_grains)), description="building grains", disable=not progress)
+    ]
     return GrainLibrary(grains)

@@ -4,6 +4,7 @@
 engine and caches it on disk; :func:`lattice_packing` gives a regular one for tests and quick work.
 Lengths are in subparticle diameters.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -16,7 +17,6 @@ from typing import Any
 import numpy as np
 
 from jamjax._io import atomic_open
-
 
 V_SP: float = math.pi / 6.0  #: volume of one subparticle (diameter 1)
 PACKING_FORMAT: str = "jamjax-packing-v1"
@@ -74,18 +74,29 @@ class Packing:
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         with atomic_open(path, "wb") as fh:
-            np.savez_compressed(fh, format=np.array(PACKING_FORMAT), positions=self.positions, box=self.box,
-                                phi=np.float64(self.phi), converged=np.bool_(self.converged),
-                                meta=np.array(json.dumps(self.meta)))
+            np.savez_compressed(
+                fh,
+                format=np.array(PACKING_FORMAT),
+                positions=self.positions,
+                box=self.box,
+                phi=np.float64(self.phi),
+                converged=np.bool_(self.converged),
+                meta=np.array(json.dumps(self.meta)),
+            )
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "Packing":
+    def load(cls, path: str | Path) -> Packing:
         with np.load(path, allow_pickle=False) as z:
             if str(z["format"]) != PACKING_FORMAT:
                 raise ValueError(f"{path} is not a {PACKING_FORMAT} file")
-            return cls(positions=z["positions"], box=z["box"], phi=float(z["phi"]),
-                       converged=bool(z["converged"]), meta=json.loads(str(z["meta"])))
+            return cls(
+                positions=z["positions"],
+                box=z["box"],
+                phi=float(z["phi"]),
+                converged=bool(z["converged"]),
+                meta=json.loads(str(z["meta"])),
+            )
 
 
 def _cache_dir() -> Path:
@@ -103,8 +114,16 @@ def default_packing_size(d_sp: float, phi: float = 0.64, minimum: int = 500) -> 
     return max(int(minimum), int(math.ceil(phi * side**3 / V_SP)))
 
 
-def subparticle_packing(n: int, seed: int = 0, *, cache: bool = True, progress: bool = False,
-                        rate: float = 1e-4, phi_init: float = 0.3, **scene_kw: Any) -> Packing:
+def subparticle_packing(
+    n: int,
+    seed: int = 0,
+    *,
+    cache: bool = True,
+    progress: bool = False,
+    rate: float = 1e-4,
+    phi_init: float = 0.3,
+    **scene_kw: Any,
+) -> Packing:
     """A jammed periodic packing of ``n`` frictionless unit spheres (Section 3.3), cached per (n, seed).
 
     Built with ``Engine(Scene(n, mu=0, phi_init, rate, seed, **scene_kw)).run(1)`` (the engine's
@@ -118,8 +137,8 @@ def subparticle_packing(n: int, seed: int = 0, *, cache: bool = True, progress: 
     path = _cache_dir() / f"n{int(n)}_seed{int(seed)}.npz"
     if cache and path.is_file():
         return Packing.load(path)
-    from jamjax.engine.engine import Engine
     from jamjax.engine.config import Scene
+    from jamjax.engine.engine import Engine
 
     scene = Scene(n=int(n), mu=0.0, phi_init=phi_init, rate=rate, seed=int(seed), **scene_kw)
     res, st = Engine(scene).run(1, progress=progress)
@@ -129,12 +148,25 @@ def subparticle_packing(n: int, seed: int = 0, *, cache: bool = True, progress: 
     pos = np.asarray(st.dof.s[0], dtype=np.float64) * box
     converged = bool(np.asarray(res.converged)[0])
     if not converged:
-        raise ValueError(f"the subparticle packing (n={n}, seed={seed}) did not jam within "
-                         f"max_steps={scene.max_steps}; raise max_steps or the rate")
-    pk = Packing(positions=pos, box=box, phi=float(np.asarray(res.phi_J)[0]), converged=converged,
-                 meta=dict(n=int(n), seed=int(seed), rate=rate, phi_init=phi_init, p_target=scene.p_target,
-                           engine="jamjax.engine.engine.Engine", **{k: v for k, v in scene_kw.items()
-                                                               if isinstance(v, (int, float, str))}))
+        raise ValueError(
+            f"the subparticle packing (n={n}, seed={seed}) did not jam within "
+            f"max_steps={scene.max_steps}; raise max_steps or the rate"
+        )
+    pk = Packing(
+        positions=pos,
+        box=box,
+        phi=float(np.asarray(res.phi_J)[0]),
+        converged=converged,
+        meta=dict(
+            n=int(n),
+            seed=int(seed),
+            rate=rate,
+            phi_init=phi_init,
+            p_target=scene.p_target,
+            engine="jamjax.engine.engine.Engine",
+            **{k: v for k, v in scene_kw.items() if isinstance(v, (int, float, str))},
+        ),
+    )
     if cache:
         pk.save(path)
     return pk
@@ -149,7 +181,7 @@ def lattice_packing(cells: int = 6, kind: str = "fcc", jitter: float = 0.0, seed
     if kind == "sc":
         basis, a = np.zeros((1, 3)), 1.0
     elif kind == "fcc":
-        basis, a = np.array([[0, 0, 0], [0, .5, .5], [.5, 0, .5], [.5, .5, 0]]), math.sqrt(2.0)
+        basis, a = np.array([[0, 0, 0], [0, 0.5, 0.5], [0.5, 0, 0.5], [0.5, 0.5, 0]]), math.sqrt(2.0)
     else:
         raise ValueError(f"lattice kind must be 'fcc' or 'sc', got {kind!r}")
     g = np.stack(np.meshgrid(*[np.arange(cells)] * 3, indexing="ij"), -1).reshape(-1, 1, 3)
@@ -157,7 +189,9 @@ def lattice_packing(cells: int = 6, kind: str = "fcc", jitter: float = 0.0, seed
     if jitter:
         pos = pos + np.random.default_rng(seed).uniform(-jitter, jitter, pos.shape)
     box = np.full(3, cells * a)
-    return Packing(positions=pos, box=box, phi=pos.shape[0] * V_SP / float(np.prod(box)),
-                   meta=dict(lattice=kind, cells=cells, jitter=jitter, seed=seed))
-
-
+    return Packing(
+        positions=pos,
+        box=box,
+        phi=pos.shape[0] * V_SP / float(np.prod(box)),
+        meta=dict(lattice=kind, cells=cells, jitter=jitter, seed=seed),
+    )

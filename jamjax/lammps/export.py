@@ -15,20 +15,28 @@ diameter ``d_sp * grain_diameter_m`` metres (default grain diameter 1 m, the jam
 ``E = 10 GPa`` and ``rho_sp = 1 kg/m^3`` (0.001 g/cm^3, Section 3.2). ``docs/grains.md`` tabulates
 the conversion and documents what the paper does not give (the bond-coefficient relationships).
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
-from jamjax.grains import Grain, bpm_bonds
 from jamjax.engine.units import PAPER, ReducedUnits
+from jamjax.grains import Grain, bpm_bonds
 
-__all__ = ["BondCoefficients", "bond_coefficients", "quat_to_matrix", "write_molecule",
-           "write_packing", "packing_positions", "export_units"]
+__all__ = [
+    "BondCoefficients",
+    "bond_coefficients",
+    "quat_to_matrix",
+    "write_molecule",
+    "write_packing",
+    "packing_positions",
+    "export_units",
+]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -56,8 +64,9 @@ class BondCoefficients:
         return " ".join(f"{x:.10g}" for x in v)
 
 
-def bond_coefficients(E: float = 1.0, nu: float = PAPER.nu, length: float = 1.0, radius: float = 0.5,
-                      damping: float = 0.0) -> BondCoefficients:
+def bond_coefficients(
+    E: float = 1.0, nu: float = PAPER.nu, length: float = 1.0, radius: float = 0.5, damping: float = 0.0
+) -> BondCoefficients:
     """Bond stiffnesses of a cylindrical elastic beam joining two subparticles.
 
     The paper takes the microscale bond properties from the relationships of its ref. 54 (Martin
@@ -81,9 +90,16 @@ def bond_coefficients(E: float = 1.0, nu: float = PAPER.nu, length: float = 1.0,
     G = E / (2.0 * (1.0 + nu))
     A = math.pi * radius**2
     Ib = math.pi * radius**4 / 4.0
-    return BondCoefficients(kr=E * A / length, ks=G * A / length, kt=G * 2.0 * Ib / length,
-                            kb=E * Ib / length, gamma_n=damping, gamma_s=damping,
-                            gamma_r=damping * radius**2, gamma_t=damping * radius**2)
+    return BondCoefficients(
+        kr=E * A / length,
+        ks=G * A / length,
+        kt=G * 2.0 * Ib / length,
+        kb=E * Ib / length,
+        gamma_n=damping,
+        gamma_s=damping,
+        gamma_r=damping * radius**2,
+        gamma_t=damping * radius**2,
+    )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -141,15 +157,19 @@ def export_units(d_sp: float, grain_diameter_m: float = 1.0) -> ReducedUnits:
 # ------------------------------------------------------------------------------------------------
 # Files
 # ------------------------------------------------------------------------------------------------
-def write_molecule(grain: Grain, path: str | Path, *, grain_diameter_m: float = 1.0,
-                   bonds: bool = True, coordination: float = 12.0) -> Path:
+def write_molecule(
+    grain: Grain, path: str | Path, *, grain_diameter_m: float = 1.0, bonds: bool = True, coordination: float = 12.0
+) -> Path:
     """Write ``grain`` as a LAMMPS molecule file (SI units; sections Coords, Types, Diameters,
     Masses and, with ``bonds``, Bonds of type 1; LAMMPS generates the special lists)."""
     u = export_units(grain.d_sp, grain_diameter_m)
     L, m = u.length_m, u.mass_kg
     x = grain.offsets * L
-    lines = [f"# jamjax grain {grain.name or ''} d_sp={grain.d_sp:g} n={grain.n} (units si, "
-             f"subparticle diameter {L:.6g} m)", "", f"{grain.n} atoms"]
+    lines = [
+        f"# jamjax grain {grain.name or ''} d_sp={grain.d_sp:g} n={grain.n} (units si, subparticle diameter {L:.6g} m)",
+        "",
+        f"{grain.n} atoms",
+    ]
     b = bpm_bonds(grain, coordination) if bonds else np.zeros((0, 2), int)
     if bonds:
         lines.append(f"{b.shape[0]} bonds")
@@ -166,11 +186,23 @@ def write_molecule(grain: Grain, path: str | Path, *, grain_diameter_m: float = 
     return path
 
 
-def write_packing(grains: Sequence[Grain], com: np.ndarray, quat: np.ndarray, box: np.ndarray,
-                  stem: str | Path, *, mode: str = "rigid", mu: float = 0.0,
-                  grain_diameter_m: float = 1.0, gamma_si: float = PAPER.gamma_si, nu: float = PAPER.nu,
-                  E_pa: float = PAPER.E_pa, dt_frac: float = 0.02, run_steps: int = 1000,
-                  coordination: float = 12.0) -> tuple[Path, Path]:
+def write_packing(
+    grains: Sequence[Grain],
+    com: np.ndarray,
+    quat: np.ndarray,
+    box: np.ndarray,
+    stem: str | Path,
+    *,
+    mode: str = "rigid",
+    mu: float = 0.0,
+    grain_diameter_m: float = 1.0,
+    gamma_si: float = PAPER.gamma_si,
+    nu: float = PAPER.nu,
+    E_pa: float = PAPER.E_pa,
+    dt_frac: float = 0.02,
+    run_steps: int = 1000,
+    coordination: float = 12.0,
+) -> tuple[Path, Path]:
     """Write ``<stem>.data`` and ``<stem>.in`` for a jammed packing of rigid grains.
 
     Parameters
@@ -196,7 +228,7 @@ def write_packing(grains: Sequence[Grain], com: np.ndarray, quat: np.ndarray, bo
     if len(dsp) != 1:
         raise ValueError(f"all grains of a packing must share one d_sp, got {sorted(dsp)}")
     u = ReducedUnits(diameter_m=grains[0].d_sp * grain_diameter_m, E_pa=E_pa)
-    L, m = u.length_m, u.mass_kg
+    L = u.length_m
     pos, body = packing_positions(grains, com, quat, box)
     pos = pos * L
     n = pos.shape[0]
@@ -212,14 +244,27 @@ def write_packing(grains: Sequence[Grain], com: np.ndarray, quat: np.ndarray, bo
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     data, inp = stem.with_suffix(".data"), stem.with_suffix(".in")
-    hdr = [f"LAMMPS data file from jamjax: {len(grains)} grains, {n} subparticles, d_sp={grains[0].d_sp:g}, "
-           f"units si (subparticle diameter {L:.6g} m)", "", f"{n} atoms", "1 atom types"]
+    hdr = [
+        f"LAMMPS data file from jamjax: {len(grains)} grains, {n} subparticles, d_sp={grains[0].d_sp:g}, "
+        f"units si (subparticle diameter {L:.6g} m)",
+        "",
+        f"{n} atoms",
+        "1 atom types",
+    ]
     if mode == "bpm":
         hdr += [f"{bonds_arr.shape[0]} bonds", "1 bond types"]
-    hdr += ["", f"0 {box[0] * L:.12g} xlo xhi", f"0 {box[1] * L:.12g} ylo yhi", f"0 {box[2] * L:.12g} zlo zhi",
-            "", "Atoms # bpm/sphere", ""]
-    rows = [f"{i + 1} {body[i] + 1} 1 {L:.12g} {rho:.12g} {p[0]:.12g} {p[1]:.12g} {p[2]:.12g}"
-            for i, p in enumerate(pos)]
+    hdr += [
+        "",
+        f"0 {box[0] * L:.12g} xlo xhi",
+        f"0 {box[1] * L:.12g} ylo yhi",
+        f"0 {box[2] * L:.12g} zlo zhi",
+        "",
+        "Atoms # bpm/sphere",
+        "",
+    ]
+    rows = [
+        f"{i + 1} {body[i] + 1} 1 {L:.12g} {rho:.12g} {p[0]:.12g} {p[1]:.12g} {p[2]:.12g}" for i, p in enumerate(pos)
+    ]
     text = hdr + rows
     if mode == "bpm":
         text += ["", "Bonds", ""] + [f"{k + 1} 1 {i + 1} {j + 1}" for k, (i, j) in enumerate(bonds_arr)]
@@ -233,26 +278,43 @@ def write_packing(grains: Sequence[Grain], com: np.ndarray, quat: np.ndarray, bo
     # fix rigid/small needs ghosts out to the body extent (max |offset| + 1/2 from the COM)
     extent = max(float(np.max(np.linalg.norm(g.offsets, axis=1))) + 0.5 for g in grains)
     ghost = (2.0 * extent + 0.3 + 0.1) * L
-    s = [f"# jamjax export: {len(grains)} grains ({mode}), units si; see docs/grains.md",
-         "units si", "atom_style bpm/sphere", "dimension 3", "boundary p p p",
-         "newton on off" if mode == "bpm" else "newton on",
-         f"comm_modify vel yes cutoff {ghost:.10g}", f"read_data {data.name}" + (" extra/special/per/atom 64" if mode == "bpm" else ""),
-         "",
-         f"pair_style gran/hertz/history {kn:.10g} {kt:.10g} {gamma_si:.10g} {gamma_si / 2:.10g} {mu:.10g} 1",
-         "pair_coeff * *",
-         f"neighbor {0.3 * L:.10g} bin", "neigh_modify delay 0 every 1 check yes exclude molecule/intra all"]
+    s = [
+        f"# jamjax export: {len(grains)} grains ({mode}), units si; see docs/grains.md",
+        "units si",
+        "atom_style bpm/sphere",
+        "dimension 3",
+        "boundary p p p",
+        "newton on off" if mode == "bpm" else "newton on",
+        f"comm_modify vel yes cutoff {ghost:.10g}",
+        f"read_data {data.name}" + (" extra/special/per/atom 64" if mode == "bpm" else ""),
+        "",
+        f"pair_style gran/hertz/history {kn:.10g} {kt:.10g} {gamma_si:.10g} {gamma_si / 2:.10g} {mu:.10g} 1",
+        "pair_coeff * *",
+        f"neighbor {0.3 * L:.10g} bin",
+        "neigh_modify delay 0 every 1 check yes exclude molecule/intra all",
+    ]
     if mode == "bpm":
         bc = bond_coefficients(E=E_pa, nu=nu, length=L, radius=L / 2.0)
-        s += ["special_bonds lj 0 1 1 coul 1 1 1", "bond_style bpm/rotational break no smooth no",
-              f"bond_coeff 1 {bc.line()}", "fix integ all nve/bpm/sphere"]
+        s += [
+            "special_bonds lj 0 1 1 coul 1 1 1",
+            "bond_style bpm/rotational break no smooth no",
+            f"bond_coeff 1 {bc.line()}",
+            "fix integ all nve/bpm/sphere",
+        ]
     else:
         s += ["fix integ all rigid/small molecule"]
-    s += [f"timestep {dt:.10g}", "compute tsph all temp/sphere",
-          "compute kea all ke", "compute pr all pressure NULL virial",
-          "thermo_style custom step temp c_kea c_pr c_pr[1] c_pr[2] c_pr[3] vol", "thermo_modify temp tsph",
-          "thermo 100",
-          f"# pressure in Pa; the jammed state was at p/E ~ {PAPER.p_over_E:g} (p ~ {PAPER.p_over_E * E_pa:.3g} Pa)",
-          "# continue to high-pressure compaction e.g. with: fix comp all deform 1 x erate -1e-3 y erate -1e-3 "
-          "z erate -1e-3 remap x", f"run {int(run_steps)}"]
+    s += [
+        f"timestep {dt:.10g}",
+        "compute tsph all temp/sphere",
+        "compute kea all ke",
+        "compute pr all pressure NULL virial",
+        "thermo_style custom step temp c_kea c_pr c_pr[1] c_pr[2] c_pr[3] vol",
+        "thermo_modify temp tsph",
+        "thermo 100",
+        f"# pressure in Pa; the jammed state was at p/E ~ {PAPER.p_over_E:g} (p ~ {PAPER.p_over_E * E_pa:.3g} Pa)",
+        "# continue to high-pressure compaction e.g. with: fix comp all deform 1 x erate -1e-3 y erate -1e-3 "
+        "z erate -1e-3 remap x",
+        f"run {int(run_steps)}",
+    ]
     inp.write_text("\n".join(s) + "\n")
     return data, inp

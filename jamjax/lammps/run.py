@@ -58,6 +58,7 @@ increments longer.
 ``lammps`` is imported lazily; without it (or without a loadable ``libmpi``) :func:`load_lammps` raises
 an ``ImportError`` that says how to install it (``pip install lammps mpich``, the ``lammps`` extra).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -65,15 +66,29 @@ import math
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any
 
 import numpy as np
 
 from ..engine.config import Scene
 
-__all__ = ["load_lammps", "lammps_available", "PressureController", "LammpsJamResult", "jam_spheres",
-           "jam_grains", "sphere_start", "grain_start", "sphere_commands", "grain_commands", "write_sphere_data", "write_grain_data", "CONTROLLERS"]
+__all__ = [
+    "load_lammps",
+    "lammps_available",
+    "PressureController",
+    "LammpsJamResult",
+    "jam_spheres",
+    "jam_grains",
+    "sphere_start",
+    "grain_start",
+    "sphere_commands",
+    "grain_commands",
+    "write_sphere_data",
+    "write_grain_data",
+    "CONTROLLERS",
+]
 
 CONTROLLERS = ("jamjax", "paper")
 _CMDARGS = ["-log", "none", "-screen", "none", "-nocite"]
@@ -94,8 +109,10 @@ def load_lammps():
     global _LAMMPS
     if _LAMMPS is not None:
         return _LAMMPS
-    hint = ("install the optional LAMMPS python module with `pip install lammps mpich` (the `lammps` "
-            "extra of jamjax) and, if libmpi is not found, run with LD_LIBRARY_PATH=<venv>/lib")
+    hint = (
+        "install the optional LAMMPS python module with `pip install lammps mpich` (the `lammps` "
+        "extra of jamjax) and, if libmpi is not found, run with LD_LIBRARY_PATH=<venv>/lib"
+    )
     try:
         import lammps
     except ImportError as exc:
@@ -124,13 +141,15 @@ def load_lammps():
                 raise first
             probe()
         except OSError as exc:
-            raise ImportError(f"the `lammps` module is installed but its library cannot be loaded "
-                              f"({type(exc).__name__}: {exc}); {hint}") from exc
+            raise ImportError(
+                f"the `lammps` module is installed but its library cannot be loaded "
+                f"({type(exc).__name__}: {exc}); {hint}"
+            ) from exc
     _LAMMPS = lammps
     return lammps
 
 
-def lammps_available() -> tuple[Any, Optional[str]]:
+def lammps_available() -> tuple[Any, str | None]:
     """``(module, None)`` when LAMMPS can be used, else ``(None, why)``."""
     try:
         return load_lammps(), None
@@ -166,12 +185,18 @@ class PressureController:
                 raise ValueError(f"PressureController.{name} must be a positive finite number, got {v!r}")
 
     @classmethod
-    def from_engine(cls, engine, rule: str = "jamjax", total_mass: Optional[float] = None) -> "PressureController":
+    def from_engine(cls, engine, rule: str = "jamjax", total_mass: float | None = None) -> PressureController:
         """The controller of a jamjax :class:`~jamjax.engine.engine.Engine` (its scene, gain, KE stop)."""
         sc = engine.scene
         m = float(np.mean(engine.model.total_mass)) if total_mass is None else float(total_mass)
-        return cls(p_target=sc.p_target, rate=sc.rate, band=sc.band, gain=float(engine.gain),
-                   ke_stop=sc.ke_per_mass * m, rule=rule)
+        return cls(
+            p_target=sc.p_target,
+            rate=sc.rate,
+            band=sc.band,
+            gain=float(engine.gain),
+            ke_stop=sc.ke_per_mass * m,
+            rule=rule,
+        )
 
     def initial_strain(self) -> list:
         """jamjax starts every axis at the rate cap (``JamState.strain = rate``)."""
@@ -226,8 +251,8 @@ class LammpsJamResult:
     lammps_version: int
     scene: dict
     box: list  #: final box sides
-    first_hold_step: Optional[int] = None  #: first read at which every axis was left still (p* reached)
-    phi_at_first_hold: Optional[float] = None
+    first_hold_step: int | None = None  #: first read at which every axis was left still (p* reached)
+    phi_at_first_hold: float | None = None
     hold_releases: int = 0  #: times an axis left the band after the box was held (jamjax rule)
 
     def to_dict(self) -> dict:
@@ -263,8 +288,12 @@ def grain_start(model, realization: int = 0) -> dict:
     if not (isinstance(realization, (int, np.integer)) and 0 <= realization < model.B):
         raise ValueError(f"realization must be in [0, {model.B}), got {realization!r}")
     (s, q), box = model.insertion(realization)
-    return {"grains": list(model.selection[realization]), "com": np.asarray(s) * np.asarray(box),
-            "quat": np.asarray(q), "box": np.asarray(box, float)}
+    return {
+        "grains": list(model.selection[realization]),
+        "com": np.asarray(s) * np.asarray(box),
+        "quat": np.asarray(q),
+        "box": np.asarray(box, float),
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -285,8 +314,19 @@ def write_sphere_data(path: Path, state: dict) -> Path:
         raise ValueError("sphere positions must be finite")
     n = x.shape[0]
     rho = 6.0 / math.pi
-    lines = ["jamjax state (units lj = jamjax reduced units)", "", f"{n} atoms", "1 atom types", "",
-             f"0 {L[0]:.17g} xlo xhi", f"0 {L[1]:.17g} ylo yhi", f"0 {L[2]:.17g} zlo zhi", "", "Atoms # sphere", ""]
+    lines = [
+        "jamjax state (units lj = jamjax reduced units)",
+        "",
+        f"{n} atoms",
+        "1 atom types",
+        "",
+        f"0 {L[0]:.17g} xlo xhi",
+        f"0 {L[1]:.17g} ylo yhi",
+        f"0 {L[2]:.17g} zlo zhi",
+        "",
+        "Atoms # sphere",
+        "",
+    ]
     lines += [f"{i + 1} 1 1.0 {rho:.17g} {_fmt(p)}" for i, p in enumerate(x)]
     lines += ["", "Velocities", ""]
     lines += [f"{i + 1} {_fmt(v)} {_fmt(w)}" for i, (v, w) in enumerate(zip(state["v"], state["w"]))]
@@ -295,9 +335,15 @@ def write_sphere_data(path: Path, state: dict) -> Path:
     return path
 
 
-def write_grain_data(stem: Path, grains: Sequence, com: np.ndarray, quat: np.ndarray, box: np.ndarray,
-                     vcm: Optional[np.ndarray] = None, angmom: Optional[np.ndarray] = None
-                     ) -> tuple[Path, Path, np.ndarray]:
+def write_grain_data(
+    stem: Path,
+    grains: Sequence,
+    com: np.ndarray,
+    quat: np.ndarray,
+    box: np.ndarray,
+    vcm: np.ndarray | None = None,
+    angmom: np.ndarray | None = None,
+) -> tuple[Path, Path, np.ndarray]:
     """``<stem>.data`` (atom_style bpm/sphere, molecule = grain, every subparticle an atom of mass 1)
     and ``<stem>.rigid`` (fix rigid/small infile: each body's mass, COM and space-frame inertia tensor
     from the library grain; the same values LAMMPS would compute from the atoms).
@@ -328,16 +374,30 @@ def write_grain_data(stem: Path, grains: Sequence, com: np.ndarray, quat: np.nda
             atoms.append(f"{len(atoms) + 1} {k + 1} 1 1.0 {rho:.17g} {_fmt(p)}")
         offs.append(o)
         I = R[k] @ np.diag(np.asarray(g.inertia, float)) @ R[k].T
-        bodies.append(f"{k + 1} {float(g.mass):.17g} {_fmt(com[k])} {I[0, 0]:.17g} {I[1, 1]:.17g} {I[2, 2]:.17g} "
-                      f"{I[0, 1]:.17g} {I[0, 2]:.17g} {I[1, 2]:.17g} {_fmt(vcm[k])} {_fmt(angmom[k])} 0 0 0")
+        bodies.append(
+            f"{k + 1} {float(g.mass):.17g} {_fmt(com[k])} {I[0, 0]:.17g} {I[1, 1]:.17g} {I[2, 2]:.17g} "
+            f"{I[0, 1]:.17g} {I[0, 2]:.17g} {I[1, 2]:.17g} {_fmt(vcm[k])} {_fmt(angmom[k])} 0 0 0"
+        )
     stem = Path(stem)
     data, infile = stem.with_suffix(".data"), stem.with_suffix(".rigid")
-    hdr = ["jamjax grain packing (units lj = jamjax reduced units)", "", f"{len(atoms)} atoms", "1 atom types", "",
-           f"0 {box[0]:.17g} xlo xhi", f"0 {box[1]:.17g} ylo yhi", f"0 {box[2]:.17g} zlo zhi", "",
-           "Atoms # bpm/sphere", ""]
+    hdr = [
+        "jamjax grain packing (units lj = jamjax reduced units)",
+        "",
+        f"{len(atoms)} atoms",
+        "1 atom types",
+        "",
+        f"0 {box[0]:.17g} xlo xhi",
+        f"0 {box[1]:.17g} ylo yhi",
+        f"0 {box[2]:.17g} zlo zhi",
+        "",
+        "Atoms # bpm/sphere",
+        "",
+    ]
     data.write_text("\n".join(hdr + atoms) + "\n")
-    infile.write_text("# jamjax grains: ID mass xcm ycm zcm ixx iyy izz ixy ixz iyz vxcm vycm vzcm lx ly lz "
-                      "ixcm iycm izcm\n" + f"{len(bodies)}\n" + "\n".join(bodies) + "\n")
+    infile.write_text(
+        "# jamjax grains: ID mass xcm ycm zcm ixx iyy izz ixy ixz iyz vxcm vycm vzcm lx ly lz "
+        "ixcm iycm izcm\n" + f"{len(bodies)}\n" + "\n".join(bodies) + "\n"
+    )
     return data, infile, np.concatenate(offs)
 
 
@@ -345,11 +405,16 @@ def write_grain_data(stem: Path, grains: Sequence, com: np.ndarray, quat: np.nda
 # the driver
 # ----------------------------------------------------------------------------------------------
 def _law_line(law) -> str:
-    return (f"pair_style gran/hertz/history {law.kn!r} {law.kt!r} {law.gamma_n!r} {law.gamma_t!r} {law.mu!r} 1")
+    return f"pair_style gran/hertz/history {law.kn!r} {law.kt!r} {law.gamma_n!r} {law.gamma_t!r} {law.mu!r} 1"
 
 
-_BOX_VARS = ["variable Lc{a} internal 1.0", "variable e{a} internal 0.0", "variable L0{a} internal 1.0",
-             "variable dL{a} equal v_Lc{a}*(1.0-v_e{a})^(step-v_kc)-v_L0{a}", "variable r{a} equal 0.0"]
+_BOX_VARS = [
+    "variable Lc{a} internal 1.0",
+    "variable e{a} internal 0.0",
+    "variable L0{a} internal 1.0",
+    "variable dL{a} equal v_Lc{a}*(1.0-v_e{a})^(step-v_kc)-v_L0{a}",
+    "variable r{a} equal 0.0",
+]
 
 
 def _box_commands(box) -> list[str]:
@@ -363,20 +428,33 @@ def _box_commands(box) -> list[str]:
 def _setup(lmp, cmds: list[str]) -> None:
     """Issue the set-up ``cmds`` (which define computes ``pv``, ``ket``, ``ker``), the thermo output
     that :func:`_run_jam` reads, and a ``run 0`` so that the computes are current."""
-    for c in cmds + ["thermo_style custom step c_pv[1] c_pv[2] c_pv[3] c_ket c_ker", "thermo 1000000000",
-                     "run 0 post no"]:
+    for c in cmds + [
+        "thermo_style custom step c_pv[1] c_pv[2] c_pv[3] c_ket c_ker",
+        "thermo 1000000000",
+        "run 0 post no",
+    ]:
         lmp.command(c)
 
 
-def _run_jam(lmp, controller: PressureController, box0: np.ndarray, read_every: int, max_steps: int,
-             solid_volume: float, total_mass: float, progress: bool, label: str) -> dict:
+def _run_jam(
+    lmp,
+    controller: PressureController,
+    box0: np.ndarray,
+    read_every: int,
+    max_steps: int,
+    solid_volume: float,
+    total_mass: float,
+    progress: bool,
+    label: str,
+) -> dict:
     """The compression loop: chunks of ``read_every`` increments, controller between chunks."""
     from lammps import LMP_STYLE_GLOBAL, LMP_TYPE_SCALAR, LMP_TYPE_VECTOR
 
     def read():
         pv = lmp.extract_compute("pv", LMP_STYLE_GLOBAL, LMP_TYPE_VECTOR)
-        ke = lmp.extract_compute("ket", LMP_STYLE_GLOBAL, LMP_TYPE_SCALAR) + \
-            lmp.extract_compute("ker", LMP_STYLE_GLOBAL, LMP_TYPE_SCALAR)
+        ke = lmp.extract_compute("ket", LMP_STYLE_GLOBAL, LMP_TYPE_SCALAR) + lmp.extract_compute(
+            "ker", LMP_STYLE_GLOBAL, LMP_TYPE_SCALAR
+        )
         return [pv[0], pv[1], pv[2]], ke
 
     setvar = lmp.set_internal_variable
@@ -393,9 +471,14 @@ def _run_jam(lmp, controller: PressureController, box0: np.ndarray, read_every: 
     if progress:
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-        bar = Progress(TextColumn(f"[bold]LAMMPS {label}"), BarColumn(), TextColumn("step {task.completed:,}"),
-                       TextColumn("phi {task.fields[phi]:.4f}"), TextColumn("p/p* {task.fields[pr]:.3f}"),
-                       TimeElapsedColumn())
+        bar = Progress(
+            TextColumn(f"[bold]LAMMPS {label}"),
+            BarColumn(),
+            TextColumn("step {task.completed:,}"),
+            TextColumn("phi {task.fields[phi]:.4f}"),
+            TextColumn("p/p* {task.fields[pr]:.3f}"),
+            TimeElapsedColumn(),
+        )
         bar.__enter__()
         task = bar.add_task("jam", total=max_steps, phi=0.0, pr=0.0)
     t_bar = time.perf_counter()
@@ -428,8 +511,12 @@ def _run_jam(lmp, controller: PressureController, box0: np.ndarray, read_every: 
                     break
             if bar is not None and time.perf_counter() - t_bar > 0.5:
                 t_bar = time.perf_counter()
-                bar.update(task, completed=step, phi=solid_volume / (box[0] * box[1] * box[2]),
-                           pr=sum(p) / 3.0 / controller.p_target)
+                bar.update(
+                    task,
+                    completed=step,
+                    phi=solid_volume / (box[0] * box[1] * box[2]),
+                    pr=sum(p) / 3.0 / controller.p_target,
+                )
     finally:
         if bar is not None:
             bar.__exit__(None, None, None)
@@ -449,14 +536,30 @@ def _run_jam(lmp, controller: PressureController, box0: np.ndarray, read_every: 
         reason = f"not jammed: step budget {max_steps} exhausted ({'; '.join(why) or 'box not held'})"
     else:
         reason = "jammed"
-    return dict(phi_J=solid_volume / float(np.prod(box_lmp)), steps=step, wall_s=wall,
-                pressure_over_E=p.tolist(), ke_per_mass=ke / total_mass, converged=done, reason=reason,
-                box=box_lmp.tolist(), first_hold_step=first_hold[0] if first_hold else None,
-                phi_at_first_hold=first_hold[1] if first_hold else None, hold_releases=int(releases))
+    return dict(
+        phi_J=solid_volume / float(np.prod(box_lmp)),
+        steps=step,
+        wall_s=wall,
+        pressure_over_E=p.tolist(),
+        ke_per_mass=ke / total_mass,
+        converged=done,
+        reason=reason,
+        box=box_lmp.tolist(),
+        first_hold_step=first_hold[0] if first_hold else None,
+        phi_at_first_hold=first_hold[1] if first_hold else None,
+        hold_releases=int(releases),
+    )
 
 
-def jam_spheres(scene: Scene, realization: int = 0, *, controller: str = "jamjax", progress: bool = False,
-                state: Optional[dict] = None, workdir: Optional[Path] = None) -> LammpsJamResult:
+def jam_spheres(
+    scene: Scene,
+    realization: int = 0,
+    *,
+    controller: str = "jamjax",
+    progress: bool = False,
+    state: dict | None = None,
+    workdir: Path | None = None,
+) -> LammpsJamResult:
     """Jam realization ``realization`` of a sphere ``scene`` in LAMMPS (1 MPI rank).
 
     The starting state is the one jamjax inserts (:func:`sphere_start`) unless ``state`` is given
@@ -478,30 +581,64 @@ def jam_spheres(scene: Scene, realization: int = 0, *, controller: str = "jamjax
         data = write_sphere_data(Path(tmp) / "start.data", st)
         lmp = lammps.lammps(cmdargs=list(_CMDARGS))
         try:
-            _setup(lmp, sphere_commands(data, eng) + _box_commands(st["box"])
-                   + [f"timestep {eng.dt!r}", "compute tt all temp", "compute pv all pressure tt",
-                      "compute ket all ke", "compute ker all erotate/sphere"])
+            _setup(
+                lmp,
+                sphere_commands(data, eng)
+                + _box_commands(st["box"])
+                + [
+                    f"timestep {eng.dt!r}",
+                    "compute tt all temp",
+                    "compute pv all pressure tt",
+                    "compute ket all ke",
+                    "compute ker all erotate/sphere",
+                ],
+            )
             setup = time.perf_counter() - t0
-            out = _run_jam(lmp, ctl, np.asarray(st["box"], float), scene.read_every, scene.max_steps,
-                           scene.solid_volume, float(np.sum(scene.mass_array())), progress, f"spheres r{realization}")
+            out = _run_jam(
+                lmp,
+                ctl,
+                np.asarray(st["box"], float),
+                scene.read_every,
+                scene.max_steps,
+                scene.solid_volume,
+                float(np.sum(scene.mass_array())),
+                progress,
+                f"spheres r{realization}",
+            )
             ver = lmp.version()
             natoms = lmp.get_natoms()
         finally:
             lmp.close()
-    return LammpsJamResult(**out,
-                           setup_s=setup, controller=controller, realization=int(realization), n_atoms=natoms,
-                           n_bodies=scene.n, lammps_version=ver, scene=_scene_dict(scene, eng))
+    return LammpsJamResult(
+        **out,
+        setup_s=setup,
+        controller=controller,
+        realization=int(realization),
+        n_atoms=natoms,
+        n_bodies=scene.n,
+        lammps_version=ver,
+        scene=_scene_dict(scene, eng),
+    )
 
 
 def sphere_commands(data: Path, engine) -> list[str]:
     """LAMMPS set-up of a jamjax sphere scene: the data file, eqns (1)-(2) as ``gran/hertz/history``,
     the neighbour skin, ``nve/sphere`` and jamjax's background drag (no box motion, computes or run)."""
-    cmds = ["units lj", "atom_style sphere", "dimension 3", "boundary p p p", "comm_modify vel yes",
-            f"read_data {data}", _law_line(engine.law), "pair_coeff * *",
-            f"neighbor {engine.scene.skin!r} bin", "neigh_modify delay 0 every 1 check yes",
-            "fix integ all nve/sphere",
-            # jamjax's drag (mass 1, inertia 0.4 m r^2 = 0.1): f -= m v / tau, torque -= I w / tau
-            f"fix drag all viscous {1.0 / engine.tau_drag!r}"]
+    cmds = [
+        "units lj",
+        "atom_style sphere",
+        "dimension 3",
+        "boundary p p p",
+        "comm_modify vel yes",
+        f"read_data {data}",
+        _law_line(engine.law),
+        "pair_coeff * *",
+        f"neighbor {engine.scene.skin!r} bin",
+        "neigh_modify delay 0 every 1 check yes",
+        "fix integ all nve/sphere",
+        # jamjax's drag (mass 1, inertia 0.4 m r^2 = 0.1): f -= m v / tau, torque -= I w / tau
+        f"fix drag all viscous {1.0 / engine.tau_drag!r}",
+    ]
     if engine.model.rotation:
         cmds.append(f"fix dragw all viscous/sphere {0.1 / engine.tau_drag!r}")
     return cmds
@@ -515,23 +652,41 @@ def grain_commands(data: Path, infile: Path, grains: Sequence, engine) -> list[s
     # ghosts' neighbours: two grain extents plus the neighbour cutoff
     extent = max(float(np.max(np.linalg.norm(g.offsets, axis=1))) + 0.5 for g in grains)
     ghost = 2.0 * extent + 1.0 + sc.skin + 0.1
-    return ["units lj", "atom_style bpm/sphere", "atom_modify map array", "dimension 3", "boundary p p p",
-            "newton on", f"comm_modify vel yes cutoff {ghost!r}", f"read_data {data}",
-            _law_line(engine.law), "pair_coeff * *", f"neighbor {sc.skin!r} bin",
-            "neigh_modify delay 0 every 1 check yes exclude molecule/intra all",
-            f"fix integ all rigid/small molecule infile {infile}",
-            # jamjax's drag on each body, F -= M v / tau and T -= I w / tau, as per-atom drag on the
-            # unit-mass subparticles: sum_i -(v + w x r_i)/tau = -M v/tau (COM = centroid) and
-            # sum_i -r_i x (w x r_i)/tau - 0.1 w/tau = -I w/tau (I has 0.1 m d^2 per sphere).
-            # (fix rigid/small's own `langevin 0 0 tau` would do the same but corrupts the rigid-body
-            # virial in LAMMPS 22 Jul 2025: p/E ~ 2 at the first step of a dilute packing.)
-            f"fix drag all viscous {1.0 / engine.tau_drag!r}",
-            f"fix dragw all viscous/sphere {0.1 / engine.tau_drag!r}",
-            f"timestep {engine.dt!r}"]
+    return [
+        "units lj",
+        "atom_style bpm/sphere",
+        "atom_modify map array",
+        "dimension 3",
+        "boundary p p p",
+        "newton on",
+        f"comm_modify vel yes cutoff {ghost!r}",
+        f"read_data {data}",
+        _law_line(engine.law),
+        "pair_coeff * *",
+        f"neighbor {sc.skin!r} bin",
+        "neigh_modify delay 0 every 1 check yes exclude molecule/intra all",
+        f"fix integ all rigid/small molecule infile {infile}",
+        # jamjax's drag on each body, F -= M v / tau and T -= I w / tau, as per-atom drag on the
+        # unit-mass subparticles: sum_i -(v + w x r_i)/tau = -M v/tau (COM = centroid) and
+        # sum_i -r_i x (w x r_i)/tau - 0.1 w/tau = -I w/tau (I has 0.1 m d^2 per sphere).
+        # (fix rigid/small's own `langevin 0 0 tau` would do the same but corrupts the rigid-body
+        # virial in LAMMPS 22 Jul 2025: p/E ~ 2 at the first step of a dilute packing.)
+        f"fix drag all viscous {1.0 / engine.tau_drag!r}",
+        f"fix dragw all viscous/sphere {0.1 / engine.tau_drag!r}",
+        f"timestep {engine.dt!r}",
+    ]
 
 
-def jam_grains(library, scene: Scene, realization: int = 0, *, controller: str = "jamjax", progress: bool = False,
-               workdir: Optional[Path] = None, return_positions: bool = False):
+def jam_grains(
+    library,
+    scene: Scene,
+    realization: int = 0,
+    *,
+    controller: str = "jamjax",
+    progress: bool = False,
+    workdir: Path | None = None,
+    return_positions: bool = False,
+):
     """Jam realization ``realization`` of ``scene.n`` rigid grains from ``library`` in LAMMPS.
 
     The grains, their centres, orientations and box are those :func:`jamjax.engine.clumps.jam_library` with
@@ -557,12 +712,28 @@ def jam_grains(library, scene: Scene, realization: int = 0, *, controller: str =
         data, infile, offs = write_grain_data(Path(tmp) / "start", st["grains"], st["com"], st["quat"], st["box"])
         lmp = lammps.lammps(cmdargs=list(_CMDARGS))
         try:
-            _setup(lmp, grain_commands(data, infile, st["grains"], eng) + _box_commands(st["box"])
-                   + ["compute pv all pressure NULL virial", "compute ket all ke/rigid integ",
-                      "compute ker all erotate/rigid integ"])
+            _setup(
+                lmp,
+                grain_commands(data, infile, st["grains"], eng)
+                + _box_commands(st["box"])
+                + [
+                    "compute pv all pressure NULL virial",
+                    "compute ket all ke/rigid integ",
+                    "compute ker all erotate/rigid integ",
+                ],
+            )
             setup = time.perf_counter() - t0
-            out = _run_jam(lmp, ctl, st["box"], scene.read_every, scene.max_steps,
-                           float(model.solid_volume()[realization]), total_mass, progress, f"grains r{realization}")
+            out = _run_jam(
+                lmp,
+                ctl,
+                st["box"],
+                scene.read_every,
+                scene.max_steps,
+                float(model.solid_volume()[realization]),
+                total_mass,
+                progress,
+                f"grains r{realization}",
+            )
             ver = lmp.version()
             natoms = lmp.get_natoms()
             if return_positions:
@@ -583,13 +754,25 @@ def jam_grains(library, scene: Scene, realization: int = 0, *, controller: str =
                 # LAMMPS packs image flags as 10-bit fields (x low, then y, then z), offset 512
                 im = np.stack([(img & 1023) - 512, ((img >> 10) & 1023) - 512, (img >> 20) - 512], axis=1)
                 mol = np.array(lmp.numpy.extract_atom("molecule")).ravel()[:nloc][order]
-                extra = {"x": x + im * np.asarray(out["box"]), "molecule": mol, "offsets": offs,
-                         "body_mass": rl[:, 0], "body_inertia": rl[:, 1:4]}
+                extra = {
+                    "x": x + im * np.asarray(out["box"]),
+                    "molecule": mol,
+                    "offsets": offs,
+                    "body_mass": rl[:, 0],
+                    "body_inertia": rl[:, 1:4],
+                }
         finally:
             lmp.close()
-    res = LammpsJamResult(**out,
-                          setup_s=setup, controller=controller, realization=int(realization), n_atoms=natoms,
-                          n_bodies=scene.n, lammps_version=ver, scene=_scene_dict(scene, eng))
+    res = LammpsJamResult(
+        **out,
+        setup_s=setup,
+        controller=controller,
+        realization=int(realization),
+        n_atoms=natoms,
+        n_bodies=scene.n,
+        lammps_version=ver,
+        scene=_scene_dict(scene, eng),
+    )
     return (res, extra) if return_positions else res
 
 

@@ -20,6 +20,7 @@ All lengths inside a :class:`Morphology` are in pixels; image coordinates are ``
 with the pixel ``(i, j)`` centred at ``x = j, y = i``.  Every choice the paper leaves open is a field of
 :class:`MorphologyParams` (defaults are module constants, documented in ``docs/morphology.md``).
 """
+
 from __future__ import annotations
 
 import math
@@ -194,8 +195,7 @@ class MorphologyParams:
         if not (self.lowess_delta_px >= 0.0):
             raise ValueError(f"lowess_delta_px must be >= 0, got {self.lowess_delta_px}")
         if self.roughness_norm not in ROUGHNESS_NORM_CHOICES:
-            raise ValueError(f"roughness_norm must be one of {ROUGHNESS_NORM_CHOICES}, "
-                             f"got {self.roughness_norm!r}")
+            raise ValueError(f"roughness_norm must be one of {ROUGHNESS_NORM_CHOICES}, got {self.roughness_norm!r}")
         if not (self.corner_tol_px > 0.0):
             raise ValueError(f"corner_tol_px must be > 0, got {self.corner_tol_px}")
         if not (0.0 < self.corner_factor <= 1.0):
@@ -208,7 +208,7 @@ class MorphologyParams:
             raise ValueError(f"min_d2d_px must be > 0, got {self.min_d2d_px}")
 
     @classmethod
-    def preset(cls, name: str, **overrides: Any) -> "MorphologyParams":
+    def preset(cls, name: str, **overrides: Any) -> MorphologyParams:
         """Named settings: ``"paper"`` (the defaults: one LOWESS surface at D_2D/2 for roughness and
         roundness, as in the paper) or ``"wadell"`` (the same roughness, but corners detected on a
         light LOWESS surface, window 0.1 D_2D, no robustifying iterations: close to the geometric
@@ -328,21 +328,24 @@ class Morphology:
             "n_corners": len(self.corners),
         }
         if geometry:
-            out.update({
-                "area_px": float(self.area_px),
-                "perimeter_px": float(self.perimeter_px),
-                "centroid": [float(self.centroid[0]), float(self.centroid[1])],
-                "circumscribed": self.circumscribed.to_dict(),
-                "inscribed": self.inscribed.to_dict(),
-                "corners": [c.to_dict() for c in self.corners],
-                "params": asdict(self.params),
-            })
+            out.update(
+                {
+                    "area_px": float(self.area_px),
+                    "perimeter_px": float(self.perimeter_px),
+                    "centroid": [float(self.centroid[0]), float(self.centroid[1])],
+                    "circumscribed": self.circumscribed.to_dict(),
+                    "inscribed": self.inscribed.to_dict(),
+                    "corners": [c.to_dict() for c in self.corners],
+                    "params": asdict(self.params),
+                }
+            )
         return out
 
 
 # ------------------------------------------------------------------------------------------------
 # Images and masks
 # ------------------------------------------------------------------------------------------------
+
 
 def load_image(path: str | Path) -> np.ndarray:
     """Read a grain image file as a 2D grayscale array.
@@ -382,13 +385,16 @@ def load_image(path: str | Path) -> np.ndarray:
             img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_BGR2GRAY)
     img = np.squeeze(img)
     if img.ndim != 2:
-        raise ValueError(f"{path}: expected one 2D (grayscale or colour) image, got shape {img.shape}; "
-                         "pass a single image, not a stack")
+        raise ValueError(
+            f"{path}: expected one 2D (grayscale or colour) image, got shape {img.shape}; "
+            "pass a single image, not a stack"
+        )
     return img
 
 
-def binarize(image: np.ndarray, *, threshold: float | None = None,
-             foreground: Literal["auto", "dark", "bright"] = "auto") -> np.ndarray:
+def binarize(
+    image: np.ndarray, *, threshold: float | None = None, foreground: Literal["auto", "dark", "bright"] = "auto"
+) -> np.ndarray:
     """Segment a grayscale image into grain (True) and background (False).
 
     Parameters
@@ -418,8 +424,10 @@ def binarize(image: np.ndarray, *, threshold: float | None = None,
         raise ValueError("image contains NaN or infinite values")
     lo, hi = float(x.min()), float(x.max())
     if lo == hi:
-        raise ValueError(f"image is uniform (every pixel = {lo:g}): there is no grain to segment; "
-                         "an all-foreground or empty image cannot be measured")
+        raise ValueError(
+            f"image is uniform (every pixel = {lo:g}): there is no grain to segment; "
+            "an all-foreground or empty image cannot be measured"
+        )
     if threshold is None:
         levels = np.unique(x)
         if levels.size == 2:
@@ -442,8 +450,9 @@ def binarize(image: np.ndarray, *, threshold: float | None = None,
     return bright if frac_bright < 0.5 else ~bright
 
 
-def grain_mask(mask: np.ndarray, *, select: Literal["single", "largest"] | int = "single",
-               min_area_px: int = MIN_AREA_PX) -> np.ndarray:
+def grain_mask(
+    mask: np.ndarray, *, select: Literal["single", "largest"] | int = "single", min_area_px: int = MIN_AREA_PX
+) -> np.ndarray:
     """The filled mask of one grain.
 
     Foreground components (8-connected) smaller than ``min_area_px`` are ignored as specks; holes in
@@ -471,21 +480,24 @@ def grain_mask(mask: np.ndarray, *, select: Literal["single", "largest"] | int =
         raise ValueError("mask is empty (zero pixels)")
     m = m.astype(bool)
     if m.all():
-        raise ValueError("every pixel is foreground: no grain outline in the image (wrong polarity "
-                         "or threshold? try foreground='dark'/'bright' or a threshold)")
+        raise ValueError(
+            "every pixel is foreground: no grain outline in the image (wrong polarity "
+            "or threshold? try foreground='dark'/'bright' or a threshold)"
+        )
     labels, n = ndimage.label(m, structure=np.ones((3, 3), dtype=bool))
     if n == 0:
         raise ValueError("no grain found: the mask has no foreground pixels (empty image)")
     areas = np.bincount(labels.ravel())[1:]
     keep = np.flatnonzero(areas >= min_area_px)
     if keep.size == 0:
-        raise ValueError(f"no grain found: all {n} foreground components are smaller than "
-                         f"min_area_px={min_area_px} px")
+        raise ValueError(f"no grain found: all {n} foreground components are smaller than min_area_px={min_area_px} px")
     order = keep[np.argsort(-areas[keep], kind="stable")]
     if select == "single":
         if order.size > 1:
-            raise ValueError(f"found {order.size} disconnected grains (areas {areas[order][:6].tolist()} px); "
-                             "pass select='largest' or a rank (0 = largest), or crop the image to one grain")
+            raise ValueError(
+                f"found {order.size} disconnected grains (areas {areas[order][:6].tolist()} px); "
+                "pass select='largest' or a rank (0 = largest), or crop the image to one grain"
+            )
         lab = order[0] + 1
     elif select == "largest":
         lab = order[0] + 1
@@ -497,8 +509,10 @@ def grain_mask(mask: np.ndarray, *, select: Literal["single", "largest"] | int =
         raise ValueError(f"select must be 'single', 'largest' or a non-negative int, got {select!r}")
     g = ndimage.binary_fill_holes(labels == lab)
     if g[0].any() or g[-1].any() or g[:, 0].any() or g[:, -1].any():
-        raise ValueError("the grain touches the image border, so its outline is cut off; use an image "
-                         "with background all around the grain (or check the foreground polarity)")
+        raise ValueError(
+            "the grain touches the image border, so its outline is cut off; use an image "
+            "with background all around the grain (or check the foreground polarity)"
+        )
     return g
 
 
@@ -540,6 +554,7 @@ def outer_contour(mask: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------
 # Geometry
 # ------------------------------------------------------------------------------------------------
+
 
 def _signed_area(p: np.ndarray) -> float:
     x, y = p[:, 0], p[:, 1]
@@ -611,8 +626,10 @@ def min_enclosing_circle(points: np.ndarray) -> Circle:
     dmax = float(np.max(np.hypot(*(p - m - c).T)))
     scale = max(float(np.ptp(p, axis=0).max()), 1e-300)
     if dmax > r + 1e-5 * scale:
-        raise ValueError(f"cv2.minEnclosingCircle returned a circle (r={r:g}) that misses a point "
-                         f"at distance {dmax:g}; upgrade OpenCV")
+        raise ValueError(
+            f"cv2.minEnclosingCircle returned a circle (r={r:g}) that misses a point "
+            f"at distance {dmax:g}; upgrade OpenCV"
+        )
     return Circle(float(c[0] + m[0]), float(c[1] + m[1]), float(max(r, dmax)))
 
 
@@ -670,9 +687,12 @@ def max_inscribed_circle(contour: np.ndarray, mask: np.ndarray | None = None) ->
         return -float(tree.query(c)[0])
 
     x0 = np.array([float(j), float(i)]) + lo
-    res = minimize(neg, x0, method="Nelder-Mead",
-                   options={"xatol": 1e-3, "fatol": 1e-4, "initial_simplex":
-                            np.array([x0, x0 + [1.0, 0.0], x0 + [0.0, 1.0]])})
+    res = minimize(
+        neg,
+        x0,
+        method="Nelder-Mead",
+        options={"xatol": 1e-3, "fatol": 1e-4, "initial_simplex": np.array([x0, x0 + [1.0, 0.0], x0 + [0.0, 1.0]])},
+    )
     c = res.x if (res.fun <= neg(x0) and _points_in_polygon(res.x, contour)[0]) else x0
     return Circle(float(c[0]), float(c[1]), -neg(c))
 
@@ -705,12 +725,13 @@ def fit_circle(points: np.ndarray) -> tuple[Circle, float]:
     if not (np.isfinite(cx) and np.isfinite(cy) and np.isfinite(r)) or r <= 0:
         return inf, float("inf")
     res = np.hypot(p[:, 0] - m[0] - cx, p[:, 1] - m[1] - cy) - r
-    return Circle(float(cx + m[0]), float(cy + m[1]), r), float(np.sqrt(np.mean(res ** 2)))
+    return Circle(float(cx + m[0]), float(cy + m[1]), r), float(np.sqrt(np.mean(res**2)))
 
 
 # ------------------------------------------------------------------------------------------------
 # Fitted surface and roughness
 # ------------------------------------------------------------------------------------------------
+
 
 def _periodic_lowess(y: np.ndarray, spacing: float, window: float, it: int, delta: float) -> np.ndarray:
     """LOWESS of y (uniformly spaced by ``spacing`` along a closed curve), periodic."""
@@ -722,14 +743,14 @@ def _periodic_lowess(y: np.ndarray, spacing: float, window: float, it: int, delt
     s = np.arange(-pad, n + pad) * spacing
     yy = np.concatenate([y[-pad:], y, y[:pad]])
     frac = (k + 0.5) / len(yy)
-    fit = lowess(yy, s, frac=frac, it=int(it), delta=float(delta), is_sorted=True,
-                 return_sorted=False)
-    return np.asarray(fit[pad:pad + n], dtype=np.float64)
+    fit = lowess(yy, s, frac=frac, it=int(it), delta=float(delta), is_sorted=True, return_sorted=False)
+    return np.asarray(fit[pad : pad + n], dtype=np.float64)
 
 
 # ------------------------------------------------------------------------------------------------
 # Corners and roundness
 # ------------------------------------------------------------------------------------------------
+
 
 def _keypoints(f: np.ndarray, centre: np.ndarray, tol: float) -> np.ndarray:
     """Recursive max-deviation split of the closed curve f into key points (sorted indices)."""
@@ -836,8 +857,9 @@ class _CornerFitter:
         return out
 
 
-def _corner_circles(f: np.ndarray, keys: np.ndarray, convex: np.ndarray, turn: np.ndarray,
-                    factor: float, min_pts: int) -> list[Circle]:
+def _corner_circles(
+    f: np.ndarray, keys: np.ndarray, convex: np.ndarray, turn: np.ndarray, factor: float, min_pts: int
+) -> list[Circle]:
     fitter = _CornerFitter(f, factor, min_pts)
     nk = len(keys)
     if convex.all():
@@ -866,9 +888,16 @@ def _corner_circles(f: np.ndarray, keys: np.ndarray, convex: np.ndarray, turn: n
 # The pipeline
 # ------------------------------------------------------------------------------------------------
 
-def measure_contour(contour: np.ndarray, *, mask: np.ndarray | None = None,
-                    pixel_size_um: float | None = None, params: MorphologyParams | None = None,
-                    name: str | None = None, px_per_dsp: float | None = None) -> Morphology:
+
+def measure_contour(
+    contour: np.ndarray,
+    *,
+    mask: np.ndarray | None = None,
+    pixel_size_um: float | None = None,
+    params: MorphologyParams | None = None,
+    name: str | None = None,
+    px_per_dsp: float | None = None,
+) -> Morphology:
     """Sphericity, roundness and roughness of a grain given by its closed outline.
 
     Steps: the polygon gives the area, D_2D, centroid and perimeter; the outline, resampled uniformly in
@@ -915,8 +944,10 @@ def measure_contour(contour: np.ndarray, *, mask: np.ndarray | None = None,
     area, centroid = polygon_area_centroid(contour)
     d2d = 2.0 * math.sqrt(area / math.pi)
     if d2d < params.min_d2d_px:
-        raise ValueError(f"the grain is too small: D_2D = {d2d:.1f} px < min_d2d_px = {params.min_d2d_px} "
-                         "px; use a higher resolution (the 0.5 px corner threshold needs ~100s of px)")
+        raise ValueError(
+            f"the grain is too small: D_2D = {d2d:.1f} px < min_d2d_px = {params.min_d2d_px} "
+            "px; use a higher resolution (the 0.5 px corner threshold needs ~100s of px)"
+        )
     if mask is None:
         mask_, lo = _polygon_mask(contour)
         contour_m = contour - lo  # work in the frame of the rasterised mask
@@ -933,27 +964,27 @@ def measure_contour(contour: np.ndarray, *, mask: np.ndarray | None = None,
     ys = np.hypot(rel[:, 0], rel[:, 1])
     if np.any(ys == 0):
         raise ValueError("the centroid lies on the grain outline; the radial description is undefined")
-    yf = _periodic_lowess(ys, spacing, params.lowess_window_d2d * d2d, params.lowess_it,
-                          params.lowess_delta_px)
+    yf = _periodic_lowess(ys, spacing, params.lowess_window_d2d * d2d, params.lowess_it, params.lowess_delta_px)
     fitted = centroid + rel * (yf / ys)[:, None]
     rough_px = float(np.sqrt(np.mean((ys - yf) ** 2)))
     roughness = rough_px / (0.5 * d2d) if params.roughness_norm == "r2d" else rough_px
 
     # sphericity: minimum enclosing circle of the same outline
     circ = min_enclosing_circle(contour_m)
-    sphericity = float(area / (math.pi * circ.r ** 2))
+    sphericity = float(area / (math.pi * circ.r**2))
 
     # roundness
     ins = max_inscribed_circle(contour_m, mask_)
     if params.corner_window_d2d is None:
         surf = fitted
     else:
-        yc = _periodic_lowess(ys, spacing, params.corner_window_d2d * d2d, params.corner_it,
-                              params.lowess_delta_px)
+        yc = _periodic_lowess(ys, spacing, params.corner_window_d2d * d2d, params.corner_it, params.lowess_delta_px)
         surf = centroid + rel * (yc / ys)[:, None]
     if _signed_area(surf) <= 0:
-        raise ValueError("the smoothed surface is degenerate (self-intersecting); is the grain outline "
-                         "strongly re-entrant? try a smaller lowess_window_d2d / corner_window_d2d")
+        raise ValueError(
+            "the smoothed surface is degenerate (self-intersecting); is the grain outline "
+            "strongly re-entrant? try a smaller lowess_window_d2d / corner_window_d2d"
+        )
     keys = _keypoints(surf, centroid, params.corner_tol_px)
     convex, turn = _convexity(surf, keys)
     corners = _corner_circles(surf, keys, convex, turn, params.corner_factor, params.min_corner_points)
@@ -964,21 +995,42 @@ def measure_contour(contour: np.ndarray, *, mask: np.ndarray | None = None,
         raw, roundness, status = 0.0, 0.0, "no_corner_circle"
     sh = lambda c: Circle(c.x + lo[0], c.y + lo[1], c.r)  # noqa: E731  back to the caller's frame
     return Morphology(
-        sphericity=sphericity, roundness=roundness, roughness=float(roughness), d2d_px=d2d,
-        area_px=area, perimeter_px=perimeter,
+        sphericity=sphericity,
+        roundness=roundness,
+        roughness=float(roughness),
+        d2d_px=d2d,
+        area_px=area,
+        perimeter_px=perimeter,
         centroid=(float(centroid[0] + lo[0]), float(centroid[1] + lo[1])),
-        circumscribed=sh(circ), inscribed=sh(ins), corners=[sh(c) for c in corners],
-        roundness_status=status, roundness_raw=raw, roughness_px=rough_px, contour=pts + lo,
-        fitted=fitted + lo, corner_surface=surf + lo, keypoints=keys, convex=convex, mask=mask_,
+        circumscribed=sh(circ),
+        inscribed=sh(ins),
+        corners=[sh(c) for c in corners],
+        roundness_status=status,
+        roundness_raw=raw,
+        roughness_px=rough_px,
+        contour=pts + lo,
+        fitted=fitted + lo,
+        corner_surface=surf + lo,
+        keypoints=keys,
+        convex=convex,
+        mask=mask_,
         mask_origin=(float(lo[0]), float(lo[1])),
         pixel_size_um=None if pixel_size_um is None else float(pixel_size_um),
-        px_per_dsp=px_per_dsp, name=name, params=params)
+        px_per_dsp=px_per_dsp,
+        name=name,
+        params=params,
+    )
 
 
-def measure_mask(mask: np.ndarray, *, pixel_size_um: float | None = None,
-                 select: Literal["single", "largest"] | int = "single",
-                 params: MorphologyParams | None = None, name: str | None = None,
-                 px_per_dsp: float | None = None) -> Morphology:
+def measure_mask(
+    mask: np.ndarray,
+    *,
+    pixel_size_um: float | None = None,
+    select: Literal["single", "largest"] | int = "single",
+    params: MorphologyParams | None = None,
+    name: str | None = None,
+    px_per_dsp: float | None = None,
+) -> Morphology:
     """Sphericity, roundness and roughness of the grain in a binary mask.
 
     One hole-filled grain is taken (:func:`grain_mask`), its outer contour traced
@@ -1007,14 +1059,20 @@ def measure_mask(mask: np.ndarray, *, pixel_size_um: float | None = None,
     if not isinstance(params, MorphologyParams):
         raise ValueError(f"params must be a MorphologyParams, got {type(params).__name__}")
     g = grain_mask(mask, select=select, min_area_px=params.min_area_px)
-    return measure_contour(outer_contour(g), mask=g, pixel_size_um=pixel_size_um, params=params,
-                           name=name, px_per_dsp=px_per_dsp)
+    return measure_contour(
+        outer_contour(g), mask=g, pixel_size_um=pixel_size_um, params=params, name=name, px_per_dsp=px_per_dsp
+    )
 
 
-def measure_image(image: str | Path | np.ndarray, *, pixel_size_um: float | None = None,
-                  threshold: float | None = None, foreground: Literal["auto", "dark", "bright"] = "auto",
-                  select: Literal["single", "largest"] | int = "single",
-                  params: MorphologyParams | None = None) -> Morphology:
+def measure_image(
+    image: str | Path | np.ndarray,
+    *,
+    pixel_size_um: float | None = None,
+    threshold: float | None = None,
+    foreground: Literal["auto", "dark", "bright"] = "auto",
+    select: Literal["single", "largest"] | int = "single",
+    params: MorphologyParams | None = None,
+) -> Morphology:
     """Morphology of a physical grain from its (microscope) image.
 
     Parameters
@@ -1045,6 +1103,7 @@ def measure_image(image: str | Path | np.ndarray, *, pixel_size_um: float | None
 # ------------------------------------------------------------------------------------------------
 # BPM grains: projection onto the plane of maximum cross-sectional area
 # ------------------------------------------------------------------------------------------------
+
 
 class HasOffsets(Protocol):
     """Anything with sphere centres ``offsets`` (n, 3) in subparticle diameters (a BPM grain)."""
@@ -1098,11 +1157,12 @@ def _frame_from_normal(nrm: np.ndarray, ref: np.ndarray) -> np.ndarray:
 
 def _projected_area(o: np.ndarray, axes: np.ndarray, radius: float, px: float) -> float:
     """Area (sphere-diameter units^2) of the union of discs projected along axes[2], by rasterisation."""
-    return float(rasterize_discs(o @ axes[:2].T, radius=radius, px_per_unit=px, pad_px=1).sum()) / px ** 2
+    return float(rasterize_discs(o @ axes[:2].T, radius=radius, px_per_unit=px, pad_px=1).sum()) / px**2
 
 
-def max_area_axes(offsets: np.ndarray, *, n_directions: int = 200, px_per_dsp: float = 6.0,
-                  radius: float = 0.5) -> np.ndarray:
+def max_area_axes(
+    offsets: np.ndarray, *, n_directions: int = 200, px_per_dsp: float = 6.0, radius: float = 0.5
+) -> np.ndarray:
     """Projection frame that maximises the projected area of the union of spheres.
 
     Candidates: the least principal axis plus ``n_directions`` Fibonacci directions on a hemisphere,
@@ -1147,8 +1207,7 @@ def max_area_axes(offsets: np.ndarray, *, n_directions: int = 200, px_per_dsp: f
     return _frame_from_normal(cands2[int(np.argmax(areas2))], pa[0])
 
 
-def rasterize_discs(centres: np.ndarray, *, radius: float = 0.5, px_per_unit: float,
-                    pad_px: int = 4) -> np.ndarray:
+def rasterize_discs(centres: np.ndarray, *, radius: float = 0.5, px_per_unit: float, pad_px: int = 4) -> np.ndarray:
     """Rasterise the union of equal discs: a pixel is set when its centre lies in a disc.
 
     Parameters
@@ -1176,7 +1235,7 @@ def rasterize_discs(centres: np.ndarray, *, radius: float = 0.5, px_per_unit: fl
     rp = radius * px_per_unit
     lo = c.min(axis=0) - radius
     cp = (c - lo) * px_per_unit + pad_px  # disc centres in px
-    w, h = (np.ceil(cp.max(axis=0) + rp).astype(int) + pad_px + 1)
+    w, h = np.ceil(cp.max(axis=0) + rp).astype(int) + pad_px + 1
     img = np.zeros((h, w), dtype=bool)
     r2 = rp * rp
     for cx, cy in cp:
@@ -1184,7 +1243,7 @@ def rasterize_discs(centres: np.ndarray, *, radius: float = 0.5, px_per_unit: fl
         i0, i1 = int(math.ceil(cy - rp)), int(math.floor(cy + rp))
         xs = np.arange(j0, j1 + 1) - cx
         ys = np.arange(i0, i1 + 1) - cy
-        img[i0:i1 + 1, j0:j1 + 1] |= (ys[:, None] ** 2 + xs[None, :] ** 2) <= r2
+        img[i0 : i1 + 1, j0 : j1 + 1] |= (ys[:, None] ** 2 + xs[None, :] ** 2) <= r2
     return img
 
 
@@ -1210,10 +1269,14 @@ class GrainProjection:
     d2d_dsp: float
 
 
-def project_grain(offsets: Any, *, px_per_grain: float | None = PX_PER_GRAIN,
-                  px_per_dsp: float | None = None,
-                  orientation: Literal["pca", "max_area"] | np.ndarray = "pca",
-                  sphere_diameter: float = 1.0) -> GrainProjection:
+def project_grain(
+    offsets: Any,
+    *,
+    px_per_grain: float | None = PX_PER_GRAIN,
+    px_per_dsp: float | None = None,
+    orientation: Literal["pca", "max_area"] | np.ndarray = "pca",
+    sphere_diameter: float = 1.0,
+) -> GrainProjection:
     """Project a BPM grain onto its plane of maximum cross-sectional area and rasterise it.
 
     Parameters
@@ -1266,10 +1329,16 @@ def project_grain(offsets: Any, *, px_per_grain: float | None = PX_PER_GRAIN,
     return GrainProjection(mask=mask, px_per_dsp=float(px_per_dsp), axes=axes, d2d_dsp=d2d)
 
 
-def measure_grain(grain: Any, *, px_per_grain: float | None = PX_PER_GRAIN, px_per_dsp: float | None = None,
-                  orientation: Literal["pca", "max_area"] | np.ndarray = "pca",
-                  sphere_diameter: float | None = None,
-                  params: MorphologyParams | None = None, name: str | None = None) -> Morphology:
+def measure_grain(
+    grain: Any,
+    *,
+    px_per_grain: float | None = PX_PER_GRAIN,
+    px_per_dsp: float | None = None,
+    orientation: Literal["pca", "max_area"] | np.ndarray = "pca",
+    sphere_diameter: float | None = None,
+    params: MorphologyParams | None = None,
+    name: str | None = None,
+) -> Morphology:
     """Morphology of a BPM grain from its projection onto the plane of maximum cross-section.
 
     Parameters
@@ -1294,8 +1363,13 @@ def measure_grain(grain: Any, *, px_per_grain: float | None = PX_PER_GRAIN, px_p
     """
     if sphere_diameter is None:
         sphere_diameter = float(getattr(grain, "d_sp_abs", 1.0))
-    proj = project_grain(grain, px_per_grain=px_per_grain, px_per_dsp=px_per_dsp, orientation=orientation,
-                         sphere_diameter=sphere_diameter)
+    proj = project_grain(
+        grain,
+        px_per_grain=px_per_grain,
+        px_per_dsp=px_per_dsp,
+        orientation=orientation,
+        sphere_diameter=sphere_diameter,
+    )
     if name is None:
         name = getattr(grain, "name", None)
     return measure_mask(proj.mask, params=params, name=name, px_per_dsp=proj.px_per_dsp)
@@ -1339,8 +1413,9 @@ def library_grains(library: Any) -> list[BPMGrain]:
     """
     items = getattr(library, "grains", library)
     if isinstance(items, (str, bytes, Path)) or not hasattr(items, "__len__") or not hasattr(items, "__getitem__"):
-        raise ValueError(f"a library must be a sequence of grains or have a .grains sequence, got "
-                         f"{type(library).__name__}")
+        raise ValueError(
+            f"a library must be a sequence of grains or have a .grains sequence, got {type(library).__name__}"
+        )
     if len(items) == 0:
         raise ValueError("the library has no grains")
     names = getattr(library, "names", None)
@@ -1348,8 +1423,10 @@ def library_grains(library: Any) -> list[BPMGrain]:
     for i in range(len(items)):
         g = items[i]
         if not hasattr(g, "offsets") or not hasattr(g, "d_sp_abs"):
-            raise ValueError(f"grain {i} ({type(g).__name__}) has no .offsets and .d_sp_abs; a library grain "
-                             "must expose body-frame sphere centres and the subparticle diameter")
+            raise ValueError(
+                f"grain {i} ({type(g).__name__}) has no .offsets and .d_sp_abs; a library grain "
+                "must expose body-frame sphere centres and the subparticle diameter"
+            )
         d = float(g.d_sp_abs)
         if not (np.isfinite(d) and d > 0):
             raise ValueError(f"grain {i}: d_sp_abs must be a positive number, got {g.d_sp_abs!r}")
@@ -1379,8 +1456,9 @@ def load_library(path: str | Path) -> list[BPMGrain]:
     try:
         from jamjax.grains import GrainLibrary
     except ImportError as exc:
-        raise ValueError("reading a grain library needs jamjax.grains.GrainLibrary, which is not "
-                         f"available in this install ({exc})") from exc
+        raise ValueError(
+            f"reading a grain library needs jamjax.grains.GrainLibrary, which is not available in this install ({exc})"
+        ) from exc
     return library_grains(GrainLibrary.load(str(path)))
 
 
@@ -1408,20 +1486,29 @@ class LibraryMorphology:
             "n_no_corner_circle": int(sum(g.roundness_status != "ok" for g in self.grains)),
         }
         px = [g.px_per_dsp for g in self.grains if g.px_per_dsp is not None]
-        out["px_per_dsp"] = ({"mean": float(np.mean(px)), "min": float(np.min(px)), "max": float(np.max(px))}
-                             if px else None)
+        out["px_per_dsp"] = (
+            {"mean": float(np.mean(px)), "min": float(np.min(px)), "max": float(np.max(px))} if px else None
+        )
         return out
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready: the summary keys at the top level, per-grain scalars under ``grains``."""
-        return {**self.summary(), "params": asdict(self.grains[0].params) if self.grains else None,
-                "grains": [g.to_dict(geometry=False) for g in self.grains]}
+        return {
+            **self.summary(),
+            "params": asdict(self.grains[0].params) if self.grains else None,
+            "grains": [g.to_dict(geometry=False) for g in self.grains],
+        }
 
 
-def measure_library(library: Any, *, px_per_grain: float | None = PX_PER_GRAIN,
-                    px_per_dsp: float | None = None,
-                    orientation: Literal["pca", "max_area"] = "pca",
-                    params: MorphologyParams | None = None, progress: bool = False) -> LibraryMorphology:
+def measure_library(
+    library: Any,
+    *,
+    px_per_grain: float | None = PX_PER_GRAIN,
+    px_per_dsp: float | None = None,
+    orientation: Literal["pca", "max_area"] = "pca",
+    params: MorphologyParams | None = None,
+    progress: bool = False,
+) -> LibraryMorphology:
     """Morphology of every grain in a library (like Tables 3-5).
 
     Parameters
@@ -1449,14 +1536,17 @@ def measure_library(library: Any, *, px_per_grain: float | None = PX_PER_GRAIN,
         from rich.progress import track
 
         it = track(grains, description="morphology", console=Console(stderr=True))
-    out = [measure_grain(g, px_per_grain=px_per_grain, px_per_dsp=px_per_dsp, orientation=orientation,
-                         params=params) for g in it]
+    out = [
+        measure_grain(g, px_per_grain=px_per_grain, px_per_dsp=px_per_dsp, orientation=orientation, params=params)
+        for g in it
+    ]
     return LibraryMorphology(out)
 
 
 # ------------------------------------------------------------------------------------------------
 # Figure
 # ------------------------------------------------------------------------------------------------
+
 
 def plot_morphology(m: Morphology, path: str | Path | None = None, *, dpi: int = 120):
     """Draw a figure like Fig. 10: (a) surface and fitted surface with the centroid, (b) minimum
@@ -1485,8 +1575,14 @@ def plot_morphology(m: Morphology, path: str | Path | None = None, *, dpi: int =
     cc, ic = m.circumscribed, m.inscribed
     half = max(cc.r * 1.08, 10.0)
     for ax in axs:
-        ax.imshow(m.mask, cmap="Greys", vmin=0, vmax=2.5, origin="upper",
-                  extent=(x0 - 0.5, x0 + w - 0.5, y0 + h - 0.5, y0 - 0.5))
+        ax.imshow(
+            m.mask,
+            cmap="Greys",
+            vmin=0,
+            vmax=2.5,
+            origin="upper",
+            extent=(x0 - 0.5, x0 + w - 0.5, y0 + h - 0.5, y0 - 0.5),
+        )
         ax.set_xlim(cc.x - half, cc.x + half)
         ax.set_ylim(cc.y + half, cc.y - half)
         ax.set_aspect("equal")
@@ -1514,8 +1610,7 @@ def plot_morphology(m: Morphology, path: str | Path | None = None, *, dpi: int =
         axs[2].add_patch(CirclePatch((cr.x, cr.y), cr.r, fill=False, color="k", ls="--", lw=1.0))
     axs[2].add_patch(CirclePatch((ic.x, ic.y), ic.r, fill=False, color="tab:green", lw=1.0))
     extra = "" if m.roundness_status == "ok" else " (no corner circle)"
-    axs[2].set_title(f"(c) roundness $\\chi_{{RD}}$ = {m.roundness:.3f}, {len(m.corners)} corners{extra}",
-                     fontsize=10)
+    axs[2].set_title(f"(c) roundness $\\chi_{{RD}}$ = {m.roundness:.3f}, {len(m.corners)} corners{extra}", fontsize=10)
     res = f"$D_{{2D}}$ = {m.d2d_px:.0f} px"
     if m.px_per_dsp is not None:
         res += f", {m.px_per_dsp:.1f} px/$d_{{sp}}$"

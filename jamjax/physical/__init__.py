@@ -4,11 +4,44 @@
 eqn (4) and selects a PSD-matched set, :mod:`~jamjax.physical.lab` reduces ASTM D7481 measurements, and
 :mod:`~jamjax.physical.synthetic` writes stacks with a known answer.
 """
+
 from __future__ import annotations
 
-from jamjax.physical.ct import CTStack, read_stack, write_stack, segment_stack, Segmentation, envelope_library, bpm_library, save_envelopes, load_envelopes
-from jamjax.physical.psd import ExperimentalPSD, read_psd_csv, lognormal_psd, greedy_psd_match, sampling_check, plot_psd
-from jamjax.physical.lab import bulk_density, combine_trials, read_trials_csv, bed_height_from_image
-from jamjax.physical.synthetic import synthetic_stack, SyntheticStack
+from jamjax.physical.ct import (
+    CTStack,
+    Segmentation,
+    bpm_library,
+    envelope_library,
+    load_envelopes,
+    read_stack,
+    save_envelopes,
+    segment_stack,
+    write_stack,
+)
+from jamjax.physical.lab import bed_height_from_image, bulk_density, combine_trials, read_trials_csv
+from jamjax.physical.psd import ExperimentalPSD, greedy_psd_match, lognormal_psd, plot_psd, read_psd_csv, sampling_check
+from jamjax.physical.synthetic import SyntheticStack, synthetic_stack
 
-__all__ = ["CTStack", "read_stack", "write_stack", "segment_stack", "Segmentation", "envelope_library", "bpm_library", "save_envelopes", "load_envelopes", "ExperimentalPSD", "read_psd_csv", "lognormal_psd", "greedy_psd_match", "sampling_check", "plot_psd", "bulk_density", "combine_trials", "read_trials_csv", "bed_height_from_image", "synthetic_stack", "SyntheticStack"]
+__all__ = [
+    "CTStack",
+    "read_stack",
+    "write_stack",
+    "segment_stack",
+    "Segmentation",
+    "envelope_library",
+    "bpm_library",
+    "save_envelopes",
+    "load_envelopes",
+    "ExperimentalPSD",
+    "read_psd_csv",
+    "lognormal_psd",
+    "greedy_psd_match",
+    "sampling_check",
+    "plot_psd",
+    "bulk_density",
+    "combine_trials",
+    "read_trials_csv",
+    "bed_height_from_image",
+    "synthetic_stack",
+    "SyntheticStack",
+]

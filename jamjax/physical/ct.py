@@ -21,13 +21,14 @@ after thresholding), bool mask, float32 distance computed block-wise (exact, see
 int32 markers and labels. The peak is inside ``skimage.segmentation.watershed``, which copies the
 image to float64 and pads all inputs; ``docs/physical-grains.md`` gives the measured bytes/voxel.
 """
+
 from __future__ import annotations
 
 import math
 import re
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -49,7 +50,7 @@ PROGRESS_AUTO_VOXELS: int = 20_000_000
 ENVELOPE_FORMAT: str = "jamjax-envelopes-v1"
 
 _TIFF_SUFFIXES = (".tif", ".tiff")
-_UM_UNITS = {"um", "micron", "microns", "µm", "\u00b5m", "micrometer", "micrometre", "\\u00B5m"}
+_UM_UNITS = {"um", "micron", "microns", "µm", "micrometer", "micrometre", "\\u00B5m"}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -129,7 +130,8 @@ def _check_volume(data: np.ndarray, source: str) -> np.ndarray:
             data = squeezed
     if data.ndim != 3:
         raise ValueError(
-            f"{source}: need a 3D stack (z, y, x), got shape {data.shape}; for 2D slices pass their folder")
+            f"{source}: need a 3D stack (z, y, x), got shape {data.shape}; for 2D slices pass their folder"
+        )
     if min(data.shape) < 2:
         raise ValueError(f"{source}: stack of shape {data.shape} is too thin (need >= 2 voxels per axis)")
     if np.issubdtype(data.dtype, np.floating) and not np.all(np.isfinite(data)):
@@ -170,8 +172,10 @@ def read_stack(path: str | Path, voxel_size_um: float | None = None, *, progress
     if not p.exists():
         raise ValueError(f"CT stack {p} does not exist")
     if p.is_dir():
-        files = sorted((f for f in p.iterdir() if f.suffix.lower() in _TIFF_SUFFIXES and f.is_file()),
-                       key=lambda f: _natural_key(f.name))
+        files = sorted(
+            (f for f in p.iterdir() if f.suffix.lower() in _TIFF_SUFFIXES and f.is_file()),
+            key=lambda f: _natural_key(f.name),
+        )
         if not files:
             raise ValueError(f"folder {p} holds no .tif/.tiff slices")
         slices = []
@@ -220,8 +224,9 @@ def write_stack(path: str | Path, data: np.ndarray, voxel_size_um: float) -> Pat
         raise ValueError(f"ImageJ TIFF supports uint8, uint16, float32; got {data.dtype} (cast first)")
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    tifffile.imwrite(p, data, imagej=True, resolution=(1.0 / vox, 1.0 / vox),
-                     metadata={"spacing": vox, "unit": "um", "axes": "ZYX"})
+    tifffile.imwrite(
+        p, data, imagej=True, resolution=(1.0 / vox, 1.0 / vox), metadata={"spacing": vox, "unit": "um", "axes": "ZYX"}
+    )
     return p
 
 
@@ -269,7 +274,7 @@ class Envelope:
     @property
     def volume_um3(self) -> float:
         """Voxel-count volume (um^3)."""
-        return self.n_voxels * self.voxel_size_um ** 3
+        return self.n_voxels * self.voxel_size_um**3
 
     @property
     def equivalent_diameter_um(self) -> float:
@@ -296,8 +301,15 @@ def voxel_envelopes(envelopes: Sequence[Envelope]) -> list:
     return [VoxelEnvelope(mask=e.mask, voxel_size=e.voxel_size_um) for e in envelopes]
 
 
-def bpm_library(envelopes: Sequence[Envelope], d_sp: float, out: str | Path | None = None, *, packing=None,
-                seed: int = 0, progress: bool = False):
+def bpm_library(
+    envelopes: Sequence[Envelope],
+    d_sp: float,
+    out: str | Path | None = None,
+    *,
+    packing=None,
+    seed: int = 0,
+    progress: bool = False,
+):
     """Carve CT envelopes into rigid BPM grains (Section 3.5): one grain per envelope, all carved from one
     jammed subparticle packing (``packing``; default: the engine's cached packing sized for ``d_sp``),
     each envelope scaled so that its equivalent-sphere diameter is ``1 / d_sp`` subparticle diameters.
@@ -312,8 +324,9 @@ def bpm_library(envelopes: Sequence[Envelope], d_sp: float, out: str | Path | No
     vox = voxel_envelopes(envs)
     if packing is None:
         packing = _g.subparticle_packing(_g.default_packing_size(float(d_sp)), seed=seed, progress=progress)
-    lib = _g.build_library(n_grains=len(vox), envelope=vox, d_sp=d_sp, surface="rough", seed=seed,
-                           packing=packing, progress=progress)
+    lib = _g.build_library(
+        n_grains=len(vox), envelope=vox, d_sp=d_sp, surface="rough", seed=seed, packing=packing, progress=progress
+    )
     if out is not None:
         lib.save(out)
     return lib
@@ -335,9 +348,14 @@ def save_envelopes(path: str | Path, envelopes: Sequence[Envelope]) -> Path:
     p.parent.mkdir(parents=True, exist_ok=True)
     arrays = {f"mask_{i:05d}": e.mask for i, e in enumerate(envelopes)}
     np.savez_compressed(
-        p, format=np.array(ENVELOPE_FORMAT), voxel_size_um=np.float64(envelopes[0].voxel_size_um),
-        n=np.int64(len(envelopes)), labels=np.array([e.label for e in envelopes], dtype=np.int64),
-        origins=np.array([e.origin for e in envelopes], dtype=np.int64).reshape(-1, 3), **arrays)
+        p,
+        format=np.array(ENVELOPE_FORMAT),
+        voxel_size_um=np.float64(envelopes[0].voxel_size_um),
+        n=np.int64(len(envelopes)),
+        labels=np.array([e.label for e in envelopes], dtype=np.int64),
+        origins=np.array([e.origin for e in envelopes], dtype=np.int64).reshape(-1, 3),
+        **arrays,
+    )
     return p
 
 
@@ -352,8 +370,10 @@ def load_envelopes(path: str | Path) -> list[Envelope]:
         n = int(z["n"])
         vox = float(z["voxel_size_um"])
         labels, origins = z["labels"], z["origins"]
-        return [Envelope(mask=z[f"mask_{i:05d}"], voxel_size_um=vox, origin=tuple(origins[i]),
-                         label=int(labels[i])) for i in range(n)]
+        return [
+            Envelope(mask=z[f"mask_{i:05d}"], voxel_size_um=vox, origin=tuple(origins[i]), label=int(labels[i]))
+            for i in range(n)
+        ]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -373,8 +393,14 @@ def _progress(enabled: bool):
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                    TimeElapsedColumn(), console=Console(stderr=True), transient=True)
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        transient=True,
+    )
 
 
 def _blocks(shape: Sequence[int], block: int) -> Iterator[tuple[slice, ...]]:
@@ -385,8 +411,9 @@ def _blocks(shape: Sequence[int], block: int) -> Iterator[tuple[slice, ...]]:
                 yield tuple(slice(s, min(s + block, n)) for s, n in zip((z, y, x), shape))
 
 
-def distance_transform(mask: np.ndarray, *, block: int = EDT_BLOCK_VOX, halo: int = EDT_HALO_VOX,
-                       progress=None) -> np.ndarray:
+def distance_transform(
+    mask: np.ndarray, *, block: int = EDT_BLOCK_VOX, halo: int = EDT_HALO_VOX, progress=None
+) -> np.ndarray:
     """Exact Euclidean distance transform (voxels) of a 3D bool mask, as float32, block by block.
 
     Each block is transformed with a halo of ``halo`` voxels. A core value ``d <= halo`` is exact
@@ -453,7 +480,7 @@ def otsu_threshold(image: np.ndarray, *, nbins: int = 256, slab: int = 32) -> fl
         edges = np.linspace(lo, hi, nbins + 1)
     counts = np.zeros(len(edges) - 1, dtype=np.int64)
     for z in range(0, image.shape[0], slab):
-        counts += np.histogram(image[z:z + slab], bins=edges)[0]
+        counts += np.histogram(image[z : z + slab], bins=edges)[0]
     centers = 0.5 * (edges[:-1] + edges[1:])
     return float(threshold_otsu(hist=(counts, centers)))
 
@@ -498,12 +525,17 @@ class Segmentation:
     def summary(self) -> dict:
         """JSON-ready summary: counts and each grain's equivalent diameter (um)."""
         d = self.diameters_um
-        return {"n_grains": len(self.envelopes), "n_markers": self.n_markers,
-                "n_dropped_border": self.n_border, "n_dropped_small": self.n_small,
-                "voxel_size_um": self.voxel_size_um, "threshold": self.threshold,
-                "equivalent_diameter_um": [round(float(x), 3) for x in d],
-                "mean_equivalent_diameter_um": float(d.mean()) if len(d) else None,
-                "params": self.params}
+        return {
+            "n_grains": len(self.envelopes),
+            "n_markers": self.n_markers,
+            "n_dropped_border": self.n_border,
+            "n_dropped_small": self.n_small,
+            "voxel_size_um": self.voxel_size_um,
+            "threshold": self.threshold,
+            "equivalent_diameter_um": [round(float(x), 3) for x in d],
+            "mean_equivalent_diameter_um": float(d.mean()) if len(d) else None,
+            "params": self.params,
+        }
 
 
 def segment_stack(
@@ -576,10 +608,17 @@ def segment_stack(
     min_sep_vox = max(1, int(round(min_separation_um / vox)))
     if progress is None:
         progress = data.size >= PROGRESS_AUTO_VOXELS
-    params = {"threshold": threshold, "grains_bright": grains_bright,
-              "presmooth_sigma_vox": presmooth_sigma_vox, "min_separation_um": min_separation_um,
-              "min_separation_vox": min_sep_vox, "min_grain_voxels": min_grain_voxels,
-              "max_pore_voxels": max_pore_voxels, "drop_border": drop_border, "fill_holes": fill_holes}
+    params = {
+        "threshold": threshold,
+        "grains_bright": grains_bright,
+        "presmooth_sigma_vox": presmooth_sigma_vox,
+        "min_separation_um": min_separation_um,
+        "min_separation_vox": min_sep_vox,
+        "min_grain_voxels": min_grain_voxels,
+        "max_pore_voxels": max_pore_voxels,
+        "drop_border": drop_border,
+        "fill_holes": fill_holes,
+    }
 
     with _progress(bool(progress)) as prog:
         stage = prog.add_task("segmenting", total=6) if prog else None
@@ -605,8 +644,10 @@ def segment_stack(
         fg = img > t if grains_bright else img < t
         del img
         if not fg.any() or fg.all():
-            raise ValueError(f"threshold {t:g} leaves {'no' if not fg.any() else 'only'} material voxels; "
-                             "check the threshold / grains_bright")
+            raise ValueError(
+                f"threshold {t:g} leaves {'no' if not fg.any() else 'only'} material voxels; "
+                "check the threshold / grains_bright"
+            )
         step("filling pores")
         if max_pore_voxels > 0:
             pores, npores = ndi.label(~fg, output=np.int32)
@@ -624,8 +665,7 @@ def segment_stack(
         step("distance transform")
         dist = distance_transform(fgc, progress=prog)
         step("peaks")
-        coords = peak_local_max(dist, min_distance=min_sep_vox, threshold_abs=0.5, exclude_border=False,
-                                p_norm=2)
+        coords = peak_local_max(dist, min_distance=min_sep_vox, threshold_abs=0.5, exclude_border=False, p_norm=2)
         markers = np.zeros(fgc.shape, dtype=np.int32)
         markers[tuple(coords.T)] = np.arange(1, len(coords) + 1, dtype=np.int32)
         step("watershed")
@@ -661,8 +701,16 @@ def segment_stack(
             labels[crop] = lab_c
         del lab_c
         step("done")
-    return Segmentation(envelopes=envelopes, voxel_size_um=vox, threshold=t, n_markers=len(coords),
-                        n_border=n_border, n_small=n_small, labels=labels, params=params)
+    return Segmentation(
+        envelopes=envelopes,
+        voxel_size_um=vox,
+        threshold=t,
+        n_markers=len(coords),
+        n_border=n_border,
+        n_small=n_small,
+        labels=labels,
+        params=params,
+    )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -717,33 +765,49 @@ def envelope_library(
     out.mkdir(parents=True, exist_ok=True)
     sizes = [_psd.envelope_grain_size(e, ndir) for e in envs]
     d_g = np.array([s.d_g_um for s in sizes])
-    match = _psd.greedy_psd_match(d_g, reference, target_rmse=target_rmse, basis=basis,
-                                  min_grains=max(1, min(int(min_grains), len(d_g) - 1)))
+    match = _psd.greedy_psd_match(
+        d_g, reference, target_rmse=target_rmse, basis=basis, min_grains=max(1, min(int(min_grains), len(d_g) - 1))
+    )
     kept = match.kept
-    check = _psd.sampling_check(d_g[kept], reference, n=sample_size, trials=sample_trials, basis=basis,
-                                seed=seed)
+    check = _psd.sampling_check(d_g[kept], reference, n=sample_size, trials=sample_trials, basis=basis, seed=seed)
     save_envelopes(out / "envelopes_all.npz", envs)
     save_envelopes(out / "envelopes_selected.npz", [envs[i] for i in kept])
     curves = {"all envelopes": d_g, "PSD-matched": d_g[kept]}
     curves.update(extra_curves or {})
-    _psd.plot_psd(out / "psd.png", [reference], curves, basis=basis,
-                  title="PSD: reference vs CT envelopes (eqn 4)")
+    _psd.plot_psd(out / "psd.png", [reference], curves, basis=basis, title="PSD: reference vs CT envelopes (eqn 4)")
     bpm = "not carved: rerun with --d-sp (jamjax.physical.ct.bpm_library) to carve envelopes_selected.npz"
     kept_set = set(kept.tolist())
     report = {
-        "n_envelopes": len(envs), "n_selected": int(len(kept)), "voxel_size_um": segmentation.voxel_size_um,
-        "basis": basis, "reference": reference.name,
-        "rmse_initial_pct": match.rmse_initial, "rmse_final_pct": match.rmse, "target_rmse_pct": target_rmse,
+        "n_envelopes": len(envs),
+        "n_selected": int(len(kept)),
+        "voxel_size_um": segmentation.voxel_size_um,
+        "basis": basis,
+        "reference": reference.name,
+        "rmse_initial_pct": match.rmse_initial,
+        "rmse_final_pct": match.rmse,
+        "target_rmse_pct": target_rmse,
         "converged": match.converged,
         "sampling_check": check.summary(),
         "selected_index": kept.tolist(),
-        "grains": [{"label": e.label, "origin": list(e.origin), "d_g_um": s.d_g_um, "d_2d_um": s.d_2d_um,
-                    "feret_um": s.feret_um, "d_eq_um": s.d_eq_um, "selected": i in kept_set}
-                   for i, (e, s) in enumerate(zip(envs, sizes))],
+        "grains": [
+            {
+                "label": e.label,
+                "origin": list(e.origin),
+                "d_g_um": s.d_g_um,
+                "d_2d_um": s.d_2d_um,
+                "feret_um": s.feret_um,
+                "d_eq_um": s.d_eq_um,
+                "selected": i in kept_set,
+            }
+            for i, (e, s) in enumerate(zip(envs, sizes))
+        ],
         "segmentation": {k: v for k, v in segmentation.summary().items() if k != "equivalent_diameter_um"},
         "bpm_library": bpm,
-        "files": {"envelopes_all": str(out / "envelopes_all.npz"),
-                  "envelopes_selected": str(out / "envelopes_selected.npz"), "psd_plot": str(out / "psd.png")},
+        "files": {
+            "envelopes_all": str(out / "envelopes_all.npz"),
+            "envelopes_selected": str(out / "envelopes_selected.npz"),
+            "psd_plot": str(out / "psd.png"),
+        },
     }
     import json
 

@@ -24,12 +24,13 @@ Averages over trials (Table 1)
     :func:`combine_trials` averages densities and reports both the mean of the per-trial uncertainties
     (the convention that reproduces Table 1's ``1.567 +- 0.033``) and the sample standard deviation.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -100,10 +101,17 @@ class BulkDensity:
         return asdict(self)
 
 
-def bulk_density(mass_g: float, diameter_mm: float, height_mm: float, *,
-                 solid_density_g_cm3: float = SILICA_DENSITY_G_CM3,
-                 mass_unc_g: float = PAPER_MASS_UNC_G, diameter_unc_mm: float = PAPER_DIAMETER_UNC_MM,
-                 height_unc_mm: float = 0.0, solid_density_unc_g_cm3: float = 0.0) -> BulkDensity:
+def bulk_density(
+    mass_g: float,
+    diameter_mm: float,
+    height_mm: float,
+    *,
+    solid_density_g_cm3: float = SILICA_DENSITY_G_CM3,
+    mass_unc_g: float = PAPER_MASS_UNC_G,
+    diameter_unc_mm: float = PAPER_DIAMETER_UNC_MM,
+    height_unc_mm: float = 0.0,
+    solid_density_unc_g_cm3: float = 0.0,
+) -> BulkDensity:
     """ASTM D7481 Method A reduction of one trial (formulas in the module docstring).
 
     Parameters
@@ -132,22 +140,39 @@ def bulk_density(mass_g: float, diameter_mm: float, height_mm: float, *,
     d = _pos("diameter_mm", diameter_mm)
     h = _pos("height_mm", height_mm)
     rs = _pos("solid_density_g_cm3", solid_density_g_cm3)
-    sm, sd, sh, srs = (_nonneg(n, v) for n, v in (("mass_unc_g", mass_unc_g), ("diameter_unc_mm", diameter_unc_mm),
-                                                  ("height_unc_mm", height_unc_mm),
-                                                  ("solid_density_unc_g_cm3", solid_density_unc_g_cm3)))
+    sm, sd, sh, srs = (
+        _nonneg(n, v)
+        for n, v in (
+            ("mass_unc_g", mass_unc_g),
+            ("diameter_unc_mm", diameter_unc_mm),
+            ("height_unc_mm", height_unc_mm),
+            ("solid_density_unc_g_cm3", solid_density_unc_g_cm3),
+        )
+    )
     vol = math.pi * (0.1 * d) ** 2 * (0.1 * h) / 4.0  # cm^3
     rho = m / vol
     phi = rho / rs
     if phi > 1.0:
-        raise ValueError(f"density {rho:.4g} g/cm^3 exceeds the solid density {rs:g}: check mass, diameter "
-                         "and height (mm)")
+        raise ValueError(
+            f"density {rho:.4g} g/cm^3 exceeds the solid density {rs:g}: check mass, diameter and height (mm)"
+        )
     contrib = {"mass": (sm / m) ** 2, "diameter": (2 * sd / d) ** 2, "height": (sh / h) ** 2}
     rel_rho = math.sqrt(sum(contrib.values()))
     rel_vol = math.sqrt(contrib["diameter"] + contrib["height"])
-    rel_phi = math.sqrt(rel_rho ** 2 + (srs / rs) ** 2)
-    return BulkDensity(density_g_cm3=rho, density_unc_g_cm3=rho * rel_rho, phi=phi, phi_unc=phi * rel_phi,
-                       volume_cm3=vol, volume_unc_cm3=vol * rel_vol, mass_g=m, diameter_mm=d, height_mm=h,
-                       solid_density_g_cm3=rs, contributions=contrib)
+    rel_phi = math.sqrt(rel_rho**2 + (srs / rs) ** 2)
+    return BulkDensity(
+        density_g_cm3=rho,
+        density_unc_g_cm3=rho * rel_rho,
+        phi=phi,
+        phi_unc=phi * rel_phi,
+        volume_cm3=vol,
+        volume_unc_cm3=vol * rel_vol,
+        mass_g=m,
+        diameter_mm=d,
+        height_mm=h,
+        solid_density_g_cm3=rs,
+        contributions=contrib,
+    )
 
 
 def height_from_density(mass_g: float, diameter_mm: float, density_g_cm3: float) -> float:
@@ -187,9 +212,13 @@ class TrialSummary:
         return asdict(self)
 
 
-def combine_trials(masses_g: Sequence[float], densities_g_cm3: Sequence[float],
-                   uncertainties_g_cm3: Sequence[float] | None = None, *,
-                   solid_density_g_cm3: float = SILICA_DENSITY_G_CM3) -> TrialSummary:
+def combine_trials(
+    masses_g: Sequence[float],
+    densities_g_cm3: Sequence[float],
+    uncertainties_g_cm3: Sequence[float] | None = None,
+    *,
+    solid_density_g_cm3: float = SILICA_DENSITY_G_CM3,
+) -> TrialSummary:
     """Average replicate trials: mean mass, mean density, mean uncertainty, sample std and phi."""
     m = np.asarray(masses_g, dtype=float)
     r = np.asarray(densities_g_cm3, dtype=float)
@@ -202,10 +231,16 @@ def combine_trials(masses_g: Sequence[float], densities_g_cm3: Sequence[float],
         raise ValueError("uncertainties must be finite, >= 0 and one per trial")
     rs = _pos("solid_density_g_cm3", solid_density_g_cm3)
     mean_r = float(r.mean())
-    return TrialSummary(n=len(r), mean_mass_g=float(m.mean()), mean_density_g_cm3=mean_r,
-                        mean_unc_g_cm3=float(u.mean()),
-                        std_density_g_cm3=float(r.std(ddof=1)) if len(r) > 1 else 0.0,
-                        phi=mean_r / rs, phi_unc=float(u.mean()) / rs, solid_density_g_cm3=rs)
+    return TrialSummary(
+        n=len(r),
+        mean_mass_g=float(m.mean()),
+        mean_density_g_cm3=mean_r,
+        mean_unc_g_cm3=float(u.mean()),
+        std_density_g_cm3=float(r.std(ddof=1)) if len(r) > 1 else 0.0,
+        phi=mean_r / rs,
+        phi_unc=float(u.mean()) / rs,
+        solid_density_g_cm3=rs,
+    )
 
 
 def read_trials_csv(path: str | Path) -> dict[str, np.ndarray]:
@@ -284,8 +319,7 @@ def _to_uint8(image: np.ndarray) -> np.ndarray:
     if img.ndim == 3 and img.shape[-1] in (3, 4):
         import cv2
 
-        img = cv2.cvtColor(img[..., :3].astype(np.uint8) if img.dtype != np.uint8 else img[..., :3],
-                           cv2.COLOR_RGB2GRAY)
+        img = cv2.cvtColor(img[..., :3].astype(np.uint8) if img.dtype != np.uint8 else img[..., :3], cv2.COLOR_RGB2GRAY)
     if img.ndim != 2:
         raise ValueError(f"side image must be 2D grey (or RGB), got shape {img.shape}")
     if img.dtype == np.uint8:
@@ -302,8 +336,9 @@ def _to_uint8(image: np.ndarray) -> np.ndarray:
     return out
 
 
-def canny_edges(image: np.ndarray, *, low: float = CANNY_LOW, high: float = CANNY_HIGH,
-                blur_sigma_px: float = CANNY_BLUR_SIGMA_PX) -> np.ndarray:
+def canny_edges(
+    image: np.ndarray, *, low: float = CANNY_LOW, high: float = CANNY_HIGH, blur_sigma_px: float = CANNY_BLUR_SIGMA_PX
+) -> np.ndarray:
     """Boolean Canny edge map (OpenCV) of a grey image, after an optional Gaussian blur."""
     import cv2
 
@@ -315,12 +350,18 @@ def canny_edges(image: np.ndarray, *, low: float = CANNY_LOW, high: float = CANN
     return cv2.Canny(img, low, high) > 0
 
 
-def bed_height_from_image(image: np.ndarray | str | Path, px_per_mm: float, *,
-                          columns: tuple[int, int] | None = None, bottom_row: float | None = None,
-                          low: float = CANNY_LOW, high: float = CANNY_HIGH,
-                          blur_sigma_px: float = CANNY_BLUR_SIGMA_PX,
-                          median_px: int = PROFILE_MEDIAN_PX,
-                          bottom_span_fraction: float = BOTTOM_SPAN_FRACTION) -> BedHeight:
+def bed_height_from_image(
+    image: np.ndarray | str | Path,
+    px_per_mm: float,
+    *,
+    columns: tuple[int, int] | None = None,
+    bottom_row: float | None = None,
+    low: float = CANNY_LOW,
+    high: float = CANNY_HIGH,
+    blur_sigma_px: float = CANNY_BLUR_SIGMA_PX,
+    median_px: int = PROFILE_MEDIAN_PX,
+    bottom_span_fraction: float = BOTTOM_SPAN_FRACTION,
+) -> BedHeight:
     """Bed height from a side image of the cylinder (procedure in the module docstring).
 
     Parameters
@@ -368,20 +409,22 @@ def bed_height_from_image(image: np.ndarray | str | Path, px_per_mm: float, *,
             raise ValueError("no container bottom line found in the side image; pass bottom_row")
         b = float(rows[-1]) - 1.0  # undo the dilation (+1 row)
         # refine: mean row of the edge pixels of that line within +-2 rows
-        band = edges[max(int(b) - 2, 0):int(b) + 3]
+        band = edges[max(int(b) - 2, 0) : int(b) + 3]
         r_idx, _ = np.nonzero(band)
         b = float(r_idx.mean() + max(int(b) - 2, 0)) if len(r_idx) else b
     else:
         b = float(bottom_row)
         if not (0 <= b < nrow):
             raise ValueError(f"bottom_row {bottom_row} is outside the image (0..{nrow - 1})")
-    above = edges[:max(int(math.floor(b)) - 1, 0)]
+    above = edges[: max(int(math.floor(b)) - 1, 0)]
     if above.shape[0] == 0:
         raise ValueError("no image rows above the container bottom")
     has = above.any(axis=0)
     if not np.all(has):
-        raise ValueError(f"{int((~has).sum())} ROI columns have no edge above the bottom: narrow `columns` "
-                         "to the bed or lower the Canny thresholds")
+        raise ValueError(
+            f"{int((~has).sum())} ROI columns have no edge above the bottom: narrow `columns` "
+            "to the bed or lower the Canny thresholds"
+        )
     top = np.argmax(above, axis=0).astype(float)  # first edge row from the top in each column
     if median_px > 1:
         top = median_filter(top, size=int(median_px), mode="nearest")
@@ -391,13 +434,30 @@ def bed_height_from_image(image: np.ndarray | str | Path, px_per_mm: float, *,
     if h <= 0:
         raise ValueError("surface found below the container bottom: check bottom_row / image orientation")
     unc = math.hypot((lower - upper) / math.sqrt(12.0), 1.0) / ppm
-    return BedHeight(height_mm=h, height_unc_mm=unc, upper_mm=(b - upper) / ppm, lower_mm=(b - lower) / ppm,
-                     bottom_row=b, upper_row=upper, lower_row=lower, px_per_mm=ppm, columns=(c0, c1))
+    return BedHeight(
+        height_mm=h,
+        height_unc_mm=unc,
+        upper_mm=(b - upper) / ppm,
+        lower_mm=(b - lower) / ppm,
+        bottom_row=b,
+        upper_row=upper,
+        lower_row=lower,
+        px_per_mm=ppm,
+        columns=(c0, c1),
+    )
 
 
-def synthetic_side_image(*, height_px: int = 400, width_px: int = 300, bottom_row: int = 350,
-                         surface_row: float = 150.0, amplitude_px: float = 8.0, wavelength_px: float = 60.0,
-                         grain_px: float = 3.0, seed: int = 0) -> tuple[np.ndarray, dict]:
+def synthetic_side_image(
+    *,
+    height_px: int = 400,
+    width_px: int = 300,
+    bottom_row: int = 350,
+    surface_row: float = 150.0,
+    amplitude_px: float = 8.0,
+    wavelength_px: float = 60.0,
+    grain_px: float = 3.0,
+    seed: int = 0,
+) -> tuple[np.ndarray, dict]:
     """A synthetic side view of a poured bed for tests: uniform background above an uneven surface
     ``surface_row + amplitude * sin(2 pi x / wavelength)``, a speckled (granular) bed down to
     ``bottom_row``, a dark uniform base below it. Returns ``(uint8 image, truth)`` where truth holds

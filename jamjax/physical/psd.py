@@ -22,12 +22,13 @@ Matching
     RMSE < 3 % (the paper: 638 -> 154 grains); :func:`sampling_check` draws random samples of 30 grains
     with replacement and reports how often their RMSE is below 5 %.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -134,7 +135,7 @@ def projection_directions(n: int = DEFAULT_N_DIRECTIONS) -> np.ndarray:
     i = np.arange(n) + 0.5
     z = 1 - i / max(n, 1)  # upper half sphere, z in (0, 1]
     r = np.sqrt(np.clip(1 - z * z, 0, None))
-    phi = math.pi * (1 + 5 ** 0.5) * i
+    phi = math.pi * (1 + 5**0.5) * i
     fib = np.stack([z, r * np.sin(phi), r * np.cos(phi)], axis=1) if n else np.zeros((0, 3))
     return np.concatenate([np.eye(3), fib])
 
@@ -165,8 +166,7 @@ def _raster_area(a: np.ndarray, b: np.ndarray, px: float, fill: bool = True) -> 
     return float(img.sum()) * px * px
 
 
-def projected_area_mask(mask: np.ndarray, direction: Sequence[float],
-                        subsample: int = PROJECTION_SUBSAMPLE) -> float:
+def projected_area_mask(mask: np.ndarray, direction: Sequence[float], subsample: int = PROJECTION_SUBSAMPLE) -> float:
     """Area (voxel**2) of the parallel projection of a voxel mask (union of unit cubes) along
     ``direction`` (z, y, x).
 
@@ -191,8 +191,7 @@ def projected_area_mask(mask: np.ndarray, direction: Sequence[float],
     return _raster_area(pts @ u, pts @ v, 1.0 / s)
 
 
-def max_projected_area_mask(mask: np.ndarray, n_directions: int = DEFAULT_N_DIRECTIONS
-                            ) -> tuple[float, np.ndarray]:
+def max_projected_area_mask(mask: np.ndarray, n_directions: int = DEFAULT_N_DIRECTIONS) -> tuple[float, np.ndarray]:
     """Largest projected area (voxel**2) of a mask over :func:`projection_directions`; returns
     ``(area, direction)``."""
     best = (-1.0, None)
@@ -212,8 +211,9 @@ def equivalent_circle_diameter(area: float | np.ndarray) -> float | np.ndarray:
     return float(out) if out.ndim == 0 else out
 
 
-def grain_diameter_eqn4(d_2d: float | np.ndarray, feret_physical_um: float | np.ndarray,
-                        feret_reconstructed: float | np.ndarray) -> float | np.ndarray:
+def grain_diameter_eqn4(
+    d_2d: float | np.ndarray, feret_physical_um: float | np.ndarray, feret_reconstructed: float | np.ndarray
+) -> float | np.ndarray:
     """Eqn (4): ``D_G = D_2D * L_G / L_2D`` (um).
 
     Parameters
@@ -263,12 +263,15 @@ def envelope_grain_size(envelope, n_directions: int = DEFAULT_N_DIRECTIONS) -> G
     l2d = feret_diameter_mask(mask)
     lg = l2d * vox
     n = int(np.count_nonzero(mask))
-    return GrainSize(d_g_um=grain_diameter_eqn4(d2d_vox, lg, l2d), d_2d_um=d2d_vox * vox, feret_um=lg,
-                     d_eq_um=float((6 * n / math.pi) ** (1 / 3) * vox))
+    return GrainSize(
+        d_g_um=grain_diameter_eqn4(d2d_vox, lg, l2d),
+        d_2d_um=d2d_vox * vox,
+        feret_um=lg,
+        d_eq_um=float((6 * n / math.pi) ** (1 / 3) * vox),
+    )
 
 
-def bpm_grain_size(centres: np.ndarray, d_sp: float, feret_physical_um: float,
-                   px_per_dsp: float = 8.0) -> float:
+def bpm_grain_size(centres: np.ndarray, d_sp: float, feret_physical_um: float, px_per_dsp: float = 8.0) -> float:
     """Eqn (4) size (um) of a carved BPM grain: ``D_2D`` and ``L_2D`` from its subparticles.
 
     ``D_2D`` is the equivalent-circle diameter of the projection on the plane of maximum area, from
@@ -337,8 +340,18 @@ class ExperimentalPSD:
 
 
 _SIZE_COLS = ("size_um", "size", "diameter_um", "diameter", "d_um", "particle_size_um", "x_um")
-_FINER_COLS = ("percent_finer", "finer", "pct_finer", "%finer", "cumulative", "cumulative_percent",
-               "undersize", "undersize_percent", "passing", "percent_passing")
+_FINER_COLS = (
+    "percent_finer",
+    "finer",
+    "pct_finer",
+    "%finer",
+    "cumulative",
+    "cumulative_percent",
+    "undersize",
+    "undersize_percent",
+    "passing",
+    "percent_passing",
+)
 _FREQ_COLS = ("frequency", "frequency_percent", "freq", "q", "q3", "percent", "volume_percent")
 
 
@@ -365,9 +378,11 @@ def read_psd_csv(path: str | Path, name: str | None = None) -> ExperimentalPSD:
     finer_c = next((cols[c] for c in _FINER_COLS if c in cols), None)
     freq_c = next((cols[c] for c in _FREQ_COLS if c in cols), None)
     if size_c is None or (finer_c is None and freq_c is None):
-        raise ValueError(f"{p}: need a size column ({', '.join(_SIZE_COLS)}) and a cumulative "
-                         f"({', '.join(_FINER_COLS)}) or frequency ({', '.join(_FREQ_COLS)}) column; "
-                         f"found {list(df.columns)}")
+        raise ValueError(
+            f"{p}: need a size column ({', '.join(_SIZE_COLS)}) and a cumulative "
+            f"({', '.join(_FINER_COLS)}) or frequency ({', '.join(_FREQ_COLS)}) column; "
+            f"found {list(df.columns)}"
+        )
     try:
         df = df.sort_values(size_c)
         size = df[size_c].to_numpy(dtype=float)
@@ -394,8 +409,9 @@ def write_psd_csv(path: str | Path, psd: ExperimentalPSD) -> Path:
     return p
 
 
-def lognormal_psd(d50_um: float, sigma_ln: float, sizes_um: np.ndarray | None = None,
-                  name: str = "log-normal") -> ExperimentalPSD:
+def lognormal_psd(
+    d50_um: float, sigma_ln: float, sizes_um: np.ndarray | None = None, name: str = "log-normal"
+) -> ExperimentalPSD:
     """Cumulative % finer of a log-normal distribution (median ``d50_um``, log-std ``sigma_ln``)
     at ``sizes_um`` (default 30 sizes log-spaced over ``d50 exp(+-3 sigma)``)."""
     from scipy.stats import norm
@@ -417,9 +433,12 @@ def paper_standin_psd() -> ExperimentalPSD:
     :func:`read_psd_csv` when you have it.
     """
     lo, hi = PAPER_PSD_RANGE_UM
-    return lognormal_psd(math.sqrt(lo * hi), math.log(hi / lo) / 6.0,
-                         np.exp(np.linspace(math.log(lo), math.log(hi), 30)),
-                         name="stand-in lab PSD (log-normal, 152-777 um)")
+    return lognormal_psd(
+        math.sqrt(lo * hi),
+        math.log(hi / lo) / 6.0,
+        np.exp(np.linspace(math.log(lo), math.log(hi), 30)),
+        name="stand-in lab PSD (log-normal, 152-777 um)",
+    )
 
 
 def _weights(sizes: np.ndarray, basis: str, weights: np.ndarray | None) -> np.ndarray:
@@ -429,7 +448,7 @@ def _weights(sizes: np.ndarray, basis: str, weights: np.ndarray | None) -> np.nd
             raise ValueError("weights must be finite, >= 0 and match sizes")
         return w
     if basis == "mass":
-        return sizes ** 3
+        return sizes**3
     if basis == "number":
         return np.ones_like(sizes)
     raise ValueError(f"basis must be 'mass' or 'number', got {basis!r}")
@@ -444,8 +463,9 @@ def _check_sizes(sizes) -> np.ndarray:
     return d
 
 
-def percent_finer(sizes: Sequence[float], at_um: Sequence[float], basis: str = "mass",
-                  weights: Sequence[float] | None = None) -> np.ndarray:
+def percent_finer(
+    sizes: Sequence[float], at_um: Sequence[float], basis: str = "mass", weights: Sequence[float] | None = None
+) -> np.ndarray:
     """Cumulative % finer of a set of grains: ``100 * sum(w_i [D_i <= s]) / sum(w_i)`` at sizes ``s``.
 
     Parameters
@@ -474,8 +494,9 @@ def rmse_points(ref: ExperimentalPSD) -> np.ndarray:
     return np.arange(i0, i1 + 1)
 
 
-def psd_rmse(sizes: Sequence[float], ref: ExperimentalPSD, basis: str = "mass",
-             weights: Sequence[float] | None = None) -> float:
+def psd_rmse(
+    sizes: Sequence[float], ref: ExperimentalPSD, basis: str = "mass", weights: Sequence[float] | None = None
+) -> float:
     """RMSE (percentage points) between the grains' cumulative % finer and ``ref`` at the reference
     sizes selected by :func:`rmse_points`."""
     idx = rmse_points(ref)
@@ -514,9 +535,14 @@ class PSDMatch:
     extra: dict = field(default_factory=dict)
 
 
-def greedy_psd_match(sizes: Sequence[float], ref: ExperimentalPSD, target_rmse: float = PAPER_TARGET_RMSE,
-                     basis: str = "mass", weights: Sequence[float] | None = None,
-                     min_grains: int = PAPER_SAMPLE_SIZE) -> PSDMatch:
+def greedy_psd_match(
+    sizes: Sequence[float],
+    ref: ExperimentalPSD,
+    target_rmse: float = PAPER_TARGET_RMSE,
+    basis: str = "mass",
+    weights: Sequence[float] | None = None,
+    min_grains: int = PAPER_SAMPLE_SIZE,
+) -> PSDMatch:
     """Greedy removal of grains until the library PSD matches ``ref`` (Section 3.5).
 
     At each step the grain whose removal gives the lowest RMSE is removed (even if that RMSE is higher
@@ -558,9 +584,16 @@ def greedy_psd_match(sizes: Sequence[float], ref: ExperimentalPSD, target_rmse: 
         wtot -= w[i]
         cur = float(r[i])
         history.append(cur)
-    return PSDMatch(kept=np.flatnonzero(active), removed=np.array(removed, dtype=int), rmse=cur,
-                    rmse_initial=history[0], history=np.array(history), converged=cur < target_rmse,
-                    target_rmse=float(target_rmse), basis=basis)
+    return PSDMatch(
+        kept=np.flatnonzero(active),
+        removed=np.array(removed, dtype=int),
+        rmse=cur,
+        rmse_initial=history[0],
+        history=np.array(history),
+        converged=cur < target_rmse,
+        target_rmse=float(target_rmse),
+        basis=basis,
+    )
 
 
 @dataclass
@@ -585,14 +618,26 @@ class SamplingCheck:
 
     def summary(self) -> dict:
         """JSON-ready summary."""
-        return {"n": self.n, "trials": self.trials, "threshold": self.threshold,
-                "fraction_below": self.fraction_below, "rmse_median": float(np.median(self.rmse)),
-                "rmse_p95": float(np.percentile(self.rmse, 95)), "rmse_max": float(self.rmse.max())}
+        return {
+            "n": self.n,
+            "trials": self.trials,
+            "threshold": self.threshold,
+            "fraction_below": self.fraction_below,
+            "rmse_median": float(np.median(self.rmse)),
+            "rmse_p95": float(np.percentile(self.rmse, 95)),
+            "rmse_max": float(self.rmse.max()),
+        }
 
 
-def sampling_check(sizes: Sequence[float], ref: ExperimentalPSD, n: int = PAPER_SAMPLE_SIZE,
-                   trials: int = 1000, threshold: float = PAPER_SAMPLE_RMSE, basis: str = "mass",
-                   seed: int = 0) -> SamplingCheck:
+def sampling_check(
+    sizes: Sequence[float],
+    ref: ExperimentalPSD,
+    n: int = PAPER_SAMPLE_SIZE,
+    trials: int = 1000,
+    threshold: float = PAPER_SAMPLE_RMSE,
+    basis: str = "mass",
+    seed: int = 0,
+) -> SamplingCheck:
     """Draw ``trials`` samples of ``n`` grains with replacement and compute each sample's RMSE vs ``ref``
     (the paper: 30 grains "consistently matched ... with an RMSE of less than 5 %")."""
     d = _check_sizes(sizes)
@@ -605,12 +650,18 @@ def sampling_check(sizes: Sequence[float], ref: ExperimentalPSD, n: int = PAPER_
     w = _weights(samp, basis, None)
     f = 100 * ((samp[:, :, None] <= s[None, None, :]) * w[:, :, None]).sum(axis=1) / w.sum(axis=1)[:, None]
     r = np.sqrt(np.mean((f - fref[None, :]) ** 2, axis=1))
-    return SamplingCheck(n=n, trials=trials, threshold=float(threshold), rmse=r,
-                         fraction_below=float(np.mean(r < threshold)))
+    return SamplingCheck(
+        n=n, trials=trials, threshold=float(threshold), rmse=r, fraction_below=float(np.mean(r < threshold))
+    )
 
 
-def plot_psd(path: str | Path, references: Sequence[ExperimentalPSD], libraries: Mapping[str, Sequence[float]],
-             basis: str = "mass", title: str = "Particle size distribution") -> Path:
+def plot_psd(
+    path: str | Path,
+    references: Sequence[ExperimentalPSD],
+    libraries: Mapping[str, Sequence[float]],
+    basis: str = "mass",
+    title: str = "Particle size distribution",
+) -> Path:
     """PSD plot like Fig. 1: cumulative % finer vs size (log axis), reference curves and grain sets.
 
     Parameters
@@ -631,8 +682,7 @@ def plot_psd(path: str | Path, references: Sequence[ExperimentalPSD], libraries:
         d = np.sort(_check_sizes(sz))
         lo, hi = min(lo, d.min()), max(hi, d.max())
         grid = np.exp(np.linspace(math.log(d.min() * 0.8), math.log(d.max() * 1.25), 400))
-        ax.semilogx(grid, percent_finer(d, grid, basis), "-", drawstyle="steps-post",
-                    label=f"{label} (n = {len(d)})")
+        ax.semilogx(grid, percent_finer(d, grid, basis), "-", drawstyle="steps-post", label=f"{label} (n = {len(d)})")
     ax.set_xlim(lo * 0.7, hi * 1.4)
     ax.set_ylim(0, 100)
     ax.set_xlabel("grain size (um)")

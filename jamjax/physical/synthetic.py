@@ -12,6 +12,7 @@ bottom and top faces are cut by the field of view, as in a real scan of a sub-vo
 The grey image: pores 0.15, material 0.75, optional tube wall, Gaussian blur (point-spread), additive
 Gaussian noise, clipped and stored as uint8.
 """
+
 from __future__ import annotations
 
 import math
@@ -30,7 +31,7 @@ def _fibonacci_sphere(n: int) -> np.ndarray:
     i = np.arange(n) + 0.5
     z = 1 - 2 * i / n
     r = np.sqrt(1 - z * z)
-    phi = math.pi * (1 + 5 ** 0.5) * i
+    phi = math.pi * (1 + 5**0.5) * i
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
@@ -75,17 +76,17 @@ class GrainShape:
     coeffs: dict
 
     @classmethod
-    def random(cls, rng: np.random.Generator, *, lmax: int = 6, roughness: float = 0.15,
-               slope: float = 1.5) -> "GrainShape":
+    def random(
+        cls, rng: np.random.Generator, *, lmax: int = 6, roughness: float = 0.15, slope: float = 1.5
+    ) -> GrainShape:
         """Draw coefficients with E[RMS(delta)] = ``roughness`` and variance ~ ``l**(-2 slope)``."""
         if lmax < 2:
             raise ValueError(f"lmax must be >= 2, got {lmax}")
         if roughness < 0:
             raise ValueError(f"roughness must be >= 0, got {roughness}")
         ls = np.arange(2, lmax + 1)
-        norm = math.sqrt(4 * math.pi * roughness ** 2 / float(np.sum((2 * ls + 1) * ls ** (-2.0 * slope))))
-        coeffs = {(int(l), m): float(rng.normal(0.0, norm * l ** (-slope)))
-                  for l in ls for m in range(-l, l + 1)}
+        norm = math.sqrt(4 * math.pi * roughness**2 / float(np.sum((2 * ls + 1) * ls ** (-2.0 * slope))))
+        coeffs = {(int(l), m): float(rng.normal(0.0, norm * l ** (-slope))) for l in ls for m in range(-l, l + 1)}
         return cls(coeffs)
 
     def factor(self, u: np.ndarray) -> np.ndarray:
@@ -120,7 +121,7 @@ class GrainShape:
         f = np.maximum(MIN_RADIAL_FACTOR, 1.0 + self._delta_grid())
         w = np.repeat(np.sin((np.arange(nt) + 0.5) / nt * math.pi), nphi)  # solid-angle weights
         r_eq = 0.5 * diameter_vox
-        r0 = r_eq / float(np.sum(w * f ** 3) / np.sum(w)) ** (1 / 3)
+        r0 = r_eq / float(np.sum(w * f**3) / np.sum(w)) ** (1 / 3)
         half = int(math.ceil(r0 * f.max() * 1.05)) + 1
         off = np.zeros(3) if offset is None else np.asarray(offset, float)
         ax = np.arange(-half, half + 1, dtype=float)
@@ -166,8 +167,9 @@ class SyntheticStack:
         return self.diameters_um[~self.cut]
 
 
-def sample_lognormal_diameters(rng: np.random.Generator, n: int, d50_um: float, sigma_ln: float,
-                               d_min_um: float, d_max_um: float) -> np.ndarray:
+def sample_lognormal_diameters(
+    rng: np.random.Generator, n: int, d50_um: float, sigma_ln: float, d_min_um: float, d_max_um: float
+) -> np.ndarray:
     """Draw ``n`` diameters (um) from a log-normal (median ``d50_um``, log-std ``sigma_ln``) truncated
     to ``[d_min_um, d_max_um]`` (by rejection)."""
     if not (0 < d_min_um <= d50_um <= d_max_um):
@@ -257,10 +259,10 @@ def synthetic_stack(
         raise ValueError(f"largest grain ({dmax_vox:.1f} vox) does not fit the cylinder (radius {rc:.1f} vox)")
     pad = int(math.ceil(0.5 * dmax_vox * (1 + 4 * roughness))) + 2
     dom = np.zeros((nz + 2 * pad, ny, nx), dtype=np.int32)
-    top = np.full((ny, nx), -10 ** 6, dtype=np.int64)
+    top = np.full((ny, nx), -(10**6), dtype=np.int64)
     cy, cx = 0.5 * (ny - 1), 0.5 * (nx - 1)
     yy, xx = np.mgrid[0:ny, 0:nx]
-    in_cyl = (yy - cy) ** 2 + (xx - cx) ** 2 <= rc ** 2
+    in_cyl = (yy - cy) ** 2 + (xx - cx) ** 2 <= rc**2
     in_core = (yy - cy) ** 2 + (xx - cx) ** 2 <= max(rc - 0.5 * d50_um / voxel_size_um, 1.0) ** 2
     diameters, total_vox = [], []
     failures = 0
@@ -286,9 +288,9 @@ def synthetic_stack(
             x0 = int(round(cx + rr * math.cos(ang) - 0.5 * (bx - 1)))
             if y0 < 0 or x0 < 0 or y0 + by > ny or x0 + bx > nx:
                 continue
-            if not np.all(in_cyl[y0:y0 + by, x0:x0 + bx][cols]):
+            if not np.all(in_cyl[y0 : y0 + by, x0 : x0 + bx][cols]):
                 continue
-            t = top[y0:y0 + by, x0:x0 + bx]
+            t = top[y0 : y0 + by, x0 : x0 + bx]
             z0 = int(max(0, np.max((t + 1 + gap_vox - low)[cols])))
             if z0 + bz <= dom.shape[0] and (best is None or z0 < best[0]):
                 best = (z0, y0, x0)
@@ -296,10 +298,10 @@ def synthetic_stack(
             failures += 1
             continue
         z0, y0, x0 = best
-        t = top[y0:y0 + by, x0:x0 + bx]
+        t = top[y0 : y0 + by, x0 : x0 + bx]
         failures = 0
         label += 1
-        region = dom[z0:z0 + bz, y0:y0 + by, x0:x0 + bx]
+        region = dom[z0 : z0 + bz, y0 : y0 + by, x0 : x0 + bx]
         assert not np.any(region[m]), "deposition produced an overlap"
         region[m] = label
         t[cols] = np.maximum(t[cols], (z0 + high)[cols])
@@ -307,7 +309,7 @@ def synthetic_stack(
         total_vox.append(int(m.sum()))
     if label == 0:
         raise ValueError("no grain could be placed: enlarge the stack or reduce the grain size")
-    lab = dom[pad:pad + nz]
+    lab = dom[pad : pad + nz]
     counts = np.bincount(lab.ravel(), minlength=label + 1)
     present = np.flatnonzero(counts[1:] > 0) + 1
     remap = np.zeros(label + 1, dtype=np.int32)
@@ -320,7 +322,7 @@ def synthetic_stack(
     img = np.full((nz, ny, nx), PORE_LEVEL, dtype=np.float32)
     if wall_vox > 0:
         r2 = (yy - cy) ** 2 + (xx - cx) ** 2
-        ring = (r2 > rc ** 2) & (r2 <= (rc + wall_vox) ** 2)
+        ring = (r2 > rc**2) & (r2 <= (rc + wall_vox) ** 2)
         img[:, ring] = wall_level
     img[lab > 0] = MATERIAL_LEVEL
     if blur_sigma_vox > 0:
@@ -329,5 +331,12 @@ def synthetic_stack(
         img += rng.normal(0.0, noise_std, img.shape).astype(np.float32)
     image = np.clip(np.round(img * 255), 0, 255).astype(np.uint8)
     phi = float(np.count_nonzero(lab) / (in_cyl.sum() * nz))
-    return SyntheticStack(image=image, labels=lab, diameters_um=d_true, cut=cut,
-                          voxel_size_um=float(voxel_size_um), cylinder_radius_vox=rc, packing_fraction=phi)
+    return SyntheticStack(
+        image=image,
+        labels=lab,
+        diameters_um=d_true,
+        cut=cut,
+        voxel_size_um=float(voxel_size_um),
+        cylinder_radius_vox=rc,
+        packing_fraction=phi,
+    )

@@ -4,6 +4,7 @@ Benchmarks and studies in ``scripts/`` record :func:`machine_info` beside every 
 their results in a JSON document ``{"protocol": ..., "records": [...]}`` written atomically after each
 case (:func:`save_results`), so an interrupted run loses at most the case it was running.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -38,8 +39,12 @@ def machine_info() -> dict:
     except OSError:
         load = None
     try:
-        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, timeout=10).stdout.strip() or None
+        commit = (
+            subprocess.run(
+                ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10
+            ).stdout.strip()
+            or None
+        )
     except (OSError, subprocess.SubprocessError):
         commit = None
     return {
@@ -64,8 +69,10 @@ def load_results(path: Path, proto: dict, fresh: bool) -> dict:
         return {"protocol": proto, "records": []}
     doc = json.loads(path.read_text())
     if doc.get("protocol") != proto:
-        raise SystemExit(f"{path} holds records of another protocol:\n  {doc.get('protocol')}\nvs now\n  {proto}\n"
-                         "use --fresh to overwrite or --out for another file")
+        raise SystemExit(
+            f"{path} holds records of another protocol:\n  {doc.get('protocol')}\nvs now\n  {proto}\n"
+            "use --fresh to overwrite or --out for another file"
+        )
     return doc
 
 

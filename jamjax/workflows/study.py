@@ -26,6 +26,7 @@ realizations for regular grains and 10 for irregular ones, rate 1e-6, KE stop 1e
 CPU); ``quick`` is regular rough grains at d_sp = 0.2, mu in {0, 0.2}, 12 grains, 2 realizations, rate
 1e-4 and KE/mass 1e-16 (a few minutes on 2 cores).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -42,9 +43,25 @@ import numpy as np
 from jamjax._io import TEMP_GLOB, jsonable, write_atomic
 
 __all__ = [
-    "GRAIN_TYPES", "PRESETS", "Case", "Protocol", "CaseOutcome", "StudySpec", "preset", "table2_cases",
-    "run_study", "read_records", "results_frame", "default_case_fn", "plot_study",
-    "write_xyz", "packing_spheres", "build_case_library", "case_morphology", "run_and_plot", "TABLE2",
+    "GRAIN_TYPES",
+    "PRESETS",
+    "Case",
+    "Protocol",
+    "CaseOutcome",
+    "StudySpec",
+    "preset",
+    "table2_cases",
+    "run_study",
+    "read_records",
+    "results_frame",
+    "default_case_fn",
+    "plot_study",
+    "write_xyz",
+    "packing_spheres",
+    "build_case_library",
+    "case_morphology",
+    "run_and_plot",
+    "TABLE2",
 ]
 
 #: Grain types of Table 2 (dataset ``grain_type`` labels).
@@ -80,10 +97,14 @@ class Case:
     def __post_init__(self) -> None:
         _check(self.grain_type in GRAIN_TYPES, f"grain_type must be one of {GRAIN_TYPES}, got {self.grain_type!r}")
         _check(isinstance(self.d_sp, (int, float)) and 0 < self.d_sp < 1, f"d_sp must lie in (0, 1), got {self.d_sp!r}")
-        _check(isinstance(self.mu, (int, float)) and math.isfinite(self.mu) and self.mu >= 0,
-               f"mu must be a finite number >= 0, got {self.mu!r}")
-        _check(isinstance(self.realizations, (int, np.integer)) and self.realizations >= 1,
-               f"realizations must be an integer >= 1, got {self.realizations!r}")
+        _check(
+            isinstance(self.mu, (int, float)) and math.isfinite(self.mu) and self.mu >= 0,
+            f"mu must be a finite number >= 0, got {self.mu!r}",
+        )
+        _check(
+            isinstance(self.realizations, (int, np.integer)) and self.realizations >= 1,
+            f"realizations must be an integer >= 1, got {self.realizations!r}",
+        )
         object.__setattr__(self, "d_sp", float(self.d_sp))
         object.__setattr__(self, "mu", float(self.mu))
         object.__setattr__(self, "realizations", int(self.realizations))
@@ -113,14 +134,18 @@ class Protocol:
     px_per_grain: float = 900.0  #: morphology resolution (paper: ~900 px per grain diameter)
 
     def __post_init__(self) -> None:
-        _check(isinstance(self.n_grains, (int, np.integer)) and self.n_grains >= 2,
-               f"n_grains must be an integer >= 2, got {self.n_grains!r}")
+        _check(
+            isinstance(self.n_grains, (int, np.integer)) and self.n_grains >= 2,
+            f"n_grains must be an integer >= 2, got {self.n_grains!r}",
+        )
         _check(self.rate > 0 and math.isfinite(self.rate), f"rate must be > 0, got {self.rate!r}")
         _check(0 < self.phi_init < 0.6, f"phi_init must lie in (0, 0.6), got {self.phi_init!r}")
         _check(self.ke_per_mass is None or self.ke_per_mass > 0, f"ke_per_mass must be > 0, got {self.ke_per_mass!r}")
         _check(self.p_target > 0, f"p_target must be > 0, got {self.p_target!r}")
-        _check(isinstance(self.max_steps, (int, np.integer)) and self.max_steps >= 1,
-               f"max_steps must be an integer >= 1, got {self.max_steps!r}")
+        _check(
+            isinstance(self.max_steps, (int, np.integer)) and self.max_steps >= 1,
+            f"max_steps must be an integer >= 1, got {self.max_steps!r}",
+        )
         _check(self.dtype in ("float64", "float32"), f"dtype must be float64 or float32, got {self.dtype!r}")
         _check(self.px_per_grain > 0, f"px_per_grain must be > 0, got {self.px_per_grain!r}")
 
@@ -143,27 +168,42 @@ class StudySpec:
         _check(not dup, f"duplicate cases {dup}")
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "protocol": self.protocol.to_dict(),
-                "cases": [dataclasses.asdict(c) for c in self.cases]}
+        return {
+            "name": self.name,
+            "protocol": self.protocol.to_dict(),
+            "cases": [dataclasses.asdict(c) for c in self.cases],
+        }
 
 
-def table2_cases(grain_types: Sequence[str] = GRAIN_TYPES, realizations: Mapping[str, int] | int | None = None
-                 ) -> list[Case]:
+def table2_cases(
+    grain_types: Sequence[str] = GRAIN_TYPES, realizations: Mapping[str, int] | int | None = None
+) -> list[Case]:
     """Every cell of Table 2 for ``grain_types`` (27 cases for all three)."""
     out = []
     for gt in grain_types:
         _check(gt in TABLE2, f"unknown grain type {gt!r}; choose from {GRAIN_TYPES}")
-        R = (PAPER_REALIZATIONS[gt] if realizations is None else
-             realizations if isinstance(realizations, int) else realizations[gt])
+        R = (
+            PAPER_REALIZATIONS[gt]
+            if realizations is None
+            else realizations
+            if isinstance(realizations, int)
+            else realizations[gt]
+        )
         for d, full in sorted(TABLE2[gt].items()):
-            for mu in (TABLE2_MUS if full else (0.0,)):
+            for mu in TABLE2_MUS if full else (0.0,):
                 out.append(Case(gt, d, mu, R))
     return out
 
 
-def preset(name: str, *, grain_types: Sequence[str] | None = None, d_sps: Sequence[float] | None = None,
-           mus: Sequence[float] | None = None, realizations: int | None = None, **protocol_overrides: Any
-           ) -> StudySpec:
+def preset(
+    name: str,
+    *,
+    grain_types: Sequence[str] | None = None,
+    d_sps: Sequence[float] | None = None,
+    mus: Sequence[float] | None = None,
+    realizations: int | None = None,
+    **protocol_overrides: Any,
+) -> StudySpec:
     """A named study. ``paper``: Table 2 in full, paper protocol. ``quick``: regular rough, d_sp 0.2,
     mu {0, 0.2}, 12 grains, R = 2, rate 1e-4, KE/mass 1e-16, phi_init 0.1.
 
@@ -181,11 +221,16 @@ def preset(name: str, *, grain_types: Sequence[str] | None = None, d_sps: Sequen
         if realizations is not None:
             cases = [dataclasses.replace(c, realizations=int(realizations)) for c in cases]
     elif name == "quick":
-        protocol = Protocol(n_grains=12, rate=1e-4, phi_init=0.1, ke_per_mass=1e-16, max_steps=1_000_000,
-                            px_per_grain=900.0)
+        protocol = Protocol(
+            n_grains=12, rate=1e-4, phi_init=0.1, ke_per_mass=1e-16, max_steps=1_000_000, px_per_grain=900.0
+        )
         R = 2 if realizations is None else int(realizations)
-        cases = [Case(gt, d, m, R) for gt in (grain_types or ("regular_rough",))
-                 for d in (d_sps or (0.2,)) for m in (mus or (0.0, 0.2))]
+        cases = [
+            Case(gt, d, m, R)
+            for gt in (grain_types or ("regular_rough",))
+            for d in (d_sps or (0.2,))
+            for m in (mus or (0.0, 0.2))
+        ]
     else:
         raise ValueError(f"unknown preset {name!r}; choose from {PRESETS}")
     _check(len(cases) > 0, f"the filters leave no case of preset {name!r}")
@@ -233,10 +278,18 @@ def _dataset_row(rec: Mapping) -> dict | None:
     if rec.get("status") != "ok":
         return None
     m = rec["morphology"]
-    return {"source": SOURCE, "grain_type": rec["grain_type"], "d_sp": rec["d_sp"],
-            "sphericity": m["sphericity"], "roundness": m["roundness"], "roughness": m["roughness"],
-            "mu": rec["mu"], "phi_j": rec["phi_j"], "phi_j_std": rec["phi_j_std"],
-            "n_realizations": rec["n_jammed"]}
+    return {
+        "source": SOURCE,
+        "grain_type": rec["grain_type"],
+        "d_sp": rec["d_sp"],
+        "sphericity": m["sphericity"],
+        "roundness": m["roundness"],
+        "roughness": m["roughness"],
+        "mu": rec["mu"],
+        "phi_j": rec["phi_j"],
+        "phi_j_std": rec["phi_j_std"],
+        "n_realizations": rec["n_jammed"],
+    }
 
 
 def results_frame(records: Mapping[str, Mapping] | Iterable[Mapping]):
@@ -274,11 +327,15 @@ class CaseOutcome:
     def __post_init__(self) -> None:
         self.phi_J = [float(x) for x in np.atleast_1d(self.phi_J)]
         self.converged = [bool(x) for x in np.atleast_1d(self.converged)]
-        _check(len(self.phi_J) == len(self.converged) and self.phi_J,
-               f"phi_J ({len(self.phi_J)}) and converged ({len(self.converged)}) must have one entry per realization")
+        _check(
+            len(self.phi_J) == len(self.converged) and self.phi_J,
+            f"phi_J ({len(self.phi_J)}) and converged ({len(self.converged)}) must have one entry per realization",
+        )
         for k in ("sphericity", "roundness", "roughness"):
-            _check(k in self.morphology and math.isfinite(float(self.morphology[k])),
-                   f"morphology needs a finite {k!r}, got {self.morphology.get(k)!r}")
+            _check(
+                k in self.morphology and math.isfinite(float(self.morphology[k])),
+                f"morphology needs a finite {k!r}, got {self.morphology.get(k)!r}",
+            )
 
 
 CaseFn = Callable[[Case, Protocol, Path], CaseOutcome]
@@ -288,8 +345,9 @@ def _library_path(folder: Path, case: Case) -> Path:
     return folder / "libraries" / f"{case.library_key}.npz"
 
 
-def build_case_library(case: Case, protocol: Protocol, folder: Path, envelopes: str | os.PathLike | None = None,
-                       progress: bool = False):
+def build_case_library(
+    case: Case, protocol: Protocol, folder: Path, envelopes: str | os.PathLike | None = None, progress: bool = False
+):
     """The grain library of ``case`` (cached in ``folder/libraries``): one regular grain (rough or
     smooth sphere envelope), or every CT envelope of ``envelopes`` carved at ``d_sp`` (irregular)."""
     from jamjax.grains import GrainLibrary, build_library
@@ -299,8 +357,10 @@ def build_case_library(case: Case, protocol: Protocol, folder: Path, envelopes: 
         return GrainLibrary.load(path)
     if case.grain_type == "irregular":
         if envelopes is None:
-            raise ValueError("irregular grains need CT envelopes: pass envelopes= (the envelopes_selected.npz "
-                             "written by `jamjax ct library`)")
+            raise ValueError(
+                "irregular grains need CT envelopes: pass envelopes= (the envelopes_selected.npz "
+                "written by `jamjax ct library`)"
+            )
         from jamjax.physical.ct import bpm_library, load_envelopes
 
         lib = bpm_library(load_envelopes(envelopes), case.d_sp, seed=protocol.seed, progress=progress)
@@ -319,9 +379,15 @@ def case_morphology(case: Case, protocol: Protocol, folder: Path, library) -> di
     from jamjax.morphology import measure_library
 
     s = measure_library(library, px_per_grain=protocol.px_per_grain).summary()
-    m = {"sphericity": s["mean"]["sphericity"], "roundness": s["mean"]["roundness"],
-         "roughness": s["mean"]["roughness"], "std": s["std"], "n_grains": s["n_grains"],
-         "px_per_dsp": s["px_per_dsp"], "px_per_grain": protocol.px_per_grain}
+    m = {
+        "sphericity": s["mean"]["sphericity"],
+        "roundness": s["mean"]["roundness"],
+        "roughness": s["mean"]["roughness"],
+        "std": s["std"],
+        "n_grains": s["n_grains"],
+        "px_per_dsp": s["px_per_dsp"],
+        "px_per_grain": protocol.px_per_grain,
+    }
     write_atomic(path, json.dumps(jsonable(m), indent=1) + "\n")
     return m
 
@@ -334,14 +400,36 @@ def default_case_fn(envelopes: str | os.PathLike | None = None) -> CaseFn:
 
         lib = build_case_library(case, protocol, folder, envelopes)
         morph = case_morphology(case, protocol, folder, lib)
-        res = jam_library(lib, n_grains=protocol.n_grains, mu=case.mu, realizations=case.realizations,
-                          seed=protocol.seed, rate=protocol.rate, phi_init=protocol.phi_init,
-                          p_target=protocol.p_target, ke_per_mass=protocol.ke_per_mass, dtype=protocol.dtype,
-                          max_steps=protocol.max_steps, progress=False)
+        res = jam_library(
+            lib,
+            n_grains=protocol.n_grains,
+            mu=case.mu,
+            realizations=case.realizations,
+            seed=protocol.seed,
+            rate=protocol.rate,
+            phi_init=protocol.phi_init,
+            p_target=protocol.p_target,
+            ke_per_mass=protocol.ke_per_mass,
+            dtype=protocol.dtype,
+            max_steps=protocol.max_steps,
+            progress=False,
+        )
         d = res.to_dict()
-        details = {k: d.get(k) for k in ("steps", "reason", "contacts_per_particle", "wall_s", "rebuilds",
-                                         "reallocations", "phi_G", "subparticles", "exposed_subparticles",
-                                         "us_per_particle_step")}
+        details = {
+            k: d.get(k)
+            for k in (
+                "steps",
+                "reason",
+                "contacts_per_particle",
+                "wall_s",
+                "rebuilds",
+                "reallocations",
+                "phi_G",
+                "subparticles",
+                "exposed_subparticles",
+                "us_per_particle_step",
+            )
+        }
         return CaseOutcome(res.phi_J, res.converged, morph, details)
 
     return fn
@@ -350,12 +438,20 @@ def default_case_fn(envelopes: str | os.PathLike | None = None) -> CaseFn:
 def _record(case: Case, out: CaseOutcome, wall: float) -> dict:
     phis = np.asarray(out.phi_J)[np.asarray(out.converged)]
     ok = phis.size > 0 and np.all((phis > 0) & (phis < 1))
-    rec = {"key": case.key, **dataclasses.asdict(case), "status": "ok" if ok else "not_jammed",
-           "phi_J": out.phi_J, "converged": out.converged, "n_jammed": int(phis.size),
-           "phi_j": float(phis.mean()) if ok else None,
-           "phi_j_std": (float(phis.std(ddof=1)) if phis.size > 1 else None) if ok else None,
-           "morphology": out.morphology, "details": out.details, "wall_s": wall,
-           "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    rec = {
+        "key": case.key,
+        **dataclasses.asdict(case),
+        "status": "ok" if ok else "not_jammed",
+        "phi_J": out.phi_J,
+        "converged": out.converged,
+        "n_jammed": int(phis.size),
+        "phi_j": float(phis.mean()) if ok else None,
+        "phi_j_std": (float(phis.std(ddof=1)) if phis.size > 1 else None) if ok else None,
+        "morphology": out.morphology,
+        "details": out.details,
+        "wall_s": wall,
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
     return jsonable(rec)
 
 
@@ -367,23 +463,35 @@ def _check_manifest(folder: Path, spec: StudySpec) -> None:
     if path.is_file():
         old = json.loads(path.read_text())
         if old.get("protocol") != spec.protocol.to_dict():
-            diff = {k: (old.get("protocol", {}).get(k), v) for k, v in spec.protocol.to_dict().items()
-                    if old.get("protocol", {}).get(k) != v}
-            raise ValueError(f"{folder} holds a study run with another protocol (old, new: {diff}); "
-                             "use another output folder")
+            diff = {
+                k: (old.get("protocol", {}).get(k), v)
+                for k, v in spec.protocol.to_dict().items()
+                if old.get("protocol", {}).get(k) != v
+            }
+            raise ValueError(
+                f"{folder} holds a study run with another protocol (old, new: {diff}); use another output folder"
+            )
         # cases may be added or filtered between runs; keep the union in the manifest
         known = {json.dumps(c, sort_keys=True) for c in old.get("cases", [])}
-        cases = old.get("cases", []) + [dataclasses.asdict(c) for c in spec.cases
-                                         if json.dumps(dataclasses.asdict(c), sort_keys=True) not in known]
+        cases = old.get("cases", []) + [
+            dataclasses.asdict(c) for c in spec.cases if json.dumps(dataclasses.asdict(c), sort_keys=True) not in known
+        ]
         manifest = {**spec.to_dict(), "cases": cases}
     else:
         manifest = spec.to_dict()
     write_atomic(path, json.dumps(manifest, indent=1) + "\n")
 
 
-def run_study(spec: StudySpec, out_dir: str | os.PathLike, case_fn: CaseFn | None = None, *,
-              progress: bool = True, retry_failed: bool = False, max_cases: int | None = None,
-              log: Callable[[str], None] | None = None) -> dict[str, dict]:
+def run_study(
+    spec: StudySpec,
+    out_dir: str | os.PathLike,
+    case_fn: CaseFn | None = None,
+    *,
+    progress: bool = True,
+    retry_failed: bool = False,
+    max_cases: int | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, dict]:
     """Run the cases of ``spec`` not yet recorded in ``out_dir``; return all records (key -> record).
 
     ``case_fn(case, protocol, folder) -> CaseOutcome`` defaults to :func:`default_case_fn` (regular
@@ -398,22 +506,35 @@ def run_study(spec: StudySpec, out_dir: str | os.PathLike, case_fn: CaseFn | Non
     case_fn = case_fn or default_case_fn()
     records = read_records(folder / "cases.jsonl")
     _write_outputs(folder, records)  # results.csv back in step with cases.jsonl after a kill
-    todo = [c for c in spec.cases
-            if c.key not in records or (retry_failed and records[c.key]["status"] != "ok")]
+    todo = [c for c in spec.cases if c.key not in records or (retry_failed and records[c.key]["status"] != "ok")]
     if max_cases is not None:
-        todo = todo[:int(max_cases)]
+        todo = todo[: int(max_cases)]
     say = log or (lambda s: None)
     say(f"{len(spec.cases) - len(todo)} of {len(spec.cases)} cases already done in {folder}; {len(todo)} to run")
     if not todo:
         return records
 
     from rich.console import Console
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                               TimeRemainingColumn)
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
-    bar = Progress(TextColumn("[bold]study {task.fields[name]}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("{task.fields[case]}"), TimeElapsedColumn(), TextColumn("eta"),
-                   TimeRemainingColumn(), console=Console(stderr=True), disable=not progress)
+    bar = Progress(
+        TextColumn("[bold]study {task.fields[name]}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[case]}"),
+        TimeElapsedColumn(),
+        TextColumn("eta"),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+        disable=not progress,
+    )
     with bar:
         task = bar.add_task("study", total=len(todo), name=spec.name, case="")
         for case in todo:
@@ -425,8 +546,14 @@ def run_study(spec: StudySpec, out_dir: str | os.PathLike, case_fn: CaseFn | Non
             records[case.key] = _record(case, out, time.perf_counter() - t0)
             _write_outputs(folder, records)
             r = records[case.key]
-            say(f"{case.key}: " + (f"phi_J = {r['phi_j']:.4f} ({r['n_jammed']}/{case.realizations} jammed, "
-                                   f"{r['wall_s']:.0f} s)" if r["status"] == "ok" else "no realization jammed"))
+            say(
+                f"{case.key}: "
+                + (
+                    f"phi_J = {r['phi_j']:.4f} ({r['n_jammed']}/{case.realizations} jammed, {r['wall_s']:.0f} s)"
+                    if r["status"] == "ok"
+                    else "no realization jammed"
+                )
+            )
             bar.advance(task)
     return records
 
@@ -434,8 +561,11 @@ def run_study(spec: StudySpec, out_dir: str | os.PathLike, case_fn: CaseFn | Non
 # ----------------------------------------------------------------------------------------------
 # plots (Figs. 12, 13, 14, 16 analogues)
 # ----------------------------------------------------------------------------------------------
-_STYLE = {"regular_rough": dict(marker="o", fillstyle="full"), "regular_smooth": dict(marker="o", fillstyle="none"),
-          "irregular": dict(marker="s", fillstyle="none")}
+_STYLE = {
+    "regular_rough": dict(marker="o", fillstyle="full"),
+    "regular_smooth": dict(marker="o", fillstyle="none"),
+    "irregular": dict(marker="s", fillstyle="none"),
+}
 _LABEL = {"regular_rough": "regular (rough)", "regular_smooth": "regular (smooth)", "irregular": "irregular"}
 
 
@@ -453,8 +583,9 @@ def _errorbar(ax, x, y, e, gt, color, label, paper=False):
     ax.errorbar(x, y, yerr=e, label=label, **st, **kw)
 
 
-def plot_study(results: str | os.PathLike, out_dir: str | os.PathLike | None = None, *, paper: bool = True,
-               dpi: int = 120) -> dict[str, str]:
+def plot_study(
+    results: str | os.PathLike, out_dir: str | os.PathLike | None = None, *, paper: bool = True, dpi: int = 120
+) -> dict[str, str]:
     """Figs. 12-14 and 16 analogues from a ``results.csv`` (or a study folder) as PNGs.
 
     ``paper=True`` overlays the paper's own values (Tables 3-5, faded dotted). Returns
@@ -538,8 +669,9 @@ def plot_study(results: str | os.PathLike, out_dir: str | os.PathLike | None = N
                 _errorbar(ax, g["mu"], g["phi_j"], g["phi_j_std"], gt, f"C{i}", f"jamjax {_LABEL[gt]} {d:.3f}")
                 i += 1
         for d, g in ref[ref["grain_type"] == "irregular"].groupby("d_sp"):
-            _errorbar(ax, g["mu"], g["phi_j"], g["phi_j_std"], "irregular", f"C{i}", f"paper irregular {d:.3f}",
-                      paper=True)
+            _errorbar(
+                ax, g["mu"], g["phi_j"], g["phi_j_std"], "irregular", f"C{i}", f"paper irregular {d:.3f}", paper=True
+            )
             i += 1
         ax.axhline(0.591, color="k", lw=1, label="silica sand (lab)")
         ax.set(xlabel=r"$\mu$", ylabel=r"$\phi_J$", title="Fig. 14 analogue")
@@ -560,12 +692,18 @@ def plot_study(results: str | os.PathLike, out_dir: str | os.PathLike | None = N
         for gt, color in (("regular_rough", "C0"), ("regular_smooth", "C1")):
             g = mc[mc["grain_type"] == gt]
             if len(g):
-                ax.plot(g["mu"], g["phi_tilde"], linestyle="none", color=color, label=f"jamjax {_LABEL[gt]}",
-                        **_STYLE[gt])
+                ax.plot(
+                    g["mu"], g["phi_tilde"], linestyle="none", color=color, label=f"jamjax {_LABEL[gt]}", **_STYLE[gt]
+                )
         mu = np.linspace(0, max(0.5, float(mc["mu"].max())), 200)
         for (lab, p), ls in zip((("Yuan", PAPER_EQN12["yuan"]), ("paper fit", PAPER_EQN12["paper_fit"])), ("-", "--")):
-            ax.plot(mu, 1 / (1 + (mu / p["mu_star"]) ** p["alpha"]), "k", ls=ls,
-                    label=fr"{lab}: $\mu^*$={p['mu_star']:g}, $\alpha$={p['alpha']:g}")
+            ax.plot(
+                mu,
+                1 / (1 + (mu / p["mu_star"]) ** p["alpha"]),
+                "k",
+                ls=ls,
+                label=rf"{lab}: $\mu^*$={p['mu_star']:g}, $\alpha$={p['alpha']:g}",
+            )
         ax.set(xlabel=r"$\mu$", ylabel=r"$\tilde\phi_J$ (eqn 12)", title="Fig. 16 analogue")
         ax.legend(fontsize=7)
         written["fig16"] = save(fig, "fig16_master_curve.png")
@@ -575,8 +713,13 @@ def plot_study(results: str | os.PathLike, out_dir: str | os.PathLike | None = N
 # ----------------------------------------------------------------------------------------------
 # visual check: extended XYZ with grain ids (OVITO reads it)
 # ----------------------------------------------------------------------------------------------
-def write_xyz(path: str | os.PathLike, positions: np.ndarray, box: Sequence[float], grain_id: np.ndarray | None = None,
-              radius: float | np.ndarray = 0.5) -> Path:
+def write_xyz(
+    path: str | os.PathLike,
+    positions: np.ndarray,
+    box: Sequence[float],
+    grain_id: np.ndarray | None = None,
+    radius: float | np.ndarray = 0.5,
+) -> Path:
     """Write one frame of spheres as extended XYZ (``Lattice``, ``pos``, ``radius``, ``grain_id``)."""
     pos = np.asarray(positions, float)
     _check(pos.ndim == 2 and pos.shape[1] == 3 and len(pos) > 0, f"positions must be (n, 3), got {pos.shape}")
@@ -607,35 +750,66 @@ def packing_spheres(state, model, realization: int = 0) -> tuple[np.ndarray, np.
     return (s * box)[keep], box, ids[keep]
 
 
-def run_and_plot(preset_name: str = "quick", out_dir: str | os.PathLike | None = None, *,
-                 grain_types: Sequence[str] | None = None, d_sps: Sequence[float] | None = None,
-                 mus: Sequence[float] | None = None, realizations: int | None = None,
-                 envelopes: str | os.PathLike | None = None, retry_failed: bool = False,
-                 max_cases: int | None = None, plot: bool = True, run: bool = True, progress: bool = True,
-                 log: Callable[[str], None] | None = print, **protocol_overrides: Any) -> dict:
+def run_and_plot(
+    preset_name: str = "quick",
+    out_dir: str | os.PathLike | None = None,
+    *,
+    grain_types: Sequence[str] | None = None,
+    d_sps: Sequence[float] | None = None,
+    mus: Sequence[float] | None = None,
+    realizations: int | None = None,
+    envelopes: str | os.PathLike | None = None,
+    retry_failed: bool = False,
+    max_cases: int | None = None,
+    plot: bool = True,
+    run: bool = True,
+    progress: bool = True,
+    log: Callable[[str], None] | None = print,
+    **protocol_overrides: Any,
+) -> dict:
     """What ``jamjax study`` and ``scripts/run_study.py`` do: build the preset, run what is left, plot.
 
     Returns a JSON-ready summary: folder, files, counts, the dataset rows and the figures.
     """
-    spec = preset(preset_name, grain_types=grain_types, d_sps=d_sps, mus=mus, realizations=realizations,
-                  **protocol_overrides)
+    spec = preset(
+        preset_name, grain_types=grain_types, d_sps=d_sps, mus=mus, realizations=realizations, **protocol_overrides
+    )
     if envelopes is None and any(c.grain_type == "irregular" for c in spec.cases) and run:
-        raise ValueError("the study has irregular cases, which need CT envelopes (--envelopes, the "
-                         "envelopes_selected.npz of `jamjax ct library`); or leave them out with --types "
-                         "regular_rough,regular_smooth")
+        raise ValueError(
+            "the study has irregular cases, which need CT envelopes (--envelopes, the "
+            "envelopes_selected.npz of `jamjax ct library`); or leave them out with --types "
+            "regular_rough,regular_smooth"
+        )
     folder = Path(out_dir) if out_dir is not None else Path("out") / f"study_{preset_name}"
     t0 = time.perf_counter()
     if run:
-        records = run_study(spec, folder, default_case_fn(envelopes), progress=progress,
-                            retry_failed=retry_failed, max_cases=max_cases, log=log)
+        records = run_study(
+            spec,
+            folder,
+            default_case_fn(envelopes),
+            progress=progress,
+            retry_failed=retry_failed,
+            max_cases=max_cases,
+            log=log,
+        )
     else:
         records = read_records(folder / "cases.jsonl")
     keys = {c.key for c in spec.cases}
     done = [k for k in keys if k in records]
     df = results_frame(records)
     figs = plot_study(folder / "results.csv") if plot and len(df) else {}
-    return jsonable({"preset": spec.name, "folder": str(folder), "results": str(folder / "results.csv"),
-                    "cases": len(spec.cases), "done": len(done),
-                    "ok": sum(records[k]["status"] == "ok" for k in done), "remaining": len(keys) - len(done),
-                    "wall_s": time.perf_counter() - t0, "protocol": spec.protocol.to_dict(),
-                    "rows": df.astype(object).where(df.notna(), None).to_dict("records"), "figures": figs})
+    return jsonable(
+        {
+            "preset": spec.name,
+            "folder": str(folder),
+            "results": str(folder / "results.csv"),
+            "cases": len(spec.cases),
+            "done": len(done),
+            "ok": sum(records[k]["status"] == "ok" for k in done),
+            "remaining": len(keys) - len(done),
+            "wall_s": time.perf_counter() - t0,
+            "protocol": spec.protocol.to_dict(),
+            "rows": df.astype(object).where(df.notna(), None).to_dict("records"),
+            "figures": figs,
+        }
+    )
