@@ -8,7 +8,8 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test]'
-	$(BIN)/python -m jamjax.native || true  # build the native pair kernel now (needs g++; without it the engine warns and runs pure JAX)
+	@# the native pair kernel (needs g++): built now, or a clear word that the engine will run the pure-JAX law
+	$(BIN)/python -m jamjax.engine.native || echo "make install: WARNING: the native pair kernel was not built (reason above); jamjax will run the pure-JAX law, slower on CPU" >&2
 	touch $(STAMP)
 
 .PHONY: install jam test lint bench
