@@ -19,16 +19,19 @@ from jamjax._lazy import lazy_exports
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "Scene": "jamjax.engine",
+    "System": "jamjax.engine",
+    "Protocol": "jamjax.engine",
     "Engine": "jamjax.engine",
     "JamResult": "jamjax.engine",
     "jam": "jamjax.engine",
-    "jam_library": "jamjax.engine",
+    "jam_sweep": "jamjax.engine",
     "ReducedUnits": "jamjax.engine",
     "Grain": "jamjax.grains",
     "GrainLibrary": "jamjax.grains",
     "build_grain": "jamjax.grains",
     "build_library": "jamjax.grains",
+    "jam_library": "jamjax.grains",
+    "jam_library_sweep": "jamjax.grains",
     "measure_image": "jamjax.morphology",
     "measure_library": "jamjax.morphology",
     "calibrate": "jamjax.calibration",

@@ -1,4 +1,4 @@
-"""Shared test set-up.
+"""Shared test set-up: x64, and jams that several test modules read (each computed once per session).
 
 The tests compare float64 arithmetic directly (jnp arrays built in the tests themselves), so they turn
 on JAX's x64 before any test runs; that jamjax turns it on by itself where it needs it is checked in
@@ -6,5 +6,18 @@ on JAX's x64 before any test runs; that jamjax turns it on by itself where it ne
 """
 
 import jax
+import pytest
 
 jax.config.update("jax_enable_x64", True)
+
+
+@pytest.fixture(scope="session")
+def jammed64():
+    """``(engine, result, state)``: 64 frictional spheres (mu 0.2), two realizations, jammed with FAST."""
+    from scenes import FAST, SEED, SMALL
+
+    from jamjax.engine import Engine
+
+    eng = Engine(SMALL, FAST, chunk=1000)
+    res, st = eng.run(2, seed=SEED)
+    return eng, res, st

@@ -7,18 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jamjax.engine.clumps import (
-    ClumpModel,
-    jam_library,
-    quat_exp,
-    quat_multiply,
-    quat_rotate,
-    random_quaternions,
-    select_grains,
-)
-from jamjax.engine.config import Effects, Scene
+from jamjax.engine import Effects, Engine, Protocol, System
+from jamjax.engine.clumps import ClumpModel, quat_exp, quat_multiply, quat_rotate, random_quaternions
+from jamjax.grains import jam_library, select_grains
 from jamjax.engine.contact import hertz_energy, pair_geometry
-from jamjax.engine.engine import Engine
 from jamjax.grains import GrainLibrary, build_grain, lattice_packing
 
 
@@ -51,9 +43,9 @@ def test_quaternion_helpers():
 
 def two_grain_setup(grains, mu=0.0, gamma_n=0.0, L=40.0, gap=-0.05, q=None, spin=None, v=None):
     """Grains 0 and 1 along x, almost touching (gap in subparticle diameters between bounding spheres)."""
-    sc = Scene(n=2, mu=mu, gamma_n=gamma_n, dt_frac=0.01)
-    model = ClumpModel(sc, jnp.float64, [[grains[0], grains[1]]])
-    eng = Engine(sc, model=model, effects=Effects(friction=mu > 0, rotation=True, damping=gamma_n > 0))
+    sc = System(n=2, mu=mu, gamma_n=gamma_n)
+    model = ClumpModel(sc, [[grains[0], grains[1]]])
+    eng = Engine(sc, Protocol(dt_frac=0.01), model=model, effects=Effects(mu > 0, True, gamma_n > 0))
     q = random_quaternions(2, np.random.default_rng(3)) if q is None else q
     # find the separation along x at which the rotated grains first touch, then shift by gap
     r0 = np.asarray(quat_rotate(jnp.asarray(q[0])[None], jnp.asarray(grains[0].offsets)))
@@ -81,9 +73,10 @@ def _replace(dof, **kw):
 
 def forces_of(eng, model, dof, box, hist=None):
     s_c = model.contact_positions(dof, box)
-    nbrs, h = eng.allocate(s_c[None], box[None], dof_batch=jax.tree_util.tree_map(lambda x: x[None], dof))
+    vol = [model.solid_volume(0)]
+    nbrs, h = eng.allocate(s_c[None], box[None], vol, dof_batch=jax.tree_util.tree_map(lambda x: x[None], dof))
     hist = h[0] if h is not None else None
-    fn = jax.jit(lambda d, b, i, h: model.forces(eng, d, b, i, h, jnp.inf))
+    fn = jax.jit(lambda d, b, i, h: eng.forces(d, b, i, h, drag=False))
     (F, T), hist, virial, contacts = fn(dof, box, nbrs.idx[0], hist)
     return F, T, virial, int(contacts), nbrs
 
@@ -131,13 +124,14 @@ def test_two_grain_collision_conserves_momentum_and_energy(grains):
         a, b = x[: model.P][np.asarray(dof.active[: model.P])], x[model.P :][np.asarray(dof.active[model.P :])]
         dr = (a[:, None] - b[None]).reshape(-1, 3)
         dr = jnp.asarray(dr - np.round(dr / np.asarray(box)) * np.asarray(box))
-        e = jnp.sum(hertz_energy(pair_geometry(dr, 0.5, 0.5), eng.law))
+        e = jnp.sum(hertz_energy(pair_geometry(dr, 0.5, 0.5), eng.system.contact_params()))
         return float(ke) + float(e)
 
     dt = eng.dt
     nbrs, _ = eng.allocate(
         model.contact_positions(dof, box)[None],
         box[None],
+        [model.solid_volume(0)],
         capacity_multiplier=50.0,
         dof_batch=jax.tree_util.tree_map(lambda x: x[None], dof),
     )
@@ -149,14 +143,14 @@ def test_two_grain_collision_conserves_momentum_and_energy(grains):
         nbrs = nbrs.update(model.contact_positions(dof, box), box=box)
 
         def one(_, d):
-            f, *_ = model.forces(eng, d, box, nbrs.idx, None, jnp.inf)
+            f, *_ = eng.forces(d, box, nbrs.idx, None, drag=False)
             d = model.kick(d, f, 0.5 * dt)
             d = model.drift(d, dt, box)
-            f, *_ = model.forces(eng, d, box, nbrs.idx, None, jnp.inf)
+            f, *_ = eng.forces(d, box, nbrs.idx, None, drag=False)
             return model.kick(d, f, 0.5 * dt)
 
         dof = jax.lax.fori_loop(0, 20, one, dof)
-        contacts = model.forces(eng, dof, box, nbrs.idx, None, jnp.inf)[3]
+        contacts = eng.forces(dof, box, nbrs.idx, None, drag=False)[3]
         return dof, nbrs, contacts
 
     e0, p0 = energy(dof), (m[:, None] * np.asarray(dof.v)).sum(0)
@@ -180,12 +174,8 @@ def compressed(grains):
         n_grains=8,
         mu=0.2,
         realizations=2,
-        rate=5e-4,
-        phi_init=0.12,
-        ke_per_mass=1e-14,
-        max_steps=2500,
+        protocol=Protocol(rate=5e-4, phi_init=0.12, ke_per_mass=1e-14, max_steps=2500, gain=3e-4),
         return_state=True,
-        gain=3e-4,
     )
     return lib, res, st, eng
 
@@ -193,8 +183,8 @@ def compressed(grains):
 def test_exposed_only_forces_equal_all_subparticles(compressed):
     lib, res, st, eng = compressed
     assert min(int(c) for c in np.asarray(st.contacts)) > 8  # a dense, contact-rich state
-    model_all = ClumpModel(eng.scene, jnp.float64, eng.model.selection, exposed_only=False)
-    eng_all = Engine(eng.scene, model=model_all, effects=eng.effects)
+    model_all = ClumpModel(eng.system, eng.model.selection, exposed_only=False)
+    eng_all = Engine(eng.system, eng.protocol, model=model_all, effects=eng.effects)
     for b in range(2):
         dof = jax.tree_util.tree_map(lambda x, b=b: x[b], st.dof)
         F, T, vir, nt, _ = forces_of(eng, eng.model, dof, st.box[b])
@@ -232,7 +222,7 @@ def test_selection_rules(grains):
 
 def test_dense_insertion_is_a_clear_error(grains):
     with pytest.raises(ValueError, match="too dense"):
-        jam_library(GrainLibrary(grains), n_grains=8, phi_init=0.3, realizations=1, max_steps=10)
+        jam_library(GrainLibrary(grains), n_grains=8, protocol=Protocol(phi_init=0.3, max_steps=10), realizations=1)
 
 
 def test_cli_jam_library(tmp_path, grains):

@@ -6,10 +6,17 @@ import numpy as np
 import pytest
 from jax_md import space
 
-from jamjax.engine.contact import ContactLaw, hertz_energy, normal_force, pair_geometry, remap_history, tangential_force
-from jamjax.engine.engine import contact_forces
+from jamjax.engine.contact import (
+    ContactParams,
+    hertz_energy,
+    normal_force,
+    pair_geometry,
+    remap_history,
+    tangential_force,
+)
+from jamjax.engine.pairs import contact_forces
 
-LAW = ContactLaw.from_material(E=1.0, nu=0.3, gamma_n=0.0, mu=0.5)
+LAW = ContactParams.from_material(E=1.0, nu=0.3, gamma_n=0.0, mu=0.5)
 DISP, _ = space.periodic_general(jnp.ones(3), fractional_coordinates=True)
 BOX = jnp.full(3, 8.0)  # power of two: fractional positions below are exact
 IDX = jnp.array([[0], [1]])
@@ -27,7 +34,7 @@ def test_stiffness_from_E_nu():
     G = 1.0 / 2.6
     assert LAW.kn == pytest.approx(4 * G / (3 * 0.7))
     assert LAW.kt == pytest.approx(4 * G / 1.7)
-    law = ContactLaw.from_material(gamma_n=0.2)
+    law = ContactParams.from_material(gamma_n=0.2)
     assert law.gamma_t == pytest.approx(0.1)
 
 
@@ -56,7 +63,7 @@ def test_force_is_minus_energy_gradient():
 
 
 def test_normal_damping_opposes_approach():
-    law = ContactLaw.from_material(gamma_n=0.5)
+    law = ContactParams.from_material(gamma_n=0.5)
     v = [[0.0, 0, 0], [-0.01, 0, 0]]  # sphere 1 approaching from +x
     f_damped, *_ = two_spheres([0.99, 0, 0], v=v, law=law, friction=False)
     f_static, *_ = two_spheres([0.99, 0, 0], law=law, friction=False)
@@ -65,7 +72,7 @@ def test_normal_damping_opposes_approach():
 
 def test_sliding_contact_saturates_at_mu_fn():
     """Constant tangential sliding: the spring grows linearly, then is capped at mu F_n exactly."""
-    law = ContactLaw.from_material(mu=0.3)
+    law = ContactParams.from_material(mu=0.3)
     delta = 1e-3
     geom = pair_geometry(jnp.array([1.0 - delta, 0.0, 0.0]), 0.5, 0.5)
     fn = normal_force(geom, 0.0, 0.5, law)
@@ -89,7 +96,7 @@ def test_sliding_contact_saturates_at_mu_fn():
 
 def test_friction_torques_and_contact_point_velocity():
     """Rolling with w x R matching v: no slip at the contact, hence no tangential force."""
-    law = ContactLaw.from_material(mu=1.0)
+    law = ContactParams.from_material(mu=1.0)
     # sphere 1 at +x of sphere 0; sphere 0 spins about z: contact-point velocity R w x n
     w = [[0.0, 0.0, 0.01], [0.0, 0.0, 0.0]]
     f, tq, hist, *_ = two_spheres([0.99, 0, 0], w=w, law=law, dt=1.0)
@@ -107,7 +114,7 @@ def test_friction_torques_and_contact_point_velocity():
 
 def test_energy_conserved_without_damping_and_friction():
     """Head-on elastic collision, velocity Verlet: kinetic + Hertz energy conserved."""
-    law = ContactLaw.from_material(gamma_n=0.0, mu=0.0)
+    law = ContactParams.from_material(gamma_n=0.0, mu=0.0)
     r = jnp.array([0.5, 0.5])
     m = jnp.ones(2)
 
@@ -170,7 +177,7 @@ def test_coincident_centres_finite():
 @pytest.mark.parametrize("mu", [0.0, 10.0])
 @pytest.mark.parametrize("delta", [0.9, 0.5, 1e-12])
 def test_huge_overlaps_and_extreme_friction_finite(mu, delta):
-    law = ContactLaw.from_material(mu=mu, gamma_n=1.0)
+    law = ContactParams.from_material(mu=mu, gamma_n=1.0)
     f, tq, hist, *_ = two_spheres([1 - delta, 0.0, 0], v=[[0, 1.0, 0], [0, -1, 0]], w=[[0, 0, 5.0], [1, 0, 0]], law=law)
     for a in (f, tq, hist):
         assert bool(jnp.all(jnp.isfinite(a)))
@@ -179,7 +186,7 @@ def test_huge_overlaps_and_extreme_friction_finite(mu, delta):
 
 
 def test_very_stiff_contact_finite():
-    law = ContactLaw.from_material(E=1e7, mu=0.5, gamma_n=1e3)
+    law = ContactParams.from_material(E=1e7, mu=0.5, gamma_n=1e3)
     f, tq, hist, *_ = two_spheres([0.999, 0, 0], v=[[0.1, 0.1, 0], [0, 0, 0]], law=law)
     assert bool(jnp.all(jnp.isfinite(f))) and bool(jnp.all(jnp.isfinite(tq)))
 
@@ -206,13 +213,13 @@ def test_padding_slots_do_nothing():
 
 def test_bad_law_input():
     with pytest.raises(ValueError):
-        ContactLaw.from_material(E=0.0)
+        ContactParams.from_material(E=0.0)
     with pytest.raises(ValueError):
-        ContactLaw.from_material(nu=0.5)
+        ContactParams.from_material(nu=0.5)
     with pytest.raises(ValueError):
-        ContactLaw.from_material(mu=-0.1)
+        ContactParams.from_material(mu=-0.1)
     with pytest.raises(ValueError):
-        ContactLaw.from_material(gamma_n=float("nan"))
+        ContactParams.from_material(gamma_n=float("nan"))
 
 
 def test_remap_history_is_exact_and_forgets_new_pairs():
@@ -242,13 +249,14 @@ def test_scene_time_step_resolves_a_ten_times_mean_force_contact(dt_frac):
     """At the scene's dt (dt_frac of the Hertz contact time at p*), a head-on collision reaching ten
     times the mean contact force p* d^2 still conserves energy and rebounds elastically: dt_frac
     0.05 (the default protocol's) is stable with margin on stiffer contacts."""
-    from jamjax.engine.config import Scene
+    from jamjax.engine import Engine, Protocol, System
 
-    sc = Scene(n=2, gamma_n=0.0, dt_frac=dt_frac)
-    law = ContactLaw.from_material(E=1.0, nu=sc.nu, gamma_n=0.0, mu=0.0)
+    sy, pr = System(n=2, gamma_n=0.0, mu=0.0), Protocol(dt_frac=dt_frac)
+    eng = Engine(sy, pr, kernel="jax")  # the engine's own time step and contact time
+    law = sy.contact_params()
     r = jnp.array([0.5, 0.5])
     m = jnp.ones(2)
-    f_max = 10.0 * sc.p_target
+    f_max = 10.0 * pr.p_target
     delta = (f_max / (law.kn * np.sqrt(0.25))) ** (2.0 / 3.0)  # Hertz F = kn sqrt(R_eff) delta^1.5
     u_max = float(hertz_energy(pair_geometry(jnp.array([1.0 - delta, 0.0, 0.0]), 0.5, 0.5), law))
     v0 = np.sqrt(2.0 * u_max / 0.5) / 2.0  # each sphere; m_eff = 1/2
@@ -264,14 +272,14 @@ def test_scene_time_step_resolves_a_ten_times_mean_force_contact(dt_frac):
     v = jnp.array([[v0, 0.0, 0.0], [-v0, 0.0, 0.0]])
     e0 = float(energy(x, v))
     f = force(x, v)
-    step = jax.jit(lambda x, v, f: _verlet(x, v, f, sc.dt, force))
+    step = jax.jit(lambda x, v, f: _verlet(x, v, f, eng.dt, force))
     es, fmax = [], 0.0
-    for _ in range(int(3 * sc.contact_time / sc.dt)):
+    for _ in range(int(3 * eng.contact_time / eng.dt)):
         x, v, f = step(x, v, f)
         es.append(float(energy(x, v)))
         fmax = max(fmax, float(jnp.abs(f[0, 0])))
     assert float(v[0, 0]) < 0 < float(v[1, 0])  # they bounced
     assert fmax == pytest.approx(f_max, rel=0.05)  # the collision did reach ~10x the mean force
-    # measured 2026-12-13: 7e-4 at dt_frac 0.02, 4.4e-3 at 0.05 (Verlet error ~ dt^2)
+    # the Verlet energy error grows as dt^2: a looser bound at the larger step
     assert np.max(np.abs(np.array(es) - e0)) / e0 < (1e-2 if dt_frac > 0.03 else 2e-3)
     assert float(v[1, 0]) == pytest.approx(v0, rel=1e-3)

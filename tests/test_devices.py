@@ -11,12 +11,13 @@ import jax
 import numpy as np
 import pytest
 
-from jamjax.engine.config import Scene
+from jamjax.engine import Engine, Protocol, System
 from jamjax.engine.devices import BatchPlacement, devices_for_batch, forced_host_env
-from jamjax.engine.engine import Engine
 
 ROOT = Path(__file__).resolve().parents[1]
-SMALL = dict(n=48, mu=0.2, phi_init=0.3, rate=2e-4, ke_per_mass=1e-14, max_steps=1000, seed=3)
+SMALL = dict(n=48, mu=0.2)
+PROTO = dict(phi_init=0.3, rate=2e-4, ke_per_mass=1e-14, max_steps=1000)
+SEED = 3
 
 
 @pytest.mark.parametrize(
@@ -50,8 +51,8 @@ def test_forced_host_env_replaces_only_its_flag():
 
 def test_one_device_places_nothing():
     """Auto on a one-device process, and an explicit count of 1: the state is left as JAX made it."""
-    eng = Engine(Scene(**SMALL))
-    assert eng.placement.mesh(2) is None and Engine(Scene(**SMALL), devices=1).placement.mesh(2) is None
+    eng = Engine(System(**SMALL), Protocol(**PROTO))
+    assert eng.placement.mesh(2) is None and Engine(System(**SMALL), devices=1).placement.mesh(2) is None
     tree = {"a": np.zeros((2, 3)), "s": np.zeros(())}
     assert eng.placement.put(tree, 2) is tree
 
@@ -61,18 +62,18 @@ CHILD = textwrap.dedent("""
     import json, sys
     import jax
     import numpy as np
-    from jamjax.engine.engine import Engine
+    from jamjax.engine import Engine, Protocol, System
     from jamjax.engine.devices import BatchPlacement, shard_rows, spread
-    from jamjax.engine.config import Scene
 
-    sc = Scene(**json.loads(sys.argv[1]))
+    arg = json.loads(sys.argv[1])
+    sc, pr, seed = System(**arg["system"]), Protocol(**arg["protocol"]), arg["seed"]
     out = {"device_count": jax.device_count(), "platform": jax.devices()[0].platform}
     # reference: everything on one device
-    ref, st1 = Engine(sc, chunk=500, devices=1).run(2)
+    ref, st1 = Engine(sc, pr, chunk=500, devices=1).run(2, seed=seed)
     # auto over 2 devices, with a list sized for phi 0.35 so that it overflows: the reallocated state
     # must be placed again on both devices
-    eng = Engine(sc, chunk=500, capacity_multiplier=1.0, phi_alloc=0.35)
-    st0 = eng.init(2)
+    eng = Engine(sc, pr, chunk=500, capacity_multiplier=1.0, phi_alloc=0.35)
+    st0 = eng.init(2, seed=seed)
     out["init_spread"] = spread(st0)
     out["init_rows"] = shard_rows(st0.dof.s)
     out["init_hist_rows"] = shard_rows(st0.hist)
@@ -87,7 +88,7 @@ CHILD = textwrap.dedent("""
     out["p_1"], out["p_2"] = np.asarray(st1.pressure).tolist(), np.asarray(st2.pressure).tolist()
     # an explicit device count refuses an uneven batch, auto falls back to the largest divisor
     try:
-        Engine(sc, devices=2).init(3)
+        Engine(sc, pr, devices=2).init(3)
         out["uneven"] = "accepted"
     except ValueError as e:
         out["uneven"] = str(e)
@@ -100,7 +101,7 @@ CHILD = textwrap.dedent("""
 def two_devices():
     """Compiles the 48-sphere scene's chunk three times (one device, 2 devices, after reallocation): ~40 s."""
     r = subprocess.run(
-        [sys.executable, "-c", CHILD, json.dumps(SMALL)],
+        [sys.executable, "-c", CHILD, json.dumps({"system": SMALL, "protocol": PROTO, "seed": SEED})],
         capture_output=True,
         text=True,
         env={**forced_host_env(2), "PYTHONPATH": str(ROOT)},

@@ -7,12 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jamjax.engine.config import Effects, Scene
-from jamjax.engine.contact import pair_keys
-from jamjax.engine.engine import Engine, jam, random_insertion
+from scenes import FAST, SEED
 
-# A small fast scene: the controller gain is raised above the automatic (conservative) value.
-FAST = dict(n=64, phi_init=0.3, rate=5e-4, ke_per_mass=1e-14, gain=3e-5, max_steps=60000, seed=1)
+from jamjax.engine import Effects, Engine, Protocol, System, jam, jam_sweep, random_insertion
+from jamjax.engine.contact import pair_keys
 
 
 def touching_pairs(st, eng, b=0):
@@ -34,15 +32,13 @@ def listed_pairs(st, b=0, n=64):
 
 
 @pytest.fixture(scope="module")
-def jammed():
-    eng = Engine(Scene(mu=0.2, **FAST), chunk=1000)
-    res, st = eng.run(2)
-    return eng, res, st
+def jammed(jammed64):
+    return jammed64
 
 
 def test_jams_to_target(jammed):
     eng, res, st = jammed
-    sc = eng.scene
+    sc = eng.protocol
     assert res.converged == [True, True], res.reason
     for phi, p, ke, z in zip(res.phi_J, res.pressure_over_E, res.ke_per_mass, res.contacts_per_particle):
         assert 0.55 < phi < 0.66
@@ -51,7 +47,8 @@ def test_jams_to_target(jammed):
         assert 3.5 < z < 7.0
     # phi_J is eqn (9) for spheres: solid volume over box volume
     box = np.asarray(st.box)
-    np.testing.assert_allclose(res.phi_J, sc.solid_volume / np.prod(box, axis=1), rtol=1e-12)
+    np.testing.assert_allclose(res.phi_J, eng.system.solid_volume / np.prod(box, axis=1), rtol=1e-12)
+    np.testing.assert_allclose(eng.phi(st), res.phi_J, rtol=1e-15)
 
 
 def test_no_contact_missing_from_list(jammed):
@@ -64,7 +61,7 @@ def test_no_contact_missing_from_list(jammed):
 
 def test_same_seed_same_phi(jammed):
     eng, res, _ = jammed
-    again, _ = eng.run(2)
+    again, _ = eng.run(2, seed=SEED)
     assert again.phi_J == res.phi_J and again.steps == res.steps
     assert res.phi_J[0] != res.phi_J[1]  # realizations differ
 
@@ -74,9 +71,9 @@ def test_realization_does_not_depend_on_its_batch(jammed):
     realizations of a batch (through the shared rebuild decision, the increment clock or the
     frozen-realization selects). Same steps, phi_J to 1e-9: what a batch can change is rounding (the
     pair order after a rebuild, vmapped reductions), which a long jam of a large packing amplifies
-    chaotically (docs/accuracy.md: up to 1e-3 in phi_J at 1000 spheres, below the realization spread)."""
+    chaotically (docs/accuracy.md: at 1000 spheres, below the realization spread)."""
     eng, res, _ = jammed
-    alone, _ = eng.run(1)
+    alone, _ = eng.run(1, seed=SEED)
     assert alone.steps[0] == res.steps[0]
     assert abs(alone.phi_J[0] - res.phi_J[0]) < 1e-9
 
@@ -84,17 +81,18 @@ def test_realization_does_not_depend_on_its_batch(jammed):
 def test_result_json_keys(jammed):
     _, res, _ = jammed
     d = json.loads(json.dumps(res.to_dict()))
-    for key in ("phi_J", "phi_J_mean", "phi_J_std", "pressure_over_E", "steps", "wall_s", "converged"):
+    for key in ("phi_J", "phi_J_mean", "phi_J_std", "pressure_over_E", "steps", "wall_s", "converged", "mu", "kernel"):
         assert key in d
+    assert d["mu"] == 0.2 and d["kernel"] in ("native", "jax") and d["engine"]["kernel"] == d["kernel"]
     assert len(d["phi_J"]) == 2 and d["phi_J_mean"] == pytest.approx(np.mean(res.phi_J))
 
 
 def test_history_survives_forced_rebuild_bit_for_bit(jammed):
     eng, res, st = jammed
     s_c = st.dof.s
-    nbrs, hist = eng.allocate(s_c, st.box, hist=st.hist, old_idx=st.nbrs.idx, capacity_multiplier=2.0)
+    nbrs, hist = eng.allocate(s_c, st.box, st.volume, hist=st.hist, old_idx=st.nbrs.idx, capacity_multiplier=2.0)
     assert nbrs.idx.shape[2] != st.nbrs.idx.shape[2]  # a genuinely different slot layout
-    n = eng.scene.n
+    n = eng.system.n
     for b in range(2):
         ko, kn = np.asarray(pair_keys(st.nbrs.idx[b], n)), np.asarray(pair_keys(nbrs.idx[b], n))
         old = {k: np.asarray(st.hist[b, m]) for m, k in enumerate(ko) if k < n * n}
@@ -106,13 +104,13 @@ def test_history_survives_forced_rebuild_bit_for_bit(jammed):
 
 
 def test_frictionless_scene_compiles_no_friction_state():
-    sc = Scene(mu=0.0, **FAST)
+    sc = System(n=64, mu=0.0)
     assert sc.effects == Effects(friction=False, rotation=False, damping=True)
-    eng = Engine(sc)
-    st = eng.init(1)
+    eng = Engine(sc, FAST)
+    st = eng.init(1, seed=SEED)
     assert st.hist is None and st.dof.w is None
-    general = Engine(sc, effects=Effects(friction=True, rotation=True, damping=True))
-    st_g = general.init(1)
+    general = Engine(sc, FAST, effects=Effects(friction=True, rotation=True, damping=True))
+    st_g = general.init(1, seed=SEED)
     assert st_g.hist is not None and st_g.dof.w is not None
 
     def n_leaves(s):
@@ -120,8 +118,8 @@ def test_frictionless_scene_compiles_no_friction_state():
 
     assert n_leaves(st) < n_leaves(st_g)
     # same physics: run both 1500 steps from the same insertion
-    a, _ = eng._chunk_fn(st, jnp.asarray(0, jnp.int32), jnp.asarray(1500, jnp.int32))
-    b, _ = general._chunk_fn(st_g, jnp.asarray(0, jnp.int32), jnp.asarray(1500, jnp.int32))
+    a, _, _ = eng.advance(st, 1500)
+    b, _, _ = general.advance(st_g, 1500)
     np.testing.assert_allclose(np.asarray(a.dof.s), np.asarray(b.dof.s), rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.asarray(a.pressure), np.asarray(b.pressure), rtol=1e-9, atol=1e-20)
     assert float(jnp.abs(b.dof.w).max()) == 0.0
@@ -129,9 +127,10 @@ def test_frictionless_scene_compiles_no_friction_state():
 
 def test_overflow_recovery_and_hard_scene():
     """List sized for phi 0.35 overflows during compression; mu = 10, float32, E/p = 1e7."""
-    sc = Scene(mu=10.0, dtype="float32", p_target=1e-7, **{**FAST, "ke_per_mass": 1e-12, "max_steps": 1500})
-    eng = Engine(sc, chunk=500, capacity_multiplier=1.0, phi_alloc=0.35)
-    res, st = eng.run(1)
+    sc = System(n=64, mu=10.0, dtype="float32")
+    eng = Engine(sc, FAST.replace(p_target=1e-7, ke_per_mass=1e-12, max_steps=1500), chunk=500,
+                 capacity_multiplier=1.0, phi_alloc=0.35)  # fmt: skip
+    res, st = eng.run(1, seed=SEED)
     assert res.reallocations >= 1
     assert touching_pairs(st, eng) <= listed_pairs(st)
     for leaf in jax.tree_util.tree_leaves(st):
@@ -142,12 +141,10 @@ def test_overflow_recovery_and_hard_scene():
 
 
 def test_huge_initial_overlaps_stay_finite():
-    sc = Scene(mu=0.5, **{**FAST, "max_steps": 300})
-    eng = Engine(sc, chunk=300)
+    eng = Engine(System(n=64, mu=0.5), FAST.replace(max_steps=300), chunk=300)
     pos, L = random_insertion(np.full(64, 0.5), 0.3, np.random.default_rng(0))
     L_dense = L * (0.3 / 1.2) ** (1 / 3)  # phi 1.2: every sphere deeply overlapped
-    dof = jax.tree_util.tree_map(lambda x: x[None], eng.model.init_dof(pos))
-    st = eng.init(1, dof_batch=dof, box_batch=np.full((1, 3), L_dense))
+    st = eng.state_from_arrays(pos * L_dense, L_dense)
     res, st = eng.run(state=st)
     assert np.all(np.isfinite(np.asarray(st.dof.s))) and np.all(np.isfinite(np.asarray(st.pressure)))
     assert np.all(np.asarray(st.box) > L_dense)  # the controller expands an over-pressured box
@@ -155,30 +152,44 @@ def test_huge_initial_overlaps_stay_finite():
 
 @pytest.mark.parametrize(
     "bad",
-    [
-        dict(n=1),
-        dict(mu=-0.1),
-        dict(mu=float("nan")),
-        dict(p_target=0.0),
-        dict(phi_init=0.7),
-        dict(dtype="float16"),
-        dict(rate=0.5),
-        dict(radii=(0.5, -1.0), n=2),
-        dict(dtype="float32", ke_per_mass=1e-29),
-        dict(gain=-1.0),
-        dict(protocol="fast"),
-        dict(inertial=0.0),
-        dict(inertial=float("inf")),
-    ],
-)
-def test_scene_rejects_bad_input(bad):
+    [dict(n=1), dict(mu=-0.1), dict(mu=float("nan")), dict(dtype="float16"), dict(radii=(0.5, -1.0), n=2),
+     dict(nu=0.5), dict(n=True)],
+)  # fmt: skip
+def test_system_rejects_bad_input(bad):
     with pytest.raises(ValueError):
-        Scene(**bad)
+        System(**bad)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [dict(p_target=0.0), dict(phi_init=0.7), dict(rate=0.5), dict(gain=-1.0), dict(schedule="fast"),
+     dict(inertial=0.0), dict(inertial=float("inf")), dict(read_every=0), dict(max_steps=0)],
+)  # fmt: skip
+def test_protocol_rejects_bad_input(bad):
+    with pytest.raises(ValueError):
+        Protocol(**bad)
+
+
+def test_float32_refuses_a_stop_it_cannot_resolve():
+    with pytest.raises(ValueError, match="float32"):
+        Engine(System(n=64, dtype="float32"), Protocol(ke_per_mass=1e-29))
+
+
+def test_presets_have_one_home():
+    """Protocol() is the default the CLI runs; the grain and paper presets differ only where they say."""
+    from jamjax.engine.units import ReducedUnits
+
+    assert Protocol() == Protocol.default()
+    assert Protocol.default_grains() == Protocol(rate=1e-5)
+    paper = Protocol.paper()
+    assert (paper.rate, paper.phi_init, paper.read_every) == (1e-6, 0.1, 5)
+    assert paper.ke_per_mass == ReducedUnits().paper_ke_per_mass()
+    assert Protocol.paper(rate=2e-6).rate == 2e-6
 
 
 def test_box_too_small_is_a_clear_error():
     with pytest.raises(ValueError, match="too few"):
-        Engine(Scene(n=4, phi_init=0.3)).init(1)
+        Engine(System(n=4), Protocol(phi_init=0.3)).init(1)
 
 
 def test_cli_jam_json(tmp_path):
@@ -220,42 +231,106 @@ def test_adaptive_cap_bounds_the_inertial_number():
     """Adaptive protocol: every strain the controller sets obeys cap = min(rate, rate_q sqrt(p*/p)),
     so the inertial number stays <= inertial * p*/p; the fixed protocol goes up to `rate` instead."""
     seen = {}
-    for protocol in ("adaptive", "fixed"):
-        sc = Scene(mu=0.2, protocol=protocol, inertial=1e-2, read_every=1, **{**FAST, "max_steps": 6000})
-        eng = Engine(sc, chunk=500)
+    for schedule in ("adaptive", "fixed"):
+        sc = FAST.replace(schedule=schedule, inertial=1e-2, read_every=1, max_steps=6000)
+        eng = Engine(System(n=64, mu=0.2), sc, chunk=500)
         rows = []
 
         def record(k, st, rows=rows):
             rows.append((np.asarray(st.strain[0]), np.asarray(st.pressure[0])))
 
-        eng.run(1, callback=record)
+        eng.run(1, seed=SEED, callback=record)
         pr = np.array([p.mean() / sc.p_target for _, p in rows])
         strain = np.array([np.abs(e).max() for e, _ in rows])
-        seen[protocol] = (pr, strain, eng)
+        seen[schedule] = (pr, strain, eng)
     pr, strain, eng = seen["adaptive"]
-    cap = np.minimum(eng.scene.rate, eng.rate_q / np.sqrt(np.maximum(pr, 1e-12)))
+    cap = np.minimum(eng.protocol.rate, eng.rate_q / np.sqrt(np.maximum(pr, 1e-12)))
     assert np.all(strain <= cap * (1 + 1e-9))
     assert np.any(pr > 0.05) and np.any(strain > 0)  # the bound was exercised under pressure
     # the same pressures allow larger strains under the fixed protocol (its cap is `rate` only)
     pr_f, strain_f, _ = seen["fixed"]
     assert strain_f.max() > strain.max()
     # rate_q is the strain per increment with inertial number `inertial` at p*
-    sc = eng.scene
-    rho = eng.model.total_mass / sc.solid_volume
+    sc = eng.protocol
+    rho = eng.model.total_mass() / eng.system.solid_volume
     I = eng.rate_q / eng.dt * 1.0 * np.sqrt(rho / sc.p_target)
     np.testing.assert_allclose(I, sc.inertial, rtol=1e-12)
 
 
 def test_adaptive_protocol_jams():
-    sc = Scene(mu=0.2, protocol="adaptive", inertial=1e-2, **{**FAST, "rate": 2e-4})
-    res = jam(sc, realizations=1)
+    sc = FAST.replace(schedule="adaptive", inertial=1e-2, rate=2e-4)
+    res = jam(System(n=64, mu=0.2), sc, realizations=1, seed=SEED)
     assert res.converged == [True], res.reason
     assert 0.55 < res.phi_J[0] < 0.66
 
 
 def test_summary_of_a_jam_that_ran_out_of_steps_has_no_phi_J_headline():
-    res = jam(Scene(mu=0.2, **{**FAST, "max_steps": 50}), realizations=1)
+    res = jam(System(n=64, mu=0.2), FAST.replace(max_steps=50), realizations=1, seed=SEED)
     assert res.converged == [False]
     head, row = res.summary().splitlines()[:2]
     assert head.startswith("NOT JAMMED: 0 of 1") and "phi_J =" not in head
     assert "phi_J" not in row and "not jammed" in row
+
+
+def test_one_compile_serves_every_mu():
+    """mu is a traced value: jamming at three frictions reuses the engine's one compiled chunk."""
+    eng = Engine(System(n=64, mu=1.0), FAST.replace(max_steps=400), chunk=200)
+    for mu in (0.1, 0.3, 0.7):
+        (res,), st = eng.run_sweep([mu], 1, seed=SEED)
+        assert res.mu == mu and float(st.params.contact.mu[0]) == mu
+    assert eng.compilations == 1
+
+
+def test_sweep_is_paired_and_matches_single_jams():
+    """jam_sweep: every mu starts from the same insertions; a lane jams as the same jam run alone
+    (same steps, phi_J to 1e-9: only rounding can differ, as between batch sizes)."""
+    sweep = jam_sweep(System(n=64), mus=[0.2, 0.5], protocol=FAST, realizations=1, seed=SEED)
+    assert [r.mu for r in sweep] == [0.2, 0.5] and all(r.converged == [True] for r in sweep)
+    assert sweep[0].phi_J != sweep[1].phi_J  # mu matters
+    alone = jam(System(n=64, mu=0.5), FAST, realizations=1, seed=SEED)
+    assert alone.steps == sweep[1].steps
+    assert abs(alone.phi_J[0] - sweep[1].phi_J[0]) < 1e-9
+    with pytest.raises(ValueError, match="distinct"):
+        jam_sweep(System(n=64), mus=[0.2, 0.2], protocol=FAST)
+
+
+def test_sweep_needs_friction_compiled_in():
+    eng = Engine(System(n=64, mu=0.0), FAST)
+    with pytest.raises(ValueError, match="compiled without"):
+        eng.init(1, mus=[0.0, 0.3])
+
+
+def test_state_from_arrays_round_trip(jammed):
+    """A packing given as absolute positions and a box gives back the same forces and pressure."""
+    eng, res, st = jammed
+    x = np.asarray(st.dof.s) * np.asarray(st.box)[:, None, :]
+    again = eng.state_from_arrays(x, np.asarray(st.box), mu=0.2)
+    np.testing.assert_allclose(eng.phi(again), res.phi_J, rtol=1e-12)
+    # at rest and without the springs the pressure is the normal contact virial only: close to p*
+    p = np.asarray(again.pressure) / eng.protocol.p_target
+    assert np.all(np.abs(p - 1) < 0.2)
+    for bad, msg in (
+        (dict(positions=x[0, :10], box=np.ones(3)), "N = 64"),
+        (dict(positions=np.full((64, 3), np.nan), box=np.ones(3)), "finite"),
+        (dict(positions=x[0], box=-np.ones(3)), "positive"),
+    ):
+        with pytest.raises(ValueError, match=msg):
+            eng.state_from_arrays(**bad)
+
+
+def test_cli_json_stdout_is_only_the_result(tmp_path):
+    """stdout carries only the JSON (the progress bar goes to stderr): `jamjax jam --json > f` is valid."""
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-c", "from jamjax.cli import main; main()", "jam", "--n", "64", "--mu", "0.1",
+           "--mu", "0.3", "-r", "1", "--phi-init", "0.3", "--rate", "5e-4", "--ke-stop", "1e-14",
+           "--max-steps", "600", "--json", "--history", str(tmp_path / "h.png"), "--xyz", str(tmp_path / "p.xyz")]  # fmt: skip
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 3, r.stderr  # a 600-step budget does not jam: exit 3
+    d = json.loads(r.stdout)  # the whole of stdout parses
+    assert d["mu"] == [0.1, 0.3] and len(d["sweep"]) == 2 and d["converged"] == [False, False]
+    assert [row["mu"] for row in d["sweep"]] == [0.1, 0.3]
+    assert (tmp_path / "h.png").read_bytes()[:4] == b"\x89PNG"
+    frames = (tmp_path / "p.xyz").read_text().split("\n")
+    assert frames[0] == "64" and frames.count("64") == 2  # one frame per lane

@@ -9,14 +9,14 @@ import pytest
 from jax_md import space
 
 from jamjax.engine import native
-from jamjax.engine.config import Scene
-from jamjax.engine.contact import ContactLaw
-from jamjax.engine.engine import Engine, contact_forces, random_insertion
+from scenes import FAST, SEED
+
+from jamjax.engine import ContactParams, Engine, Protocol, System, random_insertion
+from jamjax.engine.pairs import contact_forces
 
 pytestmark = pytest.mark.skipif(not native.available()[0], reason=f"native kernel: {native.available()[1]}")
 
-LAW = ContactLaw.from_material(E=1.0, nu=0.3, gamma_n=0.3, mu=0.4)
-FAST = dict(n=64, phi_init=0.3, rate=5e-4, ke_per_mass=1e-14, gain=3e-5, max_steps=60000, seed=1)
+LAW = ContactParams.from_material(E=1.0, nu=0.3, gamma_n=0.3, mu=0.4)
 
 
 def dense_pairs(n=80, phi=0.62, seed=0, dtype=jnp.float64):
@@ -116,7 +116,7 @@ def test_native_hard_cases_finite_and_equal(case):
     law = {
         "mu0": dataclasses.replace(LAW, mu=0.0),
         "mu10": dataclasses.replace(LAW, mu=10.0),
-        "stiff": ContactLaw.from_material(E=1e7, nu=0.3, gamma_n=0.3, mu=0.4),
+        "stiff": ContactParams.from_material(E=1e7, nu=0.3, gamma_n=0.3, mu=0.4),
     }.get(case, LAW)
     gap = {"coincident": 0.0, "touching": 1.0, "huge_overlap": 0.05}.get(case, 0.97)
     s = jnp.array([[0.5, 0.5, 0.5], [0.5 + gap / 8.0, 0.5, 0.5]])
@@ -138,13 +138,12 @@ def test_native_hard_cases_finite_and_equal(case):
 
 def test_engine_native_and_jax_kernels_agree():
     """A few thousand steps of the fast scene: same trajectory to rounding, then the same outcome."""
-    sc = Scene(mu=0.2, **FAST)
     runs = {}
     for kernel in ("native", "jax"):
-        eng = Engine(sc, chunk=500, kernel=kernel)
+        eng = Engine(System(n=64, mu=0.2), FAST, chunk=500, kernel=kernel)
         assert eng.kernel == kernel
-        st = eng.init(2)
-        st, _ = eng._chunk_fn(st, jnp.asarray(0, jnp.int32), jnp.asarray(1500, jnp.int32))
+        st = eng.init(2, seed=SEED)
+        st, _, _ = eng.advance(st, 1500)
         runs[kernel] = st
     a, b = runs["native"], runs["jax"]
     np.testing.assert_allclose(np.asarray(a.box), np.asarray(b.box), rtol=1e-10)
@@ -154,17 +153,18 @@ def test_engine_native_and_jax_kernels_agree():
 
 
 def test_clump_engine_native_and_jax_agree():
-    from jamjax.engine.clumps import library_engine
-    from jamjax.grains import GrainLibrary, build_grain, lattice_packing
+    from jamjax.grains import GrainLibrary, build_grain, lattice_packing, library_engine
 
     p = lattice_packing(cells=4, kind="fcc", jitter=0.05, seed=0)
     lib = GrainLibrary([build_grain("sphere", d_sp=0.34, packing=p, centre=[2.8, 2.8, 2.8], seed=k) for k in range(3)])
     states = {}
     for kernel in ("native", "jax"):
-        model, eng = library_engine(lib, Scene(n=10, mu=0.3, phi_init=0.1, rate=1e-3, seed=2), 1, kernel=kernel)
+        model, eng = library_engine(
+            lib, System(n=10, mu=0.3), 1, seed=2, protocol=Protocol(phi_init=0.1, rate=1e-3), kernel=kernel
+        )
         assert eng.kernel == kernel
-        st = eng.init(1)
-        st, _ = eng._chunk_fn(st, jnp.asarray(0, jnp.int32), jnp.asarray(600, jnp.int32))
+        st = eng.init(1, seed=2)
+        st, _, _ = eng.advance(st, 600)
         states[kernel] = st
     a, b = states["native"], states["jax"]
     assert int(a.contacts[0]) > 0
@@ -175,7 +175,7 @@ def test_clump_engine_native_and_jax_agree():
 
 def test_bad_kernel_and_missing_compiler_are_clear_errors(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="kernel must be"):
-        Engine(Scene(n=64), kernel="fortran")
+        Engine(System(n=64), kernel="fortran")
     monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
     with pytest.raises(native.NativeBuildError, match="kernel='jax'"):
         native.build(tmp_path / "cache")
@@ -183,9 +183,30 @@ def test_bad_kernel_and_missing_compiler_are_clear_errors(tmp_path, monkeypatch)
 
 def test_kernel_choice_off_cpu(monkeypatch):
     """On a GPU/TPU backend 'auto' runs the XLA law and an explicit 'native' is refused."""
-    import jamjax.engine.engine as compress
+    import jamjax.engine.pairs as pairs
 
-    monkeypatch.setattr(compress.jax, "default_backend", lambda: "gpu")
-    assert compress._pick_kernel("auto") == ("jax", contact_forces)
+    monkeypatch.setattr(pairs.jax, "default_backend", lambda: "gpu")
+    assert pairs.pick_kernel("auto") == ("jax", contact_forces)
     with pytest.raises(ValueError, match="CPU only"):
-        compress._pick_kernel("native")
+        pairs.pick_kernel("native")
+
+
+def test_native_takes_traced_coefficients_per_batch_member():
+    """The coefficients are a traced buffer: one vmapped call with a different mu (and stiffness) per
+    member equals the pure-JAX law member by member, and needs no recompile for new values."""
+    args = dense_pairs(seed=4)
+    laws = [dataclasses.replace(LAW, mu=m, kn=LAW.kn * f) for m, f in ((0.05, 1.0), (0.4, 1.3), (2.0, 0.7))]
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]), *laws)
+
+    def one(law):
+        a = args
+        return native.contact_forces_native(None, a["s"], a["vel"], a["omega"], a["box"], a["idx"], a["hist"],
+                                            a["radius"], a["body_mass"], law, 0.01, True)  # fmt: skip
+
+    f = jax.jit(jax.vmap(one))
+    batched = f(stacked)
+    for b, law in enumerate(laws):
+        ref, _ = both(args, law=law)
+        assert_same(ref, [x[b] for x in batched], 1e-11)
+    f(jax.tree_util.tree_map(lambda x: x * 1.01, stacked))
+    assert f._cache_size() == 1

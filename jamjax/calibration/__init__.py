@@ -13,7 +13,6 @@ from jamjax.calibration.closed_loop import (
     JamOutcome,
     as_outcome,
     closed_loop,
-    library_jam_function,
     sphere_jam_function,
     verify,
 )
@@ -109,7 +108,6 @@ __all__ = [
     "as_outcome",
     "JamFunction",
     "sphere_jam_function",
-    "library_jam_function",
     "ClosedLoopResult",
     "closed_loop",
     "verify",

@@ -2,7 +2,8 @@
 
 A *jam function* ``f(mu)`` returns the simulated phi_J at friction ``mu`` (a float, a
 :class:`~jamjax.engine.JamResult` or a :class:`JamOutcome`). :func:`sphere_jam_function` and
-:func:`library_jam_function` build one from the engine for spheres and for grain libraries;
+:func:`jamjax.grains.library_jam_function` build one from the engine for spheres and for grain libraries
+(one compile serves every mu);
 :func:`verify` jams at the mu that eqn (13) gave (:func:`jamjax.calibration.calibrate`) and, with
 ``iterate=True``, :func:`closed_loop` refines it by a safeguarded secant until the simulated phi_J is
 within a tolerance of the target.
@@ -11,7 +12,6 @@ within a tolerance of the target.
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING
@@ -28,7 +28,6 @@ __all__ = [
     "as_outcome",
     "JamFunction",
     "sphere_jam_function",
-    "library_jam_function",
     "ClosedLoopResult",
     "closed_loop",
     "verify",
@@ -109,65 +108,31 @@ JamFunction = Callable[[float], object]
 
 
 def sphere_jam_function(
-    n: int = 200,
-    realizations: int = 2,
-    seed: int = 0,
-    jam: Callable | None = None,
-    scene_factory: Callable | None = None,
-    **scene_kw,
+    n: int = 200, realizations: int = 2, seed: int = 0, protocol=None, progress: bool = False, **system_kw
 ) -> JamFunction:
-    """Jam function for monodisperse frictional spheres with the engine (:mod:`jamjax.engine.engine`).
+    """Jam function for monodisperse frictional spheres: ``f(mu) -> JamResult``.
 
-    ``f(mu)`` builds ``Scene(n=n, mu=mu, seed=seed, **scene_kw)`` and returns
-    ``jam(scene, realizations=realizations)`` (a ``JamResult``; :func:`as_outcome` averages its converged
-    realizations). The same seed is used at every mu (common random numbers), so differences between
-    iterations are due to mu, not to the initial insertion.
-
-    ``jam`` / ``scene_factory`` default to the engine's ``jamjax.engine.engine.jam`` / ``jamjax.engine.config.Scene``
-    (imported on first call); pass others for tests. Grain libraries (clumps) will get a sibling of this
-    function with the same signature f(mu) -> JamResult; :func:`closed_loop` and ``jamjax calibrate
-    --verify`` take any such callable.
+    One engine (``System(n, **system_kw)`` under ``protocol``, default :meth:`Protocol.default
+    <jamjax.engine.Protocol.default>`) is compiled once and serves every mu. Every call jams the same
+    insertions (seeds ``[seed, r]``: common random numbers), so differences between iterations come
+    from mu, not from the start. :func:`as_outcome` averages the converged realizations. The grain
+    counterpart is :func:`jamjax.grains.library_jam_function`; :func:`closed_loop` and ``jamjax
+    calibrate --verify`` take either, or any callable ``mu -> phi_J``.
     """
-    if int(n) != n or n < 2:
-        raise ValueError(f"n must be an integer >= 2, got {n}")
-    if int(realizations) != realizations or realizations < 1:
-        raise ValueError(f"realizations must be an integer >= 1, got {realizations}")
+    if not isinstance(n, (int, np.integer)) or n < 2:
+        raise ValueError(f"n must be an integer >= 2, got {n!r}")
+    if not isinstance(realizations, (int, np.integer)) or realizations < 1:
+        raise ValueError(f"realizations must be an integer >= 1, got {realizations!r}")
+    from jamjax.engine import Engine, System
+
+    eng = Engine(System(n=int(n), mu=1.0, **system_kw), protocol)  # friction compiled in; mu set per call
 
     def f(mu: float):
-        nonlocal jam, scene_factory
-        if jam is None or scene_factory is None:
-            try:
-                from jamjax.engine.config import Scene as _Scene
-                from jamjax.engine.engine import jam as _jam
-            except ImportError as exc:  # engine not installed / not committed yet
-                raise ValueError(f"the jamming engine is not available: {exc}") from exc
-            jam = jam or _jam
-            scene_factory = scene_factory or _Scene
-        return jam(scene_factory(n=int(n), mu=float(mu), seed=int(seed), **scene_kw), realizations=int(realizations))
+        return eng.run_sweep([float(mu)], int(realizations), seed=int(seed), progress=progress)[0][0]
 
+    f.engine = eng  # type: ignore[attr-defined]
     f.description = f"monodisperse spheres, n = {n}, {realizations} realizations, seed {seed}"  # type: ignore[attr-defined]
     return f
-
-
-def library_jam_function(library: str | os.PathLike, **kw) -> JamFunction:
-    """Jam function for a grain library: :func:`jamjax.engine.clumps.library_jam_function` (50 grains by default).
-
-    Raises
-    ------
-    ValueError
-        When the clump engine cannot be imported or the library cannot be read.
-    """
-    try:
-        from jamjax.engine import clumps
-    except ImportError:
-        raise ValueError(
-            f"cannot verify with grain library {str(library)!r}: jamjax has no clump engine yet "
-            "(jamjax.engine.clumps); use --verify without --library to check against spheres"
-        ) from None
-    fn = getattr(clumps, "library_jam_function", None)
-    if fn is None:
-        raise ValueError("jamjax.engine.clumps has no library_jam_function(library, **kw) -> f(mu) yet")
-    return fn(library, **kw)
 
 
 @dataclass
@@ -353,7 +318,7 @@ def verify(
     calibration : :class:`Calibration` or its dict (``calibrate_report``)
         Must be reachable (have a mu).
     jam_fn : callable mu -> phi_J / JamResult
-        E.g. :func:`sphere_jam_function` (spheres now) or :func:`library_jam_function` (clumps later).
+        E.g. :func:`sphere_jam_function` or :func:`jamjax.grains.library_jam_function`.
     tol : float
         Tolerance on |phi_sim - target| (used for the ``within_tol`` flag and by the iteration).
     iterate : bool

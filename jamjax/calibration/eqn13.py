@@ -20,10 +20,8 @@ case-resampling bootstrap of the 71 rows (:func:`bootstrap_thetas`), re-solving 
 publishes no covariance, so for ``coefficients="paper"`` the refit's covariance / bootstrap spread (same 8
 terms, same 71 rows) is used — say so when quoting it.
 
-Closed loop: :func:`verify` jams at the calibrated mu with a *jam function* ``f(mu) -> JamResult``
-(:func:`sphere_jam_function` wraps the engine's ``jam(Scene(...))`` for spheres; grain libraries will plug
-in through :func:`library_jam_function`) and, with ``iterate=True``, refines mu by :func:`closed_loop`
-(safeguarded secant) until the simulated phi_J is within a tolerance of the target.
+Closed loop: :mod:`jamjax.calibration.closed_loop` jams at the calibrated mu and refines it against the
+engine.
 """
 
 from __future__ import annotations

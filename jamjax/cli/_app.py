@@ -27,6 +27,12 @@ def emit(rep: dict, out: str | None, json_out: bool, text: str) -> None:
     typer.echo(s if json_out else text)
 
 
+def fail(exc: BaseException, code: int = 1) -> None:
+    """A runtime failure: its message on stderr and exit ``code`` (1), not a traceback."""
+    typer.echo(f"Error: {exc}", err=True)
+    raise typer.Exit(code) from exc
+
+
 def _version(value: bool) -> None:
     if value:
         from importlib.metadata import version

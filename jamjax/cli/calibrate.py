@@ -28,7 +28,8 @@ def calibrate_cmd(
     tol: float = typer.Option(5e-3, "--tol", help="Tolerance on the simulated phi_J (--verify / --iterate)."),
     max_iter: int = typer.Option(8, "--max-iter", help="Most simulations for --iterate."),
     n_particles: int = typer.Option(200, "--n", help="Spheres per realization for --verify."),
-    realizations: int = typer.Option(2, "--realizations", help="Realizations per simulation for --verify."),
+    realizations: int = typer.Option(2, "--realizations", "-r", help="Realizations per simulation for --verify."),
+    grains: int = typer.Option(50, "--grains", help="Grains per realization for --verify --library."),
     jam_seed: int = typer.Option(0, "--jam-seed", help="Seed of the jamming runs (same at every mu)."),
     library: str | None = typer.Option(
         None, "--library", help="Grain library (.npz) to jam with --verify (rigid clumps) instead of spheres."
@@ -39,6 +40,7 @@ def calibrate_cmd(
     """Effective friction mu for given grain descriptors and target phi_J, from eqn (13) (Section 7)."""
 
     from jamjax import calibration as _cal
+    from jamjax.grains import library_jam_function
 
     if iterate and not verify:
         raise typer.BadParameter("--iterate needs --verify")
@@ -47,9 +49,9 @@ def calibrate_cmd(
         jam_fn = None
         if verify:  # build the simulator first so that a bad --library fails before any output
             jam_fn = (
-                _cal.library_jam_function(library, realizations=realizations, seed=jam_seed)
+                library_jam_function(library, n_grains=grains, realizations=realizations, seed=jam_seed, progress=True)
                 if library is not None
-                else _cal.sphere_jam_function(n_particles, realizations, jam_seed)
+                else _cal.sphere_jam_function(n_particles, realizations, jam_seed, progress=True)
             )
         rep = _cal.calibrate_report(
             d["sphericity"],

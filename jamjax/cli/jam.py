@@ -2,138 +2,145 @@
 
 from __future__ import annotations
 
+import enum
+from pathlib import Path
+
 import typer
 
-from jamjax.cli._app import app, report_json
+from jamjax.cli._app import app, fail, report_json
+from jamjax.engine.config import Protocol, System
 
-# light (numpy only): the jam help states the real defaults
-from jamjax.engine.config import DEFAULT_GRAIN_PROTOCOL as _DG
-from jamjax.engine.config import DEFAULT_SCENE as _DS
+_S, _P, _G = System(), Protocol.default(), Protocol.default_grains()
+
+
+class Kernel(enum.StrEnum):
+    auto = "auto"
+    native = "native"
+    jax = "jax"
+
+
+class Dtype(enum.StrEnum):
+    float64 = "float64"
+    float32 = "float32"
+
+
+def _both(field: str) -> str:
+    a, b = getattr(_P, field), getattr(_G, field)
+    return f"{a:g}" if a == b else f"spheres {a:g}, grains {b:g}"
 
 
 @app.command("jam")
 def jam_cmd(
-    n: int | None = typer.Option(None, "--n", help=f"Number of spheres (default scene: {_DS['n']})."),
-    mu: float | None = typer.Option(None, "--mu", help=f"Friction coefficient (default scene: {_DS['mu']:g})."),
-    realizations: int | None = typer.Option(
-        None, "--realizations", "-r", help=f"Realizations, vmapped (default {_DS['realizations']})."
+    n: int | None = typer.Option(
+        None, "--n", help="Number of spheres (with --library: see --grains).", show_default=f"{_S.n}; 1000 with --paper"
     ),
-    seed: int = typer.Option(0, "--seed", help="Seed of the random insertions."),
+    mu: list[float] = typer.Option(
+        [_S.mu], "--mu", help="Friction coefficient; several values (--mu 0.1 --mu 0.5) jam a sweep in one call."
+    ),
+    realizations: int | None = typer.Option(
+        None,
+        "--realizations",
+        "-r",
+        help="Realizations per mu, vmapped.",
+        show_default="2; grains 5 (10 for many-grain libraries)",
+    ),
+    seed: int = typer.Option(0, "--seed", help="Seed of the random insertions (the same at every mu)."),
     rate: float | None = typer.Option(
-        None, "--rate", help=f"Max strain per increment (paper 1e-6; default {_DS['rate']:g}, grains {_DG['rate']:g})."
+        None, "--rate", help="Max strain per increment (paper 1e-6).", show_default=_both("rate")
     ),
     phi_init: float | None = typer.Option(
-        None,
-        "--phi-init",
-        help=f"Packing fraction of the dilute start (paper 0.1; default {_DS['phi_init']:g}, "
-        f"grains {_DG['phi_init']:g}).",
+        None, "--phi-init", help="Packing fraction of the dilute start.", show_default=_both("phi_init")
     ),
-    p_target: float = typer.Option(1e-5, "--p-target", help="Target isostatic pressure p/E."),
+    p_target: float = typer.Option(_P.p_target, "--p-target", help="Target isostatic pressure p/E."),
     ke_stop: float | None = typer.Option(
-        None,
-        "--ke-stop",
-        help=f"KE/mass stop, reduced (paper 5.2e-29; default {_DS['ke_per_mass']:g}, grains {_DG['ke_per_mass']:g}).",
+        None, "--ke-stop", help="KE/mass stop, reduced (paper 5.2e-29).", show_default=_both("ke_per_mass")
     ),
-    dtype: str = typer.Option("float64", "--dtype", help="float64 | float32."),
-    dt_frac: float | None = typer.Option(
-        None, "--dt-frac", help="Time step / Hertz contact time at p* (default 0.02, as --paper)."
+    dtype: Dtype = typer.Option(Dtype.float64, "--dtype", help="Precision of positions, velocities and forces."),
+    dt_frac: float = typer.Option(_P.dt_frac, "--dt-frac", help="Time step / Hertz contact time at p*."),
+    max_steps: int = typer.Option(_P.max_steps, "--max-steps", help="Step budget; exhausted -> 'not jammed'."),
+    paper: bool = typer.Option(
+        False,
+        "--paper",
+        help="The paper's protocol (Protocol.paper(): rate 1e-6, its KE stop), 1000 spheres, 3 realizations.",
     ),
-    max_steps: int = typer.Option(2_000_000, "--max-steps", help="Step budget; exhausted -> 'not jammed'."),
-    paper: bool = typer.Option(False, "--paper", help="The paper's protocol: phi_init 0.1, rate 1e-6 (slow)."),
-    library: str | None = typer.Option(None, "--library", help="Grain library (.npz) to jam as rigid clumps."),
+    library: Path | None = typer.Option(None, "--library", help="Grain library (.npz) to jam as rigid clumps."),
     grains: int = typer.Option(50, "--grains", help="Grains per realization with --library."),
-    out: str | None = typer.Option(None, "--out", help="Write the result JSON here."),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    out: Path | None = typer.Option(None, "--out", help="Write the result JSON here."),
+    history: Path | None = typer.Option(
+        None, "--history", help="Plot phi, p/p* per axis and KE/mass against step (PNG)."
+    ),
+    xyz: Path | None = typer.Option(
+        None, "--xyz", help="Write the jammed packings as extended XYZ (one frame per realization), for OVITO."
+    ),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar (on stderr)."),
     json_out: bool = typer.Option(False, "--json", help="Print the JSON instead of the summary."),
-    kernel: str = typer.Option(
-        "auto",
+    kernel: Kernel = typer.Option(
+        Kernel.auto,
         "--kernel",
-        help="Pair kernel: native (C++ XLA FFI, fast) | jax (pure jax.numpy) | auto "
-        "(native where it builds, else jax with a warning).",
+        help="Pair kernel: native (C++ XLA FFI), jax (pure jax.numpy), auto (native where it builds).",
     ),
 ) -> None:
-    """Compress dilute random packings isostatically to p/E and print phi_J (eqn 9)."""
-    d = dict(_DS)
-    if (
-        library is not None
-    ):  # grains: DEFAULT_GRAIN_PROTOCOL (dilute start); 5 realizations (10 for many-grain libraries)
-        from jamjax.grains import GrainLibrary
+    """Compress dilute random packings isostatically to p/E and print phi_J (eqn 9).
 
-        try:
-            lib_obj = GrainLibrary.load(library)
-        except ValueError as exc:
-            raise typer.BadParameter(str(exc)) from exc
-        d.update(_DG, realizations=5 if len(lib_obj) == 1 else 10)
-        library = lib_obj
-    if paper:
-        from jamjax.engine.units import ReducedUnits
-
-        d.update(
-            n=1000,
-            phi_init=0.1,
-            rate=1e-6,
-            realizations=3,
-            ke_per_mass=ReducedUnits().paper_ke_per_mass(),
-            dt_frac=0.02,
-        )
-    for key, val in (
-        ("n", n),
-        ("mu", mu),
-        ("realizations", realizations),
-        ("rate", rate),
-        ("phi_init", phi_init),
-        ("ke_per_mass", ke_stop),
-        ("dt_frac", dt_frac),
-    ):
-        if val is not None:
-            d[key] = val
-    R = int(d.pop("realizations"))
+    stdout holds only the result (the summary, or the JSON with --json); progress goes to stderr.
+    Exit codes: 0 jammed, 2 bad parameters, 3 not jammed, 1 any other failure.
+    """
+    mus = list(dict.fromkeys(float(m) for m in mu))
     try:
+        base = Protocol.paper() if paper else (_G if library is not None else _P)
+        changes = {k: v for k, v in (("rate", rate), ("phi_init", phi_init), ("ke_per_mass", ke_stop)) if v is not None}
+        protocol = base.replace(p_target=p_target, dt_frac=dt_frac, max_steps=max_steps, **changes)
         if library is not None:
-            from jamjax.engine.clumps import jam_library
+            from jamjax.grains import GrainLibrary, default_realizations, library_engine
 
-            res = jam_library(
-                library,
-                n_grains=grains,
-                mu=d["mu"],
-                realizations=R,
-                seed=seed,
-                rate=d["rate"],
-                phi_init=d["phi_init"],
-                p_target=p_target,
-                ke_per_mass=d["ke_per_mass"],
-                dtype=dtype,
-                max_steps=max_steps,
-                dt_frac=float(d["dt_frac"]),
-                progress=progress,
-                kernel=kernel,
-            )
+            lib = GrainLibrary.load(library)
+            R = realizations if realizations is not None else default_realizations(lib)
+            system = System(n=grains, mu=max(mus), dtype=dtype.value)
+            _, eng = library_engine(lib, system, R, seed, protocol, kernel=kernel.value)
         else:
-            from jamjax.engine.config import Scene
-            from jamjax.engine.engine import jam
+            from jamjax.engine import Engine
 
-            scene = Scene(
-                n=int(d["n"]),
-                mu=float(d["mu"]),
-                rate=float(d["rate"]),
-                phi_init=float(d["phi_init"]),
-                p_target=p_target,
-                ke_per_mass=float(d["ke_per_mass"]),
-                seed=seed,
-                dtype=dtype,
-                max_steps=max_steps,
-                dt_frac=float(d["dt_frac"]),
-            )
-            res = jam(scene, realizations=R, progress=progress, kernel=kernel)
+            R = realizations if realizations is not None else (3 if paper else 2)
+            system = System(n=n if n is not None else (1000 if paper else _S.n), mu=max(mus), dtype=dtype.value)
+            eng = Engine(system, protocol, kernel=kernel.value)
+    except (ValueError, TypeError, OSError) as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    try:
+        results, state = eng.run_sweep(mus, R, seed=seed, progress=progress)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
-    rec = res.to_dict()
-    text = report_json(rec, out)
+    except (RuntimeError, OSError) as exc:
+        fail(exc)
+    recs = [r.to_dict() for r in results]
+    rec = (
+        recs[0]
+        if len(recs) == 1
+        else {
+            "mu": mus,
+            "phi_J_mean": [r.phi_J_mean for r in results],
+            "phi_J_std": [r.phi_J_std for r in results],
+            "converged": [all(r.converged) for r in results],
+            "sweep": recs,
+        }
+    )
+    if history is not None:
+        from jamjax.engine.figures import plot_history
+
+        rec["history_figure"] = str(plot_history(results, history))
+    if xyz is not None:
+        from jamjax.engine.io import packing_spheres, write_xyz_frames
+
+        frames = [packing_spheres(state, eng.model, b) for b in range(int(state.box.shape[0]))]
+        rec["xyz"] = str(write_xyz_frames(xyz, frames))
+    text = report_json(rec, None if out is None else str(out))
     if json_out:
         typer.echo(text)
     else:
-        typer.echo(res.summary())
+        typer.echo("\n".join(r.summary() for r in results))
+        for key, what in (("history_figure", "history plot"), ("xyz", "packings")):
+            if key in rec:
+                typer.echo(f"{what} written to {rec[key]}")
         if out is not None:
             typer.echo(f"result written to {out}")
-    if not all(rec["converged"]):
+    if not all(all(r.converged) for r in results):
         raise typer.Exit(code=3)  # not jammed (2 is a usage error)

@@ -1,48 +1,44 @@
-"""The compression engine (Sections 3.2, 5): frictional Hertz spheres and rigid clumps jammed isostatically."""
+"""The compression engine (Sections 3.2, 5): frictional Hertz spheres and rigid clumps jammed isostatically.
+
+* :mod:`~jamjax.engine.units`: SI <-> reduced units, the paper's constants;
+* :mod:`~jamjax.engine.contact`: the contact law of eqns (1)-(2) per pair, :class:`ContactParams`;
+* :mod:`~jamjax.engine.config`: :class:`System`, :class:`Protocol` (its presets), :class:`Effects`;
+* :mod:`~jamjax.engine.bodies`: the :class:`BodyModel` contract and :class:`SphereModel`;
+  :mod:`~jamjax.engine.clumps`: :class:`ClumpModel`, rigid grains;
+* :mod:`~jamjax.engine.pairs`: forces over a neighbour list, the kernel choice;
+  :mod:`~jamjax.engine.native`: the C++ pair kernel (XLA FFI);
+* :mod:`~jamjax.engine.controller`: the pressure controller;
+* :mod:`~jamjax.engine.engine`: :class:`Engine`, :func:`jam`, :func:`jam_sweep`;
+  :mod:`~jamjax.engine.result`: :class:`JamResult`;
+* :mod:`~jamjax.engine.devices`: spreading a batch over devices.
+
+Names are imported on first use, so ``import jamjax.engine`` stays cheap.
+"""
 
 from __future__ import annotations
 
 from jamjax._lazy import lazy_exports
 
 _EXPORTS = {
+    "System": "jamjax.engine.config",
+    "Protocol": "jamjax.engine.config",
+    "Effects": "jamjax.engine.config",
+    "FLOAT32_KE_FLOOR": "jamjax.engine.config",
+    "ContactParams": "jamjax.engine.contact",
     "PaperSI": "jamjax.engine.units",
     "ReducedUnits": "jamjax.engine.units",
     "PAPER": "jamjax.engine.units",
-    "ContactLaw": "jamjax.engine.contact",
-    "PairGeometry": "jamjax.engine.contact",
-    "pair_geometry": "jamjax.engine.contact",
-    "normal_force": "jamjax.engine.contact",
-    "tangential_force": "jamjax.engine.contact",
-    "hertz_energy": "jamjax.engine.contact",
-    "remap_history": "jamjax.engine.contact",
-    "pair_keys": "jamjax.engine.contact",
-    "Scene": "jamjax.engine.config",
-    "Effects": "jamjax.engine.config",
-    "DEFAULT_SCENE": "jamjax.engine.config",
-    "DEFAULT_PROTOCOL": "jamjax.engine.config",
-    "DEFAULT_GRAIN_PROTOCOL": "jamjax.engine.config",
-    "FLOAT32_KE_FLOOR": "jamjax.engine.config",
-    "JamState": "jamjax.engine.engine",
-    "JamResult": "jamjax.engine.engine",
-    "SphereModel": "jamjax.engine.engine",
-    "Engine": "jamjax.engine.engine",
-    "jam": "jamjax.engine.engine",
-    "random_insertion": "jamjax.engine.engine",
-    "contact_forces": "jamjax.engine.engine",
+    "BodyModel": "jamjax.engine.bodies",
+    "SphereModel": "jamjax.engine.bodies",
+    "random_insertion": "jamjax.engine.bodies",
     "ClumpModel": "jamjax.engine.clumps",
-    "ClumpDof": "jamjax.engine.clumps",
-    "jam_library": "jamjax.engine.clumps",
-    "library_jam_function": "jamjax.engine.clumps",
-    "select_grains": "jamjax.engine.clumps",
-    "quat_rotate": "jamjax.engine.clumps",
-    "quat_multiply": "jamjax.engine.clumps",
-    "random_quaternions": "jamjax.engine.clumps",
-    "BATCH_AXIS": "jamjax.engine.devices",
-    "BatchPlacement": "jamjax.engine.devices",
-    "devices_for_batch": "jamjax.engine.devices",
-    "forced_host_env": "jamjax.engine.devices",
-    "spread": "jamjax.engine.devices",
-    "shard_rows": "jamjax.engine.devices",
+    "contact_forces": "jamjax.engine.pairs",
+    "Engine": "jamjax.engine.engine",
+    "JamState": "jamjax.engine.engine",
+    "StepParams": "jamjax.engine.engine",
+    "jam": "jamjax.engine.engine",
+    "jam_sweep": "jamjax.engine.engine",
+    "JamResult": "jamjax.engine.result",
 }
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 __all__ = list(_EXPORTS)

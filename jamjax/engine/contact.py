@@ -20,7 +20,7 @@ term by term, in reduced units (see :mod:`jamjax.engine.units`)::
   ``tau_j = -R_j n x fs``.
 * As in LAMMPS the damped normal force is not clipped at zero.
 
-Everything here is a pure per-pair function of plain arrays; :mod:`jamjax.engine.engine` maps it over a
+Everything here is a pure per-pair function of plain arrays; :mod:`jamjax.engine.pairs` maps it over a
 ``jax_md.partition`` neighbour list. ``jamjax/csrc/hertz.cc`` (:mod:`jamjax.engine.native`) is the same
 law, operation for operation, as one C++ loop over the pair slots: the engine's fast path on CPU.
 Hard cases are made finite: coincident centres get a fixed normal, and ``sqrt(delta)`` is guarded so
@@ -31,12 +31,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 __all__ = [
-    "ContactLaw",
+    "ContactParams",
     "PairGeometry",
     "pair_geometry",
     "normal_force",
@@ -47,20 +48,27 @@ __all__ = [
 ]
 
 
+@jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class ContactLaw:
-    """Coefficients of eqns (1)-(2) in reduced units (stress in E, length in d, mass in m)."""
+class ContactParams:
+    """Coefficients of eqns (1)-(2) in reduced units (stress in E, length in d, mass in m).
 
-    kn: float
-    kt: float
-    gamma_n: float
-    gamma_t: float
-    mu: float
+    A pytree: its fields are traced values of the compiled step, not compile-time constants, so one
+    compile serves every mu (and stiffness, damping), ``jax.vmap`` can sweep them and ``jax.grad`` can
+    differentiate with respect to them. Whether friction and damping terms exist at all is static
+    structure (:class:`jamjax.engine.config.Effects`).
+    """
+
+    kn: Any  #: Hertz normal stiffness 4G/(3(1-nu))
+    kt: Any  #: tangential spring stiffness 4G/(2-nu)
+    gamma_n: Any  #: normal damping (LAMMPS gamma_n)
+    gamma_t: Any  #: tangential damping
+    mu: Any  #: Coulomb friction coefficient
 
     @classmethod
     def from_material(
         cls, E: float = 1.0, nu: float = 0.3, gamma_n: float = 0.0, mu: float = 0.0, gamma_t: float | None = None
-    ) -> ContactLaw:
+    ) -> ContactParams:
         """Stiffnesses from Young's modulus and Poisson's ratio (LAMMPS conventions, see module doc)."""
         for name, v in (("E", E), ("gamma_n", gamma_n), ("mu", mu)):
             if not math.isfinite(v) or v < 0 or (name == "E" and v == 0):
@@ -76,9 +84,12 @@ class ContactLaw:
             mu=mu,
         )
 
-    @property
-    def frictional(self) -> bool:
-        return self.mu > 0.0
+    def as_array(self, dtype) -> jnp.ndarray:
+        """``[kn, kt, gamma_n, gamma_t, mu]`` as one array (the native kernel's parameter buffer)."""
+        return jnp.stack([jnp.asarray(x, dtype) for x in (self.kn, self.kt, self.gamma_n, self.gamma_t, self.mu)], -1)
+
+    def replace(self, **changes) -> ContactParams:
+        return dataclasses.replace(self, **changes)
 
 
 class PairGeometry(NamedTuple):
@@ -111,12 +122,16 @@ def pair_geometry(
     return PairGeometry(n, jnp.where(touching, delta, 0.0), r_eff, touching, poly)
 
 
-def normal_force(geom: PairGeometry, vn: jnp.ndarray, m_eff: jnp.ndarray, law: ContactLaw) -> jnp.ndarray:
+def normal_force(
+    geom: PairGeometry, vn: jnp.ndarray, m_eff: jnp.ndarray, params: ContactParams, damping: bool = True
+) -> jnp.ndarray:
     """Signed magnitude of the normal force on i along ``n``: ``poly (k_n delta - m_eff gamma_n v_n)``.
 
-    ``vn = (v_i - v_j) . n``. Zero where the pair does not touch.
+    ``vn = (v_i - v_j) . n``. Zero where the pair does not touch. ``damping=False`` leaves the
+    viscous term out of the graph (the same as ``gamma_n = 0``).
     """
-    fn = geom.poly * (law.kn * geom.delta - m_eff * law.gamma_n * vn)
+    spring = params.kn * geom.delta
+    fn = geom.poly * (spring - m_eff * params.gamma_n * vn if damping else spring)
     return jnp.where(geom.touching, fn, 0.0)
 
 
@@ -126,8 +141,9 @@ def tangential_force(
     vtr: jnp.ndarray,
     fn: jnp.ndarray,
     m_eff: jnp.ndarray,
-    law: ContactLaw,
-    dt: float,
+    params: ContactParams,
+    dt,
+    damping: bool = True,
 ):
     """Tangential force on i and the updated spring ``ds_t`` (LAMMPS gran/hertz/history order).
 
@@ -136,27 +152,33 @@ def tangential_force(
     shear: (..., 3) spring displacement carried by the contact.
     vtr: (..., 3) tangential relative velocity at the contact point, ``v_t,rel``.
     fn: (...) signed normal force magnitude from :func:`normal_force`.
+    damping: False leaves the viscous term out of the graph (the same as ``gamma_t = 0``).
 
     Returns ``(fs, shear_new)``; both zero for pairs that do not touch (the contact forgets).
     """
     t = geom.touching[..., None]
     shear = shear + vtr * dt
     shear = shear - jnp.sum(shear * geom.n, axis=-1, keepdims=True) * geom.n
-    damp = m_eff[..., None] * law.gamma_t * vtr if jnp.ndim(m_eff) else m_eff * law.gamma_t * vtr
-    fs = -geom.poly[..., None] * (law.kt * shear + damp)
+    if damping:
+        damp = m_eff[..., None] * params.gamma_t * vtr if jnp.ndim(m_eff) else m_eff * params.gamma_t * vtr
+        fs = -geom.poly[..., None] * (params.kt * shear + damp)
+    else:
+        fs = -geom.poly[..., None] * (params.kt * shear)
     fs2 = jnp.sum(fs * fs, axis=-1)
-    cap = law.mu * jnp.abs(fn)
+    cap = params.mu * jnp.abs(fn)
     over = fs2 > cap * cap
     fs_mag = jnp.sqrt(jnp.where(over, fs2, 1.0))
     scale = jnp.where(over, cap / fs_mag, 1.0)[..., None]
-    shear = jnp.where(over[..., None], scale * (shear + damp / law.kt) - damp / law.kt, shear)
+    # capped: scale the force and reset the spring to the one that gives it (LAMMPS)
+    reset = scale * (shear + damp / params.kt) - damp / params.kt if damping else scale * shear
+    shear = jnp.where(over[..., None], reset, shear)
     fs = fs * scale
     return jnp.where(t, fs, 0.0), jnp.where(t, shear, 0.0)
 
 
-def hertz_energy(geom: PairGeometry, law: ContactLaw) -> jnp.ndarray:
+def hertz_energy(geom: PairGeometry, params: ContactParams) -> jnp.ndarray:
     """Elastic energy of the Hertz normal spring, ``(2/5) k_n sqrt(R_eff) delta^(5/2)`` per pair."""
-    return jnp.where(geom.touching, 0.4 * law.kn * geom.poly * geom.delta * geom.delta, 0.0)
+    return jnp.where(geom.touching, 0.4 * params.kn * geom.poly * geom.delta * geom.delta, 0.0)
 
 
 def pair_keys(idx: jnp.ndarray, n: int) -> jnp.ndarray:

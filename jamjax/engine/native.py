@@ -1,22 +1,21 @@
 """The native pair kernel: eqns (1)-(2) over the neighbour list as one XLA FFI custom call on CPU.
 
-Why: on CPU, XLA compiles :func:`jamjax.engine.engine.contact_forces` (the pure ``jax.numpy`` law)
+Why: on CPU, XLA compiles :func:`jamjax.engine.pairs.contact_forces` (the pure ``jax.numpy`` law)
 into a dozen non-vectorised fusions over ``(M, 3)`` pair arrays that each recompute parts of the
-geometry, plus four scatters; that was about 95 % of a step, 3.8x (dense) to 13x (dilute) LAMMPS per
-particle-step (docs/benchmarks.md; native: 1.5x and 1.2x). The kernel in ``jamjax/csrc/hertz.cc``
-does the same arithmetic in one pass over the pair slots, in the same order, so the two agree to
-rounding (``tests/test_native.py``).
+geometry, plus four scatters, most of a step (docs/reports/benchmarks.md). The kernel in
+``csrc/hertz.cc`` does the same arithmetic in one pass over the pair slots, in the same order, so the
+two agree to rounding (``tests/test_native.py``).
 
-What stays in JAX: everything else — ``jax_md.space`` and ``jax_md.partition`` build and rebuild the
+What stays in JAX: everything else: ``jax_md.space`` and ``jax_md.partition`` build and rebuild the
 neighbour list, the history remap, integration, the controller, ``vmap`` over realizations (the call
-is batched with ``vmap_method="broadcast_all"``, the kernel loops over the batch). What is lost: the
-kernel has no derivative rule, so ``jax.grad`` through an engine step needs ``kernel="jax"`` (nothing in
-jamjax differentiates through the engine).
+is batched with ``vmap_method="broadcast_all"``; the kernel loops over the batch). The contact
+coefficients and the time step are a traced buffer, not attributes, so they can vary per batch
+member and across calls without a new compile.
 
 Build: the first use compiles the C++ source with the system C++ compiler (``$CXX`` or ``g++``)
 against the FFI headers shipped with jaxlib, into ``$JAMJAX_CACHE`` (default ``~/.cache/jamjax``),
-keyed by a hash of the source, the compiler and jaxlib's version. About 5 s, once per machine.
-``make install`` does it ahead of time (``python -m jamjax.engine.native``).
+keyed by a hash of the source, the compiler and jaxlib's version, once per machine. ``make install``
+does it ahead of time (``python -m jamjax.engine.native``).
 """
 
 from __future__ import annotations
@@ -34,7 +33,8 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
+
+from .._cache import cache_dir
 
 __all__ = ["available", "build", "load", "contact_forces_native", "NativeBuildError"]
 
@@ -68,7 +68,7 @@ def _arch_flags() -> list[str]:
 
 
 def _cache_dir() -> Path:
-    return Path(os.environ.get("JAMJAX_CACHE", Path.home() / ".cache" / "jamjax")) / "native"
+    return cache_dir("native")
 
 
 def build(cache_dir: Path | None = None) -> Path:
@@ -138,6 +138,8 @@ def available() -> tuple[bool, str]:
         return True, str(load())
     except NativeBuildError as e:
         return False, str(e)
+    except OSError as e:  # e.g. an unwritable cache folder: fall back to the pure-JAX law, never crash
+        return False, f"cannot build or cache the kernel: {e}"
 
 
 def contact_forces_native(
@@ -150,16 +152,20 @@ def contact_forces_native(
     hist,
     radius,
     body_mass,
-    law,
-    dt: float,
+    params,
+    dt,
     friction: bool,
     active=None,
     offset=None,
+    damping: bool = True,
 ):
-    """Drop-in for :func:`jamjax.engine.engine.contact_forces` (same arguments and returns).
+    """Drop-in for :func:`jamjax.engine.pairs.contact_forces` (same arguments and returns).
 
     ``displacement`` is not called: the kernel applies the minimum image of
-    ``jax_md.space.periodic_general(fractional_coordinates=True)`` on a diagonal box itself.
+    ``jax_md.space.periodic_general(fractional_coordinates=True)`` on a diagonal box itself. The
+    contact coefficients and ``dt`` travel as one traced buffer, so vmapping over them (a friction
+    sweep) needs no new compile. ``damping=False`` passes zero damping, which is what the pure-JAX
+    path computes without the damping terms.
     """
     del displacement
     load()
@@ -170,6 +176,9 @@ def contact_forces_native(
     body_mass = jnp.broadcast_to(jnp.asarray(body_mass, dtype), (n,))
     active = jnp.ones(n, bool) if active is None else jnp.asarray(active, bool)
     box = jnp.broadcast_to(jnp.asarray(box, dtype), (3,))
+    zero = jnp.zeros((), dtype)
+    gn, gt = (params.gamma_n, params.gamma_t) if damping else (zero, zero)
+    law = jnp.stack([jnp.asarray(x, dtype) for x in (params.kn, params.kt, gn, gt, params.mu, dt)])
     one = jnp.zeros((1,), dtype)  # placeholder for an absent array
     sds = jax.ShapeDtypeStruct
     out = (
@@ -191,12 +200,7 @@ def contact_forces_native(
         body_mass,
         active,
         one if offset is None else jnp.asarray(offset, dtype),
-        kn=np.float64(law.kn),
-        kt=np.float64(law.kt),
-        gamma_n=np.float64(law.gamma_n),
-        gamma_t=np.float64(law.gamma_t),
-        mu=np.float64(law.mu),
-        dt=np.float64(dt),
+        law,
     )
     if not friction:
         return f, None, hist, virial, contacts

@@ -23,6 +23,7 @@ diameter ``D = 1 / d_sp`` subparticle diameters. ``docs/grains.md`` documents ev
 
 from __future__ import annotations
 
+from jamjax._lazy import lazy_exports
 from jamjax.grains.bonds import bpm_bonds
 from jamjax.grains.carve import (
     Envelope,
@@ -34,7 +35,20 @@ from jamjax.grains.carve import (
     smooth_with_wall,
 )
 from jamjax.grains.library import LIBRARY_FORMAT, Grain, GrainLibrary, build_grain, build_library, exposed_mask
-from jamjax.grains.packing import V_SP, Packing, check_dsp, default_packing_size, lattice_packing, subparticle_packing
+from jamjax.grains.packing import (
+    V_SP,
+    Packing,
+    check_dsp,
+    default_packing_size,
+    lattice_packing,
+    packing_protocol,
+    subparticle_packing,
+)
+
+# jamming a library needs the engine (jax-md): imported on first use, so carving and loading stay light
+_JAM = ["select_grains", "default_realizations", "library_engine", "jam_library", "jam_library_sweep",
+        "library_jam_function"]  # fmt: skip
+__getattr__, _dir = lazy_exports(__name__, dict.fromkeys(_JAM, "jamjax.grains.jam"))
 
 __all__ = [
     "Packing",
@@ -42,6 +56,7 @@ __all__ = [
     "default_packing_size",
     "lattice_packing",
     "check_dsp",
+    "packing_protocol",
     "V_SP",
     "SphereEnvelope",
     "VoxelEnvelope",
@@ -57,4 +72,5 @@ __all__ = [
     "build_library",
     "LIBRARY_FORMAT",
     "bpm_bonds",
+    *_JAM,
 ]

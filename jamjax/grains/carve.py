@@ -223,7 +223,7 @@ def smooth_with_wall(
 ) -> np.ndarray:
     """Rearrange the carved subparticles by a spherical wall of stiffness E (Section 3.3).
 
-    Frictionless unit spheres (Hertz, ``ContactLaw.from_material(E=1)``) inside a spherical wall of
+    Frictionless unit spheres (Hertz, ``ContactParams.from_material(E=1)``) inside a spherical wall of
     radius ``R_w(t) = wall_radius + amplitude * exp(-t/tau) cos(2 pi t / period)`` that pushes with
     the Hertz law of a sphere on a flat of the same material (overlap ``|x| + 1/2 - R_w``,
     ``R_eff = 1/2``). The wall starts slack (``+amplitude``), squeezes the rough outer shell inward
@@ -244,12 +244,12 @@ def smooth_with_wall(
     require_x64()  # the wall oscillation integrates in float64
     from scipy.spatial import cKDTree
 
-    from jamjax.engine.contact import ContactLaw, normal_force, pair_geometry
+    from jamjax.engine.contact import ContactParams, normal_force, pair_geometry
 
     x0 = np.asarray(points, dtype=np.float64)
     if x0.ndim != 2 or x0.shape[1] != 3:
         raise ValueError(f"points must be (n, 3), got {x0.shape}")
-    law = ContactLaw.from_material(E=1.0, nu=nu)
+    law = ContactParams.from_material(E=1.0, nu=nu)
     displacement, _ = space.free()
     tau = period / math.log(1.0 / decay_per_period)
     n_osc = int(round(periods * period / dt))

@@ -8,14 +8,15 @@ Lengths are in subparticle diameters.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from jamjax._cache import cache_dir
 from jamjax._io import atomic_open
 
 V_SP: float = math.pi / 6.0  #: volume of one subparticle (diameter 1)
@@ -99,8 +100,24 @@ class Packing:
             )
 
 
-def _cache_dir() -> Path:
-    return Path(os.environ.get("JAMJAX_CACHE", "cache")) / "packings"
+def packing_protocol(**overrides):
+    """The protocol subparticle packings are jammed with: the paper's target and KE stop from a denser
+    start (phi 0.3) at a 100x faster cap than the paper's, frictionless (Section 3.3 leaves it open)."""
+    from jamjax.engine.config import Protocol
+
+    return Protocol.paper(**{"phi_init": 0.3, "rate": 1e-4, **overrides})
+
+
+def _cache_path(n: int, seed: int, system, protocol) -> Path:
+    """Cache file of a packing, keyed by everything that determines it (system, protocol, seed, code)."""
+    import dataclasses
+
+    from jamjax import __version__
+
+    what = {"n": n, "seed": seed, "system": dataclasses.asdict(system), "protocol": dataclasses.asdict(protocol),
+            "format": PACKING_FORMAT, "jamjax": __version__}  # fmt: skip
+    key = json.dumps(what, sort_keys=True)
+    return cache_dir("packings") / f"n{n}_seed{seed}_{hashlib.sha256(key.encode()).hexdigest()[:12]}.npz"
 
 
 def default_packing_size(d_sp: float, phi: float = 0.64, minimum: int = 500) -> int:
@@ -115,57 +132,39 @@ def default_packing_size(d_sp: float, phi: float = 0.64, minimum: int = 500) -> 
 
 
 def subparticle_packing(
-    n: int,
-    seed: int = 0,
-    *,
-    cache: bool = True,
-    progress: bool = False,
-    rate: float = 1e-4,
-    phi_init: float = 0.3,
-    **scene_kw: Any,
+    n: int, seed: int = 0, *, cache: bool = True, progress: bool = False, protocol=None, dtype: str = "float64"
 ) -> Packing:
-    """A jammed periodic packing of ``n`` frictionless unit spheres (Section 3.3), cached per (n, seed).
+    """A jammed periodic packing of ``n`` frictionless unit spheres (Section 3.3), cached on disk.
 
-    Built with ``Engine(Scene(n, mu=0, phi_init, rate, seed, **scene_kw)).run(1)`` (the engine's
-    isostatic compression to ``p/E = 1e-5``). The cache file is
-    ``$JAMJAX_CACHE/packings/n{n}_seed{seed}.npz`` (default ``./cache/packings``); it is reused
-    whatever ``rate``/``scene_kw`` were asked for, so delete it to rebuild with other settings.
-    Raises ``ValueError`` if the engine does not jam.
+    Built by the engine (``System(n, mu=0)``, :func:`packing_protocol` unless ``protocol`` is given),
+    isostatically compressed to the protocol's ``p/E``. The cache file lives in
+    ``$JAMJAX_CACHE/packings`` (:func:`jamjax._cache.cache_dir`) under a name keyed by n, seed, the
+    system, the protocol, the file format and the jamjax version, so a packing made otherwise is never
+    reused by mistake. Raises ``ValueError`` if the engine does not jam.
     """
-    if not (isinstance(n, (int, np.integer)) and n >= 2):
+    if not (isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 2):
         raise ValueError(f"a packing needs n >= 2 subparticles, got {n!r}")
-    path = _cache_dir() / f"n{int(n)}_seed{int(seed)}.npz"
+    from jamjax.engine import Engine, System
+
+    system = System(n=int(n), mu=0.0, dtype=dtype)
+    protocol = packing_protocol() if protocol is None else protocol
+    path = _cache_path(int(n), int(seed), system, protocol)
     if cache and path.is_file():
         return Packing.load(path)
-    from jamjax.engine.config import Scene
-    from jamjax.engine.engine import Engine
-
-    scene = Scene(n=int(n), mu=0.0, phi_init=phi_init, rate=rate, seed=int(seed), **scene_kw)
-    res, st = Engine(scene).run(1, progress=progress)
+    res, st = Engine(system, protocol).run(1, seed=int(seed), progress=progress)
     box = np.asarray(st.box[0], dtype=np.float64).reshape(-1)
-    if box.size == 1:
-        box = np.repeat(box, 3)
     pos = np.asarray(st.dof.s[0], dtype=np.float64) * box
-    converged = bool(np.asarray(res.converged)[0])
-    if not converged:
+    if not res.converged[0]:
         raise ValueError(
             f"the subparticle packing (n={n}, seed={seed}) did not jam within "
-            f"max_steps={scene.max_steps}; raise max_steps or the rate"
+            f"max_steps={protocol.max_steps}; raise max_steps or the rate"
         )
     pk = Packing(
         positions=pos,
         box=box,
-        phi=float(np.asarray(res.phi_J)[0]),
-        converged=converged,
-        meta=dict(
-            n=int(n),
-            seed=int(seed),
-            rate=rate,
-            phi_init=phi_init,
-            p_target=scene.p_target,
-            engine="jamjax.engine.engine.Engine",
-            **{k: v for k, v in scene_kw.items() if isinstance(v, (int, float, str))},
-        ),
+        phi=float(res.phi_J[0]),
+        converged=True,
+        meta=dict(n=int(n), seed=int(seed), protocol=res.protocol, system=res.system, kernel=res.kernel),
     )
     if cache:
         pk.save(path)

@@ -6,7 +6,7 @@ orientations and box) under the *same* protocol, so that a difference in phi_J o
 engine's, not the set-up's:
 
 * **spheres** (:func:`jam_spheres`): ``atom_style sphere``, ``pair_style gran/hertz/history`` with the
-  scene's contact law, ``fix nve/sphere``, and jamjax's background drag as ``fix viscous`` (force
+  system's contact law, ``fix nve/sphere``, and jamjax's background drag as ``fix viscous`` (force
   ``-m v / tau``) plus ``fix viscous/sphere`` (torque ``-I w / tau``, friction only);
 * **rigid grains** (:func:`jam_grains`): one molecule per grain whose atoms are *all* its subparticles
   (unit mass, diameter 1), ``fix rigid/small molecule`` with an ``infile`` giving each body the
@@ -21,7 +21,7 @@ engine's, not the set-up's:
   grain, or the rigid fix's constraint virial (which the pressure needs) comes out wrong.
 
 Both use ``units lj`` with jamjax's reduced units (length = subparticle diameter, stress = E, mass =
-subparticle mass, density 6/pi), the scene's time step, neighbour skin and KE stop.
+subparticle mass, density 6/pi), the engine's time step, neighbour skin and KE stop.
 
 **Driving the box.** The compression runs in chunks of ``read_every`` increments (``run 5 pre no post
 no``). After each chunk Python reads the per-axis pressures (``compute pressure``: contact virial, plus
@@ -72,7 +72,9 @@ from typing import Any
 
 import numpy as np
 
-from ..engine.config import Scene
+from ..engine.config import Protocol, System
+from ..engine.controller import jammed as _jammed
+from ..engine.controller import paper_rule, pressure_control
 
 __all__ = [
     "load_lammps",
@@ -185,16 +187,15 @@ class PressureController:
                 raise ValueError(f"PressureController.{name} must be a positive finite number, got {v!r}")
 
     @classmethod
-    def from_engine(cls, engine, rule: str = "jamjax", total_mass: float | None = None) -> PressureController:
-        """The controller of a jamjax :class:`~jamjax.engine.engine.Engine` (its scene, gain, KE stop)."""
-        sc = engine.scene
-        m = float(np.mean(engine.model.total_mass)) if total_mass is None else float(total_mass)
+    def from_engine(cls, engine, rule: str = "jamjax", realization: int = 0) -> PressureController:
+        """The controller of a jamjax :class:`~jamjax.engine.Engine` (its protocol, gain, KE stop)."""
+        pr = engine.protocol
         return cls(
-            p_target=sc.p_target,
-            rate=sc.rate,
-            band=sc.band,
+            p_target=pr.p_target,
+            rate=pr.rate,
+            band=pr.band,
             gain=float(engine.gain),
-            ke_stop=sc.ke_per_mass * m,
+            ke_stop=pr.ke_per_mass * engine.model.total_mass(realization),
             rule=rule,
         )
 
@@ -203,30 +204,22 @@ class PressureController:
         return [float(self.rate)] * 3
 
     def update(self, p: Sequence[float]) -> list:
-        """Strain per increment of each axis until the next read (plain floats: called every chunk)."""
+        """Strain per increment of each axis until the next read: the engine's rule
+        (:func:`jamjax.engine.controller.pressure_control`) on one lane, or the paper's."""
         if len(p) != 3 or not all(math.isfinite(x) for x in p):
             raise ValueError(f"pressures must be 3 finite numbers, got {list(p)}")
-        err = [1.0 - x / self.p_target for x in p]
-        aerr = [abs(e) for e in err]
+        pr = np.asarray(p, float)[None] / self.p_target
         if self.rule == "paper":
-            return [0.0 if a <= self.band else math.copysign(self.rate, e) for e, a in zip(err, aerr)]
-        half = 0.5 * self.band
-        self.hold = all(a <= self.band for a in aerr) if self.hold else all(a <= half for a in aerr)
-        if self.hold:
-            return [0.0, 0.0, 0.0]
-        out = []
-        for e, a in zip(err, aerr):
-            if a <= half:
-                out.append(0.0)
-            else:
-                g = self.gain * max(1.0 - e, 1e-3) ** (-5.0 / 6.0)  # 1 - e = p / p*
-                out.append(min(self.rate, max(-self.rate, g * e)))
-        return out
+            return paper_rule(pr[0], self.rate, self.band).tolist()
+        strain, hold = pressure_control(pr, np.array([self.hold]), np.zeros((1, 3)), np.array([True]), self.gain,
+                                        self.rate, self.band)  # fmt: skip
+        self.hold = bool(hold[0])
+        return strain[0].tolist()
 
     def jammed(self, p: Sequence[float], ke: float) -> bool:
-        in_band = all(abs(1.0 - x / self.p_target) <= self.band for x in p)
+        pr = np.asarray(p, float)[None] / self.p_target
         held = self.hold if self.rule == "jamjax" else True
-        return held and in_band and ke <= self.ke_stop
+        return bool(_jammed(pr, np.array([held]), np.array([ke]), self.ke_stop, self.band)[0])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -249,7 +242,9 @@ class LammpsJamResult:
     n_atoms: int
     n_bodies: int
     lammps_version: int
-    scene: dict
+    system: dict
+    protocol: dict
+    engine: dict  #: dt, drag, gain and contact time the LAMMPS run used (the jamjax engine's)
     box: list  #: final box sides
     first_hold_step: int | None = None  #: first read at which every axis was left still (p* reached)
     phi_at_first_hold: float | None = None
@@ -264,34 +259,37 @@ class LammpsJamResult:
 # ----------------------------------------------------------------------------------------------
 # starting states (exactly what jamjax's Engine.init inserts)
 # ----------------------------------------------------------------------------------------------
-def _check_scene(scene: Scene) -> None:
-    if not isinstance(scene, Scene):
-        raise ValueError(f"scene must be a jamjax.engine.config.Scene, got {type(scene).__name__}")
-    if scene.dtype != "float64":
-        raise ValueError("LAMMPS runs in float64; use a Scene with dtype='float64'")
+def _check(system: System, protocol: Protocol | None) -> Protocol:
+    if not isinstance(system, System):
+        raise ValueError(f"system must be a jamjax System, got {type(system).__name__}")
+    if system.dtype != "float64":
+        raise ValueError("LAMMPS runs in float64; use a System with dtype='float64'")
+    return Protocol.default() if protocol is None else protocol
 
 
-def sphere_start(scene: Scene, realization: int = 0) -> dict:
-    """Fractional positions and box of realization ``b`` as ``Engine(scene).init`` inserts them."""
-    from ..engine.engine import random_insertion
+def sphere_start(system: System, protocol: Protocol | None = None, realization: int = 0, seed: int = 0) -> dict:
+    """Fractional positions and box of realization ``realization`` as ``Engine(system, protocol).init``
+    inserts them (seed ``[seed, realization]``)."""
+    from ..engine.bodies import random_insertion
 
-    _check_scene(scene)
+    protocol = _check(system, protocol)
     if not (isinstance(realization, (int, np.integer)) and realization >= 0):
         raise ValueError(f"realization must be an integer >= 0, got {realization!r}")
-    s, box = random_insertion(scene.radius_array(), scene.phi_init, np.random.default_rng([scene.seed, realization]))
-    n = scene.n
+    s, box = random_insertion(system.radius_array(), protocol.phi_init, np.random.default_rng([seed, realization]))
+    n = system.n
     return {"s": s, "v": np.zeros((n, 3)), "w": np.zeros((n, 3)), "box": box}
 
 
-def grain_start(model, realization: int = 0) -> dict:
-    """Grains, COM positions (box units), quaternions and box of realization ``b`` of a ClumpModel."""
-    if not (isinstance(realization, (int, np.integer)) and 0 <= realization < model.B):
-        raise ValueError(f"realization must be in [0, {model.B}), got {realization!r}")
-    (s, q), box = model.insertion(realization)
+def grain_start(model, realization: int = 0, seed: int = 0, phi_init: float = 0.1) -> dict:
+    """Grains, COM positions (absolute), quaternions and box of realization ``realization`` of a
+    ClumpModel, as the engine inserts them."""
+    if not (isinstance(realization, (int, np.integer)) and 0 <= realization < model.realizations):
+        raise ValueError(f"realization must be in [0, {model.realizations}), got {realization!r}")
+    dof, box = model.insert(realization, seed, phi_init)
     return {
         "grains": list(model.selection[realization]),
-        "com": np.asarray(s) * np.asarray(box),
-        "quat": np.asarray(q),
+        "com": np.asarray(dof.s) * np.asarray(box),
+        "quat": np.asarray(dof.q),
         "box": np.asarray(box, float),
     }
 
@@ -552,29 +550,31 @@ def _run_jam(
 
 
 def jam_spheres(
-    scene: Scene,
+    system: System,
+    protocol: Protocol | None = None,
     realization: int = 0,
     *,
+    seed: int = 0,
     controller: str = "jamjax",
     progress: bool = False,
     state: dict | None = None,
     workdir: Path | None = None,
 ) -> LammpsJamResult:
-    """Jam realization ``realization`` of a sphere ``scene`` in LAMMPS (1 MPI rank).
+    """Jam realization ``realization`` of a sphere ``system`` under ``protocol`` in LAMMPS (1 MPI rank).
 
     The starting state is the one jamjax inserts (:func:`sphere_start`) unless ``state`` is given
-    (``s`` fractional, ``v``, ``w``, ``box``). Monodisperse spheres only (``scene.radii`` None).
+    (``s`` fractional, ``v``, ``w``, ``box``). Monodisperse spheres only (``system.radii`` None).
     """
-    _check_scene(scene)
-    if scene.radii is not None:
-        raise ValueError("jam_spheres supports monodisperse scenes (radii=None) only")
+    protocol = _check(system, protocol)
+    if system.radii is not None:
+        raise ValueError("jam_spheres supports monodisperse systems (radii=None) only")
     if controller not in CONTROLLERS:
         raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
     lammps = load_lammps()
     from ..engine.engine import Engine
 
-    eng = Engine(scene)
-    st = sphere_start(scene, realization) if state is None else state
+    eng = Engine(system, protocol, kernel="jax")  # only its time step, drag and gain are used
+    st = sphere_start(system, protocol, realization, seed) if state is None else state
     ctl = PressureController.from_engine(eng, controller)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
@@ -598,10 +598,10 @@ def jam_spheres(
                 lmp,
                 ctl,
                 np.asarray(st["box"], float),
-                scene.read_every,
-                scene.max_steps,
-                scene.solid_volume,
-                float(np.sum(scene.mass_array())),
+                protocol.read_every,
+                protocol.max_steps,
+                system.solid_volume,
+                float(np.sum(system.mass_array())),
                 progress,
                 f"spheres r{realization}",
             )
@@ -615,9 +615,9 @@ def jam_spheres(
         controller=controller,
         realization=int(realization),
         n_atoms=natoms,
-        n_bodies=scene.n,
+        n_bodies=system.n,
         lammps_version=ver,
-        scene=_scene_dict(scene, eng),
+        **_provenance(eng),
     )
 
 
@@ -631,9 +631,9 @@ def sphere_commands(data: Path, engine) -> list[str]:
         "boundary p p p",
         "comm_modify vel yes",
         f"read_data {data}",
-        _law_line(engine.law),
+        _law_line(engine.system.contact_params()),
         "pair_coeff * *",
-        f"neighbor {engine.scene.skin!r} bin",
+        f"neighbor {engine.protocol.skin!r} bin",
         "neigh_modify delay 0 every 1 check yes",
         "fix integ all nve/sphere",
         # jamjax's drag (mass 1, inertia 0.4 m r^2 = 0.1): f -= m v / tau, torque -= I w / tau
@@ -647,7 +647,7 @@ def sphere_commands(data: Path, engine) -> list[str]:
 def grain_commands(data: Path, infile: Path, grains: Sequence, engine) -> list[str]:
     """LAMMPS set-up of a rigid-grain packing (no box driving, no output): data file, contact law,
     neighbour list without intra-grain pairs, ``fix rigid/small`` and jamjax's drag."""
-    sc = engine.scene
+    sc = engine.protocol
     # rigid/small needs a body's owning atom among the ghosts of every atom of the body, and those
     # ghosts' neighbours: two grain extents plus the neighbour cutoff
     extent = max(float(np.max(np.linalg.norm(g.offsets, axis=1))) + 0.5 for g in grains)
@@ -661,7 +661,7 @@ def grain_commands(data: Path, infile: Path, grains: Sequence, engine) -> list[s
         "newton on",
         f"comm_modify vel yes cutoff {ghost!r}",
         f"read_data {data}",
-        _law_line(engine.law),
+        _law_line(engine.system.contact_params()),
         "pair_coeff * *",
         f"neighbor {sc.skin!r} bin",
         "neigh_modify delay 0 every 1 check yes exclude molecule/intra all",
@@ -679,33 +679,37 @@ def grain_commands(data: Path, infile: Path, grains: Sequence, engine) -> list[s
 
 def jam_grains(
     library,
-    scene: Scene,
+    system: System,
+    protocol: Protocol | None = None,
     realization: int = 0,
     *,
+    seed: int = 0,
     controller: str = "jamjax",
     progress: bool = False,
     workdir: Path | None = None,
     return_positions: bool = False,
 ):
-    """Jam realization ``realization`` of ``scene.n`` rigid grains from ``library`` in LAMMPS.
+    """Jam realization ``realization`` of ``system.n`` rigid grains from ``library`` in LAMMPS.
 
-    The grains, their centres, orientations and box are those :func:`jamjax.engine.clumps.jam_library` with
-    the same scene would start realization ``realization`` from. ``return_positions`` also returns a
+    The grains, their centres, orientations and box are those :func:`jamjax.grains.jam_library` with
+    the same system, protocol and seed would start realization ``realization`` from. ``return_positions`` also returns a
     dict with the final atom positions (unwrapped, id order), molecule IDs and the atoms' body-frame
     offsets, for rigidity checks.
     """
-    _check_scene(scene)
+    if protocol is None:
+        protocol = Protocol.default_grains()
+    _check(system, protocol)
     if controller not in CONTROLLERS:
         raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
     if not (isinstance(realization, (int, np.integer)) and realization >= 0):
         raise ValueError(f"realization must be an integer >= 0, got {realization!r}")
     lammps = load_lammps()
-    from ..engine.clumps import library_engine
+    from ..grains.jam import library_engine
 
-    model, eng = library_engine(library, scene, realization + 1)
-    st = grain_start(model, realization)
-    total_mass = float(model.total_mass[realization])
-    ctl = PressureController.from_engine(eng, controller, total_mass=total_mass)
+    model, eng = library_engine(library, system, realization + 1, seed, protocol, kernel="jax")
+    st = grain_start(model, realization, seed, protocol.phi_init)
+    total_mass = model.total_mass(realization)
+    ctl = PressureController.from_engine(eng, controller, realization)
     t0 = time.perf_counter()
     extra = None
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
@@ -727,9 +731,9 @@ def jam_grains(
                 lmp,
                 ctl,
                 st["box"],
-                scene.read_every,
-                scene.max_steps,
-                float(model.solid_volume()[realization]),
+                protocol.read_every,
+                protocol.max_steps,
+                model.solid_volume(realization),
                 total_mass,
                 progress,
                 f"grains r{realization}",
@@ -769,14 +773,16 @@ def jam_grains(
         controller=controller,
         realization=int(realization),
         n_atoms=natoms,
-        n_bodies=scene.n,
+        n_bodies=system.n,
         lammps_version=ver,
-        scene=_scene_dict(scene, eng),
+        **_provenance(eng),
     )
     return (res, extra) if return_positions else res
 
 
-def _scene_dict(scene: Scene, eng) -> dict:
-    d = dataclasses.asdict(scene)
-    d.update(dt=eng.dt, tau_drag=eng.tau_drag, gain=float(eng.gain), contact_time=eng.contact_time())
-    return d
+def _provenance(eng) -> dict:
+    return dict(
+        system=dataclasses.asdict(eng.system),
+        protocol=dataclasses.asdict(eng.protocol),
+        engine=dict(dt=eng.dt, tau_drag=eng.tau_drag, gain=float(eng.gain), contact_time=eng.contact_time),
+    )

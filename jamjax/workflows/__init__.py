@@ -6,7 +6,7 @@ from jamjax.workflows.provenance import load_results, machine_info, save_results
 from jamjax.workflows.study import (
     Case,
     CaseOutcome,
-    Protocol,
+    StudySettings,
     StudySpec,
     plot_study,
     preset,
@@ -18,7 +18,7 @@ from jamjax.workflows.study import (
 
 __all__ = [
     "Case",
-    "Protocol",
+    "StudySettings",
     "StudySpec",
     "CaseOutcome",
     "preset",

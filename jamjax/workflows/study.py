@@ -1,10 +1,10 @@
 """Resumable studies: the paper's matrix of grain types x d_sp x mu x realizations (Table 2).
 
 A study is a list of :class:`Case` (one grain type, subparticle diameter ``d_sp`` and friction ``mu``,
-jammed in ``realizations`` vmapped packings of ``n_grains`` grains) run under one :class:`Protocol`.
+jammed in ``realizations`` vmapped packings of ``n_grains`` grains) run under one :class:`StudySettings`.
 :func:`run_study` works through the cases in a study folder::
 
-    <out>/study.json     preset, protocol and case list (a restart must match it)
+    <out>/study.json     preset, settings and case list (a restart must match it)
     <out>/cases.jsonl    one JSON record per finished case: phi_J per realization, morphology, cost
     <out>/results.csv    the dataset rows (jamjax.calibration.dataset columns): load_dataset(extra=<out>/results.csv)
     <out>/libraries/     the grain library of each (grain type, d_sp) and its morphology (cached)
@@ -41,12 +41,13 @@ from typing import Any
 import numpy as np
 
 from jamjax._io import TEMP_GLOB, jsonable, write_atomic
+from jamjax.engine.config import Protocol
 
 __all__ = [
     "GRAIN_TYPES",
     "PRESETS",
     "Case",
-    "Protocol",
+    "StudySettings",
     "CaseOutcome",
     "StudySpec",
     "preset",
@@ -56,8 +57,6 @@ __all__ = [
     "results_frame",
     "default_case_fn",
     "plot_study",
-    "write_xyz",
-    "packing_spheres",
     "build_case_library",
     "case_morphology",
     "run_and_plot",
@@ -119,16 +118,17 @@ class Case:
         return f"{self.grain_type}_d{self.d_sp:.3f}"
 
 
+def _paper_protocol() -> Protocol:
+    return Protocol.paper(max_steps=20_000_000)
+
+
 @dataclasses.dataclass(frozen=True)
-class Protocol:
-    """How each case is jammed (:func:`jamjax.engine.clumps.jam_library` arguments) and measured."""
+class StudySettings:
+    """How each case is jammed (the engine :class:`~jamjax.engine.Protocol`, grains per realization,
+    seed, dtype) and measured (morphology resolution)."""
 
     n_grains: int = 50  #: grains per realization (paper: 50)
-    rate: float = 1e-6  #: max strain per increment (paper 1e-6)
-    phi_init: float = 0.1  #: dilute start (paper 0.1)
-    ke_per_mass: float | None = None  #: KE/mass stop, reduced; None = the paper's 1e-18 J/kg
-    p_target: float = 1e-5
-    max_steps: int = 20_000_000
+    jam: Protocol = dataclasses.field(default_factory=_paper_protocol)  #: the compression protocol
     seed: int = 0  #: insertion seed; also the grain-building seed
     dtype: str = "float64"
     px_per_grain: float = 900.0  #: morphology resolution (paper: ~900 px per grain diameter)
@@ -138,16 +138,20 @@ class Protocol:
             isinstance(self.n_grains, (int, np.integer)) and self.n_grains >= 2,
             f"n_grains must be an integer >= 2, got {self.n_grains!r}",
         )
-        _check(self.rate > 0 and math.isfinite(self.rate), f"rate must be > 0, got {self.rate!r}")
-        _check(0 < self.phi_init < 0.6, f"phi_init must lie in (0, 0.6), got {self.phi_init!r}")
-        _check(self.ke_per_mass is None or self.ke_per_mass > 0, f"ke_per_mass must be > 0, got {self.ke_per_mass!r}")
-        _check(self.p_target > 0, f"p_target must be > 0, got {self.p_target!r}")
-        _check(
-            isinstance(self.max_steps, (int, np.integer)) and self.max_steps >= 1,
-            f"max_steps must be an integer >= 1, got {self.max_steps!r}",
-        )
+        _check(isinstance(self.jam, Protocol), f"jam must be a jamjax Protocol, got {type(self.jam).__name__}")
         _check(self.dtype in ("float64", "float32"), f"dtype must be float64 or float32, got {self.dtype!r}")
         _check(self.px_per_grain > 0, f"px_per_grain must be > 0, got {self.px_per_grain!r}")
+        self.jam.check_dtype(self.dtype)
+
+    def with_overrides(self, **kw: Any) -> StudySettings:
+        """A copy with the given fields replaced; a :class:`Protocol` field (``rate``, ``ke_per_mass``,
+        ``phi_init``, ``max_steps``, ...) replaces that field of ``jam``. ``None`` values are ignored."""
+        kw = {k: v for k, v in kw.items() if v is not None}
+        mine = {f.name for f in dataclasses.fields(self)}
+        jam_kw = {k: kw.pop(k) for k in list(kw) if k not in mine}
+        unknown = set(jam_kw) - {f.name for f in dataclasses.fields(Protocol)}
+        _check(not unknown, f"unknown study settings {sorted(unknown)}")
+        return dataclasses.replace(self, jam=self.jam.replace(**jam_kw), **kw)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -155,11 +159,11 @@ class Protocol:
 
 @dataclasses.dataclass
 class StudySpec:
-    """A named list of cases and the protocol they share."""
+    """A named list of cases and the settings they share."""
 
     name: str
     cases: list[Case]
-    protocol: Protocol
+    settings: StudySettings
 
     def __post_init__(self) -> None:
         _check(len(self.cases) > 0, "a study needs at least one case")
@@ -170,7 +174,7 @@ class StudySpec:
     def to_dict(self) -> dict:
         return {
             "name": self.name,
-            "protocol": self.protocol.to_dict(),
+            "settings": self.settings.to_dict(),
             "cases": [dataclasses.asdict(c) for c in self.cases],
         }
 
@@ -202,17 +206,17 @@ def preset(
     d_sps: Sequence[float] | None = None,
     mus: Sequence[float] | None = None,
     realizations: int | None = None,
-    **protocol_overrides: Any,
+    **overrides: Any,
 ) -> StudySpec:
     """A named study. ``paper``: Table 2 in full, paper protocol. ``quick``: regular rough, d_sp 0.2,
     mu {0, 0.2}, 12 grains, R = 2, rate 1e-4, KE/mass 1e-16, phi_init 0.1.
 
     ``grain_types``, ``d_sps`` and ``mus`` filter the preset's cases (for ``quick`` they replace its
     values: the full cross product is run); ``realizations`` overrides R; the rest override
-    :class:`Protocol` fields.
+    :class:`StudySettings` fields or, for the compression, :class:`~jamjax.engine.Protocol` fields.
     """
     if name == "paper":
-        protocol = Protocol()
+        settings = StudySettings()
         cases = table2_cases(tuple(grain_types) if grain_types else GRAIN_TYPES)
         if d_sps:
             cases = [c for c in cases if any(abs(c.d_sp - d) < 5e-4 for d in d_sps)]
@@ -221,8 +225,8 @@ def preset(
         if realizations is not None:
             cases = [dataclasses.replace(c, realizations=int(realizations)) for c in cases]
     elif name == "quick":
-        protocol = Protocol(
-            n_grains=12, rate=1e-4, phi_init=0.1, ke_per_mass=1e-16, max_steps=1_000_000, px_per_grain=900.0
+        settings = StudySettings(
+            n_grains=12, jam=Protocol.default_grains(rate=1e-4, ke_per_mass=1e-16, max_steps=1_000_000)
         )
         R = 2 if realizations is None else int(realizations)
         cases = [
@@ -234,9 +238,7 @@ def preset(
     else:
         raise ValueError(f"unknown preset {name!r}; choose from {PRESETS}")
     _check(len(cases) > 0, f"the filters leave no case of preset {name!r}")
-    if protocol_overrides:
-        protocol = dataclasses.replace(protocol, **{k: v for k, v in protocol_overrides.items() if v is not None})
-    return StudySpec(name, cases, protocol)
+    return StudySpec(name, cases, settings.with_overrides(**overrides))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -338,7 +340,7 @@ class CaseOutcome:
             )
 
 
-CaseFn = Callable[[Case, Protocol, Path], CaseOutcome]
+CaseFn = Callable[[Case, StudySettings, Path], CaseOutcome]
 
 
 def _library_path(folder: Path, case: Case) -> Path:
@@ -346,7 +348,11 @@ def _library_path(folder: Path, case: Case) -> Path:
 
 
 def build_case_library(
-    case: Case, protocol: Protocol, folder: Path, envelopes: str | os.PathLike | None = None, progress: bool = False
+    case: Case,
+    settings: StudySettings,
+    folder: Path,
+    envelopes: str | os.PathLike | None = None,
+    progress: bool = False,
 ):
     """The grain library of ``case`` (cached in ``folder/libraries``): one regular grain (rough or
     smooth sphere envelope), or every CT envelope of ``envelopes`` carved at ``d_sp`` (irregular)."""
@@ -363,22 +369,22 @@ def build_case_library(
             )
         from jamjax.physical.ct import bpm_library, load_envelopes
 
-        lib = bpm_library(load_envelopes(envelopes), case.d_sp, seed=protocol.seed, progress=progress)
+        lib = bpm_library(load_envelopes(envelopes), case.d_sp, seed=settings.seed, progress=progress)
     else:
         surface = "rough" if case.grain_type == "regular_rough" else "smooth"
-        lib = build_library(1, "sphere", d_sp=case.d_sp, surface=surface, seed=protocol.seed, progress=progress)
+        lib = build_library(1, "sphere", d_sp=case.d_sp, surface=surface, seed=settings.seed, progress=progress)
     lib.save(path)  # GrainLibrary.save writes a temp file + os.replace
     return lib
 
 
-def case_morphology(case: Case, protocol: Protocol, folder: Path, library) -> dict:
+def case_morphology(case: Case, settings: StudySettings, folder: Path, library) -> dict:
     """Library-mean morphology (:func:`jamjax.morphology.measure_library`), cached beside the library."""
     path = _library_path(folder, case).with_suffix(".morph.json")
     if path.is_file():
         return json.loads(path.read_text())
     from jamjax.morphology import measure_library
 
-    s = measure_library(library, px_per_grain=protocol.px_per_grain).summary()
+    s = measure_library(library, px_per_grain=settings.px_per_grain).summary()
     m = {
         "sphericity": s["mean"]["sphericity"],
         "roundness": s["mean"]["roundness"],
@@ -386,34 +392,33 @@ def case_morphology(case: Case, protocol: Protocol, folder: Path, library) -> di
         "std": s["std"],
         "n_grains": s["n_grains"],
         "px_per_dsp": s["px_per_dsp"],
-        "px_per_grain": protocol.px_per_grain,
+        "px_per_grain": settings.px_per_grain,
     }
     write_atomic(path, json.dumps(jsonable(m), indent=1) + "\n")
     return m
 
 
 def default_case_fn(envelopes: str | os.PathLike | None = None) -> CaseFn:
-    """The real case function: library (cached) -> morphology (cached) -> :func:`jamjax.engine.clumps.jam_library`."""
+    """The real case function: library (cached) -> morphology (cached) -> jam (:mod:`jamjax.grains.jam`).
 
-    def fn(case: Case, protocol: Protocol, folder: Path) -> CaseOutcome:
-        from jamjax.engine.clumps import jam_library
+    The cases of one library (grain type and d_sp) at different mu share one compiled engine
+    (:func:`jamjax.grains.library_jam_function`), and the same insertions.
+    """
+    jam_fns: dict = {}
 
-        lib = build_case_library(case, protocol, folder, envelopes)
-        morph = case_morphology(case, protocol, folder, lib)
-        res = jam_library(
-            lib,
-            n_grains=protocol.n_grains,
-            mu=case.mu,
-            realizations=case.realizations,
-            seed=protocol.seed,
-            rate=protocol.rate,
-            phi_init=protocol.phi_init,
-            p_target=protocol.p_target,
-            ke_per_mass=protocol.ke_per_mass,
-            dtype=protocol.dtype,
-            max_steps=protocol.max_steps,
-            progress=False,
-        )
+    def fn(case: Case, settings: StudySettings, folder: Path) -> CaseOutcome:
+        from jamjax.grains import library_jam_function
+
+        lib = build_case_library(case, settings, folder, envelopes)
+        morph = case_morphology(case, settings, folder, lib)
+        key = (case.library_key, case.realizations)
+        if key not in jam_fns:
+            jam_fns.clear()  # keep one library's engine alive at a time
+            jam_fns[key] = library_jam_function(
+                lib, n_grains=settings.n_grains, realizations=case.realizations, seed=settings.seed,
+                protocol=settings.jam, dtype=settings.dtype,
+            )  # fmt: skip
+        res = jam_fns[key](case.mu)
         d = res.to_dict()
         details = {
             k: d.get(k)
@@ -462,14 +467,14 @@ def _check_manifest(folder: Path, spec: StudySpec) -> None:
     path = folder / "study.json"
     if path.is_file():
         old = json.loads(path.read_text())
-        if old.get("protocol") != spec.protocol.to_dict():
+        if old.get("settings") != spec.settings.to_dict():
             diff = {
-                k: (old.get("protocol", {}).get(k), v)
-                for k, v in spec.protocol.to_dict().items()
-                if old.get("protocol", {}).get(k) != v
+                k: (old.get("settings", {}).get(k), v)
+                for k, v in spec.settings.to_dict().items()
+                if old.get("settings", {}).get(k) != v
             }
             raise ValueError(
-                f"{folder} holds a study run with another protocol (old, new: {diff}); use another output folder"
+                f"{folder} holds a study run with other settings (old, new: {diff}); use another output folder"
             )
         # cases may be added or filtered between runs; keep the union in the manifest
         known = {json.dumps(c, sort_keys=True) for c in old.get("cases", [])}
@@ -494,7 +499,7 @@ def run_study(
 ) -> dict[str, dict]:
     """Run the cases of ``spec`` not yet recorded in ``out_dir``; return all records (key -> record).
 
-    ``case_fn(case, protocol, folder) -> CaseOutcome`` defaults to :func:`default_case_fn` (regular
+    ``case_fn(case, settings, folder) -> CaseOutcome`` defaults to :func:`default_case_fn` (regular
     grains only; irregular ones need ``default_case_fn(envelopes=...)``). ``max_cases`` stops after
     that many newly run cases. Exceptions from ``case_fn`` propagate after the finished cases are
     saved (they are saved as they finish), so a restart resumes where it stopped.
@@ -540,7 +545,7 @@ def run_study(
         for case in todo:
             bar.update(task, case=case.key)
             t0 = time.perf_counter()
-            out = case_fn(case, spec.protocol, folder)
+            out = case_fn(case, spec.settings, folder)
             if not isinstance(out, CaseOutcome):
                 raise ValueError(f"case function returned {type(out).__name__}, not a CaseOutcome")
             records[case.key] = _record(case, out, time.perf_counter() - t0)
@@ -713,43 +718,6 @@ def plot_study(
 # ----------------------------------------------------------------------------------------------
 # visual check: extended XYZ with grain ids (OVITO reads it)
 # ----------------------------------------------------------------------------------------------
-def write_xyz(
-    path: str | os.PathLike,
-    positions: np.ndarray,
-    box: Sequence[float],
-    grain_id: np.ndarray | None = None,
-    radius: float | np.ndarray = 0.5,
-) -> Path:
-    """Write one frame of spheres as extended XYZ (``Lattice``, ``pos``, ``radius``, ``grain_id``)."""
-    pos = np.asarray(positions, float)
-    _check(pos.ndim == 2 and pos.shape[1] == 3 and len(pos) > 0, f"positions must be (n, 3), got {pos.shape}")
-    box = np.broadcast_to(np.asarray(box, float), (3,))
-    gid = np.zeros(len(pos), int) if grain_id is None else np.asarray(grain_id, int)
-    rad = np.broadcast_to(np.asarray(radius, float), (len(pos),))
-    _check(len(gid) == len(pos), "grain_id needs one entry per sphere")
-    lat = " ".join(f"{v:.10g}" for v in np.diag(box).ravel())
-    lines = [str(len(pos)), f'Lattice="{lat}" Properties=species:S:1:pos:R:3:radius:R:1:grain_id:I:1 pbc="T T T"']
-    lines += [f"S {x:.8g} {y:.8g} {z:.8g} {r:.6g} {g}" for (x, y, z), r, g in zip(pos, rad, gid)]
-    return write_atomic(path, "\n".join(lines) + "\n")
-
-
-def packing_spheres(state, model, realization: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Positions (n, 3), box (3,) and body ids (n,) of the contact spheres of one realization of an
-    engine state (``jam_library(..., return_state=True)`` gives ``(result, state, engine)``; pass
-    ``engine.model``). For grains these are the exposed subparticles, padding slots dropped."""
-    import jax
-
-    _check(0 <= realization < int(np.asarray(state.box).shape[0]), f"no realization {realization} in the state")
-    dof = jax.tree_util.tree_map(lambda x: x[realization], state.dof)
-    box = np.broadcast_to(np.asarray(state.box[realization], float).reshape(-1), (3,)).copy()
-    s = np.asarray(model.contact_positions(dof, state.box[realization]), float)
-    n = s.shape[0]
-    per = n // int(getattr(model, "n_bodies", n))
-    ids = np.arange(n) // per
-    keep = np.asarray(getattr(dof, "active", np.ones(n, bool)), bool).reshape(-1)
-    return (s * box)[keep], box, ids[keep]
-
-
 def run_and_plot(
     preset_name: str = "quick",
     out_dir: str | os.PathLike | None = None,
@@ -765,15 +733,13 @@ def run_and_plot(
     run: bool = True,
     progress: bool = True,
     log: Callable[[str], None] | None = print,
-    **protocol_overrides: Any,
+    **overrides: Any,
 ) -> dict:
     """What ``jamjax study`` and ``scripts/run_study.py`` do: build the preset, run what is left, plot.
 
     Returns a JSON-ready summary: folder, files, counts, the dataset rows and the figures.
     """
-    spec = preset(
-        preset_name, grain_types=grain_types, d_sps=d_sps, mus=mus, realizations=realizations, **protocol_overrides
-    )
+    spec = preset(preset_name, grain_types=grain_types, d_sps=d_sps, mus=mus, realizations=realizations, **overrides)
     if envelopes is None and any(c.grain_type == "irregular" for c in spec.cases) and run:
         raise ValueError(
             "the study has irregular cases, which need CT envelopes (--envelopes, the "
@@ -808,7 +774,7 @@ def run_and_plot(
             "ok": sum(records[k]["status"] == "ok" for k in done),
             "remaining": len(keys) - len(done),
             "wall_s": time.perf_counter() - t0,
-            "protocol": spec.protocol.to_dict(),
+            "settings": spec.settings.to_dict(),
             "rows": df.astype(object).where(df.notna(), None).to_dict("records"),
             "figures": figs,
         }

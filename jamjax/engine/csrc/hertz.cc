@@ -1,18 +1,19 @@
 // Native pair kernel for jamjax: eqns (1)-(2) over a jax-md OrderedSparse neighbour list, as an XLA FFI
-// custom call (CPU). It computes exactly what jamjax.compress.contact_forces computes (the
+// custom call (CPU). It computes exactly what jamjax.engine.pairs.contact_forces computes (the
 // reference, pure jax.numpy) in one pass over the pair slots, where XLA:CPU needs several
-// non-vectorised fusions and scatters. See jamjax/native.py for the build, the Python binding and the
+// non-vectorised fusions and scatters. See jamjax/engine/native.py for the build, the Python binding and the
 // contract; tests/test_native.py checks the two paths against each other.
 //
 // Inputs (leading batch dims allowed on every array, the same on all: vmap_method="broadcast_all"):
 //   s (..., N, 3) fractional positions, v (..., N, 3) velocities, [w (..., N, 3) angular velocities],
 //   box (..., 3) side lengths, idx (..., 2, M) int32 pairs (padding = N), [hist (..., M, 3) springs],
 //   radius (..., N), body_mass (..., N), active (..., N) bool, [offset (..., N, 3): each sphere's
-//   position relative to its body's centre, for the virial's branch vector; spheres: none].
+//   position relative to its body's centre, for the virial's branch vector; spheres: none],
+//   law (..., 6) = [kn, kt, gamma_n, gamma_t, mu, dt]: traced values, one set per batch member, so
+//   one compiled call serves every friction of a sweep.
 // Outputs: force (..., N, 3), [torque (..., N, 3)], [hist_new (..., M, 3)], virial (..., 3) (per axis,
 //   sum over contacts of force on idx[0] times the body-to-body branch vector), contacts (...) int32.
 // [...]: optional; a 1-element placeholder (per batch member) stands for an absent array.
-// Attributes: kn, kt, gamma_n, gamma_t, mu, dt (double).
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -23,20 +24,17 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-struct Law {
-  double kn, kt, gamma_n, gamma_t, mu, dt;
-};
-
 template <typename T, bool kFriction>
 void Pairs(int64_t B, int64_t N, int64_t M, const T* __restrict__ s, const T* __restrict__ v,
            const T* __restrict__ w, const T* __restrict__ box, const int32_t* __restrict__ idx,
            const T* __restrict__ hist, const T* __restrict__ radius, const T* __restrict__ mass,
-           const bool* __restrict__ active, const T* __restrict__ offset, const Law& law,
+           const bool* __restrict__ active, const T* __restrict__ offset, const T* __restrict__ law,
            T* __restrict__ force, T* __restrict__ torque, T* __restrict__ hist_out, T* __restrict__ virial,
            int32_t* __restrict__ contacts) {
-  const T inv_kt = T(1) / T(law.kt);
-  const T kn = law.kn, kt = law.kt, gn = law.gamma_n, gt = law.gamma_t, mu = law.mu, dt = law.dt;
   for (int64_t b = 0; b < B; ++b) {
+    const T* lb = law + b * 6;
+    const T kn = lb[0], kt = lb[1], gn = lb[2], gt = lb[3], mu = lb[4], dt = lb[5];
+    const T inv_kt = T(1) / kt;
     const T* sb = s + b * N * 3;
     const T* vb = v + b * N * 3;
     const T* wb = kFriction ? w + b * N * 3 : nullptr;
@@ -147,10 +145,9 @@ int64_t Leading(const Buf& buf, int trailing) {
 template <ffi::DataType DT, bool kFriction>
 ffi::Error Impl(ffi::Buffer<DT> s, ffi::Buffer<DT> v, ffi::Buffer<DT> w, ffi::Buffer<DT> box,
                 ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> hist, ffi::Buffer<DT> radius,
-                ffi::Buffer<DT> mass, ffi::Buffer<ffi::PRED> active, ffi::Buffer<DT> offset,
+                ffi::Buffer<DT> mass, ffi::Buffer<ffi::PRED> active, ffi::Buffer<DT> offset, ffi::Buffer<DT> law,
                 ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> torque, ffi::ResultBuffer<DT> hist_out,
-                ffi::ResultBuffer<DT> virial, ffi::ResultBuffer<ffi::S32> contacts, double kn, double kt,
-                double gamma_n, double gamma_t, double mu, double dt) {
+                ffi::ResultBuffer<DT> virial, ffi::ResultBuffer<ffi::S32> contacts) {
   using T = ffi::NativeType<DT>;
   const auto rdims = radius.dimensions();
   const auto idims = idx.dimensions();
@@ -168,10 +165,11 @@ ffi::Error Impl(ffi::Buffer<DT> s, ffi::Buffer<DT> v, ffi::Buffer<DT> w, ffi::Bu
     return ffi::Error::InvalidArgument("jamjax hertz: offset must be (..., N, 3) or a placeholder");
   if (virial->element_count() != static_cast<size_t>(B * 3) || contacts->element_count() != static_cast<size_t>(B))
     return ffi::Error::InvalidArgument("jamjax hertz: bad result shapes");
-  const Law law{kn, kt, gamma_n, gamma_t, mu, dt};
+  if (law.element_count() != static_cast<size_t>(B * 6))
+    return ffi::Error::InvalidArgument("jamjax hertz: law must be (..., 6) = kn, kt, gamma_n, gamma_t, mu, dt");
   Pairs<T, kFriction>(B, N, M, s.typed_data(), v.typed_data(), w.typed_data(), box.typed_data(), idx.typed_data(),
                       hist.typed_data(), radius.typed_data(), mass.typed_data(), active.typed_data(),
-                      with_offset ? offset.typed_data() : nullptr, law, force->typed_data(), torque->typed_data(),
+                      with_offset ? offset.typed_data() : nullptr, law.typed_data(), force->typed_data(), torque->typed_data(),
                       hist_out->typed_data(), virial->typed_data(), contacts->typed_data());
   return ffi::Error::Success();
 }
@@ -190,17 +188,12 @@ ffi::Error Impl(ffi::Buffer<DT> s, ffi::Buffer<DT> v, ffi::Buffer<DT> w, ffi::Bu
       .Arg<ffi::Buffer<DT>>()                                                                            \
       .Arg<ffi::Buffer<ffi::PRED>>()                                                                     \
       .Arg<ffi::Buffer<DT>>()                                                                            \
+      .Arg<ffi::Buffer<DT>>()                                                                            \
       .Ret<ffi::Buffer<DT>>()                                                                            \
       .Ret<ffi::Buffer<DT>>()                                                                            \
       .Ret<ffi::Buffer<DT>>()                                                                            \
       .Ret<ffi::Buffer<DT>>()                                                                            \
-      .Ret<ffi::Buffer<ffi::S32>>()                                                                      \
-      .Attr<double>("kn")                                                                                \
-      .Attr<double>("kt")                                                                                \
-      .Attr<double>("gamma_n")                                                                           \
-      .Attr<double>("gamma_t")                                                                           \
-      .Attr<double>("mu")                                                                                \
-      .Attr<double>("dt")
+      .Ret<ffi::Buffer<ffi::S32>>()
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JamjaxHertzF64, (Impl<ffi::F64, false>), JAMJAX_BIND(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JamjaxHertzF32, (Impl<ffi::F32, false>), JAMJAX_BIND(ffi::F32));
