@@ -1,12 +1,59 @@
 """Grain morphology (Section 4): sphericity, roundness and roughness of a grain image or of BPM grains.
 
-Image I/O and segmentation of one grain, contour geometry, the three descriptors and a Fig. 10-style
-overlay; BPM grains are projected onto a plane and rasterised first.
+A newcomer can read the modules in pipeline order:
+
+* :mod:`~jamjax.morphology.params`: the settings, every choice the paper leaves open, and the presets;
+* :mod:`~jamjax.morphology.image`: read an image, threshold it, keep one hole-filled grain (4.1);
+* :mod:`~jamjax.morphology.contour`: the grain outline, its area and centroid, inscribed and fitted circles;
+* :mod:`~jamjax.morphology.enclosing`: the minimum enclosing circle (sphericity, 4.3);
+* :mod:`~jamjax.morphology.corners`: key points and corner circles (roundness, 4.4);
+* :mod:`~jamjax.morphology.descriptors`: the pipeline, LOWESS roughness (4.2), the :class:`Morphology` result;
+* :mod:`~jamjax.morphology.bpm`: BPM grains projected and rasterised (4.1), whole libraries (Tables 3-5);
+* :mod:`~jamjax.morphology.figure`: a Fig. 10-style overlay.
+
+The names below are the public API; import them from ``jamjax.morphology``.
 """
 
 from __future__ import annotations
 
-from jamjax.morphology.measure import (
+from jamjax.morphology.bpm import (
+    BPMGrain,
+    GrainProjection,
+    LibraryMorphology,
+    library_grains,
+    load_library,
+    max_area_axes,
+    measure_grain,
+    measure_library,
+    principal_axes,
+    project_grain,
+    rasterize_discs,
+)
+from jamjax.morphology.contour import (
+    Circle,
+    fit_circle,
+    max_inscribed_circle,
+    outer_contour,
+    polygon_area_centroid,
+)
+from jamjax.morphology.descriptors import (
+    Morphology,
+    measure_contour,
+    measure_image,
+    measure_mask,
+)
+from jamjax.morphology.enclosing import (
+    min_enclosing_circle,
+)
+from jamjax.morphology.figure import (
+    plot_morphology,
+)
+from jamjax.morphology.image import (
+    binarize,
+    grain_mask,
+    load_image,
+)
+from jamjax.morphology.params import (
     CORNER_FACTOR,
     CORNER_FIT_POINTS,
     CORNER_LOOKAHEAD,
@@ -25,32 +72,7 @@ from jamjax.morphology.measure import (
     ROUGHNESS_NORM,
     WADELL_CORNER_IT,
     WADELL_CORNER_WINDOW_D2D,
-    BPMGrain,
-    Circle,
-    GrainProjection,
-    LibraryMorphology,
-    Morphology,
     MorphologyParams,
-    binarize,
-    fit_circle,
-    grain_mask,
-    library_grains,
-    load_image,
-    load_library,
-    max_area_axes,
-    max_inscribed_circle,
-    measure_contour,
-    measure_grain,
-    measure_image,
-    measure_library,
-    measure_mask,
-    min_enclosing_circle,
-    outer_contour,
-    plot_morphology,
-    polygon_area_centroid,
-    principal_axes,
-    project_grain,
-    rasterize_discs,
 )
 
 __all__ = [
