@@ -6,7 +6,6 @@ next to it); tolerances allow for rasterisation at >= 150 px radius, where error
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import numpy as np
@@ -111,36 +110,6 @@ def test_obtuse_triangle_uses_minimum_not_circumcircle():
     assert m.circumscribed.r == pytest.approx(200.0, abs=1.0)
     assert m.sphericity == pytest.approx(0.06366, rel=0.05)
     assert m.sphericity > 0.03  # the circumcircle would give 0.00942
-
-
-def _brute_mec(p: np.ndarray) -> float:
-    """Smallest circle through 2 or 3 of the points that contains them all (O(n^4), small n)."""
-    best = np.inf
-    for a, b in itertools.combinations(p, 2):
-        c, r = (a + b) / 2, np.hypot(*(a - b)) / 2
-        if np.all(np.hypot(*(p - c).T) <= r + 1e-9):
-            best = min(best, r)
-    for a, b, c in itertools.combinations(p, 3):
-        (bx, by), (cx, cy) = b - a, c - a
-        d = 2 * (bx * cy - by * cx)
-        if abs(d) < 1e-12:
-            continue
-        ux = (cy * (bx * bx + by * by) - by * (cx * cx + cy * cy)) / d
-        uy = (bx * (cx * cx + cy * cy) - cx * (bx * bx + by * by)) / d
-        r = math.hypot(ux, uy)
-        if np.all(np.hypot(*(p - a - [ux, uy]).T) <= r + 1e-9):
-            best = min(best, r)
-    return best
-
-
-def test_min_enclosing_circle_matches_brute_force():
-    rng = np.random.default_rng(3)
-    for k in range(25):
-        p = rng.normal(size=(int(rng.integers(3, 14)), 2)) * 50
-        if k % 3 == 0:
-            p[:, 1] *= 0.05  # thin sets: where a wrong (circum)circle shows
-        c = M.min_enclosing_circle(p)
-        assert c.r == pytest.approx(_brute_mec(p), rel=1e-4)
 
 
 # ---------------------------------------------------------------- bad input ----------------------

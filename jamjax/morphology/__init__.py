@@ -43,7 +43,11 @@ from jamjax.morphology.descriptors import (
     measure_mask,
 )
 from jamjax.morphology.enclosing import (
+    ENCLOSING_TOL_PX,
+    ENCLOSING_TOL_REL,
+    enclosing_circle_defect,
     min_enclosing_circle,
+    welzl_circle,
 )
 from jamjax.morphology.figure import (
     plot_morphology,
@@ -94,6 +98,8 @@ __all__ = [
     "CORNER_LOOKAHEAD",
     "MIN_AREA_PX",
     "MIN_D2D_PX",
+    "ENCLOSING_TOL_PX",
+    "ENCLOSING_TOL_REL",
     "MorphologyParams",
     "Circle",
     "Morphology",
@@ -108,6 +114,8 @@ __all__ = [
     "outer_contour",
     "polygon_area_centroid",
     "min_enclosing_circle",
+    "welzl_circle",
+    "enclosing_circle_defect",
     "max_inscribed_circle",
     "fit_circle",
     "principal_axes",
