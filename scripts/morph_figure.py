@@ -2,7 +2,7 @@
 
     .venv/bin/python scripts/morph_figure.py                      # synthetic sphere grains, d_sp 0.2..0.083
     .venv/bin/python scripts/morph_figure.py --library lib.npz    # every grain of a library
-    .venv/bin/python scripts/morph_figure.py --image grain.png --pixel-size 1.2
+    .venv/bin/python scripts/morph_figure.py --image grain.png --pixel-um 1.2
 
 Writes out/morph/table.json, out/morph/table.md and out/morph/fig10.png (the first grain, or --grain).
 The synthetic grains are random-sequential-addition packings of unit spheres in a sphere of diameter
@@ -38,7 +38,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--library")
     ap.add_argument("--image")
-    ap.add_argument("--pixel-size", type=float)
+    ap.add_argument("--pixel-um", type=float, help="image pixel size in um per px")
     ap.add_argument("--preset", default="paper", choices=M.PRESETS)
     ap.add_argument("--px-per-grain", type=float, default=M.PX_PER_GRAIN)
     ap.add_argument("--dsp", type=float, nargs="+", default=[0.2, 0.167, 0.143, 0.125, 0.1, 0.083])
@@ -56,7 +56,7 @@ def main() -> None:
     }
     rows = []
     if a.image:
-        m = M.measure_image(a.image, pixel_size_um=a.pixel_size, params=params)
+        m = M.measure_image(a.image, pixel_size_um=a.pixel_um, params=params)
         grains, rows = [m], [{"source": a.image, **m.to_dict(geometry=False)}]
     elif a.library:
         lib = M.measure_library(M.load_library(a.library), px_per_grain=a.px_per_grain, params=params, progress=True)

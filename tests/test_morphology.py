@@ -343,7 +343,7 @@ def test_cli_image_and_library(tmp_path, monkeypatch):
     path = tmp_path / "g.png"
     cv2.imwrite(str(path), np.where(poly_mask(circle(150)), 30, 220).astype(np.uint8))
     runner = CliRunner()
-    r = runner.invoke(app, ["morph", str(path), "--pixel-size", "2", "--json", "--figure", str(tmp_path / "f.png")])
+    r = runner.invoke(app, ["morph", str(path), "--pixel-um", "2", "--json", "--figure", str(tmp_path / "f.png")])
     assert r.exit_code == 0, r.output
     d = json.loads(r.output)
     assert d["sphericity"] == pytest.approx(1, abs=0.01) and d["roundness"] == pytest.approx(1, abs=0.02)
@@ -363,3 +363,65 @@ def test_cli_image_and_library(tmp_path, monkeypatch):
     d = json.loads(r.output)
     assert d["n_grains"] == 2 and len(d["grains"]) == 2 and d["px_per_dsp"]["mean"] == 40
     assert {"sphericity", "roundness", "roughness", "d2d_px"} <= set(d["grains"][0])
+
+
+def test_cli_exit_codes(tmp_path, monkeypatch):
+    """2: a bad command line (typer's usage error); 1: an input that cannot be measured; no traceback."""
+    import sys
+    import types
+
+    import cv2
+    from typer.testing import CliRunner
+
+    from jamjax.cli import app
+    from jamjax.cli.morph import Foreground, Orientation, Preset
+
+    assert {p.value for p in Preset} == set(M.PRESETS)
+    assert {f.value for f in Foreground} == {"auto", "dark", "bright"}
+    assert {o.value for o in Orientation} == {"pca", "max_area"}
+    good = tmp_path / "g.png"
+    cv2.imwrite(str(good), np.where(poly_mask(circle(60)), 30, 220).astype(np.uint8))
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not an image")
+    two = np.full((200, 400), 220, np.uint8)
+    two[50:150, 20:120] = two[50:150, 250:380] = 30
+    twop = tmp_path / "two.png"
+    cv2.imwrite(str(twop), two)
+    lib = tmp_path / "lib.npz"
+    lib.write_bytes(b"")
+    fake = types.ModuleType("jamjax.grains")
+    fake.GrainLibrary = _FakeLibrary
+    monkeypatch.setitem(sys.modules, "jamjax.grains", fake)
+    runner = CliRunner()
+
+    def run(*args: str):
+        r = runner.invoke(app, ["morph", *args])
+        assert "Traceback" not in r.output and not isinstance(r.exception, (ValueError, OSError)), r.output
+        return r
+
+    h = run("--help")
+    assert h.exit_code == 0
+    for text in ("--pixel-um", "paper|wadell", "auto|dark|bright", "pca|max_area", "default: paper", "900.0"):
+        assert text in h.output, text
+    for args in (
+        [],  # neither IMAGE nor --library
+        [str(good), "--library", str(lib)],  # both
+        [str(tmp_path / "missing.png")],
+        [str(good), "--preset", "nope"],
+        [str(good), "--foreground", "grey"],
+        ["--library", str(lib), "--orientation", "sideways"],
+        [str(good), "--pixel-size", "2"],  # the old flag name
+        [str(good), "--pixel-um", "0"],
+        [str(good), "--select", "-1"],
+        ["--library", str(lib), "--pixel-um", "2"],
+        ["--library", str(lib), "--px-per-dsp", "-3"],
+        ["--library", str(lib), "--grain", "5"],  # the library has 2 grains
+    ):
+        assert run(*args).exit_code == 2, args
+    for args, why in (
+        ([str(bad)], "could not read"),
+        ([str(twop)], "disconnected grains"),
+    ):
+        r = run(*args)
+        assert r.exit_code == 1 and why in r.output, (args, r.output)
+    assert run(str(twop), "--select", "largest", "--pixel-um", "1.5").exit_code == 0

@@ -1,73 +1,132 @@
-"""``jamjax morph``: sphericity, roundness and roughness of a grain image or a library."""
+"""``jamjax morph``: sphericity, roundness and roughness of a grain image or a library (Section 4).
+
+Exit codes: 0 measured; 2 a bad command line (an unknown choice, a missing file, options that do not go
+together), reported by typer with the usage; 1 an input that cannot be measured (an unreadable image,
+several grains, a grain touching the border, ...), with the reason on stderr.
+"""
 
 from __future__ import annotations
+
+import math
+from enum import StrEnum
+from pathlib import Path
 
 import typer
 
 from jamjax.cli._app import app, report_json
 
 
+class Preset(StrEnum):
+    """``MorphologyParams.preset`` names (``jamjax.morphology.PRESETS``)."""
+
+    paper = "paper"
+    wadell = "wadell"
+
+
+class Foreground(StrEnum):
+    """Which phase of a thresholded image is the grain (``binarize``)."""
+
+    auto = "auto"
+    dark = "dark"
+    bright = "bright"
+
+
+class Orientation(StrEnum):
+    """Projection plane of a BPM grain (``project_grain``)."""
+
+    pca = "pca"
+    max_area = "max_area"
+
+
+def _positive(value: float | None, flag: str) -> None:
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise typer.BadParameter(f"must be a positive number, got {value}", param_hint=flag)
+
+
+def _selection(select: str) -> str | int:
+    if select in ("single", "largest"):
+        return select
+    if select.isdigit():
+        return int(select)
+    raise typer.BadParameter(f"must be single, largest or a rank k >= 0, got {select!r}", param_hint="--select")
+
+
 @app.command("morph")
 def morph_cmd(
-    image: str | None = typer.Argument(None, help="Grain image (PNG/TIFF/JPG, grayscale or binary)."),
-    library: str | None = typer.Option(None, "--library", help="Grain library file (GrainLibrary.load)."),
-    pixel_size: float | None = typer.Option(None, "--pixel-size", help="Image pixel size in um (reports D_2D in um)."),
-    preset: str = typer.Option("paper", "--preset", help="paper | wadell (see docs/morphology.md)."),
-    select: str = typer.Option("single", "--select", help="single | largest | k (k-th largest grain) in an image."),
-    foreground: str = typer.Option("auto", "--foreground", help="auto | dark | bright grain phase in an image."),
-    threshold: float | None = typer.Option(None, "--threshold", help="Gray threshold (default: Otsu)."),
+    image: Path | None = typer.Argument(
+        None, exists=True, dir_okay=False, help="Grain image (PNG/TIFF/JPG/BMP, grayscale or binary)."
+    ),
+    library: Path | None = typer.Option(
+        None, "--library", exists=True, dir_okay=False, help="Grain library file (GrainLibrary.load)."
+    ),
+    pixel_um: float | None = typer.Option(
+        None, "--pixel-um", help="Image pixel size in um per px (D_2D is then reported in um too)."
+    ),
+    preset: Preset = typer.Option(Preset.paper, "--preset", help="Pipeline settings (see docs/morphology.md)."),
+    select: str = typer.Option("single", "--select", help="Image: single | largest | k (the k-th largest grain)."),
+    foreground: Foreground = typer.Option(Foreground.auto, "--foreground", help="Image: the grain's phase."),
+    threshold: float | None = typer.Option(None, "--threshold", help="Image: gray threshold (default: Otsu)."),
     px_per_grain: float = typer.Option(900.0, "--px-per-grain", help="Library: px per grain D_2D (paper: ~900)."),
-    px_per_dsp: float | None = typer.Option(None, "--px-per-dsp", help="Library: px per subparticle diameter instead."),
-    orientation: str = typer.Option("pca", "--orientation", help="Library: pca | max_area projection plane."),
-    figure: str | None = typer.Option(None, "--figure", help="Write a Fig. 10-style overlay PNG here."),
-    grain: int = typer.Option(0, "--grain", help="Library: which grain --figure draws."),
+    px_per_dsp: float | None = typer.Option(
+        None, "--px-per-dsp", help="Library: px per subparticle diameter instead of --px-per-grain."
+    ),
+    orientation: Orientation = typer.Option(Orientation.pca, "--orientation", help="Library: projection plane."),
+    figure: Path | None = typer.Option(None, "--figure", dir_okay=False, help="Write a Fig. 10-style PNG here."),
+    grain: int = typer.Option(0, "--grain", min=0, help="Library: which grain --figure draws."),
     json_out: bool = typer.Option(False, "--json", help="Print JSON instead of text."),
-    out: str | None = typer.Option(None, "--out", help="Also write the JSON to this file."),
+    out: Path | None = typer.Option(None, "--out", dir_okay=False, help="Also write the JSON to this file."),
 ) -> None:
     """Sphericity, roundness and roughness (Section 4) of a grain image or of every grain of a library."""
 
-    from jamjax import morphology as _m
-
     if (image is None) == (library is None):
         raise typer.BadParameter("give exactly one of IMAGE or --library")
+    if library is not None and pixel_um is not None:
+        raise typer.BadParameter("applies to an IMAGE, not to --library", param_hint="--pixel-um")
+    _positive(pixel_um, "--pixel-um")
+    _positive(px_per_grain, "--px-per-grain")
+    _positive(px_per_dsp, "--px-per-dsp")
+    sel = _selection(select)
+
+    from jamjax import morphology as _m
+
+    params = _m.MorphologyParams.preset(preset.value)
     try:
-        params = _m.MorphologyParams.preset(preset)
         if library is None:
-            sel: str | int = int(select) if select.lstrip("-").isdigit() else select
-            if isinstance(sel, int) and sel < 0:
-                raise ValueError(f"--select must be single, largest or a rank >= 0, got {select}")
             res = _m.measure_image(
-                image, pixel_size_um=pixel_size, threshold=threshold, foreground=foreground, select=sel, params=params
-            )  # type: ignore[arg-type]
+                image,  # type: ignore[arg-type]
+                pixel_size_um=pixel_um,
+                threshold=threshold,
+                foreground=foreground.value,  # type: ignore[arg-type]
+                select=sel,  # type: ignore[arg-type]
+                params=params,
+            )
             rep = res.to_dict()
             drawn = res
         else:
-            if pixel_size is not None:
-                raise ValueError("--pixel-size applies to an IMAGE, not to --library")
-            if orientation not in ("pca", "max_area"):
-                raise ValueError(f"--orientation must be pca or max_area, got {orientation!r}")
+            grains = _m.load_library(library)
+            if grain >= len(grains):
+                raise typer.BadParameter(
+                    f"{grain} is out of range: the library has {len(grains)} grains", param_hint="--grain"
+                )
             lib = _m.measure_library(
-                _m.load_library(library),
+                grains,
                 px_per_grain=px_per_grain,
                 px_per_dsp=px_per_dsp,
-                orientation=orientation,  # type: ignore[arg-type]
+                orientation=orientation.value,  # type: ignore[arg-type]
                 params=params,
                 progress=not json_out,
             )
-            if not (0 <= grain < len(lib.grains)):
-                raise ValueError(f"--grain {grain} is out of range: the library has {len(lib.grains)} grains")
             rep = lib.to_dict()
-            rep["library"] = library
+            rep["library"] = str(library)
             drawn = lib.grains[grain]
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from exc
-    if figure is not None:
-        from pathlib import Path as _Path
-
-        _Path(figure).parent.mkdir(parents=True, exist_ok=True)
-        _m.plot_morphology(drawn, figure)
-        rep["figure"] = figure
-    text = report_json(rep, out)
+        if figure is not None:
+            figure.parent.mkdir(parents=True, exist_ok=True)
+            _m.plot_morphology(drawn, figure)
+            rep["figure"] = str(figure)
+        text = report_json(rep, None if out is None else str(out))
+    except (ValueError, OSError) as exc:  # the input, not the command line: exit 1 with the reason
+        typer.echo(f"Error: {exc}", err=True)
+        raise typer.Exit(1) from None
     if json_out:
         typer.echo(text)
     elif library is None:
