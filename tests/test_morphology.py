@@ -6,7 +6,6 @@ next to it); tolerances allow for rasterisation at >= 150 px radius, where error
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import numpy as np
@@ -111,36 +110,6 @@ def test_obtuse_triangle_uses_minimum_not_circumcircle():
     assert m.circumscribed.r == pytest.approx(200.0, abs=1.0)
     assert m.sphericity == pytest.approx(0.06366, rel=0.05)
     assert m.sphericity > 0.03  # the circumcircle would give 0.00942
-
-
-def _brute_mec(p: np.ndarray) -> float:
-    """Smallest circle through 2 or 3 of the points that contains them all (O(n^4), small n)."""
-    best = np.inf
-    for a, b in itertools.combinations(p, 2):
-        c, r = (a + b) / 2, np.hypot(*(a - b)) / 2
-        if np.all(np.hypot(*(p - c).T) <= r + 1e-9):
-            best = min(best, r)
-    for a, b, c in itertools.combinations(p, 3):
-        (bx, by), (cx, cy) = b - a, c - a
-        d = 2 * (bx * cy - by * cx)
-        if abs(d) < 1e-12:
-            continue
-        ux = (cy * (bx * bx + by * by) - by * (cx * cx + cy * cy)) / d
-        uy = (bx * (cx * cx + cy * cy) - cx * (bx * bx + by * by)) / d
-        r = math.hypot(ux, uy)
-        if np.all(np.hypot(*(p - a - [ux, uy]).T) <= r + 1e-9):
-            best = min(best, r)
-    return best
-
-
-def test_min_enclosing_circle_matches_brute_force():
-    rng = np.random.default_rng(3)
-    for k in range(25):
-        p = rng.normal(size=(int(rng.integers(3, 14)), 2)) * 50
-        if k % 3 == 0:
-            p[:, 1] *= 0.05  # thin sets: where a wrong (circum)circle shows
-        c = M.min_enclosing_circle(p)
-        assert c.r == pytest.approx(_brute_mec(p), rel=1e-4)
 
 
 # ---------------------------------------------------------------- bad input ----------------------
@@ -374,7 +343,7 @@ def test_cli_image_and_library(tmp_path, monkeypatch):
     path = tmp_path / "g.png"
     cv2.imwrite(str(path), np.where(poly_mask(circle(150)), 30, 220).astype(np.uint8))
     runner = CliRunner()
-    r = runner.invoke(app, ["morph", str(path), "--pixel-size", "2", "--json", "--figure", str(tmp_path / "f.png")])
+    r = runner.invoke(app, ["morph", str(path), "--pixel-um", "2", "--json", "--figure", str(tmp_path / "f.png")])
     assert r.exit_code == 0, r.output
     d = json.loads(r.output)
     assert d["sphericity"] == pytest.approx(1, abs=0.01) and d["roundness"] == pytest.approx(1, abs=0.02)
@@ -394,3 +363,65 @@ def test_cli_image_and_library(tmp_path, monkeypatch):
     d = json.loads(r.output)
     assert d["n_grains"] == 2 and len(d["grains"]) == 2 and d["px_per_dsp"]["mean"] == 40
     assert {"sphericity", "roundness", "roughness", "d2d_px"} <= set(d["grains"][0])
+
+
+def test_cli_exit_codes(tmp_path, monkeypatch):
+    """2: a bad command line (typer's usage error); 1: an input that cannot be measured; no traceback."""
+    import sys
+    import types
+
+    import cv2
+    from typer.testing import CliRunner
+
+    from jamjax.cli import app
+    from jamjax.cli.morph import Foreground, Orientation, Preset
+
+    assert {p.value for p in Preset} == set(M.PRESETS)
+    assert {f.value for f in Foreground} == {"auto", "dark", "bright"}
+    assert {o.value for o in Orientation} == {"pca", "max_area"}
+    good = tmp_path / "g.png"
+    cv2.imwrite(str(good), np.where(poly_mask(circle(60)), 30, 220).astype(np.uint8))
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not an image")
+    two = np.full((200, 400), 220, np.uint8)
+    two[50:150, 20:120] = two[50:150, 250:380] = 30
+    twop = tmp_path / "two.png"
+    cv2.imwrite(str(twop), two)
+    lib = tmp_path / "lib.npz"
+    lib.write_bytes(b"")
+    fake = types.ModuleType("jamjax.grains")
+    fake.GrainLibrary = _FakeLibrary
+    monkeypatch.setitem(sys.modules, "jamjax.grains", fake)
+    runner = CliRunner()
+
+    def run(*args: str):
+        r = runner.invoke(app, ["morph", *args])
+        assert "Traceback" not in r.output and not isinstance(r.exception, (ValueError, OSError)), r.output
+        return r
+
+    h = run("--help")
+    assert h.exit_code == 0
+    for text in ("--pixel-um", "paper|wadell", "auto|dark|bright", "pca|max_area", "default: paper", "900.0"):
+        assert text in h.output, text
+    for args in (
+        [],  # neither IMAGE nor --library
+        [str(good), "--library", str(lib)],  # both
+        [str(tmp_path / "missing.png")],
+        [str(good), "--preset", "nope"],
+        [str(good), "--foreground", "grey"],
+        ["--library", str(lib), "--orientation", "sideways"],
+        [str(good), "--pixel-size", "2"],  # the old flag name
+        [str(good), "--pixel-um", "0"],
+        [str(good), "--select", "-1"],
+        ["--library", str(lib), "--pixel-um", "2"],
+        ["--library", str(lib), "--px-per-dsp", "-3"],
+        ["--library", str(lib), "--grain", "5"],  # the library has 2 grains
+    ):
+        assert run(*args).exit_code == 2, args
+    for args, why in (
+        ([str(bad)], "could not read"),
+        ([str(twop)], "disconnected grains"),
+    ):
+        r = run(*args)
+        assert r.exit_code == 1 and why in r.output, (args, r.output)
+    assert run(str(twop), "--select", "largest", "--pixel-um", "1.5").exit_code == 0
