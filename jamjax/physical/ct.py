@@ -7,6 +7,12 @@ mask, then each labelled grain is cut out as a *voxel envelope*: a cropped boole
 size and origin. Grains cut by the volume border (touching any face of the stack) are dropped and
 counted, as are fragments below ``min_grain_voxels``.
 
+Voxel size: segmentation works on cubic voxels (the distance transform and the peak separation are
+isotropic). ``read_stack`` reads the three voxel edges from the file (OME ``PhysicalSize``, ImageJ
+``unit``/``spacing`` with the resolution tags, or the TIFF ResolutionUnit) and refuses anisotropic
+voxels unless asked to resample them, since a silent resample or an edge taken for all three axes would
+change the grain sizes without the user knowing.
+
 Envelope file format (``save_envelopes`` / ``load_envelopes``; one compressed ``.npz``)::
 
     format         str   "jamjax-envelopes-v1"
@@ -26,6 +32,7 @@ from __future__ import annotations
 
 import math
 import re
+import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,7 +57,33 @@ PROGRESS_AUTO_VOXELS: int = 20_000_000
 ENVELOPE_FORMAT: str = "jamjax-envelopes-v1"
 
 _TIFF_SUFFIXES = (".tif", ".tiff")
-_UM_UNITS = {"um", "micron", "microns", "µm", "micrometer", "micrometre", "\\u00B5m"}
+#: Voxel edges (z, y, x) that agree within this relative tolerance are one isotropic size.
+ISOTROPY_RTOL: float = 1e-3
+#: Resolutions (pixels per inch) that image writers store when nothing was measured (screen defaults):
+#: read as "no calibration" rather than as a 353 um or 265 um voxel.
+_WRITER_DEFAULT_DPI = (72.0, 96.0)
+_UNCALIBRATED_UNITS = {"", "pixel", "pixels", "px", "none", "reference frame"}
+#: Micrometres per unit, keyed by the lower-cased spellings found in TIFF, ImageJ and OME metadata.
+_UM_PER_UNIT: dict[str, float] = {
+    **dict.fromkeys(("m", "meter", "metre", "meters", "metres"), 1e6),
+    **dict.fromkeys(("cm", "centimeter", "centimetre", "centimeters", "centimetres"), 1e4),
+    **dict.fromkeys(("mm", "millimeter", "millimetre", "millimeters", "millimetres"), 1e3),
+    **dict.fromkeys(
+        ("um", "µm", "μm", "\\u00b5m", "micron", "microns", "micrometer", "micrometre", "micrometers", "micrometres"),
+        1.0,
+    ),
+    **dict.fromkeys(("nm", "nanometer", "nanometre", "nanometers", "nanometres"), 1e-3),
+    **dict.fromkeys(("pm", "picometer", "picometre"), 1e-6),
+    **dict.fromkeys(("å", "angstrom", "angstroms"), 1e-4),
+    **dict.fromkeys(("in", "inch", "inches"), 25_400.0),
+    **dict.fromkeys(("ft", "foot", "feet"), 304_800.0),
+}
+#: TIFF ResolutionUnit codes -> micrometres per unit (1 = NONE: no absolute unit).
+_UM_PER_RESUNIT: dict[int, float | None] = {1: None, 2: 25_400.0, 3: 1e4, 4: 1e3, 5: 1.0}
+
+
+class VoxelSizeError(ValueError):
+    """The voxel size is unknown, anisotropic or contradicted by the caller: an option must be given or changed."""
 
 
 # ------------------------------------------------------------------------------------------------
@@ -63,16 +96,48 @@ class CTStack:
     Attributes
     ----------
     data : ndarray, shape (nz, ny, nx)
-        Grey values (any real dtype; uint8/uint16 as read).
+        Grey values (any real dtype; uint8/uint16 as read, also after resampling).
     voxel_size_um : float
         Isotropic voxel edge length in micrometres.
     source : str
         Where it was read from ("" for in-memory stacks).
+    file_voxel_zyx_um : tuple of 3 (float or None)
+        Voxel edges (z, y, x) the file's metadata states (None where it states nothing).
+    resampled_from_shape : tuple of 3 int or None
+        Shape as stored in the file when ``data`` was resampled to isotropic voxels, else None.
     """
 
     data: np.ndarray
     voxel_size_um: float
     source: str = ""
+    file_voxel_zyx_um: tuple = (None, None, None)
+    resampled_from_shape: tuple | None = None
+
+
+@dataclass(frozen=True)
+class FileVoxelSize:
+    """Voxel edges stated by a TIFF's metadata (:func:`voxel_size_from_tiff`).
+
+    Attributes
+    ----------
+    z_um, y_um, x_um : float or None
+        Edge lengths in micrometres; None where the file states nothing usable.
+    source : str
+        Which metadata they came from ("OME-XML PhysicalSizeX/Y/Z", "ImageJ metadata", "TIFF resolution tags",
+        or "none").
+    notes : tuple of str
+        Why an edge is missing (quoted in error messages).
+    """
+
+    z_um: float | None
+    y_um: float | None
+    x_um: float | None
+    source: str = "none"
+    notes: tuple[str, ...] = ()
+
+    @property
+    def zyx_um(self) -> tuple[float | None, float | None, float | None]:
+        return (self.z_um, self.y_um, self.x_um)
 
 
 def _natural_key(name: str) -> list:
@@ -81,40 +146,229 @@ def _natural_key(name: str) -> list:
 
 def _check_voxel_size(voxel_size_um: float | None) -> float:
     if voxel_size_um is None:
-        raise ValueError("voxel size unknown: pass voxel_size_um (CLI: --voxel-um), e.g. 13 for the paper")
+        raise VoxelSizeError("voxel size unknown: pass voxel_size_um (CLI: --voxel-um), e.g. 13 for the paper")
     v = float(voxel_size_um)
     if not math.isfinite(v) or v <= 0:
-        raise ValueError(f"voxel size must be a positive number of micrometres, got {voxel_size_um!r}")
+        raise VoxelSizeError(f"voxel size must be a positive number of micrometres, got {voxel_size_um!r}")
     return v
 
 
-def _voxel_size_from_tiff(path: Path) -> float | None:
-    """Best-effort voxel size (um) from ImageJ/TIFF resolution tags; None if absent or ambiguous."""
+def _um_per_unit(unit, what: str, notes: list[str]) -> float | None:
+    """Micrometres per ``unit``; None (with a note) when uncalibrated or not recognised."""
+    u = str(unit).strip().lower() if unit is not None else ""
+    if u in _UNCALIBRATED_UNITS:
+        notes.append(f"{what} unit is {unit!r} (uncalibrated)")
+        return None
+    if u not in _UM_PER_UNIT:
+        notes.append(f"{what} unit {unit!r} is not a length unit jamjax knows ({', '.join(sorted(_UM_PER_UNIT))})")
+        return None
+    return _UM_PER_UNIT[u]
+
+
+def _edge_um(value, um_per_unit: float | None, what: str, notes: list[str]) -> float | None:
+    if um_per_unit is None or value is None:
+        return None
+    try:
+        v = float(value) * um_per_unit
+    except (TypeError, ValueError):
+        notes.append(f"{what} = {value!r} is not a number")
+        return None
+    if not math.isfinite(v) or v <= 0:
+        notes.append(f"{what} = {value!r} is not a positive length")
+        return None
+    return v
+
+
+def _ome_voxel_size(xml: str) -> FileVoxelSize:
+    """PhysicalSizeX/Y/Z (+ units, default um as in the OME schema) of the first Pixels element."""
+    from xml.etree import ElementTree
+
+    notes: list[str] = []
+    try:
+        root = ElementTree.fromstring(xml)
+    except ElementTree.ParseError as exc:
+        return FileVoxelSize(None, None, None, "none", (f"OME-XML unreadable ({exc})",))
+    pixels = next((e for e in root.iter() if e.tag.rsplit("}", 1)[-1] == "Pixels"), None)
+    if pixels is None:
+        return FileVoxelSize(None, None, None, "none", ("OME-XML has no Pixels element",))
+    edges = {}
+    for ax in "ZYX":
+        value = pixels.get(f"PhysicalSize{ax}")
+        if value is None:
+            notes.append(f"OME PhysicalSize{ax} absent")
+            edges[ax] = None
+            continue
+        unit = _um_per_unit(pixels.get(f"PhysicalSize{ax}Unit", "µm"), f"OME PhysicalSize{ax}", notes)
+        edges[ax] = _edge_um(value, unit, f"OME PhysicalSize{ax}", notes)
+    return FileVoxelSize(edges["Z"], edges["Y"], edges["X"], "OME-XML PhysicalSizeX/Y/Z", tuple(notes))
+
+
+def _tags_voxel_size(tif) -> FileVoxelSize:
+    """X/Y from the resolution tags (pixels per unit), z from ImageJ's ``spacing``, units from ImageJ or the tag."""
+    page = tif.pages.first
+    notes: list[str] = []
+    ij = (tif.imagej_metadata or {}) if tif.is_imagej else {}
+    tags = page.tags
+    # a missing ResolutionUnit tag means inch (TIFF 6.0)
+    resunit = int(tags["ResolutionUnit"].value) if "ResolutionUnit" in tags else 2
+    tag_um = _UM_PER_RESUNIT.get(resunit)
+    xres, yres = page.get_resolution()  # pixels per unit, as stored
+    px_per_unit = {
+        "x": float(xres) if "XResolution" in tags else None,
+        "y": float(yres) if "YResolution" in tags else None,
+    }
+    ij_unit = ij.get("unit")
+    if ij and ij_unit is not None:
+        # ImageJ stores X/YResolution as pixels per its own unit and ignores ResolutionUnit unless inch/cm
+        xy_um = _um_per_unit(ij_unit, "ImageJ", notes)
+        if xy_um is not None and tag_um is not None and tag_um != xy_um:
+            notes.append(f"ResolutionUnit ({tags['ResolutionUnit'].value!s}) contradicts the ImageJ unit {ij_unit!r}")
+            xy_um = None
+        y_um = _um_per_unit(ij["yunit"], "ImageJ yunit", notes) if "yunit" in ij else xy_um
+        z_um = _um_per_unit(ij["zunit"], "ImageJ zunit", notes) if "zunit" in ij else xy_um
+        source = "ImageJ metadata"
+    else:
+        # ImageJ without a unit of its own takes inch/cm from ResolutionUnit, for z as well
+        xy_um = y_um = tag_um
+        z_um = tag_um if ij else None
+        source = "TIFF resolution tags"
+        if tag_um is None:
+            notes.append("ResolutionUnit is NONE and there is no ImageJ unit")
+        elif resunit == 2 and px_per_unit["x"] in _WRITER_DEFAULT_DPI and px_per_unit["x"] == px_per_unit["y"]:
+            notes.append(f"{px_per_unit['x']:g} dpi is an image writer's default, not a measured voxel size")
+            xy_um = y_um = None
+    edges = {}
+    for ax, unit in (("x", xy_um), ("y", y_um)):
+        ppu = px_per_unit[ax]
+        if ppu is None:
+            notes.append(f"no {ax.upper()}Resolution tag")
+            edges[ax] = None
+        elif not (math.isfinite(ppu) and ppu > 0):
+            notes.append(f"{ax.upper()}Resolution is {ppu:g} pixels per unit")
+            edges[ax] = None
+        else:
+            edges[ax] = _edge_um(1.0 / ppu, unit, f"{ax.upper()}Resolution", notes)
+    if "spacing" in ij:
+        if z_um is None:
+            notes.append("ImageJ spacing has no length unit")
+        edges["z"] = _edge_um(ij["spacing"], z_um, "ImageJ spacing", notes)
+    else:
+        edges["z"] = None
+        notes.append("no z spacing (ImageJ 'spacing' absent)" if ij else "no z spacing (a plain TIFF has none)")
+    if all(v is None for v in edges.values()):
+        source = "none"
+    return FileVoxelSize(edges["z"], edges["y"], edges["x"], source, tuple(notes))
+
+
+def voxel_size_from_tiff(path: str | Path) -> FileVoxelSize:
+    """Voxel edges (z, y, x) in um stated by a TIFF file's metadata.
+
+    Read in this order: OME-XML ``PhysicalSizeX/Y/Z`` (with their units) when the file is OME-TIFF and
+    states any of them; otherwise the X/YResolution tags (pixels per unit, via ``TiffPage.get_resolution``)
+    with the ImageJ ``unit`` (``yunit``/``zunit`` where given) or else the TIFF ResolutionUnit, and the
+    ImageJ ``spacing`` for z. Edges the file does not state are None, with the reason in ``notes``
+    (uncalibrated ImageJ unit, ResolutionUnit NONE, a 72/96 dpi writer default, no z spacing...).
+
+    Raises ``ValueError`` when the file cannot be opened as a TIFF.
+    """
     import tifffile
 
+    p = Path(path)
     try:
-        with tifffile.TiffFile(path) as tif:
-            page = tif.pages[0]
-            tags = page.tags
-            xres = tags.get("XResolution")
-            if xres is None:
-                return None
-            num, den = xres.value
-            if num == 0 or den == 0:
-                return None
-            px_per_unit = num / den
-            ij = tif.imagej_metadata or {}
-            unit = str(ij.get("unit", "")).strip().lower()
-            if unit in _UM_UNITS:
-                return 1.0 / px_per_unit
-            if unit in ("mm", "millimeter", "millimetre"):
-                return 1e3 / px_per_unit
-            runit = tags.get("ResolutionUnit")
-            if runit is not None and int(runit.value) == 3:  # centimetre
-                return 1e4 / px_per_unit
-    except Exception:  # unreadable metadata is not an error: the caller may pass the size
-        return None
-    return None
+        with tifffile.TiffFile(p) as tif:
+            return _voxel_size_of(tif)
+    except (OSError, tifffile.TiffFileError) as exc:
+        raise ValueError(f"cannot read TIFF metadata of {p}: {exc}") from exc
+
+
+def _voxel_size_of(tif) -> FileVoxelSize:
+    if tif.is_ome and tif.ome_metadata:
+        ome = _ome_voxel_size(tif.ome_metadata)
+        if any(v is not None for v in ome.zyx_um):
+            return ome
+        tags = _tags_voxel_size(tif)
+        return FileVoxelSize(tags.z_um, tags.y_um, tags.x_um, tags.source, ome.notes + tags.notes)
+    return _tags_voxel_size(tif)
+
+
+def _fmt_zyx(zyx) -> str:
+    return "(z, y, x) = (" + ", ".join("?" if v is None else f"{v:.6g}" for v in zyx) + ") um"
+
+
+def _resolve_voxel_size(
+    fv: FileVoxelSize, voxel_size_um: float | None, resample: bool, where: str, rtol: float
+) -> tuple[float, bool]:
+    """The cubic voxel edge to use and whether the stack must be resampled to it (rules in ``read_stack``)."""
+    known = [v for v in fv.zyx_um if v is not None]
+    anisotropic = len(known) >= 2 and max(known) > min(known) * (1.0 + rtol)
+    why = f" ({'; '.join(fv.notes)})" if fv.notes else ""
+    stated = f"{where}: the {fv.source} give voxel edges {_fmt_zyx(fv.zyx_um)}"
+    if anisotropic:
+        if voxel_size_um is not None:
+            raise VoxelSizeError(
+                f"{stated}, not cubic; voxel_size_um (CLI: --voxel-um) sets one edge for all three axes and "
+                "cannot override that. Drop it and pass resample_isotropic=True (CLI: --resample-isotropic) to "
+                "resample to cubic voxels of the smallest edge, or correct the file's metadata"
+            )
+        if len(known) < 3:
+            raise VoxelSizeError(
+                f"{stated}: not cubic, and an edge is unknown{why}, so the stack cannot be resampled to cubic "
+                "voxels either; correct the file's metadata"
+            )
+        target = min(known)
+        if not resample:
+            raise VoxelSizeError(
+                f"{stated}, not cubic, and segmentation needs cubic voxels. Pass resample_isotropic=True "
+                f"(CLI: --resample-isotropic) to resample the stack to {target:.6g} um voxels (trilinear "
+                "interpolation), or correct the file's metadata"
+            )
+        return target, True
+    if voxel_size_um is not None:
+        v = _check_voxel_size(voxel_size_um)
+        if known and abs(v - known[0]) > rtol * known[0]:
+            print(f"jamjax: {stated}; using the {v:g} um given instead", file=sys.stderr)
+        return v, False
+    if not known:
+        raise VoxelSizeError(
+            f"{where}: voxel size unknown, the file states none{why}: pass voxel_size_um (CLI: --voxel-um), "
+            "e.g. 13 for the paper"
+        )
+    if len(known) < 3:
+        raise VoxelSizeError(
+            f"{stated}{why}; if the voxels are cubic pass voxel_size_um={known[0]:.6g} (CLI: --voxel-um {known[0]:.6g})"
+        )
+    return _check_voxel_size(fv.x_um), False
+
+
+def resample_to_isotropic(data: np.ndarray, voxel_zyx_um: Sequence[float], voxel_size_um: float | None = None):
+    """Resample a (z, y, x) stack with voxel edges ``voxel_zyx_um`` to cubic voxels of ``voxel_size_um``.
+
+    Default target: the smallest edge (no axis loses resolution). Output voxel ``j`` along an axis of edge
+    ``s`` samples the input at index ``j * voxel_size_um / s`` (first voxel centres coincide), so the
+    output spacing is exact and the extent is that of the input, rounded down to a whole voxel. Trilinear
+    interpolation (``scipy.ndimage.affine_transform``, order 1): it cannot overshoot the grey range, unlike
+    a cubic spline next to sharp grain edges. Integer data are rounded back to their dtype.
+
+    Returns ``(resampled array, voxel_size_um)``.
+    """
+    from scipy import ndimage as ndi
+
+    data = np.asarray(data)
+    zyx = [float(v) for v in voxel_zyx_um]
+    if data.ndim != 3 or len(zyx) != 3 or not all(math.isfinite(v) and v > 0 for v in zyx):
+        raise ValueError(f"need a 3D stack and three positive voxel edges, got shape {data.shape} and {voxel_zyx_um}")
+    t = min(zyx) if voxel_size_um is None else _check_voxel_size(voxel_size_um)
+    step = [t / s for s in zyx]  # input index per output index
+    shape = tuple(int(math.floor((n - 1) / f + 1e-9)) + 1 for n, f in zip(data.shape, step))
+    out = ndi.affine_transform(
+        data, step, output_shape=shape, order=1, mode="nearest", output=np.float32, prefilter=False
+    )
+    if np.issubdtype(data.dtype, np.integer):
+        info = np.iinfo(data.dtype)
+        out = np.clip(np.rint(out), info.min, info.max).astype(data.dtype)
+    elif out.dtype != data.dtype:
+        out = out.astype(data.dtype)
+    return out, t
 
 
 def _check_volume(data: np.ndarray, source: str) -> np.ndarray:
@@ -141,8 +395,28 @@ def _check_volume(data: np.ndarray, source: str) -> np.ndarray:
     return data
 
 
-def read_stack(path: str | Path, voxel_size_um: float | None = None, *, progress: bool = False) -> CTStack:
+def read_stack(
+    path: str | Path,
+    voxel_size_um: float | None = None,
+    *,
+    resample_isotropic: bool = False,
+    isotropy_rtol: float = ISOTROPY_RTOL,
+    progress: bool = False,
+) -> CTStack:
     """Read a CT stack: one 3D (multi-page) TIFF, or a folder of 2D TIFF slices.
+
+    The voxel edges (z, y, x) come from the file (:func:`voxel_size_from_tiff`: OME ``PhysicalSize``,
+    ImageJ ``unit``/``spacing`` with the X/YResolution tags, or the TIFF ResolutionUnit; units converted
+    to um). For a folder they are those of the first slice, whose z spacing is usually absent.
+
+    * Edges equal within ``isotropy_rtol``: that is the voxel size.
+    * Edges that differ: ``VoxelSizeError`` naming them, unless ``resample_isotropic`` is set, which
+      resamples the stack (:func:`resample_to_isotropic`, trilinear) to cubic voxels of the smallest edge and
+      says so on stderr. Refusing is the default because resampling changes the grey values near grain
+      edges and so the segmented grain sizes; the caller should know it happened.
+    * ``voxel_size_um`` given: used as the (cubic) voxel edge, overriding an isotropic size in the file
+      (a line on stderr says so when they differ) or standing in for a missing one; it cannot declare
+      anisotropic voxels cubic (``VoxelSizeError``).
 
     Parameters
     ----------
@@ -150,24 +424,32 @@ def read_stack(path: str | Path, voxel_size_um: float | None = None, *, progress
         A ``.tif``/``.tiff`` file holding a 3D stack, or a folder of 2D slices (sorted naturally, so
         ``slice_2.tif`` comes before ``slice_10.tif``).
     voxel_size_um : float, optional
-        Isotropic voxel size (um). If omitted it is taken from ImageJ/TIFF resolution metadata
-        (unit um/mm or centimetre resolution unit); otherwise a ``ValueError`` asks for it.
+        Cubic voxel edge (um); default: from the file's metadata.
+    resample_isotropic : bool
+        Resample anisotropic voxels to cubic ones instead of refusing them.
+    isotropy_rtol : float
+        Relative tolerance within which the three edges count as equal.
     progress : bool
-        Show a rich progress bar while reading slices.
+        Show a rich progress bar (stderr) while reading slices.
 
     Returns
     -------
     CTStack
-        ``data`` of shape (nz, ny, nx) in the file's dtype.
+        ``data`` of shape (nz, ny, nx) in the file's dtype (the resampled shape when resampled).
 
     Raises
     ------
+    VoxelSizeError
+        Voxel size unknown, anisotropic without ``resample_isotropic``, or ``voxel_size_um`` given for
+        anisotropic voxels (a ``ValueError``: the caller must pass or change an option).
     ValueError
         Missing/unreadable file, no TIFFs in the folder, slices of different shapes, a stack that is
-        not 3D, a constant image, or an unknown voxel size.
+        not 3D or a constant image.
     """
     import tifffile
 
+    if not (math.isfinite(isotropy_rtol) and 0 <= isotropy_rtol < 1):
+        raise ValueError(f"isotropy_rtol must be in [0, 1), got {isotropy_rtol!r}")
     p = Path(path)
     if not p.exists():
         raise ValueError(f"CT stack {p} does not exist")
@@ -195,24 +477,39 @@ def read_stack(path: str | Path, voxel_size_um: float | None = None, *, progress
                 if prog:
                     prog.advance(task)
         data = np.stack(slices)
-        meta_vox = _voxel_size_from_tiff(files[0]) if voxel_size_um is None else None
+        fv = voxel_size_from_tiff(files[0])
     else:
         if p.suffix.lower() not in _TIFF_SUFFIXES:
             raise ValueError(f"{p}: expected a .tif/.tiff file or a folder of them")
         try:
-            data = tifffile.imread(p)
+            with tifffile.TiffFile(p) as tif:
+                data = tif.asarray()
+                fv = _voxel_size_of(tif)
         except Exception as exc:
             raise ValueError(f"cannot read TIFF stack {p}: {exc}") from exc
-        meta_vox = _voxel_size_from_tiff(p) if voxel_size_um is None else None
     data = _check_volume(np.asarray(data), str(p))
-    vox = _check_voxel_size(voxel_size_um if voxel_size_um is not None else meta_vox)
-    return CTStack(data=data, voxel_size_um=vox, source=str(p))
+    vox, resample = _resolve_voxel_size(fv, voxel_size_um, resample_isotropic, str(p), isotropy_rtol)
+    stored_shape = None
+    if resample:
+        stored_shape = tuple(data.shape)
+        data, vox = resample_to_isotropic(data, fv.zyx_um, vox)
+        print(
+            f"jamjax: {p}: the {fv.source} give voxel edges {_fmt_zyx(fv.zyx_um)}; resampled (trilinear) to cubic "
+            f"{vox:.6g} um voxels: shape {stored_shape} -> {tuple(data.shape)}",
+            file=sys.stderr,
+        )
+    return CTStack(
+        data=data, voxel_size_um=vox, source=str(p), file_voxel_zyx_um=fv.zyx_um, resampled_from_shape=stored_shape
+    )
 
 
 def write_stack(path: str | Path, data: np.ndarray, voxel_size_um: float) -> Path:
-    """Write a 3D stack as an ImageJ TIFF with its voxel size (um) in the resolution tags.
+    """Write a 3D stack as an ImageJ TIFF with cubic voxels of ``voxel_size_um``.
 
-    ``read_stack`` recovers the voxel size from this file without ``voxel_size_um``.
+    X/YResolution hold pixels per micrometre with ResolutionUnit = micrometre, and the ImageJ description
+    holds ``unit=um`` and ``spacing`` (the z edge), the convention ImageJ/Fiji read (ImageJ takes the unit
+    from its description and ignores a ResolutionUnit other than inch/cm). :func:`read_stack` recovers
+    the voxel size from this file without ``voxel_size_um``.
     """
     import tifffile
 
@@ -225,7 +522,12 @@ def write_stack(path: str | Path, data: np.ndarray, voxel_size_um: float) -> Pat
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     tifffile.imwrite(
-        p, data, imagej=True, resolution=(1.0 / vox, 1.0 / vox), metadata={"spacing": vox, "unit": "um", "axes": "ZYX"}
+        p,
+        data,
+        imagej=True,
+        resolution=(1.0 / vox, 1.0 / vox),
+        resolutionunit=tifffile.RESUNIT.MICROMETER,
+        metadata={"spacing": vox, "unit": "um", "axes": "ZYX"},
     )
     return p
 
