@@ -158,3 +158,36 @@ def test_bpm_library_from_envelopes(tmp_path, seg):
         assert g.phi_G == pytest.approx(pk.phi, rel=1e-9) and g.n_exposed <= g.n
     with pytest.raises(ValueError):
         bpm_library([], 0.25)
+
+
+def test_slice_overlay_tints_kept_grains_and_outlines_every_label():
+    grey = np.linspace(0, 255, 20 * 30).reshape(20, 30)
+    labels = np.zeros((20, 30), int)
+    labels[2:10, 2:10] = 1  # kept
+    labels[12:18, 15:25] = 2  # dropped (e.g. cut by the border)
+    rgb = ct.slice_overlay(grey, labels, kept_labels=[1])
+    assert rgb.shape == (20, 30, 3) and rgb.min() >= 0 and rgb.max() <= 1
+    kept, dropped, pore = rgb[5, 5], rgb[15, 20], rgb[0, 15]
+    assert np.ptp(kept) > 0.05  # tinted: not grey
+    assert np.ptp(dropped) < 1e-9 and np.ptp(pore) < 1e-9  # grey
+    np.testing.assert_allclose(rgb[2, 5], ct.BOUNDARY_RGB)
+    np.testing.assert_allclose(rgb[12, 20], ct.BOUNDARY_RGB)
+    with pytest.raises(ValueError, match="shape"):
+        ct.slice_overlay(grey, labels[:5])
+
+
+def test_segmentation_figure_slice_choice_and_errors(tmp_path, stack, seg, monkeypatch):
+    drawn = []
+    real = ct.slice_overlay
+    monkeypatch.setattr(ct, "slice_overlay", lambda g, lab, kept: drawn.append((g, lab)) or real(g, lab, kept))
+    p = ct.segmentation_figure(tmp_path / "z7.png", stack.image, seg, z=7)
+    assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    np.testing.assert_array_equal(drawn[0][0], stack.image[7])
+    np.testing.assert_array_equal(drawn[0][1], seg.labels[7])
+    with pytest.raises(ValueError, match="outside the stack"):
+        ct.segmentation_figure(tmp_path / "bad.png", stack.image, seg, z=48)
+    with pytest.raises(ValueError, match=".png"):
+        ct.segmentation_figure(tmp_path / "bad.jpg", stack.image, seg)
+    no_labels = ct.segment_stack(stack.image, stack.voxel_size_um, min_separation_um=78.0, keep_labels=False)
+    with pytest.raises(ValueError, match="keep_labels"):
+        ct.segmentation_figure(tmp_path / "bad.png", stack.image, no_labels)

@@ -96,3 +96,17 @@ def test_bed_height_given_bottom_and_errors(tmp_path):
     flat[90:] = 20
     with pytest.raises(ValueError, match="no edge"):
         lab.bed_height_from_image(flat, 10.0)
+
+
+def test_bed_height_figure(tmp_path):
+    import struct
+
+    img, _ = lab.synthetic_side_image()
+    bh = lab.bed_height_from_image(img, lab.PAPER_PX_PER_MM)
+    p = lab.bed_height_figure(tmp_path / "f" / "bed.png", img, bh)
+    head = p.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n"
+    w, h = struct.unpack(">II", head[16:24])
+    assert 400 <= w <= 1500 and 400 <= h <= 1500
+    with pytest.raises(ValueError, match=".png"):
+        lab.bed_height_figure(tmp_path / "bed.jpg", img, bh)

@@ -1016,6 +1016,89 @@ def segment_stack(
 
 
 # ------------------------------------------------------------------------------------------------
+# Picture of a segmentation
+# ------------------------------------------------------------------------------------------------
+#: Colour of label boundaries in :func:`slice_overlay` (RGB in [0, 1]).
+BOUNDARY_RGB: tuple[float, float, float] = (1.0, 0.85, 0.0)
+
+
+def slice_overlay(
+    grey: np.ndarray, labels: np.ndarray, kept_labels: Sequence[int] | None = None, *, alpha: float = 0.35
+) -> np.ndarray:
+    """RGB picture of one slice: grey values with the kept grains tinted and every label's boundary drawn.
+
+    Parameters
+    ----------
+    grey : ndarray (ny, nx)
+        Grey values; shown stretched between their 0.5th and 99.5th percentiles.
+    labels : ndarray of int (ny, nx)
+        Watershed labels of the slice (0 = pore).
+    kept_labels : sequence of int, optional
+        Labels to tint (the kept grains); default every label. Boundaries are drawn for every label, so
+        grains dropped as cut by the border or too small show as outlines only.
+    alpha : float
+        Opacity of the tint.
+
+    Returns
+    -------
+    ndarray of float (ny, nx, 3) in [0, 1]
+    """
+    from skimage.color import label2rgb
+    from skimage.segmentation import find_boundaries
+
+    g = np.asarray(grey, dtype=float)
+    lab = np.asarray(labels)
+    if g.ndim != 2 or lab.shape != g.shape:
+        raise ValueError(f"need a 2D slice and labels of its shape, got {g.shape} and {lab.shape}")
+    lo, hi = np.percentile(g, [0.5, 99.5])
+    g = np.clip((g - lo) / (hi - lo), 0.0, 1.0) if hi > lo else np.zeros_like(g)
+    lab = lab.astype(np.int64, copy=False)
+    tinted = lab if kept_labels is None else np.where(np.isin(lab, np.asarray(list(kept_labels), int)), lab, 0)
+    if tinted.any():
+        rgb = label2rgb(tinted, image=g, alpha=alpha, bg_label=0, bg_color=None, kind="overlay")
+    else:
+        rgb = np.repeat(g[..., None], 3, axis=-1)
+    rgb[find_boundaries(lab, mode="inner")] = BOUNDARY_RGB
+    return rgb
+
+
+def segmentation_figure(
+    path: str | Path, image: np.ndarray | CTStack, segmentation: Segmentation, *, z: int | None = None
+) -> Path:
+    """PNG of one z slice (default the middle one) with the segmentation overlaid (:func:`slice_overlay`).
+
+    Titled with the number of kept grains, the voxel size and the slice; axes in um. ``image`` is the stack
+    that was segmented (same shape as ``segmentation.labels``, so segment with ``keep_labels=True``).
+    """
+    from jamjax.physical import _plot
+
+    data = image.data if isinstance(image, CTStack) else np.asarray(image)
+    labels = segmentation.labels
+    if labels is None:
+        raise ValueError("the segmentation holds no label volume: segment with keep_labels=True to draw it")
+    if data.shape != labels.shape:
+        raise ValueError(f"stack shape {data.shape} differs from the label volume's {labels.shape}")
+    nz, ny, nx = data.shape
+    z = nz // 2 if z is None else int(z)
+    if not 0 <= z < nz:
+        raise ValueError(f"slice z = {z} is outside the stack (0..{nz - 1})")
+    vox = segmentation.voxel_size_um
+    rgb = slice_overlay(data[z], labels[z], [e.label for e in segmentation.envelopes])
+    fig = _plot.agg_figure(_plot.FIGURE_WIDTH_IN, _plot.figure_height_in(ny, nx))
+    ax = fig.subplots()
+    ax.imshow(rgb, extent=(0.0, nx * vox, ny * vox, 0.0), interpolation="nearest")
+    ax.set_xlabel("x (um)")
+    ax.set_ylabel("y (um)")
+    ax.set_title(
+        f"{len(segmentation.envelopes)} grains, voxel {vox:.4g} um; slice z = {z} of {nz} ({z * vox:.0f} um)\n"
+        "tinted: kept grains; outlined only: dropped (cut by the border, or small)",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    return _plot.save_png(fig, path)
+
+
+# ------------------------------------------------------------------------------------------------
 # CT stack -> PSD-matched envelope library (Sections 3.1 and 3.5)
 # ------------------------------------------------------------------------------------------------
 def envelope_library(

@@ -476,3 +476,56 @@ def synthetic_side_image(
     img = np.where(rows >= bottom_row, 20.0, img)
     truth = {"upper_row": float(surf.min()), "lower_row": float(surf.max()), "bottom_row": float(bottom_row)}
     return np.clip(np.round(img), 0, 255).astype(np.uint8), truth
+
+
+def bed_height_figure(
+    path: str | Path,
+    image: np.ndarray | str | Path,
+    bed: BedHeight,
+    *,
+    low: float = CANNY_LOW,
+    high: float = CANNY_HIGH,
+    blur_sigma_px: float = CANNY_BLUR_SIGMA_PX,
+) -> Path:
+    """PNG of the side image with its Canny edges (red) and what :func:`bed_height_from_image` found.
+
+    Drawn over the image: the container bottom (cyan), the upper and lower edges of the top surface
+    (dashed yellow), their mean (orange: the bed top that ``H`` is measured to) and the ROI columns
+    (dotted white). Titled with ``H`` and its uncertainty in mm. Pass the Canny parameters that found
+    ``bed`` so the edges drawn are the edges used.
+    """
+    from jamjax.physical import _plot
+
+    img = load_grey_image(image) if isinstance(image, (str, Path)) else _to_uint8(image)
+    edges = canny_edges(img, low=low, high=high, blur_sigma_px=blur_sigma_px)
+    nrow, ncol = img.shape
+    rgb = np.repeat((img.astype(float) / 255.0)[..., None], 3, axis=-1)
+    rgb[edges] = (1.0, 0.1, 0.1)
+    fig = _plot.agg_figure(_plot.FIGURE_WIDTH_IN, _plot.figure_height_in(nrow, ncol))
+    ax = fig.subplots()
+    ax.imshow(rgb, interpolation="nearest")
+    c0, c1 = bed.columns
+    mid = 0.5 * (bed.upper_row + bed.lower_row)
+    ax.hlines(bed.bottom_row, 0, ncol - 1, colors="cyan", lw=1.5, label=f"container bottom (row {bed.bottom_row:.1f})")
+    ax.hlines(
+        [bed.upper_row, bed.lower_row],
+        c0,
+        c1 - 1,
+        colors="yellow",
+        lw=1.0,
+        linestyles="--",
+        label="upper / lower surface edge",
+    )
+    ax.hlines(mid, c0, c1 - 1, colors="orange", lw=1.5, label=f"bed top (row {mid:.1f})")
+    ax.vlines([c0, c1 - 1], 0, nrow - 1, colors="white", lw=0.8, linestyles=":", label="columns used")
+    ax.set_xlim(-0.5, ncol - 0.5)
+    ax.set_ylim(nrow - 0.5, -0.5)
+    ax.set_xlabel("column (px)")
+    ax.set_ylabel("row (px)")
+    ax.legend(loc="lower right", fontsize=7, framealpha=0.7)
+    ax.set_title(
+        f"bed height H = {bed.height_mm:.3f} ± {bed.height_unc_mm:.3f} mm ({bed.px_per_mm:g} px/mm)\nred: Canny edges",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    return _plot.save_png(fig, path)
