@@ -248,3 +248,24 @@ def test_lab_image_figure(tmp_path):
     junk.write_bytes(b"no image here")
     r = invoke(["lab", "--mass-g", "5", "--image", junk])
     assert r.exit_code == 1 and "cannot read image" in flat(r.stderr)
+
+
+def test_ct_library_carving_progress_stays_off_stdout(synth, tmp_path, monkeypatch):
+    """The carving step's progress output goes to stderr: stdout is still the JSON report alone."""
+    stack, _ = synth
+    carved = {}
+
+    def fake_bpm_library(envelopes, d_sp, out, **kw):
+        print("building grains ━━━━━━━━ 3/3")  # what a rich progress bar on the default console writes
+        carved.update(n=len(envelopes), d_sp=d_sp, out=out)
+        return list(envelopes)
+
+    monkeypatch.setattr(ct, "bpm_library", fake_bpm_library)
+    r = invoke(["ct", "library", stack, "--out", tmp_path, "--min-separation-um", "78", "--d-sp", "0.25", "--json"])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.stdout)
+    assert "building grains" in r.stderr
+    assert carved["n"] == rep["n_selected"] and carved["d_sp"] == 0.25
+    assert rep["bpm_library"].startswith(f"{rep['n_selected']} grains at d_sp = 0.25")
+    r = invoke(["ct", "library", stack, "--out", tmp_path, "--d-sp", "1.5"])
+    assert r.exit_code == 2 and "below 1" in flat(r.stderr)

@@ -9,16 +9,21 @@ from __future__ import annotations
 
 from jamjax.physical.ct import (
     CTStack,
+    FileVoxelSize,
     Segmentation,
+    VoxelSizeError,
     bpm_library,
     envelope_library,
     load_envelopes,
     read_stack,
+    resample_to_isotropic,
     save_envelopes,
     segment_stack,
+    segmentation_figure,
+    voxel_size_from_tiff,
     write_stack,
 )
-from jamjax.physical.lab import bed_height_from_image, bulk_density, combine_trials, read_trials_csv
+from jamjax.physical.lab import bed_height_figure, bed_height_from_image, bulk_density, combine_trials, read_trials_csv
 from jamjax.physical.psd import ExperimentalPSD, greedy_psd_match, lognormal_psd, plot_psd, read_psd_csv, sampling_check
 from jamjax.physical.synthetic import SyntheticStack, synthetic_stack
 
@@ -26,8 +31,13 @@ __all__ = [
     "CTStack",
     "read_stack",
     "write_stack",
+    "voxel_size_from_tiff",
+    "FileVoxelSize",
+    "VoxelSizeError",
+    "resample_to_isotropic",
     "segment_stack",
     "Segmentation",
+    "segmentation_figure",
     "envelope_library",
     "bpm_library",
     "save_envelopes",
@@ -42,6 +52,7 @@ __all__ = [
     "combine_trials",
     "read_trials_csv",
     "bed_height_from_image",
+    "bed_height_figure",
     "synthetic_stack",
     "SyntheticStack",
 ]

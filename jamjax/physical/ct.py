@@ -13,6 +13,9 @@ isotropic). ``read_stack`` reads the three voxel edges from the file (OME ``Phys
 voxels unless asked to resample them, since a silent resample or an edge taken for all three axes would
 change the grain sizes without the user knowing.
 
+Picture: ``segmentation_figure`` draws one z slice (default the middle one) with the kept grains tinted
+and every watershed label outlined, so grains dropped at the border or as debris are visible too.
+
 Envelope file format (``save_envelopes`` / ``load_envelopes``; one compressed ``.npz``)::
 
     format         str   "jamjax-envelopes-v1"

@@ -18,7 +18,8 @@ Bed height from a side image
     (lower edge), and the container bottom (a given row, or the lowest row whose edges span most of the
     ROI). ``H = (bottom - (upper + lower) / 2) / px_per_mm`` and its uncertainty is the standard deviation
     of a uniform distribution over the band, ``(lower - upper) / sqrt(12) / px_per_mm`` (combined with
-    one pixel of edge localisation).
+    one pixel of edge localisation). :func:`bed_height_figure` draws the edges, the bed top and the
+    container bottom over the image, to check what was found.
 
 Averages over trials (Table 1)
     :func:`combine_trials` averages densities and reports both the mean of the per-trial uncertainties
