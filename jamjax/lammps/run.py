@@ -16,7 +16,7 @@ engine's, not the set-up's:
   per-atom ``fix viscous`` + ``fix viscous/sphere``, which sum to exactly that on a rigid body of unit
   subparticles. jamjax itself keeps only the exposed subparticles as contact spheres; interior ones
   never touch anything, so both codes compute the same forces, but LAMMPS carries the interior atoms
-  (about a quarter of them at d_sp 0.2) through its neighbour lists and rigid-body bookkeeping.
+  (their share is in ``docs/benchmarks.md``) through its neighbour lists and rigid-body bookkeeping.
   Exposed-only atoms would need per-atom masses whose sum, centroid and second moments match the
   grain, or the rigid fix's constraint virial (which the pressure needs) comes out wrong.
 
@@ -44,12 +44,10 @@ the box shrinks by the factor ``1 - e`` exactly as jamjax's ``box *= 1 - strain`
   every 5 increments ("used to guide the incremental domain compression in each coordinate
   direction"): compress at ``+rate`` below ``p* (1 - band)``, expand at ``-rate`` above ``p* (1 +
   band)``, no increment inside the band. The paper gives no gain, band or hold, so this is a
-  bang-bang rule with a dead band (the +-1 % band of the notes); the stop is the same. Measured
-  2026-12-13 (200 spheres, mu 0.2, phi_init 0.3, 1e-6, the paper's KE stop): the jamjax rule jams in
-  280k increments (phi_J 0.5911); the paper rule holds every axis in the band from about 230k
-  increments on, but its reversals at the band edges keep feeding kinetic energy (KE/mass 2.8e-28,
-  stop 5.2e-29) and it had not stopped after 800k. So the benchmark drives LAMMPS with the jamjax
-  rule at the paper's protocol too; ``"paper"`` is kept for the record.
+  bang-bang rule with a dead band (the +-1 % band of the notes); the stop is the same. It holds the
+  pressure in the band, but its reversals at the band edges keep feeding kinetic energy, so it may
+  never reach the KE stop (the measurement is in ``docs/benchmarks.md``). So the benchmark drives
+  LAMMPS with the jamjax rule at the paper's protocol too; ``"paper"`` is kept for the record.
 
 The one difference from jamjax's loop: jamjax tests the stop after every increment, this driver after
 every chunk (every ``read_every`` increments), so a LAMMPS jam can run up to ``read_every - 1``
@@ -670,7 +668,7 @@ def grain_commands(data: Path, infile: Path, grains: Sequence, engine) -> list[s
         # unit-mass subparticles: sum_i -(v + w x r_i)/tau = -M v/tau (COM = centroid) and
         # sum_i -r_i x (w x r_i)/tau - 0.1 w/tau = -I w/tau (I has 0.1 m d^2 per sphere).
         # (fix rigid/small's own `langevin 0 0 tau` would do the same but corrupts the rigid-body
-        # virial in LAMMPS 22 Jul 2025: p/E ~ 2 at the first step of a dilute packing.)
+        # virial in the LAMMPS release tested; docs/benchmarks.md has the measurement.)
         f"fix drag all viscous {1.0 / engine.tau_drag!r}",
         f"fix dragw all viscous/sphere {0.1 / engine.tau_drag!r}",
         f"timestep {engine.dt!r}",
