@@ -19,8 +19,10 @@ import pytest
 
 from jamjax.grains import Grain, SphereEnvelope, build_grain, lattice_packing
 from jamjax.lammps.export import (
+    body_atoms,
     bond_coefficients,
     bpm_bonds,
+    export_units,
     packing_positions,
     quat_to_matrix,
     write_molecule,
@@ -96,6 +98,58 @@ def test_packing_positions_rigid_and_centred(grain):
         packing_positions(grains, com, q[:, :3], box)
 
 
+@pytest.fixture(scope="module")
+def rod() -> Grain:
+    """An elongated grain (5 x 3 x 2 block of subparticles): distinct principal moments, so a body
+    written in the wrong orientation or with a wrong atom shows in its inertia tensor."""
+    g = np.stack(np.meshgrid(np.arange(5.0), np.arange(3.0), np.arange(2.0), indexing="ij"), -1).reshape(-1, 3)
+    g += np.random.default_rng(3).uniform(-0.05, 0.05, g.shape)
+    return Grain.from_points(g, 0.2, phi_G=0.6)
+
+
+def _straddling_packing(grain: Grain, rod: Grain):
+    """Five bodies in a box of 13: across the x face, the y face, the z face, a corner (x, y and z at
+    once) and one whose given centre lies a box length outside (it must wrap to the box centre)."""
+    com = np.array(
+        [
+            [0.4, 6.5, 6.5],
+            [6.5, 12.8, 6.5],
+            [6.5, 6.5, 0.2],
+            [12.9, 0.3, 12.7],
+            [6.5 - 13.0, 6.5, 6.5 + 26.0],
+        ]
+    )
+    q = np.random.default_rng(7).normal(size=(5, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return [rod, grain, rod, grain, rod], com, q, np.full(3, 13.0)
+
+
+def test_body_atoms_image_flags_keep_bodies_whole(grain, rod):
+    grains, com, q, box = _straddling_packing(grain, rod)
+    a = body_atoms(grains, com, q, box)
+    assert np.all((a.x >= 0) & (a.x < box)) and a.image.dtype == np.int64
+    # the first four bodies each cross their face(s): some of their atoms carry a non-zero image flag
+    # on exactly the axes of that face
+    for k, axes in enumerate([[0], [1], [2], [0, 1, 2]]):
+        im = a.image[a.body == k]
+        assert sorted(np.flatnonzero(np.any(im != 0, axis=0))) == axes
+    R = quat_to_matrix(q)
+    for k, g in enumerate(grains):
+        u = (a.x + a.image * box)[a.body == k]
+        np.testing.assert_allclose(u, a.com[k] + g.offsets @ R[k].T, atol=1e-12)
+    np.testing.assert_allclose(a.com[4], [6.5, 6.5, 6.5], atol=1e-12)
+    np.testing.assert_allclose((a.com - com) / box, np.round((a.com - com) / box), atol=1e-12)
+    with pytest.raises(ValueError, match="finite"):
+        body_atoms(grains, com + np.nan, q, box)
+    # rounding at the faces: every wrapped coordinate lands in [0, box), its image undoing the wrap
+    from jamjax.lammps.export import _wrap
+
+    x = np.array([-1e-17, -13.0, 13.0 - 1e-15, 26.0 - 1e-15, 13.0, 40.5, -0.5])
+    w, k = _wrap(x, 13.0)
+    assert np.all((w >= 0) & (w < 13.0))
+    np.testing.assert_allclose(w + 13.0 * k, x, rtol=0, atol=1e-14)
+
+
 # --- files -------------------------------------------------------------------------------------------
 def _section(lines: list[str], name: str) -> list[list[str]]:
     i = lines.index(name) + 2
@@ -141,6 +195,82 @@ def test_data_and_input_files(grain, tmp_path, mode):
         write_packing(grains, com, q, box, tmp_path / "x", mode="soft")
 
 
+def _read_data(path):
+    """Box sides, atom rows (id mol type diameter density x y z ix iy iz) and, when present,
+    velocity rows (id vx vy vz wx wy wz) of a data file written by write_packing."""
+    lines = path.read_text().splitlines()
+    box = np.array([float(ln.split()[1]) for ln in lines if ln.endswith(("xlo xhi", "ylo yhi", "zlo zhi"))])
+    atoms = _section(lines, "Atoms # bpm/sphere")
+    assert {len(r) for r in atoms} == {11}, "Atoms rows must end with the 3 image flags ix iy iz"
+    atoms = np.array(atoms, float)
+    vel = np.array(_section(lines, "Velocities"), float) if "Velocities" in lines else None
+    return box, atoms, vel
+
+
+def _bodies_from_data(box, atoms):
+    """Per molecule: mass, COM and space-frame inertia tensor about the COM from the unwrapped atoms
+    (each atom a sphere of the written diameter and density, spin inertia 0.1 m d^2, as LAMMPS)."""
+    x = atoms[:, 5:8] + atoms[:, 8:11] * box
+    d, rho = atoms[:, 3], atoms[:, 4]
+    m = rho * math.pi / 6 * d**3
+    out = []
+    for mol in np.unique(atoms[:, 1]):
+        s = atoms[:, 1] == mol
+        M = m[s].sum()
+        c = (m[s, None] * x[s]).sum(0) / M
+        r = x[s] - c
+        I = np.einsum("i,ij->", m[s], r * r) * np.eye(3) - np.einsum("i,ij,ik->jk", m[s], r, r)
+        I += np.sum(0.1 * m[s] * d[s] ** 2) * np.eye(3)
+        out.append((M, c, I))
+    return out
+
+
+@pytest.mark.parametrize("mode", ["rigid", "bpm"])
+def test_data_file_bodies_whole_across_faces(grain, rod, tmp_path, mode):
+    """Unwrapping the written atoms with their image flags gives every body's centre and inertia
+    tensor, even for bodies that straddle a face, an edge or a corner of the box."""
+    grains, com, q, box = _straddling_packing(grain, rod)
+    data, _ = write_packing(grains, com, q, box, tmp_path / "pack", mode=mode)
+    box_si, atoms, _ = _read_data(data)
+    u = export_units(0.2)
+    L, m = u.length_m, u.mass_kg
+    np.testing.assert_allclose(box_si, box * L, rtol=1e-12)
+    x = atoms[:, 5:8]
+    assert np.all((x >= 0) & (x < box_si))
+    R = quat_to_matrix(q)
+    bodies = _bodies_from_data(box_si, atoms)
+    assert len(bodies) == len(grains)
+    for k, (g, (M, c, I)) in enumerate(zip(grains, bodies)):
+        assert M == pytest.approx(g.mass * m, rel=1e-11)
+        # the centre is jamjax's, wrapped into the box (body 4 was given a box length outside)
+        dc = c - com[k] * L
+        np.testing.assert_allclose(dc, box_si * np.round(dc / box_si), atol=1e-10 * L)
+        assert np.all((c >= 0) & (c < box_si))
+        I_jam = R[k] @ np.diag(g.inertia) @ R[k].T * m * L**2
+        np.testing.assert_allclose(I, I_jam, rtol=0, atol=1e-10 * np.abs(I_jam).max())
+
+
+def test_grain_data_of_the_lammps_driver_shares_the_placement(grain, rod, tmp_path):
+    """jamjax.lammps.run.write_grain_data (reduced units) places atoms as body_atoms does, and its
+    rigid infile gives each body the centre its atoms unwrap about, with image flags 0 0 0."""
+    from jamjax.lammps.run import write_grain_data
+
+    grains, com, q, box = _straddling_packing(grain, rod)
+    data, infile, offs = write_grain_data(tmp_path / "g", grains, com, q, box)
+    box_r, atoms, _ = _read_data(data)
+    np.testing.assert_allclose(box_r, box, rtol=1e-15)
+    a = body_atoms(grains, com, q, box)
+    np.testing.assert_allclose(atoms[:, 5:8], a.x, rtol=0, atol=1e-13)
+    np.testing.assert_array_equal(atoms[:, 8:11], a.image)
+    np.testing.assert_allclose(offs, np.concatenate([g.offsets for g in grains]), rtol=0, atol=0)
+    rows = np.array([ln.split() for ln in infile.read_text().splitlines()[2:]], float)
+    assert rows.shape == (len(grains), 20) and np.all(rows[:, 17:] == 0)
+    for k, (M, c, _) in enumerate(_bodies_from_data(box_r, atoms)):
+        assert M == pytest.approx(grains[k].mass, rel=1e-12)  # unit masses (density 6/pi, diameter 1)
+        np.testing.assert_allclose(rows[k, 2:5], c, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(rows[k, 2:5], a.com[k], rtol=0, atol=1e-12)
+
+
 # --- optional: run the export in LAMMPS ------------------------------------------------------------
 _RUN = textwrap.dedent("""
     import json, sys, numpy as np
@@ -156,11 +286,25 @@ _RUN = textwrap.dedent("""
 """)
 
 
+def _lammps(script: str, cwd, *args: str) -> dict:
+    """Run ``script`` (which prints one JSON line last) in a fresh Python with LAMMPS; skip the test
+    when the module or its shared libraries are missing."""
+    if importlib.util.find_spec("lammps") is None:
+        pytest.skip("LAMMPS python module not installed (optional extra: pip install lammps mpich)")
+    env = dict(os.environ)
+    env["LD_LIBRARY_PATH"] = os.path.join(sys.prefix, "lib") + os.pathsep + env.get("LD_LIBRARY_PATH", "")
+    r = subprocess.run(
+        [sys.executable, "-c", script, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=120
+    )
+    if r.returncode != 0 and ("libmpi" in r.stderr or "liblammps" in r.stderr):
+        pytest.skip(f"LAMMPS shared library not loadable: {r.stderr.strip().splitlines()[-1]}")
+    assert r.returncode == 0, r.stderr[-2000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
 @pytest.mark.lammps
 @pytest.mark.parametrize("mode", ["rigid", "bpm"])
 def test_lammps_runs_and_holds_the_packing(grain, tmp_path, mode):
-    if importlib.util.find_spec("lammps") is None:
-        pytest.skip("LAMMPS python module not installed (optional extra: pip install lammps mpich)")
     grains, com, q, box = _cubic_packing(grain)
     # grain 1 placed on top of grain 0 with a jammed-like overlap of 1e-3 d: real pair forces
     pos0, body = packing_positions(grains, com, q, box)
@@ -173,20 +317,7 @@ def test_lammps_runs_and_holds_the_packing(grain, tmp_path, mode):
         lo, hi = (mid, hi) if gap < 1 - 1e-3 else (lo, mid)
     com[1] = com[0] + [0, 0, hi]
     data, inp = write_packing(grains, com, q, box, tmp_path / "pack", mode=mode, mu=0.2, run_steps=200)
-    env = dict(os.environ)
-    env["LD_LIBRARY_PATH"] = os.path.join(sys.prefix, "lib") + os.pathsep + env.get("LD_LIBRARY_PATH", "")
-    r = subprocess.run(
-        [sys.executable, "-c", _RUN, inp.name, "200"],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    if r.returncode != 0 and ("libmpi" in r.stderr or "liblammps" in r.stderr):
-        pytest.skip(f"LAMMPS shared library not loadable: {r.stderr.strip().splitlines()[-1]}")
-    assert r.returncode == 0, r.stderr[-2000:]
-    out = json.loads(r.stdout.strip().splitlines()[-1])
+    out = _lammps(_RUN, tmp_path, inp.name, "200")
     assert out["natoms"] == 8 * grain.n and out["step"] == 200
     assert out["nbonds"] == (48 * grain.n if mode == "bpm" else 0)
     x = np.array(out["x"])
@@ -199,3 +330,57 @@ def test_lammps_runs_and_holds_the_packing(grain, tmp_path, mode):
     # mis-assigned body
     assert np.max(np.abs(dx)) < 1e-4 * L
     assert np.max(np.abs(dx)) > 1e-8 * L  # the contact did push (isolated rigid grains move exactly 0)
+
+
+# the exported script with 0 steps, then per-body (rigid) or per-bond (bpm) properties as LAMMPS has them
+_LOCAL = textwrap.dedent("""
+    import json, sys, numpy as np
+    from lammps import lammps, LMP_STYLE_LOCAL, LMP_TYPE_ARRAY
+    inp, extra = sys.argv[1], json.loads(sys.argv[2])
+    L = lammps(cmdargs=["-log", "none", "-screen", "none"])
+    L.file(inp)  # ends with "run 0"
+    for c in extra:
+        L.command(c)
+    a = np.array(L.numpy.extract_compute("loc", LMP_STYLE_LOCAL, LMP_TYPE_ARRAY), float)
+    print(json.dumps(dict(natoms=L.get_natoms(), nbonds=L.extract_global("nbonds"), a=a.tolist())))
+""")
+
+
+@pytest.mark.lammps
+def test_lammps_rigid_bodies_across_faces(grain, rod, tmp_path):
+    """fix rigid/small rebuilds each body from the data file: its mass, centre and principal moments
+    are jamjax's for bodies across a face, an edge-free corner and a wrapped centre alike."""
+    grains, com, q, box = _straddling_packing(grain, rod)
+    _, inp = write_packing(grains, com, q, box, tmp_path / "pack", mode="rigid", run_steps=0)
+    cmd = ["compute loc all rigid/local integ mol mass x y z inertiax inertiay inertiaz", "run 0"]
+    out = _lammps(_LOCAL, tmp_path, inp.name, json.dumps(cmd))
+    a = np.array(out["a"])
+    assert a.shape == (len(grains), 8)
+    a = a[np.argsort(a[:, 0])]
+    assert list(a[:, 0]) == [1, 2, 3, 4, 5]
+    u = export_units(0.2)
+    L, m = u.length_m, u.mass_kg
+    c = body_atoms(grains, com, q, box).com * L
+    for k, g in enumerate(grains):
+        assert a[k, 1] == pytest.approx(g.mass * m, rel=1e-10)
+        np.testing.assert_allclose(a[k, 2:5], c[k], rtol=0, atol=1e-9 * L, err_msg=f"body {k + 1} centre")
+        np.testing.assert_allclose(
+            np.sort(a[k, 5:8]), np.sort(g.inertia) * m * L**2, rtol=1e-8, err_msg=f"body {k + 1} inertia"
+        )
+
+
+@pytest.mark.lammps
+def test_lammps_bpm_bonds_across_faces(grain, rod, tmp_path):
+    """In bpm mode every bond LAMMPS builds, including those across a face, has jamjax's length."""
+    grains, com, q, box = _straddling_packing(grain, rod)
+    _, inp = write_packing(grains, com, q, box, tmp_path / "pack", mode="bpm", run_steps=0)
+    cmd = ["compute loc all bond/local dist dx", "run 0"]  # two columns: extracted as an array
+    out = _lammps(_LOCAL, tmp_path, inp.name, json.dumps(cmd))
+    want = np.concatenate(
+        [np.linalg.norm(g.offsets[b[:, 0]] - g.offsets[b[:, 1]], axis=1) for g in grains for b in [bpm_bonds(g)]]
+    )
+    assert out["nbonds"] == want.size and out["natoms"] == sum(g.n for g in grains)
+    got = np.array(out["a"])
+    assert got.shape == (want.size, 2) and np.all(np.abs(got[:, 1]) <= got[:, 0])
+    got = got[:, 0]
+    np.testing.assert_allclose(np.sort(got), np.sort(want) * 0.2, rtol=1e-9)

@@ -8,6 +8,9 @@ The bond network inside a grain is :func:`jamjax.grains.bpm_bonds`.
   quaternions ``[w, x, y, z]``, periodic box) as a LAMMPS data file plus an input script using either
   ``fix rigid/small`` (``mode="rigid"``, the model jamjax jams) or ``bond_style bpm/rotational`` with
   ``fix nve/bpm/sphere`` (``mode="bpm"``, deformable grains for high-pressure compaction).
+* :func:`body_atoms`: where each subparticle goes in the periodic box and the image flags that keep
+  its body whole across the faces (``fix rigid/small`` rebuilds bodies from them); the data files of
+  :mod:`jamjax.lammps.run` use it too.
 
 Units: the files use LAMMPS ``units si``. jamjax lengths (subparticle diameters), stresses (E) and
 masses (subparticle masses) convert through :class:`jamjax.engine.units.ReducedUnits` with the subparticle
@@ -22,6 +25,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -34,6 +38,8 @@ __all__ = [
     "quat_to_matrix",
     "write_molecule",
     "write_packing",
+    "BodyAtoms",
+    "body_atoms",
     "packing_positions",
     "export_units",
 ]
@@ -128,6 +134,8 @@ def _check_packing(grains: Sequence[Grain], com: np.ndarray, quat: np.ndarray, b
         raise ValueError("no grains to export")
     if com.shape != (G, 3):
         raise ValueError(f"com must be ({G}, 3) for {G} grains, got {com.shape}")
+    if not np.all(np.isfinite(com)):
+        raise ValueError("grain centres (com) must be finite")
     if quat.shape != (G, 4):
         raise ValueError(f"quat must be ({G}, 4) [w, x, y, z] for {G} grains, got {quat.shape}")
     if box.size == 1:
@@ -140,13 +148,53 @@ def _check_packing(grains: Sequence[Grain], com: np.ndarray, quat: np.ndarray, b
     return grains, com, quat, box
 
 
-def packing_positions(grains: Sequence[Grain], com: np.ndarray, quat: np.ndarray, box: np.ndarray):
-    """Lab-frame subparticle centres (wrapped into ``[0, box)``) and body index per subparticle."""
+def _wrap(x: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``x`` wrapped into ``[0, box)`` and the integer image ``k`` with ``x = wrapped + k box``."""
+    k = np.floor(x / box)
+    w = x - k * box
+    # floor and the subtraction round: a coordinate just below 0 can come out as box itself (fold it
+    # onto 0, one image up) and one just below a multiple of box as a tiny negative (clamp it to 0)
+    hi = w >= box
+    w = np.where(hi, w - box, w)
+    w = np.where(w < 0, 0.0, w)
+    return w, (k + hi).astype(np.int64)
+
+
+class BodyAtoms(NamedTuple):
+    """Subparticles of a packing as a LAMMPS data file stores them (see :func:`body_atoms`)."""
+
+    x: np.ndarray  #: (n, 3) positions wrapped into ``[0, box)``
+    image: np.ndarray  #: (n, 3) int64 image flags: ``x + image * box`` is each body whole about ``com``
+    body: np.ndarray  #: (n,) body index of each subparticle (grain order, then subparticle order)
+    com: np.ndarray  #: (G, 3) body centres wrapped into ``[0, box)`` (image flag 0)
+    r: np.ndarray  #: (n, 3) lab-frame offsets from the body centre, ``R(q) offsets``
+
+
+def body_atoms(grains: Sequence[Grain], com: np.ndarray, quat: np.ndarray, box: np.ndarray) -> BodyAtoms:
+    """Every subparticle of a packing with the image flags that keep each body whole.
+
+    Each body's centre is wrapped into ``[0, box)`` first; its subparticles are placed about that
+    centre (``com + R(q) offsets``, not wrapped: the body is contiguous), then each is wrapped into
+    the box and given the image flag that undoes the wrap. ``fix rigid/small`` rebuilds a body by
+    unwrapping its atoms with their image flags, so a body that straddles a periodic face comes out
+    whole only with these flags in the data file; bonded (BPM) atoms need none but take no harm.
+    Lengths in any unit (jamjax: subparticle diameters); the caller scales the result.
+    """
     grains, com, quat, box = _check_packing(grains, com, quat, box)
     R = quat_to_matrix(quat)
-    pos = [com[i] + g.offsets @ R[i].T for i, g in enumerate(grains)]
+    c, _ = _wrap(com, box)
+    r = np.concatenate([g.offsets @ R[i].T for i, g in enumerate(grains)])
     body = np.concatenate([np.full(g.n, i) for i, g in enumerate(grains)])
-    return np.mod(np.concatenate(pos), box), body
+    x, image = _wrap(c[body] + r, box)
+    return BodyAtoms(x=x, image=image, body=body, com=c, r=r)
+
+
+def packing_positions(grains: Sequence[Grain], com: np.ndarray, quat: np.ndarray, box: np.ndarray):
+    """Lab-frame subparticle centres (wrapped into ``[0, box)``) and body index per subparticle.
+
+    The image flags that keep each body whole are :func:`body_atoms`' ``image``."""
+    a = body_atoms(grains, com, quat, box)
+    return a.x, a.body
 
 
 def export_units(d_sp: float, grain_diameter_m: float = 1.0) -> ReducedUnits:
@@ -217,7 +265,8 @@ def write_packing(
     run_steps: steps of the holding run the script ends with (edit to compact further).
 
     Returns the data-file and input-script paths. Atom style ``bpm/sphere`` (molecule ID = body)
-    serves both modes.
+    serves both modes. Each ``Atoms`` row is ``id mol type diameter density x y z ix iy iz``: the
+    image flags of :func:`body_atoms` keep every body whole across the periodic faces.
     """
     if mode not in ("rigid", "bpm"):
         raise ValueError(f"mode must be 'rigid' or 'bpm', got {mode!r}")
@@ -229,8 +278,8 @@ def write_packing(
         raise ValueError(f"all grains of a packing must share one d_sp, got {sorted(dsp)}")
     u = ReducedUnits(diameter_m=grains[0].d_sp * grain_diameter_m, E_pa=E_pa)
     L = u.length_m
-    pos, body = packing_positions(grains, com, quat, box)
-    pos = pos * L
+    atoms = body_atoms(grains, com, quat, box)
+    pos = atoms.x * L
     n = pos.shape[0]
     rho = u.rho_kg_m3
     bonds = []
@@ -263,7 +312,8 @@ def write_packing(
         "",
     ]
     rows = [
-        f"{i + 1} {body[i] + 1} 1 {L:.12g} {rho:.12g} {p[0]:.12g} {p[1]:.12g} {p[2]:.12g}" for i, p in enumerate(pos)
+        f"{i + 1} {atoms.body[i] + 1} 1 {L:.12g} {rho:.12g} {p[0]:.12g} {p[1]:.12g} {p[2]:.12g} {im[0]} {im[1]} {im[2]}"
+        for i, (p, im) in enumerate(zip(pos, atoms.image))
     ]
     text = hdr + rows
     if mode == "bpm":

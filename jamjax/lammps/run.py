@@ -346,34 +346,37 @@ def write_grain_data(
     and ``<stem>.rigid`` (fix rigid/small infile: each body's mass, COM and space-frame inertia tensor
     from the library grain; the same values LAMMPS would compute from the atoms).
 
-    Atoms are written unwrapped about their grain's COM (``read_data`` wraps them and sets image
-    flags, so every body stays whole). ``vcm`` and ``angmom`` (G, 3) are optional initial COM
-    velocities and space-frame angular momenta (default 0, as jamjax starts). Returns the two paths
-    and the body-frame offsets of the atoms written (``(n_atoms, 3)``, in atom order).
+    Atoms are placed by :func:`jamjax.lammps.export.body_atoms`, the placement of the SI export too:
+    each COM wrapped into the box, the atoms whole about it, wrapped with the image flags that undo
+    the wrap (written as ``ix iy iz``), so every body stays whole across the periodic faces and the
+    infile's COM (image 0 0 0) is the one the atoms unwrap about. ``vcm`` and ``angmom`` (G, 3) are
+    optional initial COM velocities and space-frame angular momenta (default 0, as jamjax starts).
+    Returns the two paths and the body-frame offsets of the atoms written (``(n_atoms, 3)``, in atom
+    order).
     """
-    from .export import quat_to_matrix
+    from .export import body_atoms, quat_to_matrix
 
-    com = np.asarray(com, float)
-    box = np.asarray(box, float)
     G = len(grains)
     vcm = np.zeros((G, 3)) if vcm is None else np.asarray(vcm, float)
     angmom = np.zeros((G, 3)) if angmom is None else np.asarray(angmom, float)
-    if com.shape != (G, 3) or vcm.shape != (G, 3) or angmom.shape != (G, 3):
-        raise ValueError(f"com, vcm and angmom must be ({G}, 3) for {G} grains")
-    if not (np.all(np.isfinite(com)) and np.all(np.isfinite(vcm)) and np.all(np.isfinite(angmom))):
-        raise ValueError("grain centres, velocities and angular momenta must be finite")
+    if vcm.shape != (G, 3) or angmom.shape != (G, 3):
+        raise ValueError(f"vcm and angmom must be ({G}, 3) for {G} grains")
+    if not (np.all(np.isfinite(vcm)) and np.all(np.isfinite(angmom))):
+        raise ValueError("grain velocities and angular momenta must be finite")
+    placed = body_atoms(grains, com, quat, box)  # checks com, quat and box
+    box = np.asarray(box, float).reshape(-1) * np.ones(3)
     R = quat_to_matrix(np.asarray(quat, float))
     rho = 6.0 / math.pi
-    atoms, offs, bodies = [], [], []
+    atoms = [
+        f"{i + 1} {k + 1} 1 1.0 {rho:.17g} {_fmt(p)} {im[0]} {im[1]} {im[2]}"
+        for i, (k, p, im) in enumerate(zip(placed.body, placed.x, placed.image))
+    ]
+    offs, bodies = [], []
     for k, g in enumerate(grains):
-        o = np.asarray(g.offsets, float)
-        x = com[k] + o @ R[k].T
-        for p in x:
-            atoms.append(f"{len(atoms) + 1} {k + 1} 1 1.0 {rho:.17g} {_fmt(p)}")
-        offs.append(o)
+        offs.append(np.asarray(g.offsets, float))
         I = R[k] @ np.diag(np.asarray(g.inertia, float)) @ R[k].T
         bodies.append(
-            f"{k + 1} {float(g.mass):.17g} {_fmt(com[k])} {I[0, 0]:.17g} {I[1, 1]:.17g} {I[2, 2]:.17g} "
+            f"{k + 1} {float(g.mass):.17g} {_fmt(placed.com[k])} {I[0, 0]:.17g} {I[1, 1]:.17g} {I[2, 2]:.17g} "
             f"{I[0, 1]:.17g} {I[0, 2]:.17g} {I[1, 2]:.17g} {_fmt(vcm[k])} {_fmt(angmom[k])} 0 0 0"
         )
     stem = Path(stem)
