@@ -384,3 +384,67 @@ def test_lammps_bpm_bonds_across_faces(grain, rod, tmp_path):
     assert got.shape == (want.size, 2) and np.all(np.abs(got[:, 1]) <= got[:, 0])
     got = got[:, 0]
     np.testing.assert_allclose(np.sort(got), np.sort(want) * 0.2, rtol=1e-9)
+
+
+_TWO_ATOMS = textwrap.dedent("""\
+    two bonded bpm/sphere atoms, spinning against each other about the x axis (twist) or y (bend)
+
+    2 atoms
+    1 atom types
+    1 bonds
+    1 bond types
+
+    -5 5 xlo xhi
+    -5 5 ylo yhi
+    -5 5 zlo zhi
+
+    Atoms # bpm/sphere
+
+    1 1 1 1.0 1.0 -0.5 0 0
+    2 1 1 1.0 1.0 0.5 0 0
+
+    Velocities
+
+    1 0 0 0 {w}
+    2 0 0 0 {mw}
+
+    Bonds
+
+    1 1 1 2
+""")
+
+_BREAK = textwrap.dedent("""
+    import json, sys, numpy as np
+    from lammps import lammps, LMP_STYLE_ATOM, LMP_TYPE_VECTOR
+    L = lammps(cmdargs=["-log", "none", "-screen", "none"])
+    for c in ["units lj", "atom_style bpm/sphere", "boundary f f f", "newton on off", "comm_modify vel yes",
+              "read_data " + sys.argv[1], "pair_style zero 1.0", "pair_coeff * *",
+              "special_bonds lj 0 1 1 coul 1 1 1", "bond_style bpm/rotational break yes smooth no",
+              "bond_coeff 1 " + sys.argv[2], "fix integ all nve/bpm/sphere", "timestep 0.001",
+              "compute nb all nbond/atom", "run 200"]:
+        L.command(c)
+    nb = np.array(L.numpy.extract_compute("nb", LMP_STYLE_ATOM, LMP_TYPE_VECTOR))
+    print(json.dumps(dict(intact=bool(nb.sum() > 0))))
+""")
+
+
+@pytest.mark.lammps
+def test_lammps_bond_coeff_order(tmp_path):
+    """BondCoefficients.line() puts tct (twist) before tcb (bending), as LAMMPS reads them: a bond
+    with a tiny tct breaks under twist and survives bending, one with a tiny tcb the other way."""
+    import dataclasses
+
+    base = dataclasses.replace(bond_coefficients(E=1.0, nu=0.3), fcr=1e9, fcs=1e9, tct=1e9, tcb=1e9)
+    for spin, w, mw in (("twist", "1 0 0", "-1 0 0"), ("bend", "0 1 0", "0 -1 0")):
+        (tmp_path / f"{spin}.data").write_text(_TWO_ATOMS.format(w=w, mw=mw))
+    intact = {}
+    for weak in ("tct", "tcb"):
+        line = dataclasses.replace(base, **{weak: 1e-3}).line()
+        for spin in ("twist", "bend"):
+            intact[weak, spin] = _lammps(_BREAK, tmp_path, f"{spin}.data", line)["intact"]
+    assert intact == {
+        ("tct", "twist"): False,
+        ("tct", "bend"): True,
+        ("tcb", "twist"): True,
+        ("tcb", "bend"): False,
+    }

@@ -348,6 +348,12 @@ def write_packing(
         s += [
             "special_bonds lj 0 1 1 coul 1 1 1",
             "bond_style bpm/rotational break no smooth no",
+            # BondCoefficients.line() order: kr ks kt kb fcr fcs tct tcb gamma_n gamma_s gamma_r
+            # gamma_t, the order in which BondBPMRotational::coeff() (src/BPM/bond_bpm_rotational.cpp)
+            # reads its 12 values: the critical twist torque tct before the critical bending torque
+            # tcb, whereas the bond_style doc page lists tau_b,c before tau_t,c. Harmless while both
+            # are 1e300, but a breakable export must follow the source;
+            # test_lammps_bond_coeff_order checks it against the LAMMPS binary.
             f"bond_coeff 1 {bc.line()}",
             "fix integ all nve/bpm/sphere",
         ]
