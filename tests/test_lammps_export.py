@@ -22,6 +22,7 @@ from jamjax.lammps.export import (
     body_atoms,
     bond_coefficients,
     bpm_bonds,
+    export_state,
     export_units,
     packing_positions,
     quat_to_matrix,
@@ -231,7 +232,8 @@ def test_data_file_bodies_whole_across_faces(grain, rod, tmp_path, mode):
     tensor, even for bodies that straddle a face, an edge or a corner of the box."""
     grains, com, q, box = _straddling_packing(grain, rod)
     data, _ = write_packing(grains, com, q, box, tmp_path / "pack", mode=mode)
-    box_si, atoms, _ = _read_data(data)
+    box_si, atoms, vel = _read_data(data)
+    assert vel is None  # no velocities given: none written (LAMMPS starts them at 0)
     u = export_units(0.2)
     L, m = u.length_m, u.mass_kg
     np.testing.assert_allclose(box_si, box * L, rtol=1e-12)
@@ -269,6 +271,67 @@ def test_grain_data_of_the_lammps_driver_shares_the_placement(grain, rod, tmp_pa
         assert M == pytest.approx(grains[k].mass, rel=1e-12)  # unit masses (density 6/pi, diameter 1)
         np.testing.assert_allclose(rows[k, 2:5], c, rtol=0, atol=1e-12)
         np.testing.assert_allclose(rows[k, 2:5], a.com[k], rtol=0, atol=1e-12)
+
+
+def _two_grain_state(grain: Grain, rod: Grain):
+    """A hand-made engine-like state: a rod across the x face, a round grain given one box length
+    outside, float32 orientations (unit only to float32 precision), COM velocities and angular
+    momenta in reduced units."""
+    com = np.array([[0.3, 4.0, 5.0], [5.0 + 10.0, 6.0, 4.5]])
+    q = np.array([[0.9, 0.1, -0.3, 0.2], [0.2, 0.7, 0.1, -0.4]])
+    q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32)
+    vcm = np.array([[1e-3, -2e-3, 5e-4], [0.0, 3e-3, -1e-3]])
+    angmom = np.array([[0.05, -0.02, 0.03], [-0.01, 0.0, 0.04]])
+    return [rod, grain], com, q, np.array([10.0, 11.0, 12.0]), vcm, angmom
+
+
+def test_export_state_two_grains(grain, rod, tmp_path):
+    grains, com, q, box, vcm, angmom = _two_grain_state(grain, rod)
+    data, inp = export_state(
+        tmp_path / "out" / "state", grains, com, q, box, vcm=vcm, angmom=angmom, mu=0.2, p_over_E=2e-5
+    )
+    assert data == tmp_path / "out" / "state.data" and inp == tmp_path / "out" / "state.in"
+    box_si, atoms, vel = _read_data(data)
+    u = export_units(0.2)
+    L, m, t0 = u.length_m, u.mass_kg, u.time_s
+    np.testing.assert_allclose(box_si, box * L, rtol=1e-12)
+    assert vel is not None and vel.shape == (atoms.shape[0], 7)
+    np.testing.assert_array_equal(vel[:, 0], atoms[:, 0])
+    qn = q.astype(np.float64) / np.linalg.norm(q.astype(np.float64), axis=1, keepdims=True)
+    R = quat_to_matrix(qn)
+    x = atoms[:, 5:8] + atoms[:, 8:11] * box_si
+    for k, (g, (M, c, I)) in enumerate(zip(grains, _bodies_from_data(box_si, atoms))):
+        dc = c - com[k] * L
+        np.testing.assert_allclose(dc, box_si * np.round(dc / box_si), atol=1e-10 * L)
+        np.testing.assert_allclose(I, R[k] @ np.diag(g.inertia) @ R[k].T * m * L**2, atol=1e-10 * I.max())
+        s = atoms[:, 1] == k + 1
+        ma = atoms[s, 4] * math.pi / 6 * atoms[s, 3] ** 3
+        v, w = vel[s, 1:4], vel[s, 4:7]
+        # the atoms move as one rigid body: COM velocity and angular momentum (orbital + spins) are
+        # the state's, and every atom spins at the body's omega
+        v_si, L_si = vcm[k] * L / t0, angmom[k] * m * L**2 / t0
+        np.testing.assert_allclose((ma[:, None] * v).sum(0) / M, v_si, rtol=0, atol=1e-9 * np.abs(v_si).max())
+        spin = (0.1 * ma * atoms[s, 3] ** 2)[:, None] * w
+        Lb = np.cross(x[s] - c, ma[:, None] * v).sum(0) + spin.sum(0)
+        np.testing.assert_allclose(Lb, L_si, rtol=0, atol=1e-9 * np.abs(L_si).max())
+        np.testing.assert_allclose(w, np.broadcast_to(w[0], w.shape), rtol=1e-10)
+    script = inp.read_text()
+    assert "fix integ all rigid/small molecule" in script and "read_data state.data" in script
+    assert "p/E ~ 2e-05" in script and script.rstrip().endswith("run 1000")
+    assert " 0.2 1\n" in script  # mu on the pair_style line
+    # bpm mode of the same state: bonds, same atoms
+    data_b, inp_b = export_state(tmp_path / "b", grains, com, q, box, mode="bpm")
+    assert f"{6 * (grain.n + rod.n)} bonds" in data_b.read_text() and "bpm/rotational" in inp_b.read_text()
+    np.testing.assert_allclose(_read_data(data_b)[1], atoms, rtol=1e-12)
+    assert _read_data(data_b)[2] is None  # no velocities given
+    with pytest.raises(ValueError, match="unit quaternions"):
+        export_state(tmp_path / "x", grains, com, q * 1.01, box)
+    with pytest.raises(ValueError, match="vcm"):
+        export_state(tmp_path / "x", grains, com, q, box, vcm=vcm[:1])
+    with pytest.raises(ValueError, match="angmom"):
+        export_state(tmp_path / "x", grains, com, q, box, angmom=angmom * np.nan)
+    with pytest.raises(ValueError, match="box"):
+        export_state(tmp_path / "x", grains, com, q, [10.0, -1.0, 3.0])
 
 
 # --- optional: run the export in LAMMPS ------------------------------------------------------------
@@ -384,6 +447,24 @@ def test_lammps_bpm_bonds_across_faces(grain, rod, tmp_path):
     assert got.shape == (want.size, 2) and np.all(np.abs(got[:, 1]) <= got[:, 0])
     got = got[:, 0]
     np.testing.assert_allclose(np.sort(got), np.sort(want) * 0.2, rtol=1e-9)
+
+
+@pytest.mark.lammps
+def test_lammps_export_state_continues_the_motion(grain, rod, tmp_path):
+    """LAMMPS reads export_state's files back as jamjax's bodies: centres, COM velocities and
+    angular momenta (from the Velocities section, summed by fix rigid/small) per body."""
+    grains, com, q, box, vcm, angmom = _two_grain_state(grain, rod)
+    _, inp = export_state(tmp_path / "state", grains, com, q, box, vcm=vcm, angmom=angmom, run_steps=0)
+    cmd = ["compute loc all rigid/local integ mol x y z vx vy vz angmomx angmomy angmomz", "run 0"]
+    a = np.array(_lammps(_LOCAL, tmp_path, inp.name, json.dumps(cmd))["a"])
+    a = a[np.argsort(a[:, 0])]
+    u = export_units(0.2)
+    L, m, t0 = u.length_m, u.mass_kg, u.time_s
+    c = body_atoms(grains, com, q.astype(np.float64), box).com * L
+    np.testing.assert_allclose(a[:, 1:4], c, rtol=0, atol=1e-9 * L)
+    np.testing.assert_allclose(a[:, 4:7], vcm * L / t0, rtol=1e-8, atol=1e-9 * np.abs(vcm).max() * L / t0)
+    Ls = angmom * m * L**2 / t0
+    np.testing.assert_allclose(a[:, 7:10], Ls, rtol=1e-8, atol=1e-9 * np.abs(Ls).max())
 
 
 _TWO_ATOMS = textwrap.dedent("""\

@@ -8,6 +8,8 @@ The bond network inside a grain is :func:`jamjax.grains.bpm_bonds`.
   quaternions ``[w, x, y, z]``, periodic box) as a LAMMPS data file plus an input script using either
   ``fix rigid/small`` (``mode="rigid"``, the model jamjax jams) or ``bond_style bpm/rotational`` with
   ``fix nve/bpm/sphere`` (``mode="bpm"``, deformable grains for high-pressure compaction).
+* :func:`export_state`: the same from a jamjax grain state in plain arrays (reduced units, optional
+  COM velocities and angular momenta), to continue a jam in LAMMPS.
 * :func:`body_atoms`: where each subparticle goes in the periodic box and the image flags that keep
   its body whole across the faces (``fix rigid/small`` rebuilds bodies from them); the data files of
   :mod:`jamjax.lammps.run` use it too.
@@ -38,6 +40,7 @@ __all__ = [
     "quat_to_matrix",
     "write_molecule",
     "write_packing",
+    "export_state",
     "BodyAtoms",
     "body_atoms",
     "packing_positions",
@@ -234,6 +237,27 @@ def write_molecule(
     return path
 
 
+def _body_velocities(grains: list[Grain], quat: np.ndarray, vcm, angmom) -> tuple[np.ndarray, np.ndarray] | None:
+    """Per-body COM velocities and angular velocities ``omega = R I^-1 R^T L`` (reduced units), or
+    None when neither ``vcm`` nor ``angmom`` is given."""
+    if vcm is None and angmom is None:
+        return None
+    G = len(grains)
+    out = []
+    for name, a in (("vcm", vcm), ("angmom", angmom)):
+        a = np.zeros((G, 3)) if a is None else np.asarray(a, dtype=np.float64)
+        if a.shape != (G, 3):
+            raise ValueError(f"{name} must be ({G}, 3) for {G} grains, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} must be finite")
+        out.append(a)
+    v, Lm = out
+    R = quat_to_matrix(quat)
+    inertia = np.array([np.asarray(g.inertia, dtype=np.float64) for g in grains])
+    w = np.einsum("gij,gj->gi", R, np.einsum("gji,gj->gi", R, Lm) / inertia)
+    return v, w
+
+
 def write_packing(
     grains: Sequence[Grain],
     com: np.ndarray,
@@ -250,6 +274,9 @@ def write_packing(
     dt_frac: float = 0.02,
     run_steps: int = 1000,
     coordination: float = 12.0,
+    vcm: np.ndarray | None = None,
+    angmom: np.ndarray | None = None,
+    p_over_E: float = PAPER.p_over_E,
 ) -> tuple[Path, Path]:
     """Write ``<stem>.data`` and ``<stem>.in`` for a jammed packing of rigid grains.
 
@@ -263,6 +290,9 @@ def write_packing(
     mu: intergranular friction of ``pair_style gran/hertz/history`` (the law of :mod:`jamjax.engine.contact`).
     dt_frac: time step in units of ``t0 = sqrt(m_sp / (E d))``.
     run_steps: steps of the holding run the script ends with (edit to compact further).
+    vcm, angmom: optional (G, 3) COM velocities (``d / t0``) and space-frame angular momenta
+        (``m d^2 / t0``); given, the data file gets a ``Velocities`` section (see :func:`export_state`).
+    p_over_E: the packing's pressure, for the script's comment only.
 
     Returns the data-file and input-script paths. Atom style ``bpm/sphere`` (molecule ID = body)
     serves both modes. Each ``Atoms`` row is ``id mol type diameter density x y z ix iy iz``: the
@@ -272,10 +302,13 @@ def write_packing(
         raise ValueError(f"mode must be 'rigid' or 'bpm', got {mode!r}")
     if not (math.isfinite(mu) and mu >= 0):
         raise ValueError(f"mu must be >= 0, got {mu}")
+    if not (isinstance(run_steps, (int, np.integer)) and run_steps >= 0):
+        raise ValueError(f"run_steps must be an integer >= 0, got {run_steps!r}")
     grains, com, quat, box = _check_packing(grains, com, quat, box)
     dsp = {round(g.d_sp, 12) for g in grains}
     if len(dsp) != 1:
         raise ValueError(f"all grains of a packing must share one d_sp, got {sorted(dsp)}")
+    vel = _body_velocities(grains, quat, vcm, angmom)
     u = ReducedUnits(diameter_m=grains[0].d_sp * grain_diameter_m, E_pa=E_pa)
     L = u.length_m
     atoms = body_atoms(grains, com, quat, box)
@@ -316,6 +349,15 @@ def write_packing(
         for i, (p, im) in enumerate(zip(pos, atoms.image))
     ]
     text = hdr + rows
+    if vel is not None:
+        # an atom of a body moving with (v, omega) has velocity v + omega x r and spins at omega, so
+        # fix rigid/small sums them back to the body's v and L (its inertia includes each sphere's
+        # own 0.1 m d^2, as jamjax's does)
+        v, w = vel
+        va = (v[atoms.body] + np.cross(w[atoms.body], atoms.r)) * u.velocity_m_s
+        wa = w[atoms.body] / u.time_s
+        text += ["", "Velocities", ""]
+        text += [f"{i + 1} " + " ".join(f"{c:.12g}" for c in (*a, *b)) for i, (a, b) in enumerate(zip(va, wa))]
     if mode == "bpm":
         text += ["", "Bonds", ""] + [f"{k + 1} 1 {i + 1} {j + 1}" for k, (i, j) in enumerate(bonds_arr)]
     data.write_text("\n".join(text) + "\n")
@@ -367,10 +409,95 @@ def write_packing(
         "thermo_style custom step temp c_kea c_pr c_pr[1] c_pr[2] c_pr[3] vol",
         "thermo_modify temp tsph",
         "thermo 100",
-        f"# pressure in Pa; the jammed state was at p/E ~ {PAPER.p_over_E:g} (p ~ {PAPER.p_over_E * E_pa:.3g} Pa)",
+        f"# pressure in Pa; the jammed state was at p/E ~ {p_over_E:g} (p ~ {p_over_E * E_pa:.3g} Pa)",
         "# continue to high-pressure compaction e.g. with: fix comp all deform 1 x erate -1e-3 y erate -1e-3 "
         "z erate -1e-3 remap x",
         f"run {int(run_steps)}",
     ]
     inp.write_text("\n".join(s) + "\n")
     return data, inp
+
+
+def export_state(
+    stem: str | Path,
+    grains: Sequence[Grain],
+    com: np.ndarray,
+    quat: np.ndarray,
+    box: np.ndarray | float,
+    *,
+    vcm: np.ndarray | None = None,
+    angmom: np.ndarray | None = None,
+    mode: str = "rigid",
+    mu: float = 0.0,
+    p_over_E: float = PAPER.p_over_E,
+    grain_diameter_m: float = 1.0,
+    gamma_si: float = PAPER.gamma_si,
+    nu: float = PAPER.nu,
+    E_pa: float = PAPER.E_pa,
+    dt_frac: float = 0.02,
+    run_steps: int = 1000,
+    coordination: float = 12.0,
+) -> tuple[Path, Path]:
+    """Write a jamjax grain state as ``<stem>.data`` + ``<stem>.in``, to continue it in LAMMPS.
+
+    This is what a jam needs to go on on an MPI cluster (``mpirun lmp -in <stem>.in``): the bodies
+    where jamjax left them, moving as jamjax had them moving, under the same contact law. It takes
+    plain arrays (nothing of the engine), all in jamjax's reduced units: length = subparticle
+    diameter ``d``, mass = subparticle mass ``m``, stress = ``E``, time ``t0 = sqrt(m / (E d))``.
+
+    Parameters
+    ----------
+    stem: output path without suffix; ``.data`` and ``.in`` are added (folders are created).
+    grains: the :class:`~jamjax.grains.Grain` of each of the G bodies, in body order (repeats
+        allowed; all of one ``d_sp``). Its ``offsets`` are the body frame (principal axes, COM at 0).
+    com: (G, 3) absolute centre-of-mass positions, ``d``, origin at the box corner (e.g. fractional
+        positions times ``box``). Any periodic image may be given: each centre is wrapped into the
+        box, the body's atoms placed whole about it and given image flags (:func:`body_atoms`).
+    quat: (G, 4) orientations ``[w, x, y, z]`` (scalar first), rotating body frame -> lab frame.
+        Must be unit quaternions to within 1e-5 (float32 states pass); they are renormalised.
+    box: (3,) periodic box side lengths, ``d`` (or one number for a cube); the box is ``[0, box)``.
+    vcm: optional (G, 3) centre-of-mass velocities, ``d / t0`` (default 0).
+    angmom: optional (G, 3) space-frame angular momenta about the COM, ``m d^2 / t0`` (default
+        0); the angular velocity is ``R I^-1 R^T L`` with the grain's principal moments ``inertia``.
+        With either given, the data file carries a ``Velocities`` section (per atom ``v + omega x
+        r`` and spin ``omega``), which ``fix rigid/small`` sums back to each body's ``vcm`` and
+        ``angmom`` and ``fix nve/bpm/sphere`` integrates as it stands.
+    mode: ``"rigid"`` (``fix rigid/small molecule``: the model jamjax jams) or ``"bpm"``
+        (``bond_style bpm/rotational`` bonds of coordination ``coordination``, deformable grains).
+    mu: intergranular friction; p_over_E: the state's pressure / E (written as a comment only).
+    grain_diameter_m, E_pa, nu, gamma_si, dt_frac, run_steps: as :func:`write_packing`.
+
+    The files are LAMMPS ``units si``: lengths are scaled by the subparticle diameter
+    ``d_sp * grain_diameter_m`` metres, masses by ``m = rho_sp pi d^3 / 6`` (``rho_sp = 1 kg/m^3``),
+    stresses by ``E_pa``, times by ``t0`` (:func:`export_units`, ``docs/grains.md``).
+    Returns the data-file and input-script paths.
+    """
+    quat = np.asarray(quat, dtype=np.float64)
+    if quat.ndim == 2 and quat.shape[1] == 4:
+        nrm = np.linalg.norm(quat, axis=1)
+        bad = np.flatnonzero(~(np.abs(nrm - 1.0) <= 1e-5))
+        if bad.size:
+            raise ValueError(
+                f"quat must be unit quaternions [w, x, y, z]; body {int(bad[0])} has norm {nrm[bad[0]]!r} "
+                "(normalise the state's orientations before exporting)"
+            )
+        quat = quat / nrm[:, None]
+    return write_packing(
+        grains,
+        com,
+        quat,
+        box,
+        stem,
+        mode=mode,
+        mu=mu,
+        grain_diameter_m=grain_diameter_m,
+        gamma_si=gamma_si,
+        nu=nu,
+        E_pa=E_pa,
+        dt_frac=dt_frac,
+        run_steps=run_steps,
+        coordination=coordination,
+        vcm=vcm,
+        angmom=angmom,
+        p_over_E=p_over_E,
+    )
