@@ -16,7 +16,7 @@ engine's, not the set-up's:
   per-atom ``fix viscous`` + ``fix viscous/sphere``, which sum to exactly that on a rigid body of unit
   subparticles. jamjax itself keeps only the exposed subparticles as contact spheres; interior ones
   never touch anything, so both codes compute the same forces, but LAMMPS carries the interior atoms
-  (about a quarter of them at d_sp 0.2) through its neighbour lists and rigid-body bookkeeping.
+  (their share is in ``docs/benchmarks.md``) through its neighbour lists and rigid-body bookkeeping.
   Exposed-only atoms would need per-atom masses whose sum, centroid and second moments match the
   grain, or the rigid fix's constraint virial (which the pressure needs) comes out wrong.
 
@@ -44,12 +44,10 @@ the box shrinks by the factor ``1 - e`` exactly as jamjax's ``box *= 1 - strain`
   every 5 increments ("used to guide the incremental domain compression in each coordinate
   direction"): compress at ``+rate`` below ``p* (1 - band)``, expand at ``-rate`` above ``p* (1 +
   band)``, no increment inside the band. The paper gives no gain, band or hold, so this is a
-  bang-bang rule with a dead band (the +-1 % band of the notes); the stop is the same. Measured
-  2026-12-13 (200 spheres, mu 0.2, phi_init 0.3, 1e-6, the paper's KE stop): the jamjax rule jams in
-  280k increments (phi_J 0.5911); the paper rule holds every axis in the band from about 230k
-  increments on, but its reversals at the band edges keep feeding kinetic energy (KE/mass 2.8e-28,
-  stop 5.2e-29) and it had not stopped after 800k. So the benchmark drives LAMMPS with the jamjax
-  rule at the paper's protocol too; ``"paper"`` is kept for the record.
+  bang-bang rule with a dead band (the +-1 % band of the notes); the stop is the same. It holds the
+  pressure in the band, but its reversals at the band edges keep feeding kinetic energy, so it may
+  never reach the KE stop (the measurement is in ``docs/benchmarks.md``). So the benchmark drives
+  LAMMPS with the jamjax rule at the paper's protocol too; ``"paper"`` is kept for the record.
 
 The one difference from jamjax's loop: jamjax tests the stop after every increment, this driver after
 every chunk (every ``read_every`` increments), so a LAMMPS jam can run up to ``read_every - 1``
@@ -346,34 +344,37 @@ def write_grain_data(
     and ``<stem>.rigid`` (fix rigid/small infile: each body's mass, COM and space-frame inertia tensor
     from the library grain; the same values LAMMPS would compute from the atoms).
 
-    Atoms are written unwrapped about their grain's COM (``read_data`` wraps them and sets image
-    flags, so every body stays whole). ``vcm`` and ``angmom`` (G, 3) are optional initial COM
-    velocities and space-frame angular momenta (default 0, as jamjax starts). Returns the two paths
-    and the body-frame offsets of the atoms written (``(n_atoms, 3)``, in atom order).
+    Atoms are placed by :func:`jamjax.lammps.export.body_atoms`, the placement of the SI export too:
+    each COM wrapped into the box, the atoms whole about it, wrapped with the image flags that undo
+    the wrap (written as ``ix iy iz``), so every body stays whole across the periodic faces and the
+    infile's COM (image 0 0 0) is the one the atoms unwrap about. ``vcm`` and ``angmom`` (G, 3) are
+    optional initial COM velocities and space-frame angular momenta (default 0, as jamjax starts).
+    Returns the two paths and the body-frame offsets of the atoms written (``(n_atoms, 3)``, in atom
+    order).
     """
-    from .export import quat_to_matrix
+    from .export import body_atoms, quat_to_matrix
 
-    com = np.asarray(com, float)
-    box = np.asarray(box, float)
     G = len(grains)
     vcm = np.zeros((G, 3)) if vcm is None else np.asarray(vcm, float)
     angmom = np.zeros((G, 3)) if angmom is None else np.asarray(angmom, float)
-    if com.shape != (G, 3) or vcm.shape != (G, 3) or angmom.shape != (G, 3):
-        raise ValueError(f"com, vcm and angmom must be ({G}, 3) for {G} grains")
-    if not (np.all(np.isfinite(com)) and np.all(np.isfinite(vcm)) and np.all(np.isfinite(angmom))):
-        raise ValueError("grain centres, velocities and angular momenta must be finite")
+    if vcm.shape != (G, 3) or angmom.shape != (G, 3):
+        raise ValueError(f"vcm and angmom must be ({G}, 3) for {G} grains")
+    if not (np.all(np.isfinite(vcm)) and np.all(np.isfinite(angmom))):
+        raise ValueError("grain velocities and angular momenta must be finite")
+    placed = body_atoms(grains, com, quat, box)  # checks com, quat and box
+    box = np.asarray(box, float).reshape(-1) * np.ones(3)
     R = quat_to_matrix(np.asarray(quat, float))
     rho = 6.0 / math.pi
-    atoms, offs, bodies = [], [], []
+    atoms = [
+        f"{i + 1} {k + 1} 1 1.0 {rho:.17g} {_fmt(p)} {im[0]} {im[1]} {im[2]}"
+        for i, (k, p, im) in enumerate(zip(placed.body, placed.x, placed.image))
+    ]
+    offs, bodies = [], []
     for k, g in enumerate(grains):
-        o = np.asarray(g.offsets, float)
-        x = com[k] + o @ R[k].T
-        for p in x:
-            atoms.append(f"{len(atoms) + 1} {k + 1} 1 1.0 {rho:.17g} {_fmt(p)}")
-        offs.append(o)
+        offs.append(np.asarray(g.offsets, float))
         I = R[k] @ np.diag(np.asarray(g.inertia, float)) @ R[k].T
         bodies.append(
-            f"{k + 1} {float(g.mass):.17g} {_fmt(com[k])} {I[0, 0]:.17g} {I[1, 1]:.17g} {I[2, 2]:.17g} "
+            f"{k + 1} {float(g.mass):.17g} {_fmt(placed.com[k])} {I[0, 0]:.17g} {I[1, 1]:.17g} {I[2, 2]:.17g} "
             f"{I[0, 1]:.17g} {I[0, 2]:.17g} {I[1, 2]:.17g} {_fmt(vcm[k])} {_fmt(angmom[k])} 0 0 0"
         )
     stem = Path(stem)
@@ -670,7 +671,7 @@ def grain_commands(data: Path, infile: Path, grains: Sequence, engine) -> list[s
         # unit-mass subparticles: sum_i -(v + w x r_i)/tau = -M v/tau (COM = centroid) and
         # sum_i -r_i x (w x r_i)/tau - 0.1 w/tau = -I w/tau (I has 0.1 m d^2 per sphere).
         # (fix rigid/small's own `langevin 0 0 tau` would do the same but corrupts the rigid-body
-        # virial in LAMMPS 22 Jul 2025: p/E ~ 2 at the first step of a dilute packing.)
+        # virial in the LAMMPS release tested; docs/benchmarks.md has the measurement.)
         f"fix drag all viscous {1.0 / engine.tau_drag!r}",
         f"fix dragw all viscous/sphere {0.1 / engine.tau_drag!r}",
         f"timestep {engine.dt!r}",
