@@ -235,31 +235,41 @@ def test_as_outcome_uses_converged_realizations_only():
         cal.as_outcome("0.6")
 
 
-def test_sphere_jam_function_wiring_and_verify():
-    made = []
+def test_verify_with_a_jam_function():
+    """verify() jams at the eqn (13) mu, or iterates on it, through any callable mu -> JamResult."""
+    calls = []
 
-    def scene(**kw):
-        made.append(kw)
-        return kw
+    def f(mu):
+        calls.append(mu)
+        p = fake_phi(mu)
+        return FakeJamResult([p - 0.001, p + 0.001], [True, True])
 
-    def jam(sc, realizations):
-        p = fake_phi(sc["mu"])
-        return FakeJamResult([p - 0.001, p + 0.001][:realizations], [True] * realizations)
-
-    f = cal.sphere_jam_function(n=50, realizations=2, seed=7, jam=jam, scene_factory=scene)
     rep = cal.calibrate_report(1.0, 1.0, 0.0, 0.58)
     v = cal.verify(rep, f, tol=1e-4, iterate=False)
-    assert made[0] == {"n": 50, "mu": rep["mu"], "seed": 7}
+    assert calls == [rep["mu"]]
     assert v["phi_sim"] == pytest.approx(fake_phi(rep["mu"])) and len(v["iterations"]) == 1
     v2 = cal.verify(rep, f, tol=1e-4, iterate=True)
     assert v2["converged"] and v2["mu_sim"] == pytest.approx(0.225, rel=5e-3)
-    assert all(m["seed"] == 7 and m["n"] == 50 for m in made)  # common random numbers at every mu
     with pytest.raises(ValueError, match="not reachable"):
         cal.verify(cal.calibrate_report(1.0, 1.0, 0.0, 0.9), f)
+
+
+def test_sphere_jam_function_compiles_once_and_pairs_insertions():
+    """The engine's jam function serves every mu of a closed loop with one compile, from the same
+    insertions (common random numbers)."""
+    from scenes import FAST
+
+    f = cal.sphere_jam_function(n=64, realizations=1, seed=7, protocol=FAST.replace(max_steps=300))
+    runs = [f(mu) for mu in (0.1, 0.25, 0.6)]
+    assert [r.mu for r in runs] == [0.1, 0.25, 0.6] and all(r.seed == 7 for r in runs)
+    assert f.engine.compilations == 1
+    assert "n = 64" in f.description
     with pytest.raises(ValueError, match="n must"):
         cal.sphere_jam_function(n=1)
+    from jamjax.grains import library_jam_function
+
     with pytest.raises(ValueError, match="not found"):  # the clump engine reads the library up front
-        cal.library_jam_function("lib.json")
+        library_jam_function("lib.json")
 
 
 # ------------------------------------------------------------------ CLI
@@ -312,7 +322,7 @@ def test_cli_bad_input_is_a_bad_parameter(extra):
 
 
 def test_cli_verify_iterate_with_fake_engine(monkeypatch):
-    def fake_factory(n, realizations, seed):
+    def fake_factory(n, realizations, seed, progress=False):
         f = lambda mu: FakeJamResult([fake_phi(mu)] * realizations, [True] * realizations)  # noqa: E731
         f.description = "fake"
         return f

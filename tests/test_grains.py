@@ -244,7 +244,9 @@ def test_cli_build_and_info(tmp_path, monkeypatch):
     # a pre-seeded packing cache: the CLI reuses it instead of running the engine
     monkeypatch.setenv("JAMJAX_CACHE", str(tmp_path / "cache"))
     pk = lattice_packing(5, "fcc", jitter=0.05, seed=0)
-    pk.save(tmp_path / "cache" / "packings" / f"n{pk.n}_seed0.npz")
+    from jamjax.grains import packing_cache_path
+
+    pk.save(packing_cache_path(pk.n, seed=0))
     out = tmp_path / "lib.npz"
     run = CliRunner().invoke
     r = run(

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from jamjax.engine.config import Scene
+from jamjax.engine import Protocol, System
 from jamjax.lammps.run import PressureController
 
 P = 1e-5
@@ -79,19 +79,19 @@ def test_controller_rejects_bad_input():
 
 
 def test_starting_state_is_jamjax_insertion():
-    from jamjax.engine.engine import random_insertion
+    from jamjax.engine import Engine
     from jamjax.lammps.run import sphere_start
 
-    sc = Scene(n=20, phi_init=0.2, seed=3)
-    st = sphere_start(sc, 1)
-    s, box = random_insertion(sc.radius_array(), 0.2, np.random.default_rng([3, 1]))
-    np.testing.assert_array_equal(st["s"], s)
-    np.testing.assert_array_equal(st["box"], box)
-    assert not np.array_equal(sphere_start(sc, 0)["s"], s)  # realizations differ
+    sc, pr = System(n=20), Protocol(phi_init=0.2)
+    st = sphere_start(sc, pr, 1, seed=3)
+    eng_state = Engine(sc, pr).init(2, seed=3)
+    np.testing.assert_array_equal(st["s"], np.asarray(eng_state.dof.s[1]))  # what the engine inserts
+    np.testing.assert_array_equal(st["box"], np.asarray(eng_state.box[1]))
+    assert not np.array_equal(sphere_start(sc, pr, 0, seed=3)["s"], st["s"])  # realizations differ
     with pytest.raises(ValueError, match="realization"):
-        sphere_start(sc, -1)
+        sphere_start(sc, pr, -1)
     with pytest.raises(ValueError, match="float64"):
-        sphere_start(Scene(n=20, dtype="float32", ke_per_mass=1e-10), 0)
+        sphere_start(System(n=20, dtype="float32"), Protocol(ke_per_mass=1e-10), 0)
 
 
 # --- LAMMPS (optional) ------------------------------------------------------------------------------------
@@ -106,7 +106,7 @@ def _need_lammps():
 
 
 # fast protocol: 64 spheres from phi 0.3 at 5e-4 strain per increment, loose KE stop
-_FAST = dict(n=64, mu=0.2, phi_init=0.3, rate=5e-4, ke_per_mass=1e-12, seed=1, max_steps=100_000)
+_FAST = Protocol(phi_init=0.3, rate=5e-4, ke_per_mass=1e-12, max_steps=100_000)
 
 
 @pytest.mark.lammps
@@ -115,18 +115,17 @@ def test_lammps_sphere_jam_matches_jamjax():
     from jamjax.engine.engine import jam
     from jamjax.lammps.run import jam_spheres
 
-    sc = Scene(**_FAST)
-    lm = jam_spheres(sc, 0)
+    sy, sc = System(n=64, mu=0.2), _FAST
+    lm = jam_spheres(sy, sc, 0, seed=1)
     assert lm.converged and lm.reason == "jammed", lm.reason
     # LAMMPS stopped by the same rule: every axis within the 1 % band, KE below the stop
     assert np.all(np.abs(np.asarray(lm.pressure_over_E) / sc.p_target - 1) <= sc.band)
     assert lm.ke_per_mass <= sc.ke_per_mass
     assert lm.n_atoms == 64 and lm.steps < sc.max_steps
-    jj = jam(sc, realizations=1)
+    jj = jam(sy, sc, realizations=1, seed=1)
     assert jj.converged[0]
-    # same starting state and protocol: phi_J agrees within 0.01 (the realization spread of 64 spheres
-    # is ~0.01; measured here 2026-12-13: 0.5773 vs 0.5796). A wrong unit, drag or controller in
-    # either code shifts it by more (e.g. frictionless contacts: 0.63 vs 0.60).
+    # same starting state and protocol: phi_J agrees within 0.01, the realization spread of 64 spheres.
+    # A wrong unit, drag or controller in either code shifts it by more (frictionless contacts would).
     assert abs(lm.phi_J - jj.phi_J[0]) < 0.01, (lm.phi_J, jj.phi_J[0])
     assert 0.55 < lm.phi_J < 0.66
 
@@ -139,8 +138,8 @@ def test_lammps_grain_jam_keeps_grains_rigid():
 
     g = build_grain(SphereEnvelope(), 0.2, packing=lattice_packing(5, "fcc", jitter=0.05, seed=1))
     lib = GrainLibrary([g])
-    sc = Scene(n=4, mu=0.2, phi_init=0.1, rate=5e-4, ke_per_mass=1e-14, seed=0, max_steps=4000)
-    res, ex = jam_grains(lib, sc, 0, return_positions=True)
+    sc = Protocol(phi_init=0.1, rate=5e-4, ke_per_mass=1e-14, max_steps=4000)
+    res, ex = jam_grains(lib, System(n=4, mu=0.2), sc, 0, return_positions=True)
     assert res.n_bodies == 4 and res.n_atoms == 4 * g.n
     assert res.phi_J > 0.1 * 1.5  # compressed (4,000 increments at <= 5e-4)
     assert np.all(np.isfinite(res.pressure_over_E)) and math.isfinite(res.ke_per_mass)
@@ -166,14 +165,13 @@ def test_lammps_grain_drag_is_jamjax_drag():
 
     from lammps import LMP_STYLE_LOCAL, LMP_TYPE_ARRAY
 
-    from jamjax.engine.clumps import library_engine
-    from jamjax.grains import GrainLibrary, SphereEnvelope, build_grain, lattice_packing
+    from jamjax.grains import GrainLibrary, SphereEnvelope, build_grain, lattice_packing, library_engine
     from jamjax.lammps.run import grain_commands, grain_start, load_lammps, write_grain_data
 
     g = build_grain(SphereEnvelope(), 0.2, packing=lattice_packing(5, "fcc", jitter=0.05, seed=1))
-    sc = Scene(n=3, mu=0.2, phi_init=0.02, seed=0)  # dilute: no contacts
-    model, eng = library_engine(GrainLibrary([g]), sc, 1)
-    st = grain_start(model, 0)
+    pr = Protocol(phi_init=0.02)  # dilute: no contacts
+    model, eng = library_engine(GrainLibrary([g]), System(n=3, mu=0.2), 1, 0, pr)
+    st = grain_start(model, 0, 0, pr.phi_init)
     v0 = np.array([[1e-3, -2e-3, 5e-4]] * 3)
     L0 = np.array([[0.05, -0.02, 0.03]] * 3)
     n = 400
@@ -193,7 +191,7 @@ def test_lammps_grain_drag_is_jamjax_drag():
             out = np.array(lmp.numpy.extract_compute("rl", LMP_STYLE_LOCAL, LMP_TYPE_ARRAY), float)
         finally:
             lmp.close()
-    decay = math.exp(-n * eng.dt / eng.tau_drag)  # 0.45 here (dt / tau = 0.002)
+    decay = math.exp(-n * eng.dt / eng.tau_drag)
     assert decay < 0.6
     # the drag acts on half-step velocities (as in jamjax): the discrete decay differs from the
     # exponential by ~2e-4 after 400 steps; a drag off by the interior atoms' share (23 %) or by the

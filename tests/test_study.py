@@ -20,7 +20,8 @@ import pytest
 
 from jamjax.calibration.dataset import N_PAPER_ROWS, load_dataset
 from jamjax.workflows import study
-from jamjax.workflows.study import Case, CaseOutcome, Protocol, StudySpec
+from jamjax.engine import Protocol
+from jamjax.workflows.study import Case, CaseOutcome, StudySettings, StudySpec
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = ["01_jam_spheres", "02_build_grains_and_jam", "03_morphology", "04_calibrate_mu"]
@@ -51,7 +52,7 @@ class Recorder:
 def small_spec(n_dsp=3, mus=(0.0, 0.2, 0.4), R=2, protocol=None) -> StudySpec:
     dsps = [0.2, 0.1, 0.083, 0.125, 0.143, 0.167][:n_dsp]
     cases = [Case("regular_rough", d, m, R) for d in dsps for m in mus]
-    return StudySpec("test", cases, protocol or Protocol(n_grains=4, rate=1e-4))
+    return StudySpec("test", cases, protocol or StudySettings(n_grains=4, jam=Protocol(rate=1e-4)))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -67,8 +68,7 @@ def test_paper_preset_is_table2():
     assert {c.mu for c in by["regular_smooth"] if c.d_sp == 0.2} == {0.0, 0.2, 0.4}
     assert {c.realizations for c in by["irregular"]} == {10}
     assert {c.realizations for c in by["regular_rough"] + by["regular_smooth"]} == {5}
-    assert spec.protocol.n_grains == 50 and spec.protocol.rate == 1e-6 and spec.protocol.phi_init == 0.1
-    assert spec.protocol.ke_per_mass is None  # the engine's default = the paper's 1e-18 J/kg
+    assert spec.settings.n_grains == 50 and spec.settings.jam == Protocol.paper(max_steps=20_000_000)
     sub = study.preset("paper", grain_types=["regular_smooth"], d_sps=[0.1], mus=[0.2])
     assert [c.key for c in sub.cases] == ["regular_smooth/d_sp=0.100/mu=0.200"]
 
@@ -76,9 +76,10 @@ def test_paper_preset_is_table2():
 def test_quick_preset():
     spec = study.preset("quick")
     assert [c.key for c in spec.cases] == ["regular_rough/d_sp=0.200/mu=0.000", "regular_rough/d_sp=0.200/mu=0.200"]
-    p = spec.protocol
-    assert (p.n_grains, p.rate, p.ke_per_mass, spec.cases[0].realizations) == (12, 1e-4, 1e-16, 2)
-    assert study.preset("quick", n_grains=20, seed=None).protocol.n_grains == 20
+    p = spec.settings
+    assert (p.n_grains, p.jam.rate, p.jam.ke_per_mass, spec.cases[0].realizations) == (12, 1e-4, 1e-16, 2)
+    assert study.preset("quick", n_grains=20, seed=None).settings.n_grains == 20
+    assert study.preset("quick", rate=3e-4).settings.jam.rate == 3e-4  # a Protocol field reaches the jam
 
 
 @pytest.mark.parametrize(
@@ -89,12 +90,13 @@ def test_quick_preset():
         lambda: Case("regular_rough", 0.1, -0.1, 2),
         lambda: Case("regular_rough", 0.1, float("nan"), 2),
         lambda: Case("regular_rough", 0.1, 0.0, 0),
-        lambda: Protocol(n_grains=1),
-        lambda: Protocol(rate=0.0),
-        lambda: Protocol(phi_init=0.7),
+        lambda: StudySettings(n_grains=1),
+        lambda: StudySettings(jam=Protocol(rate=0.0)),
+        lambda: StudySettings(jam=Protocol(phi_init=0.7)),
+        lambda: study.preset("quick", wobble=1.0),
         lambda: study.preset("nope"),
         lambda: study.preset("paper", d_sps=[0.3]),
-        lambda: StudySpec("dup", [Case("regular_rough", 0.1, 0.0, 2)] * 2, Protocol()),
+        lambda: StudySpec("dup", [Case("regular_rough", 0.1, 0.0, 2)] * 2, StudySettings()),
     ],
 )
 def test_bad_input_raises_valueerror(make):
@@ -183,8 +185,8 @@ def test_resume_after_exception_recomputes_nothing(tmp_path):
 
 def test_protocol_change_is_refused(tmp_path):
     study.run_study(small_spec(n_dsp=1, mus=(0.0,)), tmp_path, Recorder(), progress=False)
-    other = small_spec(n_dsp=1, mus=(0.0,), protocol=Protocol(n_grains=4, rate=2e-4))
-    with pytest.raises(ValueError, match="another protocol"):
+    other = small_spec(n_dsp=1, mus=(0.0,), protocol=StudySettings(n_grains=4, jam=Protocol(rate=2e-4)))
+    with pytest.raises(ValueError, match="other settings"):
         study.run_study(other, tmp_path, Recorder(), progress=False)
     # adding cases under the same protocol is fine and runs only the new ones
     rec = Recorder()
@@ -215,7 +217,8 @@ def test_corrupt_records_file_is_reported(tmp_path):
 _CHILD = """
 import sys, time
 from jamjax.workflows import study
-from jamjax.workflows.study import Case, CaseOutcome, Protocol, StudySpec
+from jamjax.engine import Protocol
+from jamjax.workflows.study import Case, CaseOutcome, StudySettings, StudySpec
 
 calls = open(sys.argv[2], "a", buffering=1)
 
@@ -226,7 +229,7 @@ def fn(case, protocol, folder):
                        {"sphericity": 0.9, "roundness": 0.8, "roughness": 0.03})
 
 cases = [Case("regular_rough", round(0.05 + 0.01 * i, 3), 0.0, 2) for i in range(int(sys.argv[4]))]
-study.run_study(StudySpec("kill", cases, Protocol(n_grains=4)), sys.argv[1], fn, progress=False)
+study.run_study(StudySpec("kill", cases, StudySettings(n_grains=4)), sys.argv[1], fn, progress=False)
 """
 
 
@@ -285,7 +288,7 @@ def test_kill_9_mid_run_then_resume(tmp_path):
     rec = Recorder()
     all_cases = [Case("regular_rough", round(0.05 + 0.01 * i, 3), 0.0, 2) for i in range(n)]
     done = study.read_records(folder)
-    study.run_study(StudySpec("kill", all_cases, Protocol(n_grains=4)), folder, rec, progress=False)
+    study.run_study(StudySpec("kill", all_cases, StudySettings(n_grains=4)), folder, rec, progress=False)
     assert rec.calls == [c.key for c in all_cases if c.key not in done]
     final = _check_consistent(folder)
     assert set(final) == {c.key for c in all_cases}
@@ -308,7 +311,7 @@ def test_plots_from_results(tmp_path):
     cases = [
         Case(gt, d, m, 2) for gt in ("regular_rough", "regular_smooth") for d in (0.1, 0.2) for m in (0.0, 0.2, 0.4)
     ] + [Case("irregular", 0.1, m, 2) for m in (0.0, 0.2)]
-    study.run_study(StudySpec("plots", cases, Protocol(n_grains=4)), tmp_path, Recorder(), progress=False)
+    study.run_study(StudySpec("plots", cases, StudySettings(n_grains=4)), tmp_path, Recorder(), progress=False)
     figs = study.plot_study(tmp_path)
     assert set(figs) == {"fig12", "fig13", "fig14", "fig16"}
     assert all(_png(p) for p in figs.values()), figs

@@ -41,6 +41,7 @@ from jamjax.grains.packing import (
     check_dsp,
     default_packing_size,
     lattice_packing,
+    packing_cache_path,
     packing_protocol,
     subparticle_packing,
 )
@@ -57,6 +58,7 @@ __all__ = [
     "lattice_packing",
     "check_dsp",
     "packing_protocol",
+    "packing_cache_path",
     "V_SP",
     "SphereEnvelope",
     "VoxelEnvelope",

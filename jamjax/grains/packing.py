@@ -108,6 +108,14 @@ def packing_protocol(**overrides):
     return Protocol.paper(**{"phi_init": 0.3, "rate": 1e-4, **overrides})
 
 
+def packing_cache_path(n: int, seed: int = 0, protocol=None, dtype: str = "float64") -> Path:
+    """Where :func:`subparticle_packing` keeps the packing it would make with these arguments."""
+    from jamjax.engine import System
+
+    protocol = packing_protocol() if protocol is None else protocol
+    return _cache_path(int(n), int(seed), System(n=int(n), mu=0.0, dtype=dtype), protocol)
+
+
 def _cache_path(n: int, seed: int, system, protocol) -> Path:
     """Cache file of a packing, keyed by everything that determines it (system, protocol, seed, code)."""
     import dataclasses

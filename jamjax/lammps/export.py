@@ -362,9 +362,9 @@ def write_packing(
         text += ["", "Bonds", ""] + [f"{k + 1} 1 {i + 1} {j + 1}" for k, (i, j) in enumerate(bonds_arr)]
     data.write_text("\n".join(text) + "\n")
 
-    from jamjax.engine.contact import ContactLaw
+    from jamjax.engine.contact import ContactParams
 
-    law = ContactLaw.from_material(E=1.0, nu=nu, mu=mu)
+    law = ContactParams.from_material(E=1.0, nu=nu, mu=mu)
     kn, kt = law.kn * E_pa, law.kt * E_pa  # pressure units for gran/hertz/history
     dt = dt_frac * u.time_s
     # fix rigid/small needs ghosts out to the body extent (max |offset| + 1/2 from the COM)
