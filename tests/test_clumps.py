@@ -9,9 +9,8 @@ import pytest
 
 from jamjax.engine import Effects, Engine, Protocol, System
 from jamjax.engine.clumps import ClumpModel, quat_exp, quat_multiply, quat_rotate, random_quaternions
-from jamjax.grains import jam_library, select_grains
 from jamjax.engine.contact import hertz_energy, pair_geometry
-from jamjax.grains import GrainLibrary, build_grain, lattice_packing
+from jamjax.grains import GrainLibrary, build_grain, jam_library, lattice_packing, select_grains
 
 
 @pytest.fixture(scope="module")

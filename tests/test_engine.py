@@ -6,7 +6,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from scenes import FAST, SEED
 
 from jamjax.engine import Effects, Engine, Protocol, System, jam, jam_sweep, random_insertion
@@ -325,7 +324,8 @@ def test_cli_json_stdout_is_only_the_result(tmp_path):
 
     cmd = [sys.executable, "-c", "from jamjax.cli import main; main()", "jam", "--n", "64", "--mu", "0.1",
            "--mu", "0.3", "-r", "1", "--phi-init", "0.3", "--rate", "5e-4", "--ke-stop", "1e-14",
-           "--max-steps", "600", "--json", "--history", str(tmp_path / "h.png"), "--xyz", str(tmp_path / "p.xyz")]  # fmt: skip
+           "--max-steps", "600", "--json", "--history", str(tmp_path / "h.png"),
+           "--xyz", str(tmp_path / "p.xyz")]  # fmt: skip
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert r.returncode == 3, r.stderr  # a 600-step budget does not jam: exit 3
     d = json.loads(r.stdout)  # the whole of stdout parses

@@ -7,11 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax_md import space
-
-from jamjax.engine import native
 from scenes import FAST, SEED
 
-from jamjax.engine import ContactParams, Engine, Protocol, System, random_insertion
+from jamjax.engine import ContactParams, Engine, Protocol, System, native, random_insertion
 from jamjax.engine.pairs import contact_forces
 
 pytestmark = pytest.mark.skipif(not native.available()[0], reason=f"native kernel: {native.available()[1]}")

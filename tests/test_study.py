@@ -19,8 +19,8 @@ import pandas as pd
 import pytest
 
 from jamjax.calibration.dataset import N_PAPER_ROWS, load_dataset
-from jamjax.workflows import study
 from jamjax.engine import Protocol
+from jamjax.workflows import study
 from jamjax.workflows.study import Case, CaseOutcome, StudySettings, StudySpec
 
 ROOT = Path(__file__).resolve().parents[1]
