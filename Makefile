@@ -20,7 +20,7 @@ MIN_STAMP := $(VENV_MIN)/.installed
 TEST_MIN := tests/test_morphology.py tests/test_ct.py tests/test_ct_cli.py tests/test_psd.py tests/test_synthetic.py \
 	tests/test_lab.py tests/test_stats.py tests/test_calibrate.py tests/test_units.py tests/test_grains.py \
 	tests/test_lammps_export.py tests/test_study.py tests/test_progress_bars.py tests/test_notebooks.py \
-	tests/test_engine.py::test_cli_jam_json
+	tests/test_engine.py::test_cli_jam_json tests/test_engine_io.py
 TEST_MIN_SKIP := not test_resolution_convergence and not test_kill_9_mid_run_then_resume
 
 $(MIN_STAMP): pyproject.toml .ci/constraints-min.txt

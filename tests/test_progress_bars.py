@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 
 from jamjax.engine.engine import _Progress
-from jamjax.morphology.measure import measure_library
+from jamjax.morphology import measure_library
 from jamjax.physical.ct import _progress
-from jamjax.workflows.study import Case, CaseOutcome, Protocol, StudySpec, run_study
+from jamjax.workflows.study import Case, CaseOutcome, StudySettings, StudySpec, run_study
 
 
 def test_engine_bar():
@@ -29,9 +29,9 @@ def test_morphology_track():
 
 
 def test_study_bar(tmp_path):
-    def fake(case, protocol, folder):
+    def fake(case, settings, folder):
         return CaseOutcome([0.6, 0.61], [True, True], {"sphericity": 0.9, "roundness": 0.8, "roughness": 0.03})
 
-    spec = StudySpec("bars", [Case("regular_rough", 0.2, 0.0, 2)], Protocol(n_grains=4, rate=1e-4))
+    spec = StudySpec("bars", [Case("regular_rough", 0.2, 0.0, 2)], StudySettings(n_grains=4))
     recs = run_study(spec, tmp_path, fake, progress=True)
     assert len(recs) == 1
