@@ -76,7 +76,7 @@ N_PAPER_ROWS: int = 71
 #: 1.007 and 1.001 for Clemmer's BPM spheres (pixel/discretisation effects); we accept up to 1.05.
 ROUNDNESS_MAX: float = 1.05
 #: The paper's eqn (10) evidently used the Donev rows from the one with chi_S = 0.952 on (the last 15 of
-#: 21, in table order): the printed coefficients give R^2 = 0.978 there and 0.55 on all 21.
+#: 21, in table order): the printed coefficients fit those far better than all 21 (docs/reports/calibration.md).
 DONEV_PAPER_FIRST_SPHERICITY: float = 0.952
 
 _DATA_FILE = "augmented_dataset.csv"

@@ -178,8 +178,8 @@ def paper_coefficients() -> Eqn13Coefficients:
     """eqn (13) as printed in the paper (c = 3.025), with the refit's covariance.
 
     The paper gives no covariance; the covariance of the refit of the same 8 terms (c profiled) on the
-    same 71 rows is attached so that an uncertainty can be quoted. Its R^2 on the shipped table is ~0.73
-    (the paper states 0.943).
+    same 71 rows is attached so that an uncertainty can be quoted. How well the printed coefficients fit the
+    shipped table: docs/reports/calibration.md.
     """
     from jamjax.calibration.dataset import load_dataset
     from jamjax.calibration.regression import eqn13_predict, r_squared

@@ -11,8 +11,8 @@ nonlinear parameters, which are handled explicitly:
   least-squares Jacobian (all 9 parameters), and a profile-likelihood 95 % interval is reported too.
 
 Each fit is reported side by side with the paper's printed coefficients *evaluated on the same rows*:
-the paper's stated R^2 values are quoted as claims, never used as results. On the shipped table the
-printed eqn (13) gives R^2 ~ 0.73, not the stated 0.943 (see docs/calibration.md).
+the paper's stated R^2 values are quoted as claims, never used as results (what the printed coefficients
+give on the shipped table: docs/reports/calibration.md, from ``scripts/regression_report.py``).
 
 Symbols: S = chi_S (sphericity), RD = chi_RD (roundness), RH = chi_RH (roughness), mu = friction.
 """
@@ -456,7 +456,7 @@ def fit_eqn10(df: pd.DataFrame | None = None, subset: str = "paper") -> Regressi
         Dataset (default shipped).
     subset : {"paper", "all"}
         ``"paper"``: the last 15 Donev rows (from chi_S = 0.952), the subset the printed coefficients
-        fit (R^2 ~ 0.978); ``"all"``: all 21 rows (printed coefficients give R^2 ~ 0.55).
+        fit; ``"all"``: all 21 rows (docs/reports/calibration.md compares the two).
     """
     return _fit_donev_poly("eqn10", "S", "sphericity", 2, PAPER_EQN10, load_dataset() if df is None else df, subset)
 

@@ -57,7 +57,7 @@ def _compiler() -> str:
         raise NativeBuildError(
             "no C++ compiler found (set $CXX, or install g++: `apt install g++`); "
             "or run the pure-JAX law with Engine(..., kernel='jax') / `--kernel jax` "
-            "(2.5-11x slower per step on CPU)"
+            "(the same law, slower per step on CPU)"
         )
     return cxx
 

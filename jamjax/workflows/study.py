@@ -22,9 +22,9 @@ row); a restart skips it unless ``retry_failed=True``. Realizations that did not
 ``phi_j`` / ``phi_j_std`` (``n_realizations`` counts the ones that jammed).
 
 Presets (:data:`PRESETS`): ``paper`` is Table 2 in full with the paper's protocol (50 grains, 5
-realizations for regular grains and 10 for irregular ones, rate 1e-6, KE stop 1e-18 J/kg: weeks on a
+realizations for regular grains and 10 for irregular ones, rate 1e-6, KE stop 1e-18 J/kg: long on a
 CPU); ``quick`` is regular rough grains at d_sp = 0.2, mu in {0, 0.2}, 12 grains, 2 realizations, rate
-1e-4 and KE/mass 1e-16 (a few minutes on 2 cores).
+1e-4 and KE/mass 1e-16 (quick enough to try on a laptop; docs/reports/studies.md has its timing).
 """
 
 from __future__ import annotations

@@ -1,0 +1,96 @@
+"""The shape of the package: the README's example runs, its module map is the tree, imports have no side
+effects, float64 is turned on where the engine needs it, and the code carries no issue numbers or dates."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text()
+
+
+def _python(code: str, timeout: int = 300) -> str:
+    """Run ``code`` in a fresh interpreter (no test conftest, no x64 preset); its stdout."""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r.stdout
+
+
+def test_import_has_no_side_effects():
+    out = _python(
+        "import sys, warnings\n"
+        "import jax, numpy, matplotlib, typer, rich\n"  # what they install themselves is not ours
+        "before = list(warnings.filters)\n"
+        "import jamjax, jamjax.cli, jamjax.engine, jamjax.grains, jamjax.calibration\n"
+        "print(jax.config.jax_enable_x64, 'jax_md' in sys.modules, warnings.filters == before)\n"
+        "print(jamjax.System.__module__, jamjax.jam_library.__module__)\n"  # lazy names resolve
+    )
+    first, second = out.splitlines()
+    assert first == "False False True"  # x64 untouched, jax-md not imported, no global warning filter
+    assert second == "jamjax.engine.config jamjax.grains.jam"
+
+
+def test_float64_engine_turns_on_x64_and_float32_leaves_it():
+    out = _python(
+        "import jax, jamjax as jj\n"
+        "jj.Engine(jj.System(n=64, dtype='float32'), jj.Protocol(ke_per_mass=1e-10))\n"
+        "print(jax.config.jax_enable_x64)\n"
+        "eng = jj.Engine(jj.System(n=64))\n"
+        "st = eng.init(1)\n"
+        "print(jax.config.jax_enable_x64, st.dof.s.dtype, st.params.contact.mu.dtype)\n"
+        "(cal,) = jj.calibrate(sphericity=0.9, roundness=0.8, roughness=0.03, target_phi=0.55)\n"
+        "print(cal.converged if hasattr(cal, 'converged') else cal.reachable)\n"
+    )
+    lines = out.splitlines()
+    assert lines[0] == "False"
+    assert lines[1] == "True float64 float64"
+    assert lines[2] == "True"
+
+
+def _module_map() -> set[str]:
+    block = re.search(r"```\njamjax/\n(.*?)```", README, re.S)
+    assert block, "the README has no module map (a code block starting with 'jamjax/')"
+    return {line.split()[0].rstrip("/") for line in block.group(1).splitlines() if line.strip()}
+
+
+def test_readme_module_map_is_the_tree():
+    tree = {p.parent.name for p in (ROOT / "jamjax").glob("*/__init__.py")}
+    assert _module_map() == tree
+    for pkg in tree:  # every room says what it holds
+        doc = (ROOT / "jamjax" / pkg / "__init__.py").read_text().lstrip()
+        assert doc.startswith('"""'), f"jamjax/{pkg}/__init__.py has no docstring"
+
+
+@pytest.mark.slow
+def test_readme_python_example_runs(tmp_path):
+    code = re.search(r"```python\n(.*?)```", README, re.S).group(1)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "phi_J = " in r.stdout and "jammed" in r.stdout
+
+
+def test_cli_version():
+    from typer.testing import CliRunner
+
+    from jamjax import __version__
+    from jamjax.cli import app
+
+    r = CliRunner().invoke(app, ["--version"])
+    assert r.exit_code == 0 and r.output.strip() == f"jamjax {__version__}"
+
+
+def test_code_carries_no_issue_numbers_or_dates():
+    """Code says why, not when: measured numbers and their dates live in docs/reports."""
+    pat = re.compile(r"\b(issue|item) \d+\b|\b20\d\d-\d\d-\d\d\b", re.I)
+    hits = []
+    for d in ("jamjax", "scripts"):
+        for p in (ROOT / d).rglob("*.py"):
+            for k, line in enumerate(p.read_text().splitlines(), 1):
+                if pat.search(line) and "%Y-%m-%d" not in line:
+                    hits.append(f"{p.relative_to(ROOT)}:{k}: {line.strip()}")
+    assert not hits, "\n".join(hits)
