@@ -1,6 +1,7 @@
 """Rigid clumps in the engine: rotations, conservation, exposed-only contacts, eqn (9), CLI."""
 
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -249,8 +250,13 @@ def test_cli_jam_library(tmp_path, grains):
             "--no-progress",
             "--out",
             str(out),
+            "--export-lammps",
+            str(tmp_path / "pack"),
         ],
     )
     assert r.exit_code == 3, r.output
     d = json.loads(out.read_text())
     assert len(d["phi_J"]) == 2 and d["grains"] == 8 and d["converged"] == [False, False]
+    # one LAMMPS data file + input script per realization, to continue each packing in LAMMPS
+    assert [Path(p).name for p in d["lammps"][1]] == ["pack_mu0.2_r1.data", "pack_mu0.2_r1.in"]
+    assert all(Path(p).is_file() for pair in d["lammps"] for p in pair)

@@ -74,6 +74,9 @@ CHILD = textwrap.dedent("""
     # must be placed again on both devices
     eng = Engine(sc, pr, chunk=500, capacity_multiplier=1.0, phi_alloc=0.35)
     st0 = eng.init(2, seed=seed)
+    out["kernel"] = eng.kernel
+    # the native kernel is an FFI call: without shard_map the partitioner would gather the batch for it
+    out["all_gathers"] = eng.lower(st0).compile().as_text().count("all-gather")
     out["init_spread"] = spread(st0)
     out["init_rows"] = shard_rows(st0.dof.s)
     out["init_hist_rows"] = shard_rows(st0.hist)
@@ -133,6 +136,13 @@ def test_two_devices_give_the_single_device_result(two_devices):
     np.testing.assert_allclose(d["p_2"], d["p_1"], rtol=1e-8, atol=1e-20)
     assert d["max_ds"] < 1e-10
     assert d["phi_1"][0] > 0.31  # the box really was compressed (not a trivially equal start state)
+
+
+@pytest.mark.slow
+def test_native_kernel_runs_split_not_gathered(two_devices):
+    """Each device runs its own lanes through the kernel (shard_map): no all-gather in the chunk."""
+    assert two_devices["kernel"] in ("native", "jax")
+    assert two_devices["all_gathers"] == 0
 
 
 @pytest.mark.slow

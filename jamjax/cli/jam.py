@@ -19,6 +19,11 @@ class Kernel(enum.StrEnum):
     jax = "jax"
 
 
+class ExportMode(enum.StrEnum):
+    rigid = "rigid"
+    bpm = "bpm"
+
+
 class Dtype(enum.StrEnum):
     float64 = "float64"
     float32 = "float32"
@@ -71,6 +76,15 @@ def jam_cmd(
     ),
     xyz: Path | None = typer.Option(
         None, "--xyz", help="Write the jammed packings as extended XYZ (one frame per realization), for OVITO."
+    ),
+    export_lammps: Path | None = typer.Option(
+        None,
+        "--export-lammps",
+        help="Write each jammed packing as LAMMPS input (STEM.data + STEM.in; STEM_mu<mu>_r<k> for several), "
+        "to continue it in LAMMPS, e.g. on an MPI cluster.",
+    ),
+    export_mode: ExportMode = typer.Option(
+        ExportMode.rigid, "--export-mode", help="Grains: rigid bodies (fix rigid/small) or bonded BPM grains."
     ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar (on stderr)."),
     json_out: bool = typer.Option(False, "--json", help="Print the JSON instead of the summary."),
@@ -132,12 +146,28 @@ def jam_cmd(
 
         frames = [packing_spheres(state, eng.model, b) for b in range(int(state.box.shape[0]))]
         rec["xyz"] = str(write_xyz_frames(xyz, frames))
+    if export_lammps is not None:
+        from jamjax.lammps.state import export_engine_state
+
+        lanes = int(state.box.shape[0])
+        mus_lane, reals = state.params.contact.mu.tolist(), state.realization.tolist()
+        stems = [
+            export_lammps
+            if lanes == 1
+            else export_lammps.with_name(f"{export_lammps.name}_mu{mus_lane[b]:g}_r{reals[b]}")
+            for b in range(lanes)
+        ]
+        try:
+            rec["lammps"] = [[str(p) for p in export_engine_state(st, eng, state, b, mode=export_mode.value)]
+                             for b, st in enumerate(stems)]  # fmt: skip
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc)) from exc
     text = report_json(rec, None if out is None else str(out))
     if json_out:
         typer.echo(text)
     else:
         typer.echo("\n".join(r.summary() for r in results))
-        for key, what in (("history_figure", "history plot"), ("xyz", "packings")):
+        for key, what in (("history_figure", "history plot"), ("xyz", "packings"), ("lammps", "LAMMPS input")):
             if key in rec:
                 typer.echo(f"{what} written to {rec[key]}")
         if out is not None:

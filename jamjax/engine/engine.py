@@ -393,9 +393,24 @@ class Engine:
         pressure = (virial + kin) / jnp.prod(box)
         return gforce, hist, pressure, ke, contacts
 
+    def _measure_lanes(self, dof, box, idx, hist, P):
+        """:meth:`_measure` over the lanes. When the lanes are spread over devices and the native kernel
+        runs, the call is wrapped in ``shard_map`` so that each device runs its own lanes: an FFI call
+        is opaque to the SPMD partitioner, which would otherwise gather the whole batch onto every device."""
+        fn = jax.vmap(self._measure)
+        mesh = self.placement.mesh(box.shape[0]) if self.kernel == "native" else None
+        if mesh is not None:
+            from jax.sharding import PartitionSpec
+
+            from .devices import BATCH_AXIS
+
+            lanes = PartitionSpec(BATCH_AXIS)
+            fn = jax.shard_map(fn, mesh=mesh, in_specs=lanes, out_specs=lanes, check_vma=False)
+        return fn(dof, box, idx, hist, P)
+
     def _refresh(self, st: JamState) -> JamState:
         """Forces and measurements at the current positions (no integration)."""
-        f, hist, p, ke, c = jax.vmap(self._measure)(st.dof, st.box, st.nbrs.idx, st.hist, st.params)
+        f, hist, p, ke, c = self._measure_lanes(st.dof, st.box, st.nbrs.idx, st.hist, st.params)
         return dataclasses.replace(st, force=f, pressure=p, ke=ke, contacts=c)
 
     # the step --------------------------------------------------------------------------------
@@ -423,7 +438,7 @@ class Engine:
 
         nbrs, hist, s_ref, box_ref = lax.cond(need, rebuild, lambda a: a, (st.nbrs, st.hist, st.s_ref, st.box_ref))
         overflow = st.overflow | jnp.any((nbrs.error.code & _OVERFLOW_BITS) != 0)
-        f, hist, p, ke, c = jax.vmap(self._measure)(dof, box, nbrs.idx, hist, P)
+        f, hist, p, ke, c = self._measure_lanes(dof, box, nbrs.idx, hist, P)
         dof = jax.vmap(lambda d, ff, dt: m.kick(d, ff, 0.5 * dt))(dof, f, P.dt)
         ke, _ = jax.vmap(m.kinetic)(dof)
         pr = p / P.p_target[:, None]
@@ -535,6 +550,12 @@ class Engine:
         if len(history["steps"]) > _HISTORY_MAX:
             for key in history:
                 history[key] = history[key][::2]
+
+    def lower(self, st: JamState, increments: int = 1):
+        """The compiled chunk for ``st`` as a ``jax.stages.Lowered`` (``.compile().as_text()`` is its HLO):
+        for inspecting what runs, e.g. how a batch is split over devices."""
+        with _quiet_jax_md():
+            return self._chunk_fn.lower(st, jnp.asarray(increments, jnp.int32))
 
     def phi(self, st: JamState) -> np.ndarray:
         """Packing fraction of each lane (eqn 9: solid volume over box volume)."""

@@ -325,7 +325,7 @@ def write_packing(
 
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
-    data, inp = stem.with_suffix(".data"), stem.with_suffix(".in")
+    data, inp = stem.with_name(stem.name + ".data"), stem.with_name(stem.name + ".in")  # a stem may hold dots
     hdr = [
         f"LAMMPS data file from jamjax: {len(grains)} grains, {n} subparticles, d_sp={grains[0].d_sp:g}, "
         f"units si (subparticle diameter {L:.6g} m)",

@@ -70,6 +70,8 @@ from typing import Any
 
 import numpy as np
 
+from jamjax._io import write_atomic
+
 from ..engine.config import Protocol, System
 from ..engine.controller import jammed as _jammed
 from ..engine.controller import paper_rule, pressure_control
@@ -327,8 +329,7 @@ def write_sphere_data(path: Path, state: dict) -> Path:
     lines += ["", "Velocities", ""]
     lines += [f"{i + 1} {_fmt(v)} {_fmt(w)}" for i, (v, w) in enumerate(zip(state["v"], state["w"]))]
     path = Path(path)
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return write_atomic(path, "\n".join(lines) + "\n")
 
 
 def write_grain_data(
@@ -378,7 +379,7 @@ def write_grain_data(
             f"{I[0, 1]:.17g} {I[0, 2]:.17g} {I[1, 2]:.17g} {_fmt(vcm[k])} {_fmt(angmom[k])} 0 0 0"
         )
     stem = Path(stem)
-    data, infile = stem.with_suffix(".data"), stem.with_suffix(".rigid")
+    data, infile = stem.with_name(stem.name + ".data"), stem.with_name(stem.name + ".rigid")
     hdr = [
         "jamjax grain packing (units lj = jamjax reduced units)",
         "",
@@ -622,9 +623,10 @@ def jam_spheres(
     )
 
 
-def sphere_commands(data: Path, engine) -> list[str]:
-    """LAMMPS set-up of a jamjax sphere scene: the data file, eqns (1)-(2) as ``gran/hertz/history``,
-    the neighbour skin, ``nve/sphere`` and jamjax's background drag (no box motion, computes or run)."""
+def sphere_commands(data: Path, engine, mu: float | None = None) -> list[str]:
+    """LAMMPS set-up of a jamjax sphere system: the data file, eqns (1)-(2) as ``gran/hertz/history``
+    (at the system's mu, or ``mu``), the neighbour skin, ``nve/sphere`` and jamjax's background drag
+    (no box motion, computes or run)."""
     cmds = [
         "units lj",
         "atom_style sphere",
@@ -632,7 +634,7 @@ def sphere_commands(data: Path, engine) -> list[str]:
         "boundary p p p",
         "comm_modify vel yes",
         f"read_data {data}",
-        _law_line(engine.system.contact_params()),
+        _law_line(engine.system.contact_params(mu)),
         "pair_coeff * *",
         f"neighbor {engine.protocol.skin!r} bin",
         "neigh_modify delay 0 every 1 check yes",
