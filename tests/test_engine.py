@@ -334,3 +334,22 @@ def test_cli_json_stdout_is_only_the_result(tmp_path):
     assert (tmp_path / "h.png").read_bytes()[:4] == b"\x89PNG"
     frames = (tmp_path / "p.xyz").read_text().split("\n")
     assert frames[0] == "64" and frames.count("64") == 2  # one frame per lane
+
+
+def test_lane_refill_runs_every_job_and_keeps_the_lane_full(jammed):
+    """Three realizations on two lanes: the lane whose job jams first takes the third. Every job gives
+    what it gives without refill (the first two bit for bit, being the same batch width as the fixture;
+    the third, refilled late, as run alone: same steps, phi_J to rounding), and the batch ran about the
+    sum of the jobs' increments over the lanes instead of waiting for the slowest."""
+    eng, res, _ = jammed
+    refill, _ = eng.run(3, seed=SEED, lanes=2)
+    assert refill.converged == [True] * 3 and refill.realizations_index == [0, 1, 2]
+    assert refill.phi_J[:2] == res.phi_J and refill.steps[:2] == res.steps
+    (alone,), _ = eng.run_jobs([(None, 2)], seed=SEED)
+    assert refill.steps[2] == alone.steps[0] and abs(refill.phi_J[2] - alone.phi_J[0]) < 1e-9
+    busy = refill.engine["batch_steps"]
+    first = min(refill.steps[:2])
+    assert busy == max(first + refill.steps[2], max(refill.steps[:2]))  # the lane freed first ran job 2
+    assert refill.engine["lanes"] == 2
+    with pytest.raises(ValueError, match="lanes"):
+        eng.run(2, seed=SEED, lanes=3)

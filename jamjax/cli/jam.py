@@ -50,6 +50,13 @@ def jam_cmd(
         show_default="2; grains 5 (10 for many-grain libraries)",
     ),
     seed: int = typer.Option(0, "--seed", help="Seed of the random insertions (the same at every mu)."),
+    lanes: int | None = typer.Option(
+        None,
+        "--lanes",
+        min=1,
+        help="Batch width: a lane that finishes takes the next pending realization.",
+        show_default="every realization (and mu) at once",
+    ),
     rate: float | None = typer.Option(
         None, "--rate", help="Max strain per increment (paper 1e-6).", show_default=_both("rate")
     ),
@@ -120,7 +127,10 @@ def jam_cmd(
     except (ValueError, TypeError, OSError) as exc:
         raise typer.BadParameter(str(exc)) from exc
     try:
-        results, state = eng.run_sweep(mus, R, seed=seed, progress=progress)
+        finals: dict = {}  # each job's final state: a refilled lane no longer holds it
+        keep = (lambda j, st: finals.__setitem__(j, st)) if (xyz or export_lammps) else None
+        jobs = [(m, r) for m in mus for r in range(R)]
+        results, _ = eng.run_jobs(jobs, seed=seed, lanes=lanes, progress=progress, on_finish=keep)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     except (RuntimeError, OSError) as exc:
@@ -144,22 +154,20 @@ def jam_cmd(
     if xyz is not None:
         from jamjax.engine.io import packing_spheres, write_xyz_frames
 
-        frames = [packing_spheres(state, eng.model, b) for b in range(int(state.box.shape[0]))]
+        frames = [packing_spheres(finals[j], eng.model, 0) for j in sorted(finals)]
         rec["xyz"] = str(write_xyz_frames(xyz, frames))
     if export_lammps is not None:
         from jamjax.lammps.state import export_engine_state
 
-        lanes = int(state.box.shape[0])
-        mus_lane, reals = state.params.contact.mu.tolist(), state.realization.tolist()
-        stems = [
-            export_lammps
-            if lanes == 1
-            else export_lammps.with_name(f"{export_lammps.name}_mu{mus_lane[b]:g}_r{reals[b]}")
-            for b in range(lanes)
-        ]
+        def stem(j):
+            mu, r = jobs[j]
+            return export_lammps if len(jobs) == 1 else export_lammps.with_name(f"{export_lammps.name}_mu{mu:g}_r{r}")
+
         try:
-            rec["lammps"] = [[str(p) for p in export_engine_state(st, eng, state, b, mode=export_mode.value)]
-                             for b, st in enumerate(stems)]  # fmt: skip
+            rec["lammps"] = [
+                [str(p) for p in export_engine_state(stem(j), eng, finals[j], 0, mode=export_mode.value)]
+                for j in sorted(finals)
+            ]
         except ValueError as exc:
             raise typer.BadParameter(str(exc)) from exc
     text = report_json(rec, None if out is None else str(out))

@@ -52,7 +52,7 @@ from .controller import pressure_control
 from .pairs import pair_function, pick_kernel
 from .result import JamResult
 
-__all__ = ["JamState", "StepParams", "Engine", "jam", "jam_sweep"]
+__all__ = ["JamState", "StepParams", "Engine", "jam", "jam_sweep", "lane_state"]
 
 _HISTORY_MAX = 400  #: rows kept in a result's history; older rows are thinned by two when it fills
 
@@ -90,6 +90,7 @@ class StepParams:
     ke_stop: Any  #: absolute kinetic-energy stop (KE/mass stop x total mass)
     skin: Any  #: neighbour-list skin
     read_every: Any  #: increments between pressure reads (int)
+    max_steps: Any  #: the lane's step budget (int)
 
 
 @jdc.dataclass
@@ -113,6 +114,7 @@ class JamState:
     params: StepParams  #: (B,) traced values
     realization: jnp.ndarray  #: (B,) which insertion (and grain selection) each lane holds
     volume: jnp.ndarray  #: (B,) solid volume of the lane's bodies (eqn 9's numerator)
+    job: jnp.ndarray  #: (B,) index of the job a lane runs (:meth:`Engine.run_jobs`); -1 when it holds none
     overflow: jnp.ndarray  #: () a rebuild overflowed: the chunk must be replayed
     rebuilds: jnp.ndarray  #: () batch-wide rebuild count
 
@@ -201,6 +203,8 @@ class Engine:
         self.compilations = 0  #: times the chunk was traced (compiled); one serves every mu
         self._chunk_fn = jax.jit(self._run_chunk)
         self._refresh_fn = jax.jit(self._refresh)
+        self._measure_one = jax.jit(self._measure)
+        self._lane_update = jax.jit(lambda nb, s, box: nb.update(s, box=box))
 
     # time scales ---------------------------------------------------------------------------
     def _quasistatic_rate(self) -> float:
@@ -237,6 +241,7 @@ class Engine:
             ke_stop=f(pr.ke_per_mass * self.model.total_mass(realization)),
             skin=f(pr.skin),
             read_every=jnp.asarray(pr.read_every, jnp.int32),
+            max_steps=jnp.asarray(pr.max_steps, jnp.int32),
         )
 
     # neighbour lists -----------------------------------------------------------------------
@@ -371,7 +376,8 @@ class Engine:
             pressure=jnp.zeros((B, 3), self.dtype), ke=jnp.zeros(B, self.dtype),
             contacts=jnp.zeros(B, jnp.int32), steps=jnp.zeros(B, jnp.int32), done=jnp.zeros(B, bool),
             hold=jnp.zeros(B, bool), params=pb, realization=jnp.asarray(reals, jnp.int32),
-            volume=jnp.asarray(volume, self.dtype), overflow=jnp.zeros((), bool), rebuilds=jnp.zeros((), jnp.int32),
+            volume=jnp.asarray(volume, self.dtype), job=jnp.arange(B, dtype=jnp.int32), overflow=jnp.zeros((), bool),
+            rebuilds=jnp.zeros((), jnp.int32),
         )  # fmt: skip
         with _quiet_jax_md():
             return self.placement.put(self._refresh_fn(st), B)  # lanes spread over the devices
@@ -427,14 +433,24 @@ class Engine:
         box = st.box * (1.0 - st.strain)
         dof = jax.vmap(m.drift)(dof, P.dt, box)
         s_c = jax.vmap(m.contact_positions)(dof, box)
-        need = jnp.any(jax.vmap(self._rebuild_needed)(s_c, st.s_ref, box, st.box_ref, P.skin))
+        need_lane = jax.vmap(self._rebuild_needed)(s_c, st.s_ref, box, st.box_ref, P.skin)
+        need = jnp.any(need_lane)
 
         def rebuild(args):
+            # Under vmap a per-lane cond would become a select that rebuilds every lane at every step, so
+            # the decision to run the update is batch-wide; but each lane keeps its own list until it needs
+            # a new one, so no lane's trajectory depends on the others'.
             nbrs, hist, s_ref, box_ref = args
             new = jax.vmap(lambda s, b, nb: nb.update(s, box=b))(s_c, box, nbrs)
+            pick = partial(_lane_where, need_lane)
             if hist is not None:
-                hist = jax.vmap(partial(remap_history, n=m.n_contact))(nbrs.idx, hist, new.idx)
-            return new, hist, s_c, box
+                hist = pick(jax.vmap(partial(remap_history, n=m.n_contact))(nbrs.idx, hist, new.idx), hist)
+            new = dataclasses.replace(
+                new, idx=pick(new.idx, nbrs.idx),
+                reference_position=pick(new.reference_position, nbrs.reference_position),
+                error=jax.tree_util.tree_map(pick, new.error, nbrs.error),
+            )  # fmt: skip
+            return new, hist, pick(s_c, s_ref), pick(box, box_ref)
 
         nbrs, hist, s_ref, box_ref = lax.cond(need, rebuild, lambda a: a, (st.nbrs, st.hist, st.s_ref, st.box_ref))
         overflow = st.overflow | jnp.any((nbrs.error.code & _OVERFLOW_BITS) != 0)
@@ -454,14 +470,12 @@ class Engine:
             strain=strain.astype(st.strain.dtype), pressure=p, ke=ke, contacts=c, steps=st.steps + 1, done=done,
             hold=hold, overflow=overflow, rebuilds=st.rebuilds + need.astype(jnp.int32),
         )  # fmt: skip
-        if st.done.shape[0] == 1:  # one lane: the loop simply stops when it jams
-            return new
-        keep = st.done  # lanes that had already jammed stay frozen
+        keep = _finished(st)  # lanes that have jammed, run out of budget, or hold no job stay frozen
+        if st.done.shape[0] == 1:
+            return new  # one lane: the loop stops when it finishes
 
         def sel(a, b):
-            if a is None:
-                return None
-            return jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)
+            return None if a is None else _lane_where(keep, b, a)
 
         # a frozen lane's neighbour list is rebuilt from frozen positions: no need to select it
         frozen = ("dof", "force", "hist", "box", "s_ref", "box_ref", "strain", "pressure", "ke", "contacts", "steps",
@@ -470,12 +484,14 @@ class Engine:
             new, **{k: jax.tree_util.tree_map(sel, getattr(new, k), getattr(st, k)) for k in frozen}
         )
 
-    def _run_chunk(self, st: JamState, n_steps):
+    def _run_chunk(self, st: JamState, n_steps, stop_on_finish):
         self.compilations += 1  # runs when jit traces, i.e. once per compile
+        fin0 = _finished(st)
 
         def cond(c):
             i, s = c
-            return (i < n_steps) & ~jnp.all(s.done) & ~s.overflow
+            fin = _finished(s)
+            return (i < n_steps) & ~jnp.all(fin) & ~s.overflow & ~(stop_on_finish & jnp.any(fin & ~fin0))
 
         def body(c):
             i, s = c
@@ -485,182 +501,337 @@ class Engine:
         return st, i
 
     # driver ----------------------------------------------------------------------------------
+    def _chunk(self, st: JamState, n: int, stop_on_finish: bool, mult: float):
+        """One compiled chunk; an overflowing list is never continued: reallocate larger, remap, replay.
+        Returns ``(state, increments run, capacity multiplier, reallocated)``."""
+        new, ran = self._chunk_fn(st, jnp.asarray(n, jnp.int32), jnp.asarray(stop_on_finish))
+        if not bool(new.overflow):
+            return new, int(ran), mult, False
+        mult *= 1.5
+        s_c = jax.vmap(self.model.contact_positions)(st.dof, st.box)
+        nbrs, hist = self.allocate(
+            s_c, st.box, st.volume, hist=st.hist, old_idx=st.nbrs.idx, capacity_multiplier=mult, dof_batch=st.dof
+        )
+        st = self.placement.put(
+            dataclasses.replace(st, nbrs=nbrs, hist=hist, s_ref=s_c, box_ref=st.box), st.box.shape[0]
+        )
+        return st, 0, mult, True
+
     def advance(
-        self,
-        st: JamState,
-        increments: int,
-        progress: bool = False,
-        callback: Callable | None = None,
+        self, st: JamState, increments: int, progress: bool = False, callback: Callable | None = None,
         history: dict | None = None,
-    ) -> tuple[JamState, int, int]:
-        """Run up to ``increments`` increments, or until every lane has jammed.
+    ) -> tuple[JamState, int, int]:  # fmt: skip
+        """Run up to ``increments`` increments, or until every lane has jammed or spent its budget
+        (``Protocol.max_steps`` increments per lane).
 
         A neighbour-list overflow is never continued: the list is reallocated larger, the history
         remapped and the chunk replayed. ``callback(k, state)`` is called after each chunk;
-        ``history`` (a dict) collects a thinned record of phi, p/p* and KE per lane.
+        ``history`` (a dict) collects a thinned record of phi, p/p* and KE/mass per lane.
         Returns ``(state, increments run, reallocations)``.
         """
         if not isinstance(increments, (int, np.integer)) or increments < 0:
             raise ValueError(f"increments must be an integer >= 0, got {increments!r}")
         k, reallocs, mult = 0, 0, self.capacity_multiplier
-        bar = _Progress(int(increments), enabled=progress)
-        with bar, _quiet_jax_md():
-            while k < increments and not bool(jnp.all(st.done)):
-                n = min(self.chunk, increments - k)
-                new, ran = self._chunk_fn(st, jnp.asarray(n, jnp.int32))
-                if bool(new.overflow):
+        with _Progress(int(increments), enabled=progress) as bar, _quiet_jax_md():
+            while k < increments and not bool(jnp.all(_finished(st))):
+                st, ran, mult, again = self._chunk(st, min(self.chunk, increments - k), False, mult)
+                if again:
                     reallocs += 1
                     if reallocs > 20:
                         raise RuntimeError("neighbour list keeps overflowing after 20 reallocations")
-                    mult *= 1.5
-                    s_c = jax.vmap(self.model.contact_positions)(st.dof, st.box)
-                    nbrs, hist = self.allocate(
-                        s_c,
-                        st.box,
-                        st.volume,
-                        hist=st.hist,
-                        old_idx=st.nbrs.idx,
-                        capacity_multiplier=mult,
-                        dof_batch=st.dof,
-                    )
-                    st = self.placement.put(
-                        dataclasses.replace(st, nbrs=nbrs, hist=hist, s_ref=s_c, box_ref=st.box), st.box.shape[0]
-                    )
                     continue
-                st, k = new, k + int(ran)
-                phi = self.phi(st)
-                pr = np.asarray(st.pressure) / np.asarray(st.params.p_target)[:, None]
-                bar.update(k, float(np.mean(phi)), float(np.mean(pr)), int(np.sum(np.asarray(st.done))), len(phi))
-                if history is not None:
-                    self._record(history, st, phi, pr)
+                k += ran
+                rows = self._observe(st, history, range(st.box.shape[0]))
+                bar.update(k, rows, int(np.sum(np.asarray(_finished(st)))), st.box.shape[0])
                 if callback is not None:
                     callback(k, st)
         return st, k, reallocs
 
+    def _observe(self, st: JamState, history: dict | None, lanes) -> tuple[float, float]:
+        """Mean phi and p/p* of ``lanes`` (for the progress bar); appends a history row per lane's job."""
+        phi = self.phi(st)
+        pr = np.asarray(st.pressure, np.float64) / np.asarray(st.params.p_target, np.float64)[:, None]
+        if history is not None:
+            ke = np.asarray(st.ke, np.float64) / self._lane_mass(st)
+            steps, jobs = np.asarray(st.steps), np.asarray(st.job)
+            for b in lanes:
+                h = history.setdefault(int(jobs[b]), {"steps": [], "phi": [], "p_over_target": [], "ke_per_mass": []})
+                if h["steps"] and h["steps"][-1] == int(steps[b]):
+                    continue  # frozen since the last row
+                for key, val in (("steps", int(steps[b])), ("phi", float(phi[b])), ("p_over_target", pr[b].tolist()),
+                                 ("ke_per_mass", float(ke[b]))):  # fmt: skip
+                    h[key].append(val)
+                if len(h["steps"]) > _HISTORY_MAX:
+                    for key in h:
+                        h[key] = h[key][::2]
+        active = [b for b in lanes if np.asarray(st.job)[b] >= 0] or list(lanes)
+        return float(np.mean(phi[active])), float(np.mean(pr[active]))
+
     def _lane_mass(self, st: JamState) -> np.ndarray:
         return np.array([self.model.total_mass(int(r)) for r in np.asarray(st.realization)])
-
-    def _record(self, history: dict, st: JamState, phi: np.ndarray, pr: np.ndarray) -> None:
-        """Append one thinned history row (every chunk; halved when it exceeds ``_HISTORY_MAX`` rows)."""
-        ke = np.asarray(st.ke, np.float64) / self._lane_mass(st)
-        row = {"steps": int(np.max(np.asarray(st.steps))), "phi": phi.tolist(), "p_over_target": pr.tolist(),
-               "ke_per_mass": ke.tolist()}  # fmt: skip
-        for key, val in row.items():
-            history.setdefault(key, []).append(val)
-        if len(history["steps"]) > _HISTORY_MAX:
-            for key in history:
-                history[key] = history[key][::2]
 
     def lower(self, st: JamState, increments: int = 1):
         """The compiled chunk for ``st`` as a ``jax.stages.Lowered`` (``.compile().as_text()`` is its HLO):
         for inspecting what runs, e.g. how a batch is split over devices."""
         with _quiet_jax_md():
-            return self._chunk_fn.lower(st, jnp.asarray(increments, jnp.int32))
+            return self._chunk_fn.lower(st, jnp.asarray(increments, jnp.int32), jnp.asarray(False))
 
     def phi(self, st: JamState) -> np.ndarray:
         """Packing fraction of each lane (eqn 9: solid volume over box volume)."""
         return np.asarray(st.volume, np.float64) / np.prod(np.asarray(st.box, np.float64), axis=1)
 
     def run(
-        self,
-        realizations: int = 1,
-        seed: int = 0,
-        progress: bool = False,
-        state: JamState | None = None,
-        callback: Callable | None = None,
-    ) -> tuple[JamResult, JamState]:
-        """Jam ``realizations`` insertions at the system's mu (one compiled call); ``(result, state)``."""
-        results, st = self._drive(state, realizations, seed, None, progress, callback)
+        self, realizations: int = 1, seed: int = 0, progress: bool = False, state: JamState | None = None,
+        callback: Callable | None = None, lanes: int | None = None,
+    ) -> tuple[JamResult, JamState]:  # fmt: skip
+        """Jam ``realizations`` insertions at the system's mu; ``(result, state)``.
+
+        ``lanes`` (default: one per realization) is the batch size: with fewer lanes than realizations a
+        lane that has finished takes the next pending realization (lane refill), so the batch stays full.
+        ``state`` continues a state made by :meth:`init` or :meth:`state_from_arrays` instead.
+        """
+        if state is not None:
+            t0 = time.perf_counter()
+            history: dict = {}
+            st, _, reallocs = self.advance(state, self.protocol.max_steps, progress, callback, history)
+            results = self.results(st, time.perf_counter() - t0, reallocs, history=history, seed=seed)
+        else:
+            results, st = self.run_jobs([(None, r) for r in range(realizations)], seed, lanes, progress, callback)
         if len(results) != 1:
             raise ValueError("this state holds several frictions: use run_sweep / results")
         return results[0], st
 
     def run_sweep(
-        self,
-        mus: Sequence[float],
-        realizations: int = 1,
-        seed: int = 0,
-        progress: bool = False,
-        callback: Callable | None = None,
-    ) -> tuple[list[JamResult], JamState]:
-        """Jam ``realizations`` insertions at every friction of ``mus`` in one batch; one result per mu."""
-        return self._drive(None, realizations, seed, mus, progress, callback)
+        self, mus: Sequence[float], realizations: int = 1, seed: int = 0, progress: bool = False,
+        callback: Callable | None = None, lanes: int | None = None,
+    ) -> tuple[list[JamResult], JamState]:  # fmt: skip
+        """Jam ``realizations`` insertions at every friction of ``mus``; one result per mu, in order.
 
-    def _drive(self, state, realizations, seed, mus, progress, callback):
+        Every mu starts from the same insertions (paired). ``lanes`` as in :meth:`run`.
+        """
+        mus = [float(m) for m in mus]
+        if not mus:
+            raise ValueError("mus: give at least one friction value")
+        return self.run_jobs([(mu, r) for mu in mus for r in range(realizations)], seed, lanes, progress, callback)
+
+    def run_jobs(
+        self, jobs: Sequence[tuple[float | None, int]], seed: int = 0, lanes: int | None = None,
+        progress: bool = False, callback: Callable | None = None, on_finish: Callable | None = None,
+    ) -> tuple[list[JamResult], JamState]:  # fmt: skip
+        """Jam every job ``(mu, realization)`` (``mu`` None: the system's) on ``lanes`` lanes with refill.
+
+        A lane whose job has jammed or spent its budget (``Protocol.max_steps`` increments) takes the
+        next pending job (a fresh insertion, its own parameters), so the cost is about the sum of the
+        jobs' increments over the lanes, not the lanes times the slowest job. Each lane decides its
+        own neighbour-list rebuilds and a refilled lane starts from exactly the state :meth:`init`
+        makes, so a job's trajectory does not depend on which lane ran it, or when.
+        ``on_finish(job_index, lane_state)`` receives each job's final state as a one-lane
+        :class:`JamState` before its lane is refilled (to save packings a refill would overwrite).
+        Returns one :class:`JamResult` per friction (in order of first appearance) and the final state.
+        """
+        jobs = [(self.system.mu if mu is None else float(mu), int(r)) for mu, r in jobs]
+        if not jobs:
+            raise ValueError("no jobs to run")
+        for _, r in jobs:
+            if r < 0 or (self.model.realizations is not None and r >= self.model.realizations):
+                raise ValueError(f"realization {r} is out of range for this model")
+        B = len(jobs) if lanes is None else int(lanes)
+        if not 1 <= B <= len(jobs):
+            raise ValueError(f"lanes must be between 1 and the number of jobs ({len(jobs)}), got {lanes!r}")
         t0 = time.perf_counter()
-        st = state if state is not None else self.init(realizations, seed, mus)
+        st = self._jobs_state(jobs[:B], list(range(B)), seed)
+        pending = list(range(B, len(jobs)))
+        records: dict[int, dict] = {}
         history: dict = {}
-        st, _, reallocs = self.advance(st, self.protocol.max_steps, progress, callback, history)
+        k, reallocs, mult = 0, 0, self.capacity_multiplier
+        with _Progress(len(jobs), enabled=progress, unit="jobs") as bar, _quiet_jax_md():
+            while True:
+                fin = np.asarray(_finished(st))
+                jobs_now = np.asarray(st.job)
+                for b in np.flatnonzero(fin & (jobs_now >= 0)):
+                    records[int(jobs_now[b])] = self._lane_record(st, int(b))
+                    if on_finish is not None:
+                        on_finish(int(jobs_now[b]), lane_state(st, int(b)))
+                    if pending:
+                        j = pending.pop(0)
+                        st, mult = self._refill(st, int(b), j, jobs[j], seed, mult)
+                    else:
+                        st = dataclasses.replace(st, job=st.job.at[int(b)].set(-1))
+                if len(records) == len(jobs):
+                    break
+                st, ran, mult, again = self._chunk(st, self.chunk, bool(pending), mult)
+                if again:
+                    reallocs += 1
+                    if reallocs > 20:
+                        raise RuntimeError("neighbour list keeps overflowing after 20 reallocations")
+                    continue
+                k += ran
+                live = [b for b in range(B) if int(np.asarray(st.job)[b]) >= 0]
+                bar.update(len(records), self._observe(st, history, live), len(records), len(jobs))
+                if callback is not None:
+                    callback(k, st)
         wall = time.perf_counter() - t0
-        return self.results(st, wall, reallocs, history=history, seed=seed), st
+        for j, rec in records.items():
+            rec["history"] = history.get(j)
+        info = dict(lanes=B, batch_steps=k, rebuilds=int(st.rebuilds), reallocations=reallocs)
+        return self._results_from_records([records[j] for j in range(len(jobs))], wall, seed, info), st
+
+    def _jobs_state(self, jobs: list[tuple[float, int]], ids: list[int], seed: int) -> JamState:
+        mus, reals = [mu for mu, _ in jobs], [r for _, r in jobs]
+        if any(mu > 0 for mu in mus) and not self.effects.friction:
+            raise ValueError(f"mu = {max(mus)} needs friction, but this engine was compiled without it (mu = 0 system)")
+        self.placement.count(len(jobs))
+        made = {r: self.model.insert(r, seed, self.protocol.phi_init) for r in sorted(set(reals))}
+        dof_batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[made[r][0] for r in reals])
+        box_batch = np.stack([made[r][1] for r in reals])
+        params = [self.step_params(mu, r) for mu, r in jobs]
+        st = self._make_state(dof_batch, box_batch, params, reals)
+        return dataclasses.replace(st, job=jnp.asarray(ids, jnp.int32))
+
+    def _refill(self, st: JamState, b: int, job_id: int, job: tuple[float, int], seed: int, mult: float):
+        """Lane ``b`` starts job ``job_id`` from the state :meth:`init` gives it, in the batch's list layout.
+
+        When the fresh insertion does not fit the batch's lists (a cell fuller than any so far) every
+        lane's list is reallocated larger, as after an overflow in a chunk. Returns ``(state, mult)``.
+        """
+        mu, r = job
+        dof, box = self.model.insert(r, seed, self.protocol.phi_init)
+        box = jnp.asarray(box, self.dtype)
+        params = self.step_params(mu, r)
+        s_c = self.model.contact_positions(dof, box)
+        put = lambda a, v: a.at[b].set(v)  # noqa: E731
+        lane = lambda a, v: jax.tree_util.tree_map(put, a, v)  # noqa: E731
+        hist = None if st.hist is None else jnp.zeros_like(st.hist[b])
+        st = dataclasses.replace(
+            st, dof=lane(st.dof, dof), hist=None if hist is None else put(st.hist, hist), box=put(st.box, box),
+            s_ref=put(st.s_ref, s_c), box_ref=put(st.box_ref, box),
+            strain=put(st.strain, jnp.full(3, params.rate, self.dtype)), steps=put(st.steps, 0),
+            done=put(st.done, False), hold=put(st.hold, False), params=lane(st.params, params),
+            realization=put(st.realization, r), volume=put(st.volume, self.model.solid_volume(r)),
+            job=put(st.job, job_id),
+        )  # fmt: skip
+        with _quiet_jax_md():
+            nb = self._lane_update(jax.tree_util.tree_map(lambda x: x[b], st.nbrs), s_c, box)
+            if int(nb.error.code) & _OVERFLOW_BITS:
+                mult *= 1.5
+                s_all = jax.vmap(self.model.contact_positions)(st.dof, st.box)
+                nbrs, hist_all = self.allocate(
+                    s_all, st.box, st.volume, hist=st.hist, old_idx=st.nbrs.idx, capacity_multiplier=mult,
+                    dof_batch=st.dof,
+                )  # fmt: skip
+                st = dataclasses.replace(st, nbrs=nbrs, hist=hist_all, s_ref=s_all, box_ref=st.box)
+                nb = jax.tree_util.tree_map(lambda x: x[b], nbrs)
+            else:
+                ref = put(st.nbrs.reference_position, nb.reference_position)
+                nbrs = dataclasses.replace(st.nbrs, idx=put(st.nbrs.idx, nb.idx), reference_position=ref,
+                                           error=lane(st.nbrs.error, nb.error))  # fmt: skip
+                st = dataclasses.replace(st, nbrs=nbrs)
+        hist = None if st.hist is None else st.hist[b]  # zeros, in the (possibly reallocated) list's layout
+        f, _, p, ke, c = self._measure_one(dof, box, nb.idx, hist, params)
+        st = dataclasses.replace(
+            st, force=lane(st.force, f), pressure=put(st.pressure, p), ke=put(st.ke, ke), contacts=put(st.contacts, c)
+        )
+        return self.placement.put(st, st.box.shape[0]), mult
+
+    def _lane_record(self, st: JamState, b: int) -> dict:
+        """What a finished lane reports about its job (numpy, JSON-ready)."""
+        pr = self.protocol
+        r = int(np.asarray(st.realization)[b])
+        phi = float(self.phi(st)[b])
+        pressure = np.asarray(st.pressure[b], np.float64)
+        ke = float(np.asarray(st.ke[b], np.float64)) / self.model.total_mass(r)
+        done = bool(np.asarray(st.done)[b])
+        if done:
+            reason = "jammed"
+        else:
+            off = float(np.abs(pressure / pr.p_target - 1).max())
+            why = []
+            if off > pr.band:
+                why.append(f"pressure off target by {100 * off:.1f}%")
+            if ke > pr.ke_per_mass:
+                why.append(f"KE/mass {ke:.2e} above stop {pr.ke_per_mass:.2e}")
+            reason = f"not jammed: step budget {pr.max_steps} exhausted ({'; '.join(why) or 'stopped early'})"
+        return dict(mu=float(np.asarray(st.params.contact.mu)[b]), realization=r, phi=phi, pressure=pressure.tolist(),
+                    ke=ke, steps=int(np.asarray(st.steps)[b]), contacts=int(np.asarray(st.contacts)[b]),
+                    converged=done, reason=reason, history=None)  # fmt: skip
 
     def results(self, st: JamState, wall: float = 0.0, reallocs: int = 0, history: dict | None = None,
                 seed: int | None = None) -> list[JamResult]:  # fmt: skip
-        """One :class:`JamResult` per friction held by ``st`` (in lane order)."""
-        mus = np.asarray(st.params.contact.mu, np.float64)
-        groups: dict[float, list[int]] = {}
-        for b, mu in enumerate(mus.tolist()):
-            groups.setdefault(mu, []).append(b)
-        pr = self.protocol
-        phi = self.phi(st)
-        pressure = np.asarray(st.pressure, np.float64)
-        ke = np.asarray(st.ke, np.float64) / self._lane_mass(st)  # per unit mass
-        done, steps = np.asarray(st.done), np.asarray(st.steps)
-        contacts = np.asarray(st.contacts)
+        """One :class:`JamResult` per friction held by the lanes of ``st`` (as they stand)."""
+        recs = [self._lane_record(st, b) for b in range(st.box.shape[0])]
+        if history:
+            for b, rec in enumerate(recs):
+                rec["history"] = history.get(int(np.asarray(st.job)[b]))
+        info = dict(lanes=len(recs), batch_steps=int(np.asarray(st.steps).max(initial=0)), rebuilds=int(st.rebuilds),
+                    reallocations=reallocs)  # fmt: skip
+        return self._results_from_records(recs, wall, seed, info)
+
+    def _results_from_records(self, recs: list[dict], wall: float, seed, info: dict) -> list[JamResult]:
         engine = dict(
             kernel=self.kernel, dt=self.dt, contact_time=self.contact_time, gain=self.gain,
             n_contact=self.model.n_contact, n_bodies=self.model.n_bodies, effects=dataclasses.asdict(self.effects),
-            devices=self.placement.describe(len(phi)), lanes=len(phi), batch_steps=int(steps.max(initial=0)),
+            devices=self.placement.describe(info["lanes"]), lanes=info["lanes"], batch_steps=info["batch_steps"],
         )  # fmt: skip
+        groups: dict[float, list[dict]] = {}
+        for rec in recs:
+            groups.setdefault(rec["mu"], []).append(rec)
         out = []
-        for mu, lanes in groups.items():
-            reasons = []
-            for b in lanes:
-                if done[b]:
-                    reasons.append("jammed")
-                    continue
-                off = np.abs(pressure[b] / pr.p_target - 1).max()
-                why = []
-                if off > pr.band:
-                    why.append(f"pressure off target by {100 * off:.1f}%")
-                if ke[b] > pr.ke_per_mass:
-                    why.append(f"KE/mass {ke[b]:.2e} above stop {pr.ke_per_mass:.2e}")
-                reasons.append(
-                    f"not jammed: step budget {pr.max_steps} exhausted ({'; '.join(why) or 'stopped early'})"
-                )
-            hist_mu = None
-            if history:
-                hist_mu = {"steps": list(history["steps"])}
-                for key in ("phi", "p_over_target", "ke_per_mass"):
-                    hist_mu[key] = [[row[b] for b in lanes] for row in history[key]]
+        for mu, rs in groups.items():
+            hist = [r["history"] for r in rs]
             out.append(JamResult(
-                phi_J=[float(phi[b]) for b in lanes], pressure_over_E=[pressure[b].tolist() for b in lanes],
-                ke_per_mass=[float(ke[b]) for b in lanes], steps=[int(steps[b]) for b in lanes],
-                contacts_per_particle=[2.0 * int(contacts[b]) / self.model.n_bodies for b in lanes],
-                converged=[bool(done[b]) for b in lanes], reason=reasons, wall_s=wall, rebuilds=int(st.rebuilds),
-                reallocations=reallocs, mu=float(mu), seed=seed,
-                realizations_index=[int(np.asarray(st.realization)[b]) for b in lanes],
+                phi_J=[r["phi"] for r in rs], pressure_over_E=[r["pressure"] for r in rs],
+                ke_per_mass=[r["ke"] for r in rs], steps=[r["steps"] for r in rs],
+                contacts_per_particle=[2.0 * r["contacts"] / self.model.n_bodies for r in rs],
+                converged=[r["converged"] for r in rs], reason=[r["reason"] for r in rs], wall_s=wall,
+                rebuilds=info["rebuilds"], reallocations=info["reallocations"], mu=float(mu), seed=seed,
+                realizations_index=[r["realization"] for r in rs],
                 system=dataclasses.asdict(dataclasses.replace(self.system, mu=float(mu))),
-                protocol=dataclasses.asdict(pr), engine=engine, extra=self.model.result_extra(), history=hist_mu,
+                protocol=dataclasses.asdict(self.protocol), engine=engine, extra=self.model.result_extra(),
+                history=None if all(h is None for h in hist) else {"realizations": hist},
             ))  # fmt: skip
         return out
 
 
-class _Progress:
-    """A rich progress bar on stderr showing steps, packing fraction and p / p* (no-op when disabled)."""
+def lane_state(st: JamState, b: int) -> JamState:
+    """Lane ``b`` of ``st`` as a one-lane state (batch axis kept, length 1)."""
+    one = jax.tree_util.tree_map(lambda x: x[b : b + 1], dataclasses.replace(st, overflow=None, rebuilds=None))
+    return dataclasses.replace(one, overflow=st.overflow, rebuilds=st.rebuilds)
 
-    def __init__(self, total: int, enabled: bool):
+
+def _lane_where(mask, a, b):
+    """``a`` on the lanes where ``mask`` (B,) holds, ``b`` elsewhere (any trailing shape)."""
+    return jnp.where(mask.reshape((-1,) + (1,) * (jnp.ndim(a) - 1)), a, b)
+
+
+def _finished(st: JamState):
+    """(B,) lanes that are done for now: jammed, out of budget, or holding no job."""
+    return st.done | (st.steps >= st.params.max_steps) | (st.job < 0)
+
+
+class _Progress:
+    """A rich progress bar on stderr (a no-op when disabled): increments (``unit="steps"``) or finished
+    jobs (``unit="jobs"``, with the time remaining), and the mean phi and p/p* of the running lanes."""
+
+    def __init__(self, total: int, enabled: bool, unit: str = "steps"):
         self.enabled = enabled
         if enabled:
             from rich.console import Console
-            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
 
-            self.p = Progress(
-                TextColumn("[bold]jamming"), BarColumn(), TextColumn("step {task.completed:,}"),
-                TextColumn("phi {task.fields[phi]:.4f}"), TextColumn("p/p* {task.fields[pr]:.3f}"),
-                TextColumn("jammed {task.fields[done]}"), TimeElapsedColumn(),
-                console=Console(file=sys.stderr), transient=False,
-            )  # fmt: skip
+            count = MofNCompleteColumn() if unit == "jobs" else TextColumn("step {task.completed:,}")
+            cols = [TextColumn("[bold]jamming"), BarColumn(), count, TextColumn("phi {task.fields[phi]:.4f}"),
+                    TextColumn("p/p* {task.fields[pr]:.3f}"), TextColumn("jammed {task.fields[done]}"),
+                    TimeElapsedColumn()]  # fmt: skip
+            if unit == "jobs":
+                cols.append(TimeRemainingColumn())
+            self.p = Progress(*cols, console=Console(file=sys.stderr), transient=False)
             self.total = total
 
     def __enter__(self):
@@ -669,9 +840,10 @@ class _Progress:
             self.task = self.p.add_task("jam", total=self.total, phi=0.0, pr=0.0, done="0")
         return self
 
-    def update(self, k, phi, pr, ndone, nb):
+    def update(self, completed, means, ndone, nb):
         if self.enabled:
-            self.p.update(self.task, completed=k, phi=phi, pr=pr, done=f"{ndone}/{nb}")
+            phi, pr = means
+            self.p.update(self.task, completed=completed, phi=phi, pr=pr, done=f"{ndone}/{nb}")
 
     def __exit__(self, *a):
         if self.enabled:
@@ -680,21 +852,22 @@ class _Progress:
 
 def jam(
     system: System | None = None, protocol: Protocol | None = None, realizations: int = 2, seed: int = 0,
-    progress: bool = False, **engine_kw,
+    progress: bool = False, lanes: int | None = None, **engine_kw,
 ) -> JamResult:  # fmt: skip
     """Compress ``realizations`` random dilute packings of ``system`` to jamming (one compiled call).
 
     ``jam()`` with no arguments is ``jamjax jam``: :class:`System` and :meth:`Protocol.default`.
+    ``lanes`` < ``realizations`` runs them on that many lanes with refill (:meth:`Engine.run_jobs`).
     """
     result, _ = Engine(System() if system is None else system, protocol, **engine_kw).run(
-        realizations, seed=seed, progress=progress
+        realizations, seed=seed, progress=progress, lanes=lanes
     )
     return result
 
 
 def jam_sweep(
     system: System | None = None, mus: Sequence[float] = (0.0, 0.2), protocol: Protocol | None = None,
-    realizations: int = 2, seed: int = 0, progress: bool = False, **engine_kw,
+    realizations: int = 2, seed: int = 0, progress: bool = False, lanes: int | None = None, **engine_kw,
 ) -> list[JamResult]:  # fmt: skip
     """Jam the same ``realizations`` insertions at every friction of ``mus``, as one vmapped, compiled call
     (lanes = frictions x realizations); one :class:`JamResult` per mu, in the order given.
@@ -710,5 +883,5 @@ def jam_sweep(
     base = System() if system is None else system
     structure = base.replace(mu=max(mus))  # compiles friction if any lane needs it
     eng = Engine(structure, protocol, **engine_kw)
-    results, _ = eng.run_sweep(mus, realizations, seed=seed, progress=progress)
+    results, _ = eng.run_sweep(mus, realizations, seed=seed, progress=progress, lanes=lanes)
     return results

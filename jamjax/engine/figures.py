@@ -16,33 +16,33 @@ __all__ = ["plot_history"]
 def plot_history(results: JamResult | Sequence[JamResult], path: str | os.PathLike) -> Path:
     """phi, p/p* per axis and KE/mass against the increment, one line per realization (PNG).
 
-    Uses each result's thinned ``history`` (recorded at every chunk of the run); the target band and
-    the KE stop are drawn so that the stop can be read off the figure.
+    Uses each result's thinned ``history`` (one record per realization, a row per chunk of the run, in
+    the realization's own increments); the target band and the KE stop are drawn so that the stop can
+    be read off the figure.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     from jamjax._io import atomic_open
 
     results = [results] if isinstance(results, JamResult) else list(results)
     if not results or any(not r.history for r in results):
         raise ValueError("no history to plot: the result was not produced by Engine.run / run_sweep")
-    fig, axes = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    fig = Figure(figsize=(7, 8))  # no pyplot: no global backend switch, nothing left open
+    axes = fig.subplots(3, 1, sharex=True)
+    colors = [f"C{i}" for i in range(10)]
     k = 0
     for r in results:
-        h = r.history
-        steps = np.asarray(h["steps"])
-        phi, pr, ke = (np.asarray(h[key], float) for key in ("phi", "p_over_target", "ke_per_mass"))
-        for j in range(phi.shape[1]):
+        for j, h in enumerate(r.history["realizations"]):
+            if not h:
+                continue
+            steps = np.asarray(h["steps"])
+            phi, pr, ke = (np.asarray(h[key], float) for key in ("phi", "p_over_target", "ke_per_mass"))
             c = colors[k % len(colors)]
-            label = f"mu {r.mu:g}, r{j}" if len(results) > 1 else f"realization {j}"
-            axes[0].plot(steps, phi[:, j], color=c, label=label)
+            label = f"mu {r.mu:g}, r{r.realizations_index[j]}" if len(results) > 1 else f"realization {j}"
+            axes[0].plot(steps, phi, color=c, label=label)
             for a, ls in zip(range(3), ("-", "--", ":")):
-                axes[1].plot(steps, np.maximum(pr[:, j, a], 1e-6), color=c, ls=ls, lw=0.8)
-            axes[2].plot(steps, np.maximum(ke[:, j], 1e-300), color=c)
+                axes[1].plot(steps, np.maximum(pr[:, a], 1e-6), color=c, ls=ls, lw=0.8)
+            axes[2].plot(steps, np.maximum(ke, 1e-300), color=c)
             k += 1
     band, stop = results[0].protocol["band"], results[0].protocol["ke_per_mass"]
     axes[1].axhspan(1 - band, 1 + band, color="0.85", zorder=0, label="target band")
@@ -61,5 +61,4 @@ def plot_history(results: JamResult | Sequence[JamResult], path: str | os.PathLi
     path = Path(path)
     with atomic_open(path, "wb") as fh:
         fig.savefig(fh, format="png", dpi=110)
-    plt.close(fig)
     return path

@@ -36,7 +36,8 @@ class JamResult:
     seed: int | None = None  #: insertion seed
     realizations_index: list = dataclasses.field(default_factory=list)  #: insertion index of each entry
     extra: dict = dataclasses.field(default_factory=dict)  #: model-specific keys merged into to_dict()
-    history: dict | None = None  #: thinned per-chunk record: steps, phi, p_over_target, ke_per_mass
+    #: thinned per-chunk record, ``{"realizations": [{steps, phi, p_over_target, ke_per_mass} per realization]}``
+    history: dict | None = None
 
     @property
     def phi_J_mean(self) -> float:

@@ -76,7 +76,7 @@ def _system(n_grains, mu, dtype, system_kw) -> System:
 def jam_library(
     library, n_grains: int = 50, mu: float = 0.2, realizations: int | None = None, seed: int = 0,
     protocol: Protocol | None = None, dtype: str = "float64", progress: bool = False, exposed_only: bool = True,
-    return_state: bool = False, kernel: str = "auto", **system_kw,
+    return_state: bool = False, kernel: str = "auto", lanes: int | None = None, **system_kw,
 ) -> JamResult:  # fmt: skip
     """Jam ``realizations`` packings of ``n_grains`` rigid grains from a library (file or object).
 
@@ -89,14 +89,14 @@ def jam_library(
     R = default_realizations(library) if realizations is None else realizations
     system = _system(n_grains, mu, dtype, system_kw)
     _, eng = library_engine(library, system, R, seed, protocol, exposed_only, kernel=kernel)
-    res, st = eng.run(R, seed=seed, progress=progress)
+    res, st = eng.run(R, seed=seed, progress=progress, lanes=lanes)
     return (res, st, eng) if return_state else res
 
 
 def jam_library_sweep(
     library, mus: Sequence[float], n_grains: int = 50, realizations: int | None = None, seed: int = 0,
     protocol: Protocol | None = None, dtype: str = "float64", progress: bool = False, kernel: str = "auto",
-    **system_kw,
+    lanes: int | None = None, **system_kw,
 ) -> list[JamResult]:  # fmt: skip
     """The same grain selections and insertions jammed at every mu of ``mus`` in one compiled call."""
     library = _load(library)
@@ -105,7 +105,7 @@ def jam_library_sweep(
         raise ValueError(f"mus must be one or more distinct values, got {mus}")
     R = default_realizations(library) if realizations is None else realizations
     _, eng = library_engine(library, _system(n_grains, max(mus), dtype, system_kw), R, seed, protocol, kernel=kernel)
-    results, _ = eng.run_sweep(mus, R, seed=seed, progress=progress)
+    results, _ = eng.run_sweep(mus, R, seed=seed, progress=progress, lanes=lanes)
     return results
 
 
