@@ -282,3 +282,10 @@ def test_cli_build_and_info(tmp_path, monkeypatch):
         assert r.exit_code == 2, r.output
     r = run(app, ["grains", "info", str(tmp_path / "missing.npz")])
     assert r.exit_code == 2
+
+
+def test_build_library_progress_bar_is_on_stderr(capsys):
+    pk = lattice_packing(5, "fcc", jitter=0.05, seed=0)
+    lib = build_library(2, "sphere", d_sp=0.25, packing=pk, progress=True)
+    out, err = capsys.readouterr()
+    assert len(lib) == 2 and out == "" and "building grains" in err

@@ -336,7 +336,7 @@ def test_cli(tmp_path):
     from jamjax.cli import app
 
     r = CliRunner().invoke(app, ["study", "--preset", "nope", "--out", str(tmp_path)])
-    assert r.exit_code == 2 and "unknown preset" in r.output
+    assert r.exit_code == 2 and "nope" in r.output and "quick" in r.output
     r = CliRunner().invoke(app, ["study", "--preset", "quick", "--max-cases", "0", "--out", str(tmp_path)])
     assert r.exit_code == 2 and "max-cases" in r.output
     # --plot-only on a folder made with the quick protocol and fake values

@@ -2,7 +2,8 @@
 
 :mod:`~jamjax.calibration.dataset` holds the paper's table, :mod:`~jamjax.calibration.regression` its
 regressions (statsmodels), :mod:`~jamjax.calibration.eqn13` inverts eqn (13) for mu (optax), and
-:mod:`~jamjax.calibration.closed_loop` checks and refines that mu against the engine.
+:mod:`~jamjax.calibration.closed_loop` checks and refines that mu against the engine, and
+:mod:`~jamjax.calibration.figure` draws a calibration (``jamjax calibrate --figure``).
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ from jamjax.calibration.eqn13 import (
     resolve_descriptors,
     solve_mu,
 )
+from jamjax.calibration.figure import check_figure_path, plot_calibration
 from jamjax.calibration.regression import (
     RegressionResult,
     eqn13_predict,
@@ -111,4 +113,6 @@ __all__ = [
     "ClosedLoopResult",
     "closed_loop",
     "verify",
+    "check_figure_path",
+    "plot_calibration",
 ]

@@ -1,71 +1,215 @@
-"""``jamjax study``: resumable studies of grain type x d_sp x mu."""
+"""``jamjax study``: resumable studies of grain type x d_sp x mu.
+
+Exit codes: 0 every case of the study is recorded; 3 cases remain (``--max-cases``, or cases that were not
+run): rerun the same command to resume; 2 a bad command line (an unknown preset or grain type, a missing
+file, irregular grains without ``--envelopes``, an ``--out`` folder holding a study with other settings),
+with the usage; 1 a runtime failure (an unreadable study folder, an engine failure), with its message on
+stderr and no traceback; 130 interrupted (finished cases are kept).
+stdout holds only the result (the summary, or the JSON with ``--json``); the progress bar and the
+per-case log lines go to stderr.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import json
+import sys
+from enum import StrEnum
+from pathlib import Path
+
 import typer
 
-from jamjax.cli._app import app
+from jamjax.cli._app import app, fail, log, positive
+
+
+class Preset(StrEnum):
+    """``jamjax.workflows.study.PRESETS``."""
+
+    quick = "quick"
+    paper = "paper"
+
+
+class GrainType(StrEnum):
+    """Grain types of Table 2 (``jamjax.workflows.study.GRAIN_TYPES``)."""
+
+    regular_rough = "regular_rough"
+    regular_smooth = "regular_smooth"
+    irregular = "irregular"
+
+
+_TYPES = "|".join(t.value for t in GrainType)
+
+
+def _types(value: list[str] | None) -> list[GrainType] | None:
+    """``--types`` repeated and/or comma-separated, each one of :class:`GrainType`."""
+    if not value:
+        return None
+    names = [t.strip() for v in value for t in v.split(",") if t.strip()]
+    bad = [t for t in names if t not in GrainType.__members__]
+    if bad:
+        raise typer.BadParameter(f"{', '.join(map(repr, bad))} not one of {_TYPES.replace('|', ', ')}")
+    return list(dict.fromkeys(GrainType(t) for t in names))
+
+
+def _defaults() -> dict[str, str]:
+    """What each preset uses where an option is left out (shown in --help)."""
+    from jamjax.workflows.study import PAPER_REALIZATIONS, TABLE2, preset
+
+    q, p = preset("quick"), preset("paper")
+
+    def both(f, fmt="g"):
+        a, b = format(f(q), fmt), format(f(p), fmt)
+        return a if a == b else f"quick {a}; paper {b}"
+
+    def listed(values) -> str:
+        return ", ".join(f"{v:g}" for v in sorted(set(values)))
+
+    return {
+        "types": "quick regular_rough; paper all three",
+        "d_sp": f"quick {listed(c.d_sp for c in q.cases)}; paper Table 2 ({listed(TABLE2['regular_rough'])})",
+        "mu": f"quick {listed(c.mu for c in q.cases)}; paper {listed(c.mu for c in p.cases)} (Table 2)",
+        "realizations": f"quick {q.cases[0].realizations}; paper {PAPER_REALIZATIONS['regular_rough']} regular, "
+        f"{PAPER_REALIZATIONS['irregular']} irregular",
+        "grains": both(lambda s: s.settings.n_grains),
+        "rate": both(lambda s: s.settings.jam.rate),
+        "ke_stop": both(lambda s: s.settings.jam.ke_per_mass, ".3g"),
+        "phi_init": both(lambda s: s.settings.jam.phi_init),
+        "max_steps": both(lambda s: s.settings.jam.max_steps, ","),
+    }
+
+
+_D = _defaults()
+
+
+def _check_folder(folder: Path, spec) -> None:
+    """An --out folder that holds a study with other settings is a bad --out (exit 2); unreadable: exit 1."""
+    manifest = folder / "study.json"
+    if not manifest.is_file():
+        return
+    try:
+        old = json.loads(manifest.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        fail(f"{manifest} is not a readable study manifest: {exc}")
+    new = json.loads(json.dumps(spec.settings.to_dict()))
+    if not isinstance(old, dict) or old.get("settings") != new:
+        theirs = old.get("settings", {}) if isinstance(old, dict) else {}
+        diff = {k: (theirs.get(k), v) for k, v in new.items() if theirs.get(k) != v}
+        raise typer.BadParameter(
+            f"{folder} holds a study run with other settings (old, new: {diff}); use another folder or the same "
+            "options",
+            param_hint="--out",
+        )
 
 
 @app.command("study")
 def study_cmd(
-    preset: str = typer.Option("quick", "--preset", help="quick (minutes) | paper (Table 2 in full, paper protocol)."),
-    out: str | None = typer.Option(None, "--out", help="Study folder (default out/study_<preset>); rerun to resume."),
-    types: str | None = typer.Option(None, "--types", help="Comma list: regular_rough,regular_smooth,irregular."),
-    d_sp: list[float] | None = typer.Option(None, "--d-sp", help="Subparticle diameters (repeat the option)."),
-    mu: list[float] | None = typer.Option(None, "--mu", help="Friction coefficients (repeat the option)."),
-    realizations: int | None = typer.Option(None, "--realizations", "-r", help="Realizations per case."),
-    grains: int | None = typer.Option(None, "--grains", help="Grains per realization (paper 50, quick 12)."),
-    rate: float | None = typer.Option(None, "--rate", help="Max strain per increment."),
-    ke_stop: float | None = typer.Option(None, "--ke-stop", help="KE/mass stop, reduced."),
-    phi_init: float | None = typer.Option(None, "--phi-init", help="Packing fraction of the dilute start."),
-    max_steps: int | None = typer.Option(None, "--max-steps", help="Step budget per case."),
-    seed: int | None = typer.Option(None, "--seed", help="Insertion and grain-building seed."),
-    envelopes: str | None = typer.Option(None, "--envelopes", help="CT envelopes (.npz) for irregular grains."),
+    preset: Preset = typer.Option(
+        Preset.quick, "--preset", help="quick (minutes) or paper (Table 2 in full, the paper's protocol)."
+    ),
+    out: Path | None = typer.Option(
+        None,
+        "--out",
+        file_okay=False,
+        help="Study folder; rerun the same command to resume.",
+        show_default="out/study_<preset>",
+    ),
+    types: list[str] | None = typer.Option(
+        None,
+        "--types",
+        metavar=f"<{_TYPES}>",
+        callback=_types,
+        help="Grain types (repeat the option, or a comma list).",
+        show_default=_D["types"],
+    ),
+    d_sp: list[float] | None = typer.Option(
+        None, "--d-sp", help="Subparticle diameters / grain diameter (repeat the option).", show_default=_D["d_sp"]
+    ),
+    mu: list[float] | None = typer.Option(
+        None, "--mu", help="Friction coefficients (repeat the option).", show_default=_D["mu"]
+    ),
+    realizations: int | None = typer.Option(
+        None, "--realizations", "-r", min=1, help="Realizations per case.", show_default=_D["realizations"]
+    ),
+    grains: int | None = typer.Option(
+        None, "--grains", min=2, help="Grains per realization.", show_default=_D["grains"]
+    ),
+    rate: float | None = typer.Option(
+        None, "--rate", callback=positive, help="Max strain per increment.", show_default=_D["rate"]
+    ),
+    ke_stop: float | None = typer.Option(
+        None, "--ke-stop", callback=positive, help="KE/mass stop, reduced units.", show_default=_D["ke_stop"]
+    ),
+    phi_init: float | None = typer.Option(
+        None, "--phi-init", help="Packing fraction of the dilute start.", show_default=_D["phi_init"]
+    ),
+    max_steps: int | None = typer.Option(
+        None, "--max-steps", min=1, help="Step budget per case.", show_default=_D["max_steps"]
+    ),
+    seed: int = typer.Option(0, "--seed", help="Insertion and grain-building seed."),
+    envelopes: Path | None = typer.Option(
+        None,
+        "--envelopes",
+        exists=True,
+        dir_okay=False,
+        help="CT envelopes (.npz of `jamjax ct library`) for irregular grains.",
+        show_default="none (irregular cases need it)",
+    ),
     retry_failed: bool = typer.Option(False, "--retry-failed", help="Rerun recorded cases that did not jam."),
-    max_cases: int | None = typer.Option(None, "--max-cases", help="Run at most this many new cases."),
+    max_cases: int | None = typer.Option(
+        None, "--max-cases", min=1, help="Run at most this many new cases.", show_default="all that remain"
+    ),
     plot_only: bool = typer.Option(False, "--plot-only", help="Only (re)draw the figures from the results."),
     plot: bool = typer.Option(True, "--plot/--no-plot", help="Draw Figs. 12-14, 16 analogues."),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar (stderr)."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
-    """Run a resumable study (grain type x d_sp x mu x realizations); results.csv loads with the dataset."""
-    import json as _json
+    """Run a resumable study (grain type x d_sp x mu x realizations); results.csv loads with the dataset.
 
+    stdout holds only the result (the summary, or the JSON with --json); progress and log lines go to stderr.
+    Exit codes: 0 all cases done, 3 cases remain (rerun to resume), 2 bad parameters, 1 any other failure.
+    """
     from jamjax.workflows import study as _study
 
+    tl = [t.value for t in types] if types else None
+    overrides = dict(n_grains=grains, rate=rate, ke_per_mass=ke_stop, phi_init=phi_init, max_steps=max_steps, seed=seed)
     try:
-        tl = [t.strip() for t in types.split(",") if t.strip()] if types else None
-        if max_cases is not None and max_cases < 1:
-            raise ValueError(f"--max-cases must be >= 1, got {max_cases}")
-        rep = _study.run_and_plot(
-            preset,
-            out,
-            grain_types=tl,
-            d_sps=d_sp or None,
-            mus=mu or None,
-            realizations=realizations,
-            envelopes=envelopes,
-            retry_failed=retry_failed,
-            max_cases=max_cases,
-            plot=plot,
-            run=not plot_only,
-            progress=progress,
-            log=None if json_out else typer.echo,
-            n_grains=grains,
-            rate=rate,
-            ke_per_mass=ke_stop,
-            phi_init=phi_init,
-            max_steps=max_steps,
-            seed=seed,
-        )
+        spec = _study.preset(preset.value, grain_types=tl, d_sps=d_sp or None, mus=mu or None,
+                             realizations=realizations, **overrides)  # fmt: skip
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
+    if not plot_only and envelopes is None and any(c.grain_type == "irregular" for c in spec.cases):
+        raise typer.BadParameter(
+            "the study has irregular cases, which need CT envelopes (the envelopes_selected.npz of "
+            "`jamjax ct library`); or leave them out with --types regular_rough --types regular_smooth",
+            param_hint="--envelopes",
+        )
+    folder = out if out is not None else Path("out") / f"study_{preset.value}"
+    _check_folder(folder, spec)
+    try:
+        with contextlib.redirect_stdout(sys.stderr):  # anything a stage prints is a log line, not the result
+            rep = _study.run_and_plot(
+                preset.value,
+                folder,
+                grain_types=tl,
+                d_sps=d_sp or None,
+                mus=mu or None,
+                realizations=realizations,
+                envelopes=envelopes,
+                retry_failed=retry_failed,
+                max_cases=max_cases,
+                plot=plot,
+                run=not plot_only,
+                progress=progress,
+                log=log,
+                **overrides,
+            )
     except KeyboardInterrupt:
         typer.echo("interrupted: finished cases are saved; rerun the same command to resume", err=True)
         raise typer.Exit(130) from None
+    except (ValueError, RuntimeError, OSError) as exc:  # the options were checked above: the run itself failed
+        fail(exc)
     if json_out:
-        typer.echo(_json.dumps(rep, indent=2))
+        typer.echo(json.dumps(rep, indent=2))
     else:
         typer.echo(
             f"{rep['done']}/{rep['cases']} cases done ({rep['ok']} jammed) in {rep['folder']}; "
@@ -80,4 +224,6 @@ def study_cmd(
         for k, v in rep["figures"].items():
             typer.echo(f"  {k}: {v}")
     if rep["remaining"]:
+        if not json_out:
+            log(f"{rep['remaining']} cases remain: rerun the same command to resume")
         raise typer.Exit(3)
