@@ -5,10 +5,15 @@ on JAX's x64 before any test runs; that jamjax turns it on by itself where it ne
 ``test_architecture.py`` in a fresh process.
 """
 
+import os
+
 import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+# jams run in the test process (one compile per module, no worker start-up); test_parallel.py spreads
+# jobs over worker processes on purpose
+os.environ.setdefault("JAMJAX_WORKERS", "1")
 
 
 @pytest.fixture(scope="session")

@@ -52,7 +52,7 @@ from .controller import pressure_control
 from .pairs import pair_function, pick_kernel
 from .result import JamResult
 
-__all__ = ["JamState", "StepParams", "Engine", "jam", "jam_sweep", "lane_state"]
+__all__ = ["JamState", "StepParams", "Engine", "jam", "jam_sweep", "run_jobs_on", "lane_state"]
 
 _HISTORY_MAX = 400  #: rows kept in a result's history; older rows are thinned by two when it fills
 
@@ -629,52 +629,86 @@ class Engine:
         :class:`JamState` before its lane is refilled (to save packings a refill would overwrite).
         Returns one :class:`JamResult` per friction (in order of first appearance) and the final state.
         """
-        jobs = [(self.system.mu if mu is None else float(mu), int(r)) for mu, r in jobs]
-        if not jobs:
-            raise ValueError("no jobs to run")
-        for _, r in jobs:
-            if r < 0 or (self.model.realizations is not None and r >= self.model.realizations):
-                raise ValueError(f"realization {r} is out of range for this model")
+        jobs = self.check_jobs(jobs)
         B = len(jobs) if lanes is None else int(lanes)
         if not 1 <= B <= len(jobs):
             raise ValueError(f"lanes must be between 1 and the number of jobs ({len(jobs)}), got {lanes!r}")
-        t0 = time.perf_counter()
-        st = self._jobs_state(jobs[:B], list(range(B)), seed)
         pending = list(range(B, len(jobs)))
+        t0 = time.perf_counter()
+        with _Progress(len(jobs), enabled=progress, unit="jobs") as bar:
+            done = []
+
+            def report(j, means=None):
+                if j is not None:
+                    done.append(j)
+                bar.update(len(done), means, len(done), len(jobs))
+
+            records, info, st = self.run_records(jobs, list(range(B)), lambda: pending.pop(0) if pending else None,
+                                                 seed, report, callback, on_finish)  # fmt: skip
+        wall = time.perf_counter() - t0
+        return self._results_from_records([records[j] for j in range(len(jobs))], wall, seed, info), st
+
+    def check_jobs(self, jobs: Sequence[tuple[float | None, int]]) -> list[tuple[float, int]]:
+        """Jobs as ``(mu, realization)`` with mu filled in; refuses what this engine cannot run."""
+        jobs = [(self.system.mu if mu is None else float(mu), int(r)) for mu, r in jobs]
+        if not jobs:
+            raise ValueError("no jobs to run")
+        for mu, r in jobs:
+            if r < 0 or (self.model.realizations is not None and r >= self.model.realizations):
+                raise ValueError(f"realization {r} is out of range for this model")
+            if not math.isfinite(mu) or mu < 0:
+                raise ValueError(f"mu must be a finite number >= 0, got {mu!r}")
+        return jobs
+
+    def run_records(
+        self, jobs: list[tuple[float, int]], first: list[int], next_job: Callable[[], int | None], seed: int = 0,
+        report: Callable | None = None, callback: Callable | None = None, on_finish: Callable | None = None,
+    ) -> tuple[dict[int, dict], dict, JamState]:  # fmt: skip
+        """The refill loop behind :meth:`run_jobs`, with the job source open: lanes start with the job ids
+        ``first`` and a finished lane asks ``next_job()`` for another (``None``: nothing left). This is
+        how worker processes share one queue of jobs. ``report(job id)`` is called as each job finishes and
+        ``report(None, (mean phi, mean p/p*))`` after each chunk. Returns ``({job id: record}, info, state)``."""
+        B = len(first)
+        st = self._jobs_state([jobs[j] for j in first], list(first), seed)
         records: dict[int, dict] = {}
         history: dict = {}
-        k, reallocs, mult = 0, 0, self.capacity_multiplier
-        with _Progress(len(jobs), enabled=progress, unit="jobs") as bar, _quiet_jax_md():
+        k, reallocs, mult, running = 0, 0, self.capacity_multiplier, B
+        more = True
+        with _quiet_jax_md():
             while True:
                 fin = np.asarray(_finished(st))
                 jobs_now = np.asarray(st.job)
                 for b in np.flatnonzero(fin & (jobs_now >= 0)):
-                    records[int(jobs_now[b])] = self._lane_record(st, int(b))
+                    j = int(jobs_now[b])
+                    records[j] = self._lane_record(st, int(b))
+                    records[j]["history"] = history.get(j)
                     if on_finish is not None:
-                        on_finish(int(jobs_now[b]), lane_state(st, int(b)))
-                    if pending:
-                        j = pending.pop(0)
-                        st, mult = self._refill(st, int(b), j, jobs[j], seed, mult)
+                        on_finish(j, lane_state(st, int(b)))
+                    if report is not None:
+                        report(j)
+                    nxt = next_job() if more else None
+                    if nxt is not None:
+                        st, mult = self._refill(st, int(b), nxt, jobs[nxt], seed, mult)
                     else:
+                        more = False
+                        running -= 1
                         st = dataclasses.replace(st, job=st.job.at[int(b)].set(-1))
-                if len(records) == len(jobs):
+                if running == 0:
                     break
-                st, ran, mult, again = self._chunk(st, self.chunk, bool(pending), mult)
+                st, ran, mult, again = self._chunk(st, self.chunk, more, mult)
                 if again:
                     reallocs += 1
                     if reallocs > 20:
                         raise RuntimeError("neighbour list keeps overflowing after 20 reallocations")
                     continue
                 k += ran
-                live = [b for b in range(B) if int(np.asarray(st.job)[b]) >= 0]
-                bar.update(len(records), self._observe(st, history, live), len(records), len(jobs))
+                means = self._observe(st, history, [b for b in range(B) if int(np.asarray(st.job)[b]) >= 0])
+                if report is not None:
+                    report(None, means)
                 if callback is not None:
                     callback(k, st)
-        wall = time.perf_counter() - t0
-        for j, rec in records.items():
-            rec["history"] = history.get(j)
         info = dict(lanes=B, batch_steps=k, rebuilds=int(st.rebuilds), reallocations=reallocs)
-        return self._results_from_records([records[j] for j in range(len(jobs))], wall, seed, info), st
+        return records, info, st
 
     def _jobs_state(self, jobs: list[tuple[float, int]], ids: list[int], seed: int) -> JamState:
         mus, reals = [mu for mu, _ in jobs], [r for _, r in jobs]
@@ -771,6 +805,7 @@ class Engine:
             kernel=self.kernel, dt=self.dt, contact_time=self.contact_time, gain=self.gain,
             n_contact=self.model.n_contact, n_bodies=self.model.n_bodies, effects=dataclasses.asdict(self.effects),
             devices=self.placement.describe(info["lanes"]), lanes=info["lanes"], batch_steps=info["batch_steps"],
+            workers=info.get("workers", 1),
         )  # fmt: skip
         groups: dict[float, list[dict]] = {}
         for rec in recs:
@@ -842,35 +877,64 @@ class _Progress:
 
     def update(self, completed, means, ndone, nb):
         if self.enabled:
-            phi, pr = means
-            self.p.update(self.task, completed=completed, phi=phi, pr=pr, done=f"{ndone}/{nb}")
+            fields = {} if means is None else dict(zip(("phi", "pr"), means))
+            self.p.update(self.task, completed=completed, done=f"{ndone}/{nb}", **fields)
 
     def __exit__(self, *a):
         if self.enabled:
             self.p.__exit__(*a)
 
 
+def run_jobs_on(
+    factory: Callable[[], Engine], jobs: Sequence[tuple[float | None, int]], seed: int = 0, lanes: int | None = None,
+    workers: int | None = None, progress: bool = False, engine: Engine | None = None,
+) -> list[JamResult]:  # fmt: skip
+    """Jobs ``(mu, realization)`` on ``workers`` processes (default :func:`~jamjax.engine.parallel.default_workers`:
+    every core on CPU), each building its engine with ``factory()`` and running ``lanes`` lanes with
+    refill (default: all its jobs at once with one worker, one lane per worker otherwise). One
+    :class:`JamResult` per mu. ``engine`` (default ``factory()``) describes the results."""
+    from .parallel import default_workers, run_parallel
+
+    engine = factory() if engine is None else engine
+    jobs = engine.check_jobs(jobs)
+    workers = default_workers(len(jobs)) if workers is None else int(workers)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if workers == 1 or len(jobs) == 1:
+        return engine.run_jobs(jobs, seed, lanes, progress)[0]
+    per = 1 if lanes is None else int(lanes)
+    with _Progress(len(jobs), enabled=progress, unit="jobs") as bar:
+        records, info, wall = run_parallel(
+            factory, jobs, seed, min(workers, len(jobs)), per,
+            progress=lambda n: bar.update(n, None, n, len(jobs)),
+        )  # fmt: skip
+    return engine._results_from_records([records[j] for j in range(len(jobs))], wall, seed, info)
+
+
 def jam(
     system: System | None = None, protocol: Protocol | None = None, realizations: int = 2, seed: int = 0,
-    progress: bool = False, lanes: int | None = None, **engine_kw,
+    progress: bool = False, lanes: int | None = None, workers: int | None = None, **engine_kw,
 ) -> JamResult:  # fmt: skip
-    """Compress ``realizations`` random dilute packings of ``system`` to jamming (one compiled call).
+    """Compress ``realizations`` random dilute packings of ``system`` to jamming.
 
-    ``jam()`` with no arguments is ``jamjax jam``: :class:`System` and :meth:`Protocol.default`.
-    ``lanes`` < ``realizations`` runs them on that many lanes with refill (:meth:`Engine.run_jobs`).
+    ``jam()`` with no arguments is ``jamjax jam``: :class:`System` and :meth:`Protocol.default`. The
+    realizations run on ``workers`` processes (default: every core on CPU) with ``lanes`` lanes each
+    and lane refill (:func:`run_jobs_on`); ``workers=1`` runs them in this process, as one vmapped,
+    compiled call unless ``lanes`` is smaller.
     """
-    result, _ = Engine(System() if system is None else system, protocol, **engine_kw).run(
-        realizations, seed=seed, progress=progress, lanes=lanes
-    )
-    return result
+    factory = partial(Engine, System() if system is None else system, protocol, **engine_kw)
+    return run_jobs_on(factory, [(None, r) for r in range(realizations)], seed, lanes, workers, progress)[0]
 
 
 def jam_sweep(
     system: System | None = None, mus: Sequence[float] = (0.0, 0.2), protocol: Protocol | None = None,
-    realizations: int = 2, seed: int = 0, progress: bool = False, lanes: int | None = None, **engine_kw,
+    realizations: int = 2, seed: int = 0, progress: bool = False, lanes: int | None = None,
+    workers: int | None = None, **engine_kw,
 ) -> list[JamResult]:  # fmt: skip
-    """Jam the same ``realizations`` insertions at every friction of ``mus``, as one vmapped, compiled call
-    (lanes = frictions x realizations); one :class:`JamResult` per mu, in the order given.
+    """Jam the same ``realizations`` insertions at every friction of ``mus``; one :class:`JamResult` per mu,
+    in the order given. With ``workers=1`` the jobs (frictions x realizations) run as one vmapped,
+    compiled call (or on ``lanes`` lanes with refill); otherwise they spread over worker processes
+    as in :func:`jam`.
 
     Friction is compiled in when any mu > 0; a mu = 0 lane then runs the frictional path at mu = 0,
     which gives the frictionless result to rounding.
@@ -882,6 +946,5 @@ def jam_sweep(
         raise ValueError(f"mus must be distinct, got {mus}")
     base = System() if system is None else system
     structure = base.replace(mu=max(mus))  # compiles friction if any lane needs it
-    eng = Engine(structure, protocol, **engine_kw)
-    results, _ = eng.run_sweep(mus, realizations, seed=seed, progress=progress, lanes=lanes)
-    return results
+    factory = partial(Engine, structure, protocol, **engine_kw)
+    return run_jobs_on(factory, [(mu, r) for mu in mus for r in range(realizations)], seed, lanes, workers, progress)

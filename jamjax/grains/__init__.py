@@ -47,7 +47,7 @@ from jamjax.grains.packing import (
 )
 
 # jamming a library needs the engine (jax-md): imported on first use, so carving and loading stay light
-_JAM = ["select_grains", "default_realizations", "library_engine", "jam_library", "jam_library_sweep",
+_JAM = ["select_grains", "default_realizations", "library_engine", "grain_engine", "jam_library", "jam_library_sweep",
         "library_jam_function"]  # fmt: skip
 __getattr__, _dir = lazy_exports(__name__, dict.fromkeys(_JAM, "jamjax.grains.jam"))
 

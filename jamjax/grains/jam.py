@@ -12,14 +12,16 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from functools import partial
 
 import numpy as np
 
 from jamjax.engine import Engine, JamResult, Protocol, System
 from jamjax.engine.clumps import ClumpModel
+from jamjax.engine.engine import run_jobs_on
 
-__all__ = ["select_grains", "default_realizations", "library_engine", "jam_library", "jam_library_sweep",
-           "library_jam_function"]  # fmt: skip
+__all__ = ["select_grains", "default_realizations", "library_engine", "grain_engine", "jam_library",
+           "jam_library_sweep", "library_jam_function"]  # fmt: skip
 
 
 def _load(library):
@@ -69,6 +71,12 @@ def library_engine(
     return model, Engine(system, protocol, model=model, **engine_kw)
 
 
+def grain_engine(library, system: System, realizations: int, seed: int = 0, protocol: Protocol | None = None,
+                 exposed_only: bool = True, **engine_kw) -> Engine:  # fmt: skip
+    """:func:`library_engine`'s engine alone: the picklable factory that worker processes call."""
+    return library_engine(library, system, realizations, seed, protocol, exposed_only, **engine_kw)[1]
+
+
 def _system(n_grains, mu, dtype, system_kw) -> System:
     return System(n=int(n_grains), mu=float(mu), dtype=dtype, **system_kw)
 
@@ -76,37 +84,43 @@ def _system(n_grains, mu, dtype, system_kw) -> System:
 def jam_library(
     library, n_grains: int = 50, mu: float = 0.2, realizations: int | None = None, seed: int = 0,
     protocol: Protocol | None = None, dtype: str = "float64", progress: bool = False, exposed_only: bool = True,
-    return_state: bool = False, kernel: str = "auto", lanes: int | None = None, **system_kw,
+    return_state: bool = False, kernel: str = "auto", lanes: int | None = None, workers: int | None = None,
+    **system_kw,
 ) -> JamResult:  # fmt: skip
     """Jam ``realizations`` packings of ``n_grains`` rigid grains from a library (file or object).
 
     Defaults: :meth:`Protocol.default_grains` (what ``jamjax jam --library`` runs) and
     :func:`default_realizations`. ``system_kw`` go to :class:`~jamjax.engine.System` (e.g. ``nu``).
+    The realizations spread over ``workers`` processes as in :func:`jamjax.engine.jam`
+    (``return_state`` runs them in this process).
     Returns the engine's :class:`JamResult` (``to_dict()`` adds ``phi_G``, ``subparticles``,
     ``exposed_subparticles`` and ``grains``), or ``(result, state, engine)`` with ``return_state``.
     """
     library = _load(library)
     R = default_realizations(library) if realizations is None else realizations
     system = _system(n_grains, mu, dtype, system_kw)
-    _, eng = library_engine(library, system, R, seed, protocol, exposed_only, kernel=kernel)
-    res, st = eng.run(R, seed=seed, progress=progress, lanes=lanes)
-    return (res, st, eng) if return_state else res
+    factory = partial(grain_engine, library, system, R, seed, protocol, exposed_only, kernel=kernel)
+    if return_state:
+        eng = factory()
+        res, st = eng.run(R, seed=seed, progress=progress, lanes=lanes)
+        return res, st, eng
+    return run_jobs_on(factory, [(None, r) for r in range(R)], seed, lanes, workers, progress)[0]
 
 
 def jam_library_sweep(
     library, mus: Sequence[float], n_grains: int = 50, realizations: int | None = None, seed: int = 0,
     protocol: Protocol | None = None, dtype: str = "float64", progress: bool = False, kernel: str = "auto",
-    lanes: int | None = None, **system_kw,
+    lanes: int | None = None, workers: int | None = None, **system_kw,
 ) -> list[JamResult]:  # fmt: skip
-    """The same grain selections and insertions jammed at every mu of ``mus`` in one compiled call."""
+    """The same grain selections and insertions jammed at every mu of ``mus`` (one compile per worker)."""
     library = _load(library)
     mus = [float(m) for m in mus]
     if not mus or len(set(mus)) != len(mus):
         raise ValueError(f"mus must be one or more distinct values, got {mus}")
     R = default_realizations(library) if realizations is None else realizations
-    _, eng = library_engine(library, _system(n_grains, max(mus), dtype, system_kw), R, seed, protocol, kernel=kernel)
-    results, _ = eng.run_sweep(mus, R, seed=seed, progress=progress, lanes=lanes)
-    return results
+    system = _system(n_grains, max(mus), dtype, system_kw)
+    factory = partial(grain_engine, library, system, R, seed, protocol, kernel=kernel)
+    return run_jobs_on(factory, [(mu, r) for mu in mus for r in range(R)], seed, lanes, workers, progress)
 
 
 def library_jam_function(

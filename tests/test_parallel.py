@@ -1,0 +1,36 @@
+"""Jobs spread over worker processes (jamjax.engine.parallel): every job runs once, on any worker, and
+gives what it gives in one process; the workers rule and its override."""
+
+from __future__ import annotations
+
+import pytest
+from scenes import FAST, SEED
+
+from jamjax.engine import System, jam
+from jamjax.engine.parallel import available_cores, default_workers
+
+
+def test_default_workers_rule(monkeypatch):
+    monkeypatch.delenv("JAMJAX_WORKERS", raising=False)
+    assert default_workers(1) == 1
+    assert default_workers(100) == len(available_cores())  # CPU: one per core
+    monkeypatch.setenv("JAMJAX_WORKERS", "3")
+    assert default_workers(2) == 2 and default_workers(10) == 3
+    for bad in ("0", "two"):
+        monkeypatch.setenv("JAMJAX_WORKERS", bad)
+        with pytest.raises(ValueError, match="JAMJAX_WORKERS"):
+            default_workers(4)
+
+
+@pytest.mark.slow
+def test_two_workers_give_the_one_process_results():
+    """Three realizations on two worker processes (one lane each, one shared queue) equal the same
+    three run one after another on one lane in this process: same steps, phi_J to rounding (a worker
+    is pinned to one core, and XLA splits some loops by the cores it sees: the sums round differently)."""
+    sy, pr = System(n=64, mu=0.2), FAST.replace(max_steps=3000)  # budget-limited jobs: cheap, still distinct
+    here = jam(sy, pr, realizations=3, seed=SEED, workers=1, lanes=1)
+    spread = jam(sy, pr, realizations=3, seed=SEED, workers=2)
+    assert spread.engine["workers"] == 2 and spread.engine["lanes"] == 2
+    assert spread.realizations_index == [0, 1, 2]
+    assert spread.steps == here.steps == [3000] * 3
+    assert max(abs(a - b) for a, b in zip(spread.phi_J, here.phi_J)) < 1e-9
