@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import enum
+from functools import partial
 from pathlib import Path
 
 import typer
@@ -50,12 +51,19 @@ def jam_cmd(
         show_default="2; grains 5 (10 for many-grain libraries)",
     ),
     seed: int = typer.Option(0, "--seed", help="Seed of the random insertions (the same at every mu)."),
+    workers: int | None = typer.Option(
+        None,
+        "--workers",
+        min=1,
+        help="Worker processes, each with its own engine, sharing the realizations.",
+        show_default="one per core on CPU ($JAMJAX_WORKERS overrides), 1 on GPU",
+    ),
     lanes: int | None = typer.Option(
         None,
         "--lanes",
         min=1,
-        help="Batch width: a lane that finishes takes the next pending realization.",
-        show_default="every realization (and mu) at once",
+        help="Batch width per worker: a lane that finishes takes the next pending job.",
+        show_default="all jobs at once with one worker, 1 per worker otherwise",
     ),
     rate: float | None = typer.Option(
         None, "--rate", help="Max strain per increment (paper 1e-6).", show_default=_both("rate")
@@ -112,25 +120,27 @@ def jam_cmd(
         changes = {k: v for k, v in (("rate", rate), ("phi_init", phi_init), ("ke_per_mass", ke_stop)) if v is not None}
         protocol = base.replace(p_target=p_target, dt_frac=dt_frac, max_steps=max_steps, **changes)
         if library is not None:
-            from jamjax.grains import GrainLibrary, default_realizations, library_engine
+            from jamjax.grains import GrainLibrary, default_realizations, grain_engine
 
             lib = GrainLibrary.load(library)
             R = realizations if realizations is not None else default_realizations(lib)
             system = System(n=grains, mu=max(mus), dtype=dtype.value)
-            _, eng = library_engine(lib, system, R, seed, protocol, kernel=kernel.value)
+            factory = partial(grain_engine, lib, system, R, seed, protocol, kernel=kernel.value)
         else:
             from jamjax.engine import Engine
 
             R = realizations if realizations is not None else (3 if paper else 2)
             system = System(n=n if n is not None else (1000 if paper else _S.n), mu=max(mus), dtype=dtype.value)
-            eng = Engine(system, protocol, kernel=kernel.value)
+            factory = partial(Engine, system, protocol, kernel=kernel.value)
+        eng = factory()  # here first: a bad option fails before any worker starts
     except (ValueError, TypeError, OSError) as exc:
         raise typer.BadParameter(str(exc)) from exc
+    from jamjax.engine.engine import run_jobs_on
+
+    jobs = [(m, r) for m in mus for r in range(R)]
+    finals: list | None = [] if (xyz or export_lammps) else None  # each job's final packing
     try:
-        finals: dict = {}  # each job's final state: a refilled lane no longer holds it
-        keep = (lambda j, st: finals.__setitem__(j, st)) if (xyz or export_lammps) else None
-        jobs = [(m, r) for m in mus for r in range(R)]
-        results, _ = eng.run_jobs(jobs, seed=seed, lanes=lanes, progress=progress, on_finish=keep)
+        results = run_jobs_on(factory, jobs, seed, lanes, workers, progress, engine=eng, snapshots=finals)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     except (RuntimeError, OSError) as exc:
@@ -154,7 +164,7 @@ def jam_cmd(
     if xyz is not None:
         from jamjax.engine.io import packing_spheres, write_xyz_frames
 
-        frames = [packing_spheres(finals[j], eng.model, 0) for j in sorted(finals)]
+        frames = [packing_spheres(snap, eng.model, 0) for snap in finals]
         rec["xyz"] = str(write_xyz_frames(xyz, frames))
     if export_lammps is not None:
         from jamjax.lammps.state import export_engine_state
@@ -165,8 +175,8 @@ def jam_cmd(
 
         try:
             rec["lammps"] = [
-                [str(p) for p in export_engine_state(stem(j), eng, finals[j], 0, mode=export_mode.value)]
-                for j in sorted(finals)
+                [str(p) for p in export_engine_state(stem(j), eng, snap, 0, mode=export_mode.value)]
+                for j, snap in enumerate(finals)
             ]
         except ValueError as exc:
             raise typer.BadParameter(str(exc)) from exc

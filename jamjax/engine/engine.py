@@ -52,7 +52,8 @@ from .controller import pressure_control
 from .pairs import pair_function, pick_kernel
 from .result import JamResult
 
-__all__ = ["JamState", "StepParams", "Engine", "jam", "jam_sweep", "run_jobs_on", "lane_state"]
+__all__ = ["JamState", "StepParams", "Engine", "Snapshot", "jam", "jam_sweep", "run_jobs_on", "lane_state",
+           "snapshot"]  # fmt: skip
 
 _HISTORY_MAX = 400  #: rows kept in a result's history; older rows are thinned by two when it fills
 
@@ -663,11 +664,13 @@ class Engine:
     def run_records(
         self, jobs: list[tuple[float, int]], first: list[int], next_job: Callable[[], int | None], seed: int = 0,
         report: Callable | None = None, callback: Callable | None = None, on_finish: Callable | None = None,
+        keep: bool = False,
     ) -> tuple[dict[int, dict], dict, JamState]:  # fmt: skip
         """The refill loop behind :meth:`run_jobs`, with the job source open: lanes start with the job ids
         ``first`` and a finished lane asks ``next_job()`` for another (``None``: nothing left). This is
         how worker processes share one queue of jobs. ``report(job id)`` is called as each job finishes and
-        ``report(None, (mean phi, mean p/p*))`` after each chunk. Returns ``({job id: record}, info, state)``."""
+        ``report(None, (mean phi, mean p/p*))`` after each chunk; with ``keep`` each record holds the job's
+        final :class:`Snapshot` under ``"snapshot"``. Returns ``({job id: record}, info, state)``."""
         B = len(first)
         st = self._jobs_state([jobs[j] for j in first], list(first), seed)
         records: dict[int, dict] = {}
@@ -682,6 +685,8 @@ class Engine:
                     j = int(jobs_now[b])
                     records[j] = self._lane_record(st, int(b))
                     records[j]["history"] = history.get(j)
+                    if keep:
+                        records[j]["snapshot"] = snapshot(st, int(b))
                     if on_finish is not None:
                         on_finish(j, lane_state(st, int(b)))
                     if report is not None:
@@ -827,6 +832,26 @@ class Engine:
         return out
 
 
+@dataclasses.dataclass
+class Snapshot:
+    """What a finished job leaves (numpy, picklable): its degrees of freedom, box and parameters, as
+    one-lane arrays; enough to draw, export or restart the packing (``jamjax jam --xyz/--export-lammps``)."""
+
+    dof: Any
+    box: np.ndarray
+    params: Any
+    realization: np.ndarray
+    job: np.ndarray
+
+
+def snapshot(st: JamState, b: int) -> Snapshot:
+    """Lane ``b`` of ``st`` as a :class:`Snapshot`."""
+    one = lambda x: np.asarray(x[b : b + 1])  # noqa: E731
+    tree = partial(jax.tree_util.tree_map, one)
+    return Snapshot(dof=tree(st.dof), box=one(st.box), params=tree(st.params), realization=one(st.realization),
+                    job=one(st.job))  # fmt: skip
+
+
 def lane_state(st: JamState, b: int) -> JamState:
     """Lane ``b`` of ``st`` as a one-lane state (batch axis kept, length 1)."""
     one = jax.tree_util.tree_map(lambda x: x[b : b + 1], dataclasses.replace(st, overflow=None, rebuilds=None))
@@ -887,12 +912,13 @@ class _Progress:
 
 def run_jobs_on(
     factory: Callable[[], Engine], jobs: Sequence[tuple[float | None, int]], seed: int = 0, lanes: int | None = None,
-    workers: int | None = None, progress: bool = False, engine: Engine | None = None,
+    workers: int | None = None, progress: bool = False, engine: Engine | None = None, snapshots: list | None = None,
 ) -> list[JamResult]:  # fmt: skip
     """Jobs ``(mu, realization)`` on ``workers`` processes (default :func:`~jamjax.engine.parallel.default_workers`:
     every core on CPU), each building its engine with ``factory()`` and running ``lanes`` lanes with
     refill (default: all its jobs at once with one worker, one lane per worker otherwise). One
-    :class:`JamResult` per mu. ``engine`` (default ``factory()``) describes the results."""
+    :class:`JamResult` per mu. ``engine`` (default ``factory()``) describes the results; a list given as
+    ``snapshots`` receives each job's final :class:`Snapshot`, in job order."""
     from .parallel import default_workers, run_parallel
 
     engine = factory() if engine is None else engine
@@ -900,14 +926,21 @@ def run_jobs_on(
     workers = default_workers(len(jobs)) if workers is None else int(workers)
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    keep = snapshots is not None
     if workers == 1 or len(jobs) == 1:
-        return engine.run_jobs(jobs, seed, lanes, progress)[0]
-    per = 1 if lanes is None else int(lanes)
+        snaps: dict = {}
+        collect = (lambda j, one: snaps.__setitem__(j, snapshot(one, 0))) if keep else None
+        results, _ = engine.run_jobs(jobs, seed, lanes, progress, on_finish=collect)
+        if keep:
+            snapshots.extend(snaps[j] for j in range(len(jobs)))
+        return results
     with _Progress(len(jobs), enabled=progress, unit="jobs") as bar:
         records, info, wall = run_parallel(
-            factory, jobs, seed, min(workers, len(jobs)), per,
-            progress=lambda n: bar.update(n, None, n, len(jobs)),
+            factory, jobs, seed, min(workers, len(jobs)), 1 if lanes is None else int(lanes),
+            progress=lambda n: bar.update(n, None, n, len(jobs)), keep=keep,
         )  # fmt: skip
+    if keep:
+        snapshots.extend(records[j].pop("snapshot") for j in range(len(jobs)))
     return engine._results_from_records([records[j] for j in range(len(jobs))], wall, seed, info)
 
 

@@ -50,7 +50,7 @@ def default_workers(n_jobs: int) -> int:
     return max(1, min(len(available_cores()), n_jobs))
 
 
-def _worker(factory: Callable, jobs: Sequence, seed: int, lanes: int, todo, events, core: int | None):
+def _worker(factory: Callable, jobs: Sequence, seed: int, lanes: int, todo, events, core: int | None, keep: bool):
     """One worker process: pin, build the engine, pull jobs from ``todo`` until it is empty."""
     if core is not None and hasattr(os, "sched_setaffinity"):
         try:
@@ -68,20 +68,21 @@ def _worker(factory: Callable, jobs: Sequence, seed: int, lanes: int, todo, even
     first = [j for j in (next_job() for _ in range(lanes)) if j is not None]
     if not first:
         return {}, None
-    records, info, _ = engine.run_records(list(jobs), first, next_job, seed,
+    records, info, _ = engine.run_records(list(jobs), first, next_job, seed, keep=keep,
                                           report=lambda j, means=None: j is not None and events.put(j))  # fmt: skip
     return records, info
 
 
 def run_parallel(
     factory: Callable, jobs: Sequence[tuple[float, int]], seed: int, workers: int, lanes: int = 1,
-    progress: Callable | None = None, pin: bool = True,
+    progress: Callable | None = None, pin: bool = True, keep: bool = False,
 ) -> tuple[dict[int, dict], dict, float]:  # fmt: skip
     """Run ``jobs`` on ``workers`` processes of ``lanes`` lanes each; ``({job id: record}, info, wall)``.
 
     ``factory()`` builds the engine in each worker (it must be picklable: e.g. ``functools.partial`` of
     :class:`~jamjax.engine.Engine` with its arguments). ``progress(n_done)`` is called in this process
-    as jobs finish. An exception in a worker is raised here; Ctrl-C stops every worker.
+    as jobs finish; ``keep`` brings each job's final snapshot back in its record. An exception in a worker
+    is raised here; Ctrl-C stops every worker.
     """
     import multiprocessing as mp
     from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
@@ -98,7 +99,7 @@ def run_parallel(
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
         try:
             futures = [pool.submit(_worker, factory, list(jobs), seed, lanes, todo, events,
-                                   cores[w % len(cores)] if len(cores) >= workers else None)
+                                   cores[w % len(cores)] if len(cores) >= workers else None, keep)
                        for w in range(workers)]  # fmt: skip
             n_done = 0
             while True:
