@@ -1,66 +1,64 @@
-"""Cost per particle-step, jamjax vs LAMMPS, on the same scene (issue 2, "Performance target").
+"""Cost per particle-step of jamjax and LAMMPS on the same scene and starting states; ``--jam``: whole jams.
 
-Scene: N = 1000 monodisperse Hertz-history spheres, mu = 0.2, E = 1, nu, gamma_n and the time step
-dt taken from :class:`jamjax.engine.config.Scene` (reduced units, which LAMMPS runs as ``units lj`` with
-diameter 1 and mass 1). Two starting states, both made by jamjax and handed to LAMMPS through a
-data file (positions, velocities, angular velocities):
+Step timing (the default)
+-------------------------
+Scene: ``--n`` monodisperse Hertz-history spheres at friction ``--mu``, with the engine's contact law
+and time step (reduced units, which LAMMPS runs as ``units lj`` with diameter 1 and mass 1). Two
+starting states, both made by jamjax and handed to LAMMPS through a data file (positions, velocities,
+angular velocities):
 
-* ``dense``: a random packing compressed by jamjax (phi_init 0.3, 5e-5 strain per increment)
-  until p/E first reaches half the target 1e-5 (phi ~ 0.6, about 5 contacts per sphere);
-* ``dilute``: the random insertion at phi = 0.1 the paper starts from.
+* ``dense``: random insertions compressed by the engine at a constant strain rate until phi reaches
+  ``--dense-phi`` (:func:`jamjax.workflows.bench.compressed_states`);
+* ``dilute``: the engine's random insertion at phi = 0.1, the paper's start.
 
-From each state both codes run ``--steps`` increments while the box shrinks by 1e-6 strain per
-increment on every axis (LAMMPS: ``fix deform ... trate``; jamjax: its pressure controller, which
-at p << p* compresses at the ``rate`` cap 1e-6). LAMMPS: 1 MPI rank, ``pair_style
-gran/hertz/history``, ``fix nve/sphere``, jamjax's background drag as ``fix viscous`` and
-``fix viscous/sphere``, the same neighbour skin. jamjax: the compiled chunk
-``Engine._chunk_fn`` timed after a warm-up call that compiles it, for B = 1 and B = 4 realizations
-(cost per realization), float64 and float32. The jamming stop is disabled for the timing
-(``band = 1e-9``) so every increment integrates all realizations.
+From each state both codes run ``--warmup`` untimed and then ``--steps`` timed increments while the box
+shrinks by a constant strain per increment on every axis (LAMMPS: ``fix deform ... trate``; jamjax: its
+pressure controller pinned at the cap with the jamming stop disabled,
+:func:`jamjax.workflows.bench.timing_protocol`). LAMMPS: 1 MPI rank, ``pair_style gran/hertz/history``,
+``fix nve/sphere``, jamjax's background drag as ``fix viscous`` and ``fix viscous/sphere``, the same
+neighbour skin (:func:`jamjax.lammps.run.sphere_commands`). jamjax: ``Engine.advance`` timed after a
+warm-up that compiles it (:class:`jamjax.workflows.bench.TimedRun`), for every batch size B
+(``--batches``, B copies of the state), dtype and pair kernel. The reported cost is wall time /
+(steps x N x B) in microseconds; the start and end pressures of both codes are kept as a cross-check.
 
-The reported number is wall time / (steps x N x B) in microseconds. LAMMPS's figure in the issue
-(0.18 us, 22 Jul 2025 build, 1 core) is the average over a whole jam from phi = 0.1.
+Without a usable ``lammps`` module (or with ``--lammps off``) only the jamjax half runs (exit status 0).
+
+``--jam``: time to jam, side by side
+------------------------------------
+Full isostatic jams of the same scenes in both codes, ``--realizations`` each (realization b starts from
+jamjax's insertion ``[seed, b]`` in both codes; jamjax vmaps them, LAMMPS runs them one after the other
+on 1 MPI rank, driven by :mod:`jamjax.lammps.run` with jamjax's own controller rule). Cases:
+
+* ``spheres``: ``--n`` spheres at ``--mu``;
+* ``grains``: ``--grains`` rigid regular rough grains at d_sp 0.2 (``--library``, built if missing),
+  ``fix rigid/small`` in LAMMPS with intra-grain pairs excluded.
+
+Two comparisons per case:
+
+* ``like``: the same protocol in both codes, :func:`jamjax.workflows.bench.quick_protocol`
+  (``--like-rate`` sets another strain cap for both);
+* ``switch``: jamjax at its default (:meth:`Protocol.default` for spheres, :meth:`Protocol.default_grains`
+  for grains) against LAMMPS at :meth:`Protocol.paper`: what a user switching tools gets.
+  ``--switch-grains`` sets the grain count of this comparison (default ``--grains``).
+
+Each run (case, code, protocol) is stored in ``--jam-out`` when it finishes (a LAMMPS realization as soon
+as it finishes) and skipped on a rerun when a run with the same parameters is stored (``--redo`` runs it
+again); ``--codes jamjax`` reruns only the jamjax rows. A markdown table (phi_J mean +- std, steps, wall,
+time ratio jamjax / LAMMPS) is printed. Results: docs/reports/benchmarks.md.
 
 Usage::
 
     LD_LIBRARY_PATH=$PWD/.venv/lib nice -n 10 .venv/bin/python scripts/bench_vs_lammps.py
     ... --steps 3000 --states dense dilute --batches 1 4 --dtypes float64 float32
-
-Without the ``lammps`` module only the jamjax half runs (exit status 0).
-
-``--jam``: time to jam, side by side (issue 7, item 3)
------------------------------------------------------
-Full isostatic jams of the same scenes in both codes, 2 realizations each (different seeds:
-realization b starts from jamjax's insertion ``[seed, b]`` in both codes; jamjax vmaps them, LAMMPS
-runs them one after the other on 1 MPI rank). LAMMPS is driven by :mod:`jamjax.lammps.run` with
-jamjax's own controller rule ported to Python. Cases:
-
-* ``spheres``: N = ``--n`` (1000) spheres at ``--mu`` (0.2);
-* ``grains``: ``--grains`` (50) rigid regular rough grains at d_sp 0.2 (``--library``, built with
-  ``jamjax.grains.build_library`` if missing), ``fix rigid/small`` with intra-grain pairs excluded.
-
-Two comparisons per case:
-
-* ``like``: like for like, the same protocol in both codes (spheres: phi_init 0.3, 5e-5 strain per
-  increment, KE stop 1e-20; grains: phi_init 0.1, 1e-4, 1e-18, bench_grains' quick preset;
-  ``--like-rate`` sets another strain cap for both codes);
-* ``switch``: jamjax at its default (``jamjax.engine.config.DEFAULT_PROTOCOL`` for spheres, ``DEFAULT_GRAIN_PROTOCOL``
-  for grains; read at run time) against LAMMPS at the
-  paper's protocol (phi_init 0.1, 1e-6, ``ReducedUnits().paper_ke_per_mass()``): what a user switching
-  tools gets. ``--switch-grains`` sets the grain count of this comparison (default ``--grains``).
-
-Each run (case, code, protocol) is stored in ``--jam-out`` right after it finishes and skipped on a
-rerun when a run with the same parameters is stored (``--redo`` runs it again). ``--codes jamjax``
-reruns only the jamjax rows (e.g. once the default protocol changes: a new default is a new key).
-A markdown table (phi_J mean +- std, steps, wall, time ratio jamjax / LAMMPS) is printed::
-
     LD_LIBRARY_PATH=$PWD/.venv/lib nice -n 10 .venv/bin/python scripts/bench_vs_lammps.py --jam
     ... --jam --cases spheres --n 400 --codes jamjax
+    .venv/bin/python scripts/bench_vs_lammps.py --smoke [--jam]      # tiny, seconds, no LAMMPS
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -70,46 +68,59 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-N = 1000
-MU = 0.2
 RATE = 1e-6  # strain per increment while timing (the paper's)
+SMOKE = dict(
+    n=64,
+    dense_phi=0.45,
+    steps=20,
+    warmup=5,
+    batches=[1],
+    dtypes=["float64"],
+    kernels=["native"],
+    grains=8,
+    realizations=1,
+    max_steps=300,
+)
 
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--n", type=int, default=N)
-    p.add_argument("--mu", type=float, default=MU)
-    p.add_argument("--steps", type=int, default=2000, help="timed increments per measurement")
-    p.add_argument("--warmup", type=int, default=200, help="untimed increments first (jamjax: compiles)")
+    p.add_argument("--n", type=int, default=None, help="spheres per packing (default 1000)")
+    p.add_argument("--mu", type=float, default=0.2)
+    p.add_argument("--steps", type=int, default=None, help="timed increments per measurement (default 2000)")
+    p.add_argument("--warmup", type=int, default=None, help="untimed increments first (jamjax: compiles; 200)")
     p.add_argument("--states", nargs="+", choices=("dense", "dilute"), default=["dense", "dilute"])
-    p.add_argument("--batches", type=int, nargs="+", default=[1, 4])
-    p.add_argument("--dtypes", nargs="+", choices=("float64", "float32"), default=["float64", "float32"])
+    p.add_argument("--dense-phi", type=float, default=None, help="packing fraction of the dense state (0.57)")
+    p.add_argument("--batches", type=int, nargs="+", default=None, help="jamjax batch sizes (default 1 4)")
+    p.add_argument("--dtypes", nargs="+", choices=("float64", "float32"), default=None)
     p.add_argument(
         "--kernels",
         nargs="+",
         choices=("native", "jax"),
-        default=["native", "jax"],
-        help="jamjax pair kernels to time (step timing; --jam uses the default, native)",
+        default=None,
+        help="jamjax pair kernels to time (step timing; --jam uses the engine's default)",
+    )
+    p.add_argument(
+        "--lammps",
+        choices=("auto", "on", "off"),
+        default=None,
+        help="run the LAMMPS half: auto = when importable (default; off with --smoke)",
     )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=ROOT / "out" / "bench_vs_lammps.json")
+    p.add_argument("--out", type=Path, default=None, help="step-timing results (default out/bench_vs_lammps.json)")
+    p.add_argument("--smoke", action="store_true", help="a tiny run of the whole code path (temp --out, no LAMMPS)")
     j = p.add_argument_group("--jam: time to jam in both codes")
     j.add_argument("--jam", action="store_true", help="run the time-to-jam comparison instead of the step timing")
     j.add_argument("--cases", nargs="+", choices=("spheres", "grains"), default=["spheres", "grains"])
     j.add_argument("--parts", nargs="+", choices=("like", "switch"), default=["like", "switch"])
     j.add_argument("--codes", nargs="+", choices=("jamjax", "lammps"), default=["jamjax", "lammps"])
-    j.add_argument("--grains", type=int, default=50, help="grains per packing")
+    j.add_argument("--grains", type=int, default=None, help="grains per packing (default 50)")
     j.add_argument("--switch-grains", type=int, default=None, help="grains in the switch comparison (default --grains)")
     j.add_argument("--library", type=Path, default=ROOT / "out" / "lib_rough_0.2.npz")
-    j.add_argument("--realizations", type=int, default=2)
-    j.add_argument(
-        "--like-rate",
-        type=float,
-        default=None,
-        help="strain cap of the like-for-like runs (default: spheres 5e-5, grains 1e-4)",
-    )
+    j.add_argument("--realizations", type=int, default=None, help="realizations per run (default 2)")
+    j.add_argument("--like-rate", type=float, default=None, help="strain cap of the like-for-like runs")
+    j.add_argument("--max-steps", type=int, default=None, help="step budget of every jam (default: the protocol's)")
     j.add_argument(
         "--lammps-controller",
         choices=("jamjax", "paper"),
@@ -118,140 +129,112 @@ def parse_args(argv=None):
     )
     j.add_argument("--redo", action="store_true", help="rerun selected runs even if stored")
     j.add_argument("--no-progress", action="store_true")
-    j.add_argument("--jam-out", type=Path, default=ROOT / "out" / "bench_vs_lammps_jam.json")
+    j.add_argument("--jam-out", type=Path, default=None, help="--jam results (default out/bench_vs_lammps_jam.json)")
     a = p.parse_args(argv)
+    full = dict(
+        n=1000,
+        dense_phi=0.57,
+        steps=2000,
+        warmup=200,
+        batches=[1, 4],
+        dtypes=["float64", "float32"],
+        kernels=["native", "jax"],
+        grains=50,
+        realizations=2,
+        max_steps=None,
+    )
+    for key, val in (SMOKE if a.smoke else full).items():
+        if getattr(a, key) is None:
+            setattr(a, key, val)
+    if a.lammps is None:
+        a.lammps = "off" if a.smoke else "auto"
+    tmp = Path(tempfile.mkdtemp(prefix="bench_vs_lammps_")) if a.smoke else ROOT / "out"
+    a.out = a.out or tmp / "bench_vs_lammps.json"
+    a.jam_out = a.jam_out or tmp / "bench_vs_lammps_jam.json"
     if a.like_rate is not None and not 0 < a.like_rate <= 1e-2:
         p.error("--like-rate must be in (0, 1e-2]")
     if a.jam and (a.grains < 2 or (a.switch_grains is not None and a.switch_grains < 2) or a.realizations < 1):
         p.error("--grains and --switch-grains must be >= 2 and --realizations >= 1")
     if a.n < 2 or a.steps < 1 or a.warmup < 1 or any(b < 1 for b in a.batches):
         p.error("--n >= 2, --steps >= 1, --warmup >= 1 and --batches >= 1 are required")
+    if a.max_steps is not None and a.max_steps < 1:
+        p.error("--max-steps must be >= 1")
     if not (math.isfinite(a.mu) and a.mu >= 0):
         p.error(f"--mu must be finite and >= 0, got {a.mu}")
+    if not 0.3 < a.dense_phi < 0.64:
+        p.error("--dense-phi must be in (0.3, 0.64)")
     return a
 
 
+def lammps_module(a):
+    """``(module, why_not)``: the LAMMPS module when the run asks for it and it loads."""
+    if a.lammps == "off":
+        return None, "not requested (--lammps off)"
+    from jamjax.lammps.run import lammps_available
+
+    mod, why = lammps_available()
+    if mod is None and a.lammps == "on":
+        raise SystemExit(f"--lammps on, but LAMMPS is not usable: {why}")
+    return mod, why
+
+
 # ----------------------------------------------------------------------------------------------
-# scenes and starting states (jamjax)
+# step timing
 # ----------------------------------------------------------------------------------------------
-def timing_scene(a, dtype: str, phi_init: float):
-    from jamjax.engine.config import FLOAT32_KE_FLOOR, Scene
+def system(a, dtype: str = "float64"):
+    from jamjax.engine import System
 
-    # band=1e-9: the box is never held, so no realization stops (and freezes) while timed;
-    # gain=1e3: below p* the controller always sits at the rate cap, i.e. a constant 1e-6 strain
-    # per increment like LAMMPS's fix deform. Neither changes dt or the per-step work.
-    return Scene(
-        n=a.n,
-        mu=a.mu,
-        phi_init=phi_init,
-        rate=RATE,
-        band=1e-9,
-        gain=1e3,
-        seed=a.seed,
-        dtype=dtype,
-        ke_per_mass=FLOAT32_KE_FLOOR if dtype == "float32" else Scene().ke_per_mass,
-    )
+    return System(n=a.n, mu=a.mu, dtype=dtype)
 
 
-def make_state(a, which: str) -> dict:
-    """Positions (fractional), velocities, angular velocities and box of one starting state (float64)."""
-    import jax.numpy as jnp
+def make_states(a) -> dict:
+    """The starting states by name, each in the format of :func:`jamjax.workflows.bench.compressed_states`."""
+    from jamjax.workflows import bench
+
+    out = {}
+    for which in a.states:
+        print(f"[{which}] preparing the starting state ...", flush=True)
+        if which == "dense":
+            out[which] = bench.compressed_states(system(a), a.dense_phi, 1, a.seed)
+        else:
+            out[which] = bench.inserted_states(system(a), 0.1, 1, a.seed)
+        print(f"[{which}] {out[which]['info']}", flush=True)
+    return out
+
+
+def time_jamjax(a, states: dict, which: str, dtype: str, B: int, kernel: str) -> dict:
     import numpy as np
 
-    from jamjax.engine.config import Scene
-    from jamjax.engine.engine import Engine
+    from jamjax.engine import Engine
+    from jamjax.workflows import bench
 
-    if which == "dilute":
-        eng = Engine(timing_scene(a, "float64", 0.1))
-        st = eng.init(1)
-        info = {"phi": float(eng.model.solid_volume() / np.prod(np.asarray(st.box[0]))), "prep_steps": 0}
-    else:
-        sc = Scene(n=a.n, mu=a.mu, phi_init=0.3, rate=5e-5, ke_per_mass=1e-20, seed=a.seed)
-        eng = Engine(sc, chunk=500)
-        st = eng.init(1)
-        k, t0 = 0, time.perf_counter()
-        while float(st.pressure[0].mean()) < 0.5 * sc.p_target:
-            new, kk = eng._chunk_fn(st, jnp.asarray(k, jnp.int32), jnp.asarray(500, jnp.int32))
-            if bool(new.overflow):
-                raise RuntimeError("neighbour list overflowed while preparing the dense state")
-            st, k = new, int(kk)
-            if k > 100_000:
-                raise RuntimeError("dense state: p/E did not reach 5e-6 within 100,000 increments")
-        info = {
-            "phi": float(eng.model.solid_volume() / np.prod(np.asarray(st.box[0]))),
-            "prep_steps": k,
-            "prep_s": time.perf_counter() - t0,
-            "p_over_E": np.asarray(st.pressure[0]).tolist(),
-            "contacts_per_particle": 2.0 * int(st.contacts[0]) / a.n,
-        }
-    d = st.dof
-    return {
-        "s": np.asarray(d.s[0]),
-        "v": np.asarray(d.v[0]),
-        "w": np.asarray(d.w[0]) if d.w is not None else np.zeros((a.n, 3)),
-        "box": np.asarray(st.box[0]),
-        "info": info,
-    }
-
-
-def time_jamjax(a, state: dict, which: str, dtype: str, B: int, kernel: str = "native") -> dict:
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from jamjax.engine.engine import Engine, SphereDof
-
-    sc = timing_scene(a, dtype, 0.1 if which == "dilute" else 0.3)
-    eng = Engine(sc, kernel=kernel)
-    dt = eng.dtype
-    rep = lambda x: jnp.asarray(np.broadcast_to(x, (B,) + x.shape), dt)  # noqa: E731
-    dof = SphereDof(rep(state["s"]), rep(state["v"]), rep(state["w"]) if eng.model.rotation else None)
-    st = eng.init(B, dof_batch=dof, box_batch=np.broadcast_to(state["box"], (B, 3)))
+    eng = Engine(system(a, dtype), bench.timing_protocol(RATE, dtype), kernel=kernel, chunk=max(a.steps, a.warmup))
+    st = bench.state_of(eng, states[which], [0] * B)
     p0 = np.asarray(st.pressure[0]).tolist()
-    i32 = lambda x: jnp.asarray(x, jnp.int32)  # noqa: E731
-    t0 = time.perf_counter()
-    st, k = eng._chunk_fn(st, i32(0), i32(a.warmup))
-    jax.block_until_ready(st)
-    compile_s = time.perf_counter() - t0
-    r0 = int(st.rebuilds)
-    t0 = time.perf_counter()
-    st, k2 = eng._chunk_fn(st, k, i32(a.steps))
-    jax.block_until_ready(st)
-    wall = time.perf_counter() - t0
-    steps = int(k2) - int(k)
-    if bool(st.overflow) or steps != a.steps:
-        raise RuntimeError(f"jamjax timing run invalid: overflow={bool(st.overflow)}, steps {steps}/{a.steps}")
+    st, rec = bench.time_increments(eng, st, a.steps, a.warmup)
     return {
         "code": "jamjax",
-        "kernel": kernel,
+        "kernel": eng.kernel,
         "state": which,
         "dtype": dtype,
-        "B": B,
-        "steps": steps,
-        "wall_s": wall,
-        "warmup_incl_compile_s": compile_s,
-        "rebuilds": int(st.rebuilds) - r0,
-        "neighbor_capacity": int(st.nbrs.idx.shape[-1]),
+        **rec,
         "dt": eng.dt,
-        "us_per_particle_step": 1e6 * wall / (steps * a.n * B),
         "p_over_E_start": p0,
         "p_over_E_end": np.asarray(st.pressure[0]).tolist(),
-        "phi_end": float(eng.model.solid_volume() / np.prod(np.asarray(st.box[0]))),
+        "phi_end": float(eng.phi(st)[0]),
     }
 
 
-# ----------------------------------------------------------------------------------------------
-# LAMMPS
-# ----------------------------------------------------------------------------------------------
-def time_lammps(lmp_mod, a, state: dict, which: str) -> dict:
-    from jamjax.engine.engine import Engine
+def time_lammps(lmp_mod, a, states: dict, which: str) -> dict:
+    from jamjax.engine import Engine
     from jamjax.lammps.run import sphere_commands, write_sphere_data
+    from jamjax.workflows import bench
 
-    eng = Engine(timing_scene(a, "float64", 0.1 if which == "dilute" else 0.3))
+    eng = Engine(system(a), bench.timing_protocol(RATE))  # its contact law, time step, drag and skin
     dt = eng.dt
     trate = math.log(1.0 - RATE) / dt  # box *= (1 - RATE) per increment, as jamjax
     with tempfile.TemporaryDirectory() as tmp:
-        data = write_sphere_data(Path(tmp) / "state.data", state)
+        data = write_sphere_data(Path(tmp) / "state.data", bench.lammps_state(states[which]))
         lmp = lmp_mod.lammps(cmdargs=["-log", "none", "-screen", "none", "-nocite"])
         try:
             for c in sphere_commands(data, eng) + [
@@ -293,31 +276,27 @@ def time_lammps(lmp_mod, a, state: dict, which: str) -> dict:
     }
 
 
-# ----------------------------------------------------------------------------------------------
 def main(argv=None) -> int:
     a = parse_args(argv)
     if a.jam:
         return main_jam(a)
     import numpy as np
 
-    from jamjax.lammps.run import lammps_available
-    from jamjax.workflows.provenance import machine_info
+    from jamjax.workflows import bench
+    from jamjax.workflows.provenance import machine_info, save_results
 
-    lmp_mod, why = lammps_available()
+    lmp_mod, why = lammps_module(a)
     if lmp_mod is None:
         print(
-            f"LAMMPS python module not importable ({why}).\n"
-            "Install it with `.venv/bin/pip install lammps mpich` and run with "
+            f"LAMMPS not used ({why}).\nInstall it with `.venv/bin/pip install lammps mpich` and run with "
             "LD_LIBRARY_PATH=$PWD/.venv/lib; timing jamjax only.",
             flush=True,
         )
-    rows, states = [], {}
+    rows = []
+    states = make_states(a)
     for which in a.states:
-        print(f"[{which}] preparing the starting state ...", flush=True)
-        states[which] = make_state(a, which)
-        print(f"[{which}] phi = {states[which]['info']['phi']:.4f}  {states[which]['info']}", flush=True)
         if lmp_mod is not None:
-            r = time_lammps(lmp_mod, a, states[which], which)
+            r = time_lammps(lmp_mod, a, states, which)
             rows.append(r)
             print(
                 f"[{which}] LAMMPS {r['version']}: {r['us_per_particle_step']:.3f} us/particle-step "
@@ -327,7 +306,7 @@ def main(argv=None) -> int:
         for kernel in a.kernels:
             for dtype in a.dtypes:
                 for B in a.batches:
-                    r = time_jamjax(a, states[which], which, dtype, B, kernel)
+                    r = time_jamjax(a, states, which, dtype, B, kernel)
                     rows.append(r)
                     print(
                         f"[{which}] jamjax {kernel} {dtype} B={B}: {r['us_per_particle_step']:.3f} us/particle-step "
@@ -345,25 +324,24 @@ def main(argv=None) -> int:
         "rate": RATE,
         "steps": a.steps,
         "warmup": a.warmup,
+        "dense_phi": a.dense_phi,
         "states": {k: v["info"] for k, v in states.items()},
         "lammps_error": why,
-        "issue_reference_lammps_us_per_particle_step": 0.18,
         "rows": rows,
     }
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(doc, indent=1))
-    m = doc["machine"]
+    save_results(a.out, doc)
     print(
-        f"\n{m['date'][:10]}, {m['cpu_model']}, {m['cores']} cores, jax {m['jax_version']}; "
-        f"n={a.n}, mu={a.mu}, {a.steps} timed increments at {RATE:g} strain/increment\n"
+        f"\n{bench.machine_line(doc['machine'])}; n={a.n}, mu={a.mu}, {a.steps} timed increments at {RATE:g} "
+        "strain/increment\n"
     )
     print("| state | code | dtype | B | µs/particle-step (per realization) | × LAMMPS | rebuilds |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         ratio = f"{r['ratio_to_lammps']:.2f}" if r["ratio_to_lammps"] is not None else "—"
         code = f"LAMMPS {r['version']}" if r["code"] == "lammps" else f"jamjax ({r['kernel']} kernel)"
+        phi = states[r["state"]]["info"]["phi"][0]
         print(
-            f"| {r['state']} (φ={states[r['state']]['info']['phi']:.3f}) | {code} | {r['dtype']} | {r['B']} | "
+            f"| {r['state']} (φ={phi:.3f}) | {code} | {r['dtype']} | {r['B']} | "
             f"{r['us_per_particle_step']:.3f} | {ratio} | {r.get('rebuilds', '—')} |"
         )
     print(f"\nwrote {a.out}")
@@ -373,36 +351,10 @@ def main(argv=None) -> int:
 # ----------------------------------------------------------------------------------------------
 # --jam: time to jam in both codes
 # ----------------------------------------------------------------------------------------------
-LIKE = {
-    "spheres": dict(phi_init=0.3, rate=5e-5, ke_per_mass=1e-20),
-    "grains": dict(phi_init=0.1, rate=1e-4, ke_per_mass=1e-18, max_steps=300_000),
-}
+def load_library(a):
+    from jamjax.workflows import bench
 
-
-def paper_protocol() -> dict:
-    from jamjax.engine.units import ReducedUnits
-
-    return dict(phi_init=0.1, rate=1e-6, ke_per_mass=ReducedUnits().paper_ke_per_mass())
-
-
-def default_protocol(case: str) -> dict:
-    """jamjax's default protocol for ``case``, read now (never hard-coded here): spheres
-    ``DEFAULT_PROTOCOL``, grains ``DEFAULT_GRAIN_PROTOCOL`` (what ``jamjax jam --library`` runs)."""
-    from jamjax.engine.config import DEFAULT_GRAIN_PROTOCOL, DEFAULT_PROTOCOL
-
-    return dict(DEFAULT_GRAIN_PROTOCOL if case == "grains" else DEFAULT_PROTOCOL)
-
-
-def load_library(path: Path):
-    from jamjax.grains import GrainLibrary, build_library
-
-    if path.exists():
-        return GrainLibrary.load(path)
-    print(f"building the grain library {path} (regular rough sphere, d_sp 0.2) ...", flush=True)
-    lib = build_library(1, "sphere", 0.2, "rough", seed=0)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    lib.save(path)
-    return lib
+    return bench.smoke_library() if a.smoke else bench.rough_library(a.library, 0.2)
 
 
 def grain_phi_cap(library) -> float:
@@ -417,29 +369,36 @@ def grain_phi_cap(library) -> float:
 
 def run_plan(a, library) -> list[dict]:
     """The runs to do: one dict per (case, part, code) with the protocol and the scene size."""
+    from jamjax.engine import Protocol
+    from jamjax.workflows import bench
+
     plans = []
     for case in a.cases:
         size = a.n if case == "spheres" else a.grains
         for part in a.parts:
             if part == "like":
-                pj = pl = dict(LIKE[case], **({} if a.like_rate is None else {"rate": a.like_rate}))
+                pj = pl = bench.quick_protocol(case)
+                if a.like_rate is not None:
+                    pj = pl = pj.replace(rate=a.like_rate)
                 names = ("like-for-like", "like-for-like")
             else:
-                pj, pl = default_protocol(case), paper_protocol()
+                pj = Protocol.default_grains() if case == "grains" else Protocol.default()
+                pl = Protocol.paper()
                 names = ("jamjax default", "paper")
                 if case == "grains":
                     size = a.switch_grains or a.grains
             for code, proto, pname in (("jamjax", pj, names[0]), ("lammps", pl, names[1])):
-                proto = dict(proto)
+                if a.max_steps is not None:
+                    proto = proto.replace(max_steps=a.max_steps)
                 note = ""
-                if case == "grains" and code == "jamjax" and library is not None:
+                if case == "grains" and code == "jamjax":
                     cap = grain_phi_cap(library)
-                    if proto["phi_init"] > cap:
+                    if proto.phi_init > cap:
                         note = (
-                            f"phi_init {proto['phi_init']:g} capped at {cap:.3f}, the densest random "
+                            f"phi_init {proto.phi_init:g} capped at {cap:.3f}, the densest random "
                             f"insertion of these grains"
                         )
-                        proto["phi_init"] = round(cap, 3)
+                        proto = proto.replace(phi_init=round(cap, 3))
                 plans.append(
                     dict(case=case, part=part, code=code, protocol_name=pname, protocol=proto, size=size, note=note)
                 )
@@ -447,10 +406,8 @@ def run_plan(a, library) -> list[dict]:
 
 
 def run_key(a, plan: dict) -> str:
-    import json as _json
-
     ctl = a.lammps_controller if plan["code"] == "lammps" else "jamjax"
-    return _json.dumps(
+    return json.dumps(
         dict(
             case=plan["case"],
             code=plan["code"],
@@ -458,67 +415,59 @@ def run_key(a, plan: dict) -> str:
             mu=a.mu,
             seed=a.seed,
             realizations=a.realizations,
-            protocol=plan["protocol"],
+            protocol=dataclasses.asdict(plan["protocol"]),
             controller=ctl,
+            smoke=a.smoke,
         ),
         sort_keys=True,
     )
 
 
-def scene_for(a, plan: dict):
-    from jamjax.engine.config import Scene
-
-    return Scene(n=plan["size"], mu=a.mu, seed=a.seed, **plan["protocol"])
-
-
 def run_jamjax(a, plan: dict, library) -> dict:
-    sc = scene_for(a, plan)
+    from jamjax.engine import System, jam
+    from jamjax.grains import jam_library
+    from jamjax.workflows import bench
+
     if plan["case"] == "spheres":
-        from jamjax.engine.engine import jam
-
-        res = jam(sc, realizations=a.realizations, progress=not a.no_progress)
+        res = jam(
+            System(n=plan["size"], mu=a.mu),
+            plan["protocol"],
+            realizations=a.realizations,
+            seed=a.seed,
+            progress=not a.no_progress,
+        )
     else:
-        from jamjax.engine.clumps import jam_library
-
-        kw = {k: v for k, v in plan["protocol"].items()}
         res = jam_library(
             library,
             n_grains=plan["size"],
             mu=a.mu,
             realizations=a.realizations,
             seed=a.seed,
+            protocol=plan["protocol"],
             progress=not a.no_progress,
-            **kw,
         )
-    d = res.to_dict()
-    return dict(
-        phi_J=d["phi_J"],
-        steps=d["steps"],
-        wall_s=d["wall_s"],
-        converged=d["converged"],
-        reason=d["reason"],
-        pressure_over_E=d["pressure_over_E"],
-        ke_per_mass=d["ke_per_mass"],
-        dt=d["scene"]["dt"],
-        note="wall: all realizations in one vmapped call, compile included",
-    )
+    rec = bench.jam_record(res)
+    rec["note"] = "wall: all realizations in one vmapped call, compile included"
+    return rec
 
 
 def run_lammps(a, plan: dict, library, partial: list, checkpoint) -> dict:
     """R serial LAMMPS jams; each finished realization goes to ``partial`` and ``checkpoint()`` saves it,
     so an interrupted run resumes at the next realization."""
+    from jamjax.engine import System
     from jamjax.lammps import run as lammps_run
 
-    sc = scene_for(a, plan)
+    sy = System(n=plan["size"], mu=a.mu)
     for b in range(a.realizations):
         if b < len(partial):
             print(f"  LAMMPS realization {b}: stored, skipped", flush=True)
             continue
         print(f"  LAMMPS realization {b} ...", flush=True)
+        kw = dict(seed=a.seed, controller=a.lammps_controller, progress=not a.no_progress)
         if plan["case"] == "spheres":
-            r = lammps_run.jam_spheres(sc, b, controller=a.lammps_controller, progress=not a.no_progress)
+            r = lammps_run.jam_spheres(sy, plan["protocol"], b, **kw)
         else:
-            r = lammps_run.jam_grains(library, sc, b, controller=a.lammps_controller, progress=not a.no_progress)
+            r = lammps_run.jam_grains(library, sy, plan["protocol"], b, **kw)
         print(
             f"  LAMMPS realization {b}: phi_J {r.phi_J:.4f}, {r.steps:,} steps, {r.wall_s:.0f} s, "
             f"first held at step {r.first_hold_step}, {r.hold_releases} hold releases, {r.reason}",
@@ -535,7 +484,7 @@ def run_lammps(a, plan: dict, library, partial: list, checkpoint) -> dict:
         reason=[r["reason"] for r in out],
         pressure_over_E=[r["pressure_over_E"] for r in out],
         ke_per_mass=[r["ke_per_mass"] for r in out],
-        dt=out[0]["scene"]["dt"],
+        dt=out[0]["engine"]["dt"],
         lammps_version=out[0]["lammps_version"],
         n_atoms=out[0]["n_atoms"],
         us_per_atom_step=[r["us_per_atom_step"] for r in out],
@@ -546,14 +495,8 @@ def run_lammps(a, plan: dict, library, partial: list, checkpoint) -> dict:
     )
 
 
-def _stats(phi: list) -> tuple[float, float]:
-    import numpy as np
-
-    return float(np.mean(phi)), float(np.std(phi, ddof=1)) if len(phi) > 1 else 0.0
-
-
-def jam_table(a, plans: list[dict], store: dict) -> str:
-    import math as _m
+def jam_table(a, plans: list[dict], results) -> str:
+    from jamjax.workflows.bench import mean_std
 
     rows = [
         "| case | comparison | code | protocol | phi_J (mean ± std) | jammed | steps (per realization) | "
@@ -564,7 +507,7 @@ def jam_table(a, plans: list[dict], store: dict) -> str:
     for case in a.cases:
         for part in a.parts:
             pair = {p["code"]: p for p in plans if p["case"] == case and p["part"] == part}
-            recs = {c: store.get(run_key(a, p)) for c, p in pair.items()}
+            recs = {c: results.get(run_key(a, p)) for c, p in pair.items()}
             ratio = None
             if recs.get("jamjax") and recs.get("lammps"):
                 ratio = recs["jamjax"]["wall_s"] / recs["lammps"]["wall_s"]
@@ -573,14 +516,14 @@ def jam_table(a, plans: list[dict], store: dict) -> str:
                 if p is None:
                     continue
                 pr = p["protocol"]
-                proto = f"{p['protocol_name']}: φ0 {pr['phi_init']:g}, {pr['rate']:g}/incr, KE {pr['ke_per_mass']:.2g}"
+                proto = f"{p['protocol_name']}: φ0 {pr.phi_init:g}, {pr.rate:g}/incr, KE {pr.ke_per_mass:.2g}"
                 if code == "lammps":
                     proto += f", {a.lammps_controller} rule"
                 label = f"{case} ({p['size']}{' grains' if case == 'grains' else ''})"
                 if r is None:
                     rows.append(f"| {label} | {part} | {code} | {proto} | not run | | | | |")
                     continue
-                m, sd = _stats(r["phi_J"])
+                m, sd = mean_std(r["phi_J"])
                 rt = ""
                 if ratio is not None and code == "jamjax":
                     # a run cut by its step budget makes the ratio a bound, not a measurement
@@ -618,9 +561,9 @@ def jam_table(a, plans: list[dict], store: dict) -> str:
                     f"(time ratio {ratio:.3f} is a bound)"
                 )
             elif part == "switch" and ratio is not None:
-                mj, sj = _stats(recs["jamjax"]["phi_J"])
-                ml, sl = _stats(recs["lammps"]["phi_J"])
-                spread = _m.sqrt(sj**2 + sl**2)
+                mj, sj = mean_std(recs["jamjax"]["phi_J"])
+                ml, sl = mean_std(recs["lammps"]["phi_J"])
+                spread = math.sqrt(sj**2 + sl**2)
                 ok = ratio <= 0.5 and abs(mj - ml) <= spread
                 verdicts.append(
                     f"{case}: time ratio {ratio:.3f} (goal <= 0.5), phi_J {mj:.4f} vs {ml:.4f} "
@@ -631,64 +574,55 @@ def jam_table(a, plans: list[dict], store: dict) -> str:
 
 
 def main_jam(a) -> int:
-    from jamjax.workflows.provenance import machine_info, save_results
+    from jamjax.workflows import bench
 
     codes = set(a.codes)
     if "lammps" in codes:
-        from jamjax.lammps.run import lammps_available
-
-        mod, why = lammps_available()
+        mod, why = lammps_module(a)
         if mod is None:
-            print(f"LAMMPS not usable ({why}); running the jamjax rows only.", flush=True)
+            print(f"LAMMPS not used ({why}); running the jamjax rows only.", flush=True)
             codes.discard("lammps")
-    library = load_library(a.library) if "grains" in a.cases else None
+    library = load_library(a) if "grains" in a.cases else None
     plans = run_plan(a, library)
-    doc = json.loads(a.jam_out.read_text()) if a.jam_out.exists() else {"runs": {}}
-    store = doc["runs"]
+    results = bench.ResultsFile(a.jam_out, {"benchmark": "bench_vs_lammps --jam", "format": 2})
     for plan in plans:
         key = run_key(a, plan)
         tag = f"[{plan['case']} / {plan['part']} / {plan['code']} / {plan['protocol_name']}]"
         if plan["code"] not in codes:
             continue
-        if key in store and not a.redo:
+        if key in results and not a.redo:
             print(f"{tag} stored, skipped", flush=True)
             continue
-        # the switch comparison's jamjax run may equal a stored like-for-like one (same scene): reuse it
         print(f"{tag} {plan['protocol']} size {plan['size']} ...", flush=True)
         if plan["code"] == "jamjax":
             rec = run_jamjax(a, plan, library)
         else:
-            partial = doc.setdefault("partial", {}).setdefault(key, [])
+            partial = results.doc.setdefault("partial", {}).setdefault(key, [])
             if a.redo:
                 partial.clear()
-            rec = run_lammps(a, plan, library, partial, lambda: save_results(a.jam_out, doc))
-            doc["partial"].pop(key, None)
+            rec = run_lammps(a, plan, library, partial, results.save)
+            results.doc["partial"].pop(key, None)
         rec.update(
             case=plan["case"],
             code=plan["code"],
             protocol_name=plan["protocol_name"],
-            protocol=plan["protocol"],
+            protocol=dataclasses.asdict(plan["protocol"]),
             size=plan["size"],
             mu=a.mu,
             seed=a.seed,
             realizations=a.realizations,
             controller=a.lammps_controller if plan["code"] == "lammps" else "jamjax",
             protocol_note=plan["note"],
-            machine=machine_info(),
             affinity_cores=len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
         )
-        store[key] = rec
-        save_results(a.jam_out, doc)
-        m, sd = _stats(rec["phi_J"])
+        results.add(key, rec)
+        m, sd = bench.mean_std(rec["phi_J"])
         print(f"{tag} phi_J {m:.4f} +- {sd:.4f}, steps {rec['steps']}, wall {rec['wall_s']:.0f} s", flush=True)
-    mi = machine_info()
-    print(
-        f"\n{mi['date'][:10]}, {mi['cpu_model']}, {mi['cores']} cores (load {mi['load_avg_1min']}), "
-        f"jax {mi['jax_version']}; mu={a.mu}, {a.realizations} realizations, seed {a.seed}\n"
-    )
-    print(jam_table(a, plans, store))
-    notes = sorted({p["note"] for p in plans if p["note"]})
-    for n in notes:
+    from jamjax.workflows.provenance import machine_info
+
+    print(f"\n{bench.machine_line(machine_info())}; mu={a.mu}, {a.realizations} realizations, seed {a.seed}\n")
+    print(jam_table(a, plans, results))
+    for n in sorted({p["note"] for p in plans if p["note"]}):
         print(f"note: {n}")
     print(f"\nwrote {a.jam_out}")
     return 0
