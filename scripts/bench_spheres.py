@@ -1,72 +1,82 @@
-"""Validation benchmark (issue 2, item 9): phi_J of N monodisperse Hertz spheres vs friction mu.
+"""Validation benchmark: phi_J of N monodisperse Hertz spheres against the friction mu.
 
-For each mu, R realizations are jammed in one vmapped call of :func:`jamjax.engine.engine.jam`. One JSON
+For each mu, R realizations are jammed in one vmapped call of :func:`jamjax.engine.jam`. One JSON
 record per mu (phi_J per realization, mean/std, steps, wall time, cost per particle-step, machine
-info) is appended to ``--out`` right after that mu finishes, so an interrupted run loses nothing:
-a rerun skips the mu values already there (same preset and overrides; ``--fresh`` starts over).
-At the end a markdown table is printed and phi_J vs mu is plotted with error bars.
+info) is written to ``--out`` right after that mu finishes, so an interrupted run loses nothing: a
+rerun skips the mu values already there (same system, protocol and realizations; ``--fresh`` starts
+over). At the end a markdown table is printed and phi_J vs mu is plotted with error bars.
 
 Physical expectation: frictionless about 0.64 (random close packing), decreasing with mu toward
 about 0.55 (random loose packing) at mu ~ 1.
 
-Presets:
+Presets (``--preset``; ``--phi-init``, ``--rate``, ``--ke-per-mass`` and ``--max-steps`` override them):
 
-* ``paper``: the paper's protocol (phi_init 0.1, 1e-6 strain per increment, KE stop 1e-18 J/kg,
-  i.e. ``ReducedUnits().paper_ke_per_mass()``), 3 realizations. About 640,000 steps per jam
-  (LAMMPS, mu = 0.2): hours per mu on 2 cores, see docs/benchmarks.md for the estimate.
-* ``quick``: phi_init 0.3, 5e-5 strain per increment, KE stop 1e-20, 2 realizations (the
-  protocol of ``make jam``): minutes per mu here.
+* ``paper``: :meth:`Protocol.paper <jamjax.engine.Protocol.paper>`, 3 realizations (hours per mu on a
+  small CPU);
+* ``quick``: :func:`jamjax.workflows.bench.quick_protocol` for spheres, 2 realizations.
+
+``--smoke`` runs the whole code path in seconds (64 spheres, one mu, one realization, a few hundred
+increments, results and figure in a temp folder). Results: docs/reports/benchmarks.md.
 
 Usage::
 
     nice -n 10 .venv/bin/python scripts/bench_spheres.py --preset quick
     .venv/bin/python scripts/bench_spheres.py --preset paper --mu 0 0.2 --realizations 3
+    .venv/bin/python scripts/bench_spheres.py --smoke
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
+import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 MUS = (0.0, 0.1, 0.2, 0.5, 1.0)
+REALIZATIONS = {"paper": 3, "quick": 2}
+SMOKE = dict(n=64, mu=[0.2], realizations=1, max_steps=300)
 
 
-from jamjax.workflows.provenance import load_results as load
-from jamjax.workflows.provenance import machine_info
-from jamjax.workflows.provenance import save_results as save
+def preset_protocol(name: str):
+    from jamjax.engine import Protocol
+    from jamjax.workflows import bench
 
-
-def presets() -> dict:
-    from jamjax.engine.units import ReducedUnits
-
-    return {
-        "paper": dict(phi_init=0.1, rate=1e-6, ke_per_mass=ReducedUnits().paper_ke_per_mass(), realizations=3),
-        "quick": dict(phi_init=0.3, rate=5e-5, ke_per_mass=1e-20, realizations=2),
-    }
+    return Protocol.paper() if name == "paper" else bench.quick_protocol("spheres")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--preset", choices=("paper", "quick"), default="quick")
-    p.add_argument("--n", type=int, default=1000, help="spheres per packing (default 1000)")
-    p.add_argument("--mu", type=float, nargs="+", default=list(MUS), help="friction values (default 0 0.1 0.2 0.5 1)")
+    p.add_argument("--preset", choices=tuple(REALIZATIONS), default="quick")
+    p.add_argument("--n", type=int, default=None, help="spheres per packing (default 1000)")
+    p.add_argument("--mu", type=float, nargs="+", default=None, help="friction values (default 0 0.1 0.2 0.5 1)")
     p.add_argument("--realizations", "-R", type=int, default=None, help="realizations per mu (preset default)")
     p.add_argument("--phi-init", type=float, default=None, help="override the preset's starting packing fraction")
     p.add_argument("--rate", type=float, default=None, help="override the preset's strain per increment")
     p.add_argument("--ke-per-mass", type=float, default=None, help="override the preset's KE stop (reduced)")
-    p.add_argument("--max-steps", type=int, default=None, help="step budget per jam (Scene default 2,000,000)")
+    p.add_argument("--max-steps", type=int, default=None, help="override the preset's step budget per jam")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
-    p.add_argument("--out", type=Path, default=ROOT / "out" / "bench_spheres.json")
-    p.add_argument("--figure", type=Path, default=ROOT / "docs" / "figures" / "bench_spheres.png")
+    p.add_argument("--out", type=Path, default=None, help="results (default out/bench_spheres.json)")
+    p.add_argument("--figure", type=Path, default=None, help="default docs/figures/bench_spheres.png")
     p.add_argument("--fresh", action="store_true", help="ignore (and overwrite) records already in --out")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--smoke", action="store_true", help="a tiny run of the whole code path (temp --out)")
     a = p.parse_args(argv)
+    if a.smoke:
+        for key, val in SMOKE.items():
+            if getattr(a, key) is None:
+                setattr(a, key, val)
+        tmp = Path(tempfile.mkdtemp(prefix="bench_spheres_"))
+        a.out, a.figure = a.out or tmp / "bench_spheres.json", a.figure or tmp / "bench_spheres.png"
+    a.n = 1000 if a.n is None else a.n
+    a.mu = list(MUS) if a.mu is None else a.mu
+    a.out = a.out or ROOT / "out" / "bench_spheres.json"
+    a.figure = a.figure or ROOT / "docs" / "figures" / "bench_spheres.png"
     if a.n < 2:
         p.error(f"--n must be >= 2, got {a.n}")
     if any(not math.isfinite(m) or m < 0 for m in a.mu):
@@ -78,45 +88,30 @@ def parse_args(argv=None) -> argparse.Namespace:
     return a
 
 
-def protocol(a: argparse.Namespace) -> dict:
-    """The scene parameters shared by every mu (the preset with CLI overrides)."""
-    pr = dict(presets()[a.preset])
-    R = pr.pop("realizations")
-    for key in ("phi_init", "rate", "ke_per_mass", "max_steps"):
-        v = getattr(a, key)
-        if v is not None:
-            pr[key] = v
-    pr.update(n=a.n, seed=a.seed, dtype=a.dtype)
-    return {"scene": pr, "realizations": a.realizations if a.realizations is not None else R}
+def settings(a: argparse.Namespace) -> tuple:
+    """``(system at mu = 0, protocol, realizations)``: the preset with the command line's overrides."""
+    from jamjax.engine import System
+
+    over = {k: getattr(a, k) for k in ("phi_init", "rate", "ke_per_mass", "max_steps") if getattr(a, k) is not None}
+    R = a.realizations if a.realizations is not None else REALIZATIONS[a.preset]
+    return System(n=a.n, mu=0.0, dtype=a.dtype), preset_protocol(a.preset).replace(**over), R
 
 
-def run_one(mu: float, proto: dict, progress: bool) -> dict:
-    from jamjax.engine.config import Scene
-    from jamjax.engine.engine import jam
+def results_protocol(a: argparse.Namespace) -> dict:
+    """What every record of a results file shares (a file of other settings is refused)."""
+    system, protocol, R = settings(a)
+    sy = {k: v for k, v in dataclasses.asdict(system).items() if k != "mu"}
+    return {"system": sy, "protocol": dataclasses.asdict(protocol), "realizations": R, "seed": a.seed}
 
-    scene = Scene(mu=mu, **proto["scene"])
-    res = jam(scene, realizations=proto["realizations"], progress=progress).to_dict()
-    keep = (
-        "phi_J",
-        "phi_J_mean",
-        "phi_J_std",
-        "steps",
-        "wall_s",
-        "converged",
-        "reason",
-        "contacts_per_particle",
-        "pressure_over_E",
-        "ke_per_mass",
-        "rebuilds",
-        "reallocations",
-        "us_per_particle_step",
-        "steps_per_s",
-        "realizations",
-    )
-    rec = {"mu": mu, **{k: res[k] for k in keep if k in res}}
-    rec["dt"] = res["scene"].get("dt")
-    rec["time_to_jam_s"] = res["wall_s"]  # all realizations at once, compile included
-    rec["machine"] = machine_info()
+
+def run_one(a: argparse.Namespace, mu: float) -> dict:
+    from jamjax.engine import jam
+    from jamjax.workflows import bench
+
+    system, protocol, R = settings(a)
+    res = jam(system.replace(mu=mu), protocol, realizations=R, seed=a.seed, progress=not a.no_progress)
+    rec = {"mu": mu, **bench.jam_record(res)}
+    rec["time_to_jam_s"] = res.wall_s  # all realizations at once, compile included
     return rec
 
 
@@ -167,38 +162,35 @@ def plot(records: list, path: Path, title: str) -> None:
 
 def main(argv=None) -> int:
     a = parse_args(argv)
-    proto = protocol(a)
-    doc = load(a.out, proto, a.fresh)
-    done = {r["mu"] for r in doc["records"]}
+    from jamjax.workflows import bench
+
+    _, protocol, R = settings(a)
+    results = bench.ResultsFile(a.out, results_protocol(a), a.fresh)
     for mu in a.mu:
-        if mu in done:
+        key = f"mu={mu!r}"
+        if key in results:
             print(f"mu = {mu:g}: already in {a.out}, skipped")
             continue
-        print(f"mu = {mu:g}: jamming {proto['realizations']} x n={a.n} ({a.preset} preset)", flush=True)
-        rec = run_one(mu, proto, progress=not a.no_progress)
-        doc["records"] = [r for r in doc["records"] if r["mu"] != mu] + [rec]
-        save(a.out, doc)
+        print(f"mu = {mu:g}: jamming {R} x n={a.n} ({a.preset} preset)", flush=True)
+        rec = results.add(key, run_one(a, mu))
         print(
             f"mu = {mu:g}: phi_J = {rec['phi_J_mean']:.4f} +- {rec['phi_J_std']:.4f}, "
             f"{rec['wall_s']:.0f} s, {rec['us_per_particle_step']:.3f} us/particle-step",
             flush=True,
         )
-    recs = sorted(doc["records"], key=lambda r: r["mu"])  # table and figure show every stored mu
+    recs = sorted(results.records, key=lambda r: r["mu"])  # table and figure show every stored mu
     if not recs:
         return 0
-    m = recs[-1]["machine"]
-    sc = proto["scene"]
+    pr = protocol
     print(
-        f"\n{a.preset} preset: n={sc['n']}, phi_init={sc['phi_init']}, rate={sc['rate']:g}, "
-        f"KE stop {sc['ke_per_mass']:.2g}, {proto['realizations']} realizations, {sc['dtype']}; "
-        f"{m['date'][:10]}, {m['cpu_model']}, {m['cores']} cores, jax {m['jax_version']}\n"
+        f"\n{a.preset} preset: n={a.n}, phi_init={pr.phi_init}, rate={pr.rate:g}, KE stop {pr.ke_per_mass:.2g}, "
+        f"{R} realizations, {a.dtype}; {bench.machine_line(recs[-1]['machine'])}\n"
     )
     print(table(recs))
     plot(
         recs,
         a.figure,
-        f"n={sc['n']} Hertz spheres, {a.preset} preset (φ0={sc['phi_init']}, "
-        f"rate {sc['rate']:g}), R={proto['realizations']}",
+        f"n={a.n} Hertz spheres, {a.preset} preset (φ0={pr.phi_init}, rate {pr.rate:g}), R={R}",
     )
     print(f"\nwrote {a.out} and {a.figure}")
     return 0
