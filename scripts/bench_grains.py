@@ -1,74 +1,72 @@
-"""Grain benchmark (issue 3, item 8): time to jam G regular rough BPM grains (rigid clumps).
+"""Grain benchmark: time to jam G regular rough BPM grains (rigid clumps), and their phi_J.
 
 For every case (d_sp, mu) R realizations of G grains from a single-grain regular rough library are
-jammed in one vmapped call of :func:`jamjax.engine.clumps.jam_library`. One JSON record per case (steps, wall
+jammed in one vmapped call of :func:`jamjax.grains.jam_library`. One JSON record per case (steps, wall
 time, cost per step per exposed subparticle, phi_J per realization and mean/std, the engine's reason
 strings, machine, date, command) is written to ``--out`` right after that case, so an interrupted run
-loses nothing; a rerun with the same preset and overrides skips the cases already there (``--fresh``
-starts over). A markdown table with the paper's Table 3 values beside ours is printed and phi_J vs mu
-is plotted.
+loses nothing; a rerun with the same settings skips the cases already there (``--fresh`` starts over).
+A markdown table with the paper's Table 3 values beside ours is printed and phi_J vs mu is plotted.
 
 A case whose jam did not converge inside its step budget is reported with the engine's reason,
 never as a phi_J.
 
 Cost gate: before a case runs, its time is estimated from the cases already measured in this file
-(per-step cost per exposed subparticle and steps of the measured case with the same mu, times the
-case's exposed subparticles and R, plus compile). A case estimated above ``--max-estimate-min`` (default 12)
-is recorded as ``skipped`` with its estimate and not run; rerun with a larger limit to run it. The gate
-applies to the first case of a d_sp only (once one case of a d_sp ran, its other mu values run too).
+(per-step cost per exposed subparticle, compile included, and steps of the measured case with the same
+mu, times the case's exposed subparticles and R, plus ``--compile-s``). A case estimated above
+``--max-estimate-min`` is recorded as ``skipped`` with its estimate and not run; rerun with a larger
+limit to run it. The gate applies to the first case of a d_sp only (once one case of a d_sp ran, its
+other mu values run too).
 
-Presets:
+Presets (``--phi-init``, ``--rate``, ``--ke-per-mass``, ``--max-steps``, ``--grains`` and
+``--realizations`` override them):
 
-* ``paper``: G = 50, phi_init 0.1, 1e-6 strain per increment, the paper's KE stop
-  (``ReducedUnits().paper_ke_per_mass()``), R = 5, the Scene's default step budget.
-* ``quick``: G = 50, phi_init 0.1, 1e-4 strain per increment, KE stop 1e-18, R = 2,
-  300,000 steps at most.
+* ``paper``: :meth:`Protocol.paper <jamjax.engine.Protocol.paper>`, G = 50, R = 5;
+* ``quick``: :func:`jamjax.workflows.bench.quick_protocol` for grains, G = 50, R = 2.
 
 Libraries (``--library D_SP=PATH``, default ``out/lib_rough_<d_sp>.npz``), built by::
 
     jamjax grains build --envelope sphere --d-sp 0.2 --surface rough --n-grains 1 --seed 0 --out out/lib_rough_0.2.npz
     jamjax grains build --envelope sphere --d-sp 0.1 --surface rough --n-grains 1 --seed 0 --out out/lib_rough_0.1.npz
 
-(the d_sp = 0.1 one needs a packing of about 1,630 subparticles, built by the engine and cached).
 When a library is missing, the cost estimate falls back to ``out/lib_rough_<d_sp>_tiled.npz`` (the
 same sphere carved from a smaller, periodically tiled packing: nearly the same exposed count); the
 case itself needs the real library.
+
+``--smoke`` runs the whole code path in seconds: grains carved from a lattice
+(:func:`jamjax.workflows.bench.smoke_library`, kept in a temp folder with the results and figure), 8
+grains, one realization, a few hundred increments, and a second d_sp that the cost gate skips.
+Results: docs/reports/grains.md.
 
 Usage::
 
     nice -n 10 .venv/bin/python scripts/bench_grains.py --preset quick
     .venv/bin/python scripts/bench_grains.py --preset paper --d-sp 0.2 --mu 0.2
+    .venv/bin/python scripts/bench_grains.py --smoke
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import math
 import sys
+import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_CSV = ROOT.parent / "shared" / "data" / "augmented_dataset.csv"
 D_SPS = (0.2, 0.1)
 MUS = (0.0, 0.2)
-COMPILE_S = 30.0  # compile + setup seen on this machine for one case (2026-12-13); used by the estimate
+PRESETS = {"paper": dict(grains=50, realizations=5), "quick": dict(grains=50, realizations=2)}
+SMOKE = dict(d_sp=[0.2, 0.25], mu=[0.2], grains=8, realizations=1, max_steps=200, max_estimate_min=1e-6)
 
 
-from jamjax.workflows.provenance import load_results as load
-from jamjax.workflows.provenance import machine_info
-from jamjax.workflows.provenance import save_results as save
+def preset_protocol(name: str):
+    from jamjax.engine import Protocol
+    from jamjax.workflows import bench
 
-
-def presets() -> dict:
-    from jamjax.engine.units import ReducedUnits
-
-    return {
-        "paper": dict(
-            n_grains=50, phi_init=0.1, rate=1e-6, ke_per_mass=ReducedUnits().paper_ke_per_mass(), realizations=5
-        ),
-        "quick": dict(n_grains=50, phi_init=0.1, rate=1e-4, ke_per_mass=1e-18, realizations=2, max_steps=300_000),
-    }
+    return Protocol.paper() if name == "paper" else bench.quick_protocol("grains")
 
 
 def paper_values(path: Path = PAPER_CSV) -> dict:
@@ -100,9 +98,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--preset", choices=("paper", "quick"), default="quick")
-    p.add_argument("--d-sp", type=float, nargs="+", default=list(D_SPS), help="subparticle sizes (default 0.2 0.1)")
-    p.add_argument("--mu", type=float, nargs="+", default=list(MUS), help="friction values (default 0 0.2)")
+    p.add_argument("--preset", choices=tuple(PRESETS), default="quick")
+    p.add_argument("--d-sp", type=float, nargs="+", default=None, help="subparticle sizes (default 0.2 0.1)")
+    p.add_argument("--mu", type=float, nargs="+", default=None, help="friction values (default 0 0.2)")
     p.add_argument(
         "--library",
         type=_library_arg,
@@ -119,16 +117,30 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--max-estimate-min",
         type=float,
-        default=12.0,
+        default=None,
         help="skip a case whose estimated time exceeds this many minutes (default 12; inf = never)",
     )
+    p.add_argument("--compile-s", type=float, default=30.0, help="compile and set-up allowance of an estimate (s)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
-    p.add_argument("--out", type=Path, default=ROOT / "out" / "bench_grains.json")
-    p.add_argument("--figure", type=Path, default=ROOT / "docs" / "figures" / "bench_grains.png")
+    p.add_argument("--out", type=Path, default=None, help="results (default out/bench_grains.json)")
+    p.add_argument("--figure", type=Path, default=None, help="default docs/figures/bench_grains.png")
     p.add_argument("--fresh", action="store_true", help="ignore (and overwrite) records already in --out")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--smoke", action="store_true", help="a tiny run of the whole code path (temp --out)")
     a = p.parse_args(argv)
+    a.libdir = ROOT / "out"
+    if a.smoke:
+        for key, val in SMOKE.items():
+            if getattr(a, key) is None:
+                setattr(a, key, val)
+        a.libdir = Path(tempfile.mkdtemp(prefix="bench_grains_"))
+        a.out, a.figure = a.out or a.libdir / "bench_grains.json", a.figure or a.libdir / "bench_grains.png"
+    a.d_sp = list(D_SPS) if a.d_sp is None else a.d_sp
+    a.mu = list(MUS) if a.mu is None else a.mu
+    a.max_estimate_min = 12.0 if a.max_estimate_min is None else a.max_estimate_min
+    a.out = a.out or ROOT / "out" / "bench_grains.json"
+    a.figure = a.figure or ROOT / "docs" / "figures" / "bench_grains.png"
     if any(not (0 < d < 1) for d in a.d_sp):
         p.error(f"--d-sp values must lie in (0, 1), got {a.d_sp}")
     if any(not math.isfinite(m) or m < 0 for m in a.mu):
@@ -143,36 +155,41 @@ def parse_args(argv=None) -> argparse.Namespace:
             p.error(f"--{name.replace('_', '-')} must be finite and > 0, got {v}")
     if not a.max_estimate_min > 0:
         p.error("--max-estimate-min must be > 0")
+    if not (math.isfinite(a.compile_s) and a.compile_s >= 0):
+        p.error("--compile-s must be finite and >= 0")
     return a
 
 
-def protocol(a: argparse.Namespace) -> dict:
-    """The jam parameters shared by every case (the preset with CLI overrides)."""
-    pr = dict(presets()[a.preset])
-    for key, arg in (
-        ("n_grains", "grains"),
-        ("realizations", "realizations"),
-        ("phi_init", "phi_init"),
-        ("rate", "rate"),
-        ("ke_per_mass", "ke_per_mass"),
-        ("max_steps", "max_steps"),
-    ):
-        v = getattr(a, arg)
-        if v is not None:
-            pr[key] = v
-    pr.update(seed=a.seed, dtype=a.dtype)
-    return pr
+def settings(a: argparse.Namespace) -> dict:
+    """The jam settings shared by every case: the preset with the command line's overrides."""
+    over = {k: getattr(a, k) for k in ("phi_init", "rate", "ke_per_mass", "max_steps") if getattr(a, k) is not None}
+    pre = PRESETS[a.preset]
+    return dict(
+        n_grains=a.grains if a.grains is not None else pre["grains"],
+        realizations=a.realizations if a.realizations is not None else pre["realizations"],
+        protocol=preset_protocol(a.preset).replace(**over),
+        seed=a.seed,
+        dtype=a.dtype,
+    )
+
+
+def results_protocol(proto: dict) -> dict:
+    return dict(proto, protocol=dataclasses.asdict(proto["protocol"]))
 
 
 def library_path(a: argparse.Namespace, d_sp: float) -> Path:
     for d, path in a.library:
         if abs(d - d_sp) < 1e-9:
             return path
-    return ROOT / "out" / f"lib_rough_{d_sp:g}.npz"
+    return a.libdir / f"lib_rough_{d_sp:g}.npz"
 
 
-def _key(d_sp: float, mu: float) -> tuple:
-    return (round(d_sp, 4), round(mu, 4))
+def case_key(d_sp: float, mu: float) -> str:
+    return f"d_sp={round(d_sp, 4)!r}/mu={round(mu, 4)!r}"
+
+
+def _rel(path: Path) -> str:
+    return str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path)
 
 
 def exposed_count(path: Path) -> tuple[int, int, str]:
@@ -180,10 +197,10 @@ def exposed_count(path: Path) -> tuple[int, int, str]:
     from jamjax.grains import GrainLibrary
 
     g = list(GrainLibrary.load(path))[0]
-    return int(g.n), int(g.n_exposed), str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path)
+    return int(g.n), int(g.n_exposed), _rel(path)
 
 
-def estimate(d_sp: float, mu: float, lib: Path, proto: dict, done: list) -> dict | None:
+def estimate(mu: float, lib: Path, proto: dict, done: list, compile_s: float) -> dict | None:
     """Time estimate of a case from the measured ones (None when nothing is measured yet)."""
     meas = [r for r in done if r.get("status") == "done"]
     if not meas:
@@ -199,9 +216,8 @@ def estimate(d_sp: float, mu: float, lib: Path, proto: dict, done: list) -> dict
     cost = min(r["us_per_exposed_step"] for r in same_mu)  # the cheapest: an optimistic estimate
     steps = max(max(r["steps"]) for r in same_mu)
     R, G = proto["realizations"], proto["n_grains"]
-    s = COMPILE_S + cost * 1e-6 * steps * R * G * n_exp
     return {
-        "estimate_s": s,
+        "estimate_s": compile_s + cost * 1e-6 * steps * R * G * n_exp,
         "us_per_exposed_step": cost,
         "steps": steps,
         "exposed_per_grain": n_exp,
@@ -211,47 +227,17 @@ def estimate(d_sp: float, mu: float, lib: Path, proto: dict, done: list) -> dict
 
 
 def run_one(d_sp: float, mu: float, lib: Path, proto: dict, progress: bool) -> dict:
-    from jamjax.engine.clumps import jam_library
+    from jamjax.grains import jam_library
+    from jamjax.workflows import bench
 
-    kw = dict(proto)
-    G, R = kw.pop("n_grains"), kw.pop("realizations")
-    res = jam_library(str(lib), n_grains=G, mu=mu, realizations=R, progress=progress, **kw).to_dict()
-    steps = [int(s) for s in res["steps"]]
-    n_exp = [int(e) for e in res["exposed_subparticles"]]
+    res = jam_library(
+        str(lib), n_grains=proto["n_grains"], mu=mu, realizations=proto["realizations"], seed=proto["seed"],
+        protocol=proto["protocol"], dtype=proto["dtype"], progress=progress,
+    )  # fmt: skip
+    rec = {"d_sp": d_sp, "mu": mu, "status": "done", "library": _rel(lib), **bench.jam_record(res)}
     # every realization advances until the last one stops (vmapped), so the work is max(steps) x R
-    work = max(steps) * sum(n_exp)
-    keep = (
-        "phi_J",
-        "phi_J_mean",
-        "phi_J_std",
-        "steps",
-        "wall_s",
-        "converged",
-        "reason",
-        "contacts_per_particle",
-        "pressure_over_E",
-        "ke_per_mass",
-        "rebuilds",
-        "reallocations",
-        "us_per_particle_step",
-        "steps_per_s",
-        "realizations",
-        "subparticles",
-        "exposed_subparticles",
-        "contact_slots",
-        "phi_G",
-        "grains",
-    )
-    rec = {
-        "d_sp": d_sp,
-        "mu": mu,
-        "status": "done",
-        "library": str(lib.relative_to(ROOT) if lib.is_relative_to(ROOT) else lib),
-        **{k: res[k] for k in keep if k in res},
-    }
-    rec["us_per_exposed_step"] = 1e6 * res["wall_s"] / work  # compile included
-    rec["dt"] = res["scene"].get("dt")
-    rec["machine"] = machine_info()
+    work = max(rec["steps"]) * sum(int(e) for e in rec["exposed_subparticles"])
+    rec["us_per_exposed_step"] = 1e6 * rec["wall_s"] / work  # compile included
     return rec
 
 
@@ -392,20 +378,28 @@ def plot(records: list, paper: dict, path: Path, title: str) -> None:
 
 def main(argv=None) -> int:
     a = parse_args(argv)
-    proto = protocol(a)
-    doc = load(a.out, proto, a.fresh)
+    from jamjax.workflows import bench
+
+    proto = settings(a)
+    pr = proto["protocol"]
+    results = bench.ResultsFile(a.out, results_protocol(proto), a.fresh)
+    if a.smoke:  # lattice-carved stand-ins, so that the library files exist
+        for d_sp in a.d_sp:
+            if not library_path(a, d_sp).is_file():
+                bench.smoke_library(d_sp).save(library_path(a, d_sp))
     paper = paper_values()
     limit_s = 60.0 * a.max_estimate_min
     for d_sp in a.d_sp:
         lib = library_path(a, d_sp)
         for mu in a.mu:
-            old = [r for r in doc["records"] if _key(r["d_sp"], r["mu"]) == _key(d_sp, mu)]
-            if old and old[0]["status"] == "done":
+            key = case_key(d_sp, mu)
+            old = results.get(key)
+            if old and old["status"] == "done":
                 print(f"d_sp = {d_sp:g}, mu = {mu:g}: already in {a.out}, skipped", flush=True)
                 continue
-            est = estimate(d_sp, mu, lib, proto, doc["records"])
+            est = estimate(mu, lib, proto, results.records, a.compile_s)
             # the gate is for a new d_sp only: once one case of a d_sp ran, its other mu values run too
-            gated = not any(r["status"] == "done" and abs(r["d_sp"] - d_sp) < 1e-9 for r in doc["records"])
+            gated = not any(r["status"] == "done" and abs(r["d_sp"] - d_sp) < 1e-9 for r in results.records)
             if est is not None and gated and est["estimate_s"] > limit_s:
                 print(
                     f"d_sp = {d_sp:g}, mu = {mu:g}: estimated {est['estimate_s'] / 60:.0f} min "
@@ -414,7 +408,7 @@ def main(argv=None) -> int:
                     "not run",
                     flush=True,
                 )
-                rec = {"d_sp": d_sp, "mu": mu, "status": "skipped", "estimate": est, "machine": machine_info()}
+                rec = {"d_sp": d_sp, "mu": mu, "status": "skipped", "estimate": est}
             else:
                 if not lib.is_file():
                     raise SystemExit(
@@ -435,19 +429,15 @@ def main(argv=None) -> int:
                     f"{rec['us_per_exposed_step']:.3f} us/step/exposed subparticle",
                     flush=True,
                 )
-            doc["records"] = [r for r in doc["records"] if _key(r["d_sp"], r["mu"]) != _key(d_sp, mu)] + [rec]
-            save(a.out, doc)
-    want = {_key(d, m) for d in a.d_sp for m in a.mu}
-    recs = [r for r in doc["records"] if _key(r["d_sp"], r["mu"]) in want]
+            results.add(key, rec)
+    want = {case_key(d, m) for d in a.d_sp for m in a.mu}
+    recs = [r for r in results.records if r["key"] in want]
     if not recs:
         return 0
-    m = recs[-1]["machine"]
-    ke = proto["ke_per_mass"]
     print(
-        f"\n{a.preset} preset: G={proto['n_grains']}, phi_init={proto['phi_init']}, rate={proto['rate']:g}, "
-        f"KE stop {ke:.2g}, R={proto['realizations']}, max_steps={proto.get('max_steps', 'Scene default')}, "
-        f"{proto['dtype']}; {m['date'][:10]}, {m['cpu_model']}, {m['cores']} cores, jax {m['jax_version']} "
-        f"{m['jax_backend']}, engine {m['engine_commit']}"
+        f"\n{a.preset} preset: G={proto['n_grains']}, phi_init={pr.phi_init}, rate={pr.rate:g}, "
+        f"KE stop {pr.ke_per_mass:.2g}, R={proto['realizations']}, max_steps={pr.max_steps:,}, "
+        f"{proto['dtype']}; {bench.machine_line(recs[-1]['machine'])}"
     )
     for c in dict.fromkeys(r["machine"]["command"] for r in recs):
         print(f"command: {c}")
@@ -460,7 +450,7 @@ def main(argv=None) -> int:
         paper,
         a.figure,
         f"G={proto['n_grains']} regular rough grains, {a.preset} preset "
-        f"(φ0={proto['phi_init']}, rate {proto['rate']:g}, R={proto['realizations']})",
+        f"(φ0={pr.phi_init}, rate {pr.rate:g}, R={proto['realizations']})",
     )
     print(f"\nwrote {a.out} and {a.figure}")
     return 0
