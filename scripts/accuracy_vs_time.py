@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""What accuracy costs in time (issue 7): phi_J and wall time against every protocol knob.
+"""What accuracy costs in time: phi_J and wall time against every protocol knob.
 
 Accuracy is how close phi_J comes to its quasi-static limit; here that limit is estimated by the
 slowest protocol this machine can afford for each family (the ``reference`` case: the paper's rate
@@ -9,65 +9,77 @@ included, all R realizations of the case in one vmapped call).
 Families (each at mu = 0.2 and mu = 0):
 
 * ``spheres``: N monodisperse spheres (``--n``, default 400). Knobs, one at a time from the base
-  protocol ``BASE`` (jamjax's default when the study began: phi 0.3 start): fixed strain cap per
-  increment (``rate``), the adaptive protocol (``protocol="adaptive"``, inertial bound ``inertial``),
-  KE stop (``ke``), time step as a fraction of the Hertz contact time (``dt``), float32, the starting
-  density (``start_0.1``; with KE stop 1e-16 it is today's ``DEFAULT_PROTOCOL``).
+  protocol :data:`BASE` (:func:`jamjax.workflows.bench.quick_protocol`, jamjax's default when the study
+  began: phi 0.3 start): fixed strain cap per increment (``rate``), the adaptive schedule
+  (``schedule="adaptive"``, inertial bound ``inertial``), KE stop (``ke``), time step as a fraction of
+  the Hertz contact time (``dt``), float32, the starting density (``start_0.1``; with KE stop 1e-16 it
+  is :meth:`Protocol.default`).
 * ``grains``: regular rough BPM grains (one-grain library per d_sp, built and kept under
   ``out/libs/``, all carved from one cached 500-subparticle packing), number of grains 10-20 and
   d_sp 0.2 -> 0.14 -> 0.1 (0.083 and 50 grains in the ``full`` preset).
 
 Cases run in priority order and the JSON (``--out``) is rewritten atomically after each, so a killed
 run resumes where it stopped; ``--max-minutes`` stops starting new cases after that long. The Pareto
-plot (|phi_J - phi_ref| against wall time and particle-steps, the current default protocol
-starred, adaptive squares) goes to
-``docs/figures/accuracy_vs_time.png`` and a markdown table is printed.
+plot (|phi_J - phi_ref| against wall time and particle-steps, the current default protocol starred,
+adaptive squares) goes to ``docs/figures/accuracy_vs_time.png`` and a markdown table is printed.
+``--smoke`` runs three tiny cases (the base and reference of 32 spheres, and 10 lattice-carved grains)
+for a few hundred increments, into a temp folder. Results: docs/reports/accuracy.md.
 
     nice -n 10 .venv/bin/python scripts/accuracy_vs_time.py                  # quick preset
     .venv/bin/python scripts/accuracy_vs_time.py --only spheres --mu 0.2 --max-minutes 30
     .venv/bin/python scripts/accuracy_vs_time.py --plot-only
+    .venv/bin/python scripts/accuracy_vs_time.py --smoke
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-
-#: The protocol every knob is varied from: jamjax's default when the study began. The study then moved
-#: the sphere default to the phi 0.1 start with KE stop 1e-16 (``start_0.1_ke_1e-16``) and gave grains
-#: their slow-start reference. Fixed here so that stored records keep their meaning.
-BASE = dict(phi_init=0.3, rate=5e-5, ke_per_mass=1e-20, dt_frac=0.02)
 GRAIN_PHI_INIT = 0.15  # grains: random insertion of their bounding spheres (<= ~0.19)
+SMOKE = dict(n=32, realizations=1, max_steps=200, mu=[0.2], cases=["default", "reference", "g10_d0.2"])
+
+
+def base_protocol():
+    """The protocol every knob is varied from (:func:`jamjax.workflows.bench.quick_protocol`): jamjax's
+    default when the study began. The study then moved the sphere default to the phi 0.1 start with KE
+    stop 1e-16 (``start_0.1_ke_1e-16``) and gave grains their slow-start reference. It is written into
+    the results file, which refuses records made from another base."""
+    from jamjax.workflows import bench
+
+    return bench.quick_protocol("spheres")
 
 
 def is_default(rec: dict) -> bool:
-    """Whether a record ran jamjax's current default protocol (``DEFAULT_PROTOCOL`` for spheres,
-    ``DEFAULT_GRAIN_PROTOCOL`` for grains)."""
-    from jamjax.engine.config import DEFAULT_GRAIN_PROTOCOL, DEFAULT_PROTOCOL, Scene
+    """Whether a record ran jamjax's current default protocol (:meth:`Protocol.default` for spheres,
+    :meth:`Protocol.default_grains` for grains) in float64, whatever its step budget."""
+    from jamjax.engine import Protocol
 
-    want = dict(DEFAULT_GRAIN_PROTOCOL if rec["family"] == "grains" else DEFAULT_PROTOCOL)
+    want = Protocol.default_grains() if rec["family"] == "grains" else Protocol.default()
+    strip = lambda d: {k: v for k, v in d.items() if k != "max_steps"}  # noqa: E731
+    return rec.get("dtype", "float64") == "float64" and strip(rec["protocol"]) == strip(dataclasses.asdict(want))
 
-    def fill(d):
-        return {k: d.get(k, getattr(Scene, k)) for k in set(d) | set(want)}
 
-    return fill(rec["scene"]) == fill(want)
+def _case(family: str, key: str, label: str, mu: float, n: int, R: int, base, over: dict, **extra) -> dict:
+    over = dict(over)
+    dtype = over.pop("dtype", "float64")
+    protocol = dataclasses.asdict(base.replace(**over))
+    return dict(family=family, key=key, label=label, mu=mu, n=n, R=R, protocol=protocol, dtype=dtype, **extra)
 
 
 def sphere_cases(mu: float, n: int, R: int) -> list[dict]:
-    """(key, label, scene overrides) in priority order; overrides apply on top of BASE."""
-    base = dict(BASE)
+    """Cases in priority order; each case's overrides apply on top of the base protocol (``dtype``: the system's)."""
     cases = [
         ("default", "base: cap 5e-5 from 0.3, dt 0.02", {}),
         ("reference", "paper rate 1e-6 from phi 0.1", dict(phi_init=0.1, rate=1e-6)),
-        ("adaptive_1e-2", "adaptive, I <= 1e-2", dict(protocol="adaptive", inertial=1e-2, rate=2e-4)),
-        ("adaptive_1e-3", "adaptive, I <= 1e-3", dict(protocol="adaptive", inertial=1e-3, rate=2e-4)),
+        ("adaptive_1e-2", "adaptive, I <= 1e-2", dict(schedule="adaptive", inertial=1e-2, rate=2e-4)),
+        ("adaptive_1e-3", "adaptive, I <= 1e-3", dict(schedule="adaptive", inertial=1e-3, rate=2e-4)),
         ("rate_2e-4", "fixed cap 2e-4", dict(rate=2e-4)),
         ("rate_1e-5", "fixed cap 1e-5", dict(rate=1e-5)),
         ("ke_1e-16", "KE stop 1e-16", dict(ke_per_mass=1e-16)),
@@ -79,30 +91,28 @@ def sphere_cases(mu: float, n: int, R: int) -> list[dict]:
         (
             "adaptive_phi0.1",
             "adaptive I <= 1e-2 from phi 0.1",
-            dict(protocol="adaptive", inertial=1e-2, rate=2e-4, phi_init=0.1),
+            dict(schedule="adaptive", inertial=1e-2, rate=2e-4, phi_init=0.1),
         ),
         ("band_0.03", "pressure band 3 %", dict(band=0.03)),
-        ("adaptive_3e-4", "adaptive, I <= 3e-4", dict(protocol="adaptive", inertial=3e-4, rate=2e-4)),
+        ("adaptive_3e-4", "adaptive, I <= 3e-4", dict(schedule="adaptive", inertial=3e-4, rate=2e-4)),
         ("start_0.1", "cap 5e-5 from phi 0.1 (the paper's start)", dict(phi_init=0.1)),
         ("start_0.1_ke_1e-16", "cap 5e-5 from phi 0.1, KE stop 1e-16", dict(phi_init=0.1, ke_per_mass=1e-16)),
     ]
-    if mu == 0:  # frictionless jams settle 3x longer: the paper's rate from 0.1 (~1M steps) is out of reach here
+    if mu == 0:  # frictionless jams settle longer: the paper's rate from 0.1 is out of reach here
         cases = [c for c in cases if c[0] != "rate_1e-5"]
         cases[1] = ("reference", "fixed cap 1e-5 (slowest affordable)", dict(rate=1e-5))
-    return [
-        dict(family="spheres", key=f"spheres_mu{mu:g}_{k}", label=lab, mu=mu, n=n, R=R, knob=k, scene={**base, **o})
-        for k, lab, o in cases
-    ]
+    base = base_protocol()
+    return [_case("spheres", f"spheres_mu{mu:g}_{k}", lab, mu, n, R, base, o, knob=k) for k, lab, o in cases]
 
 
 def grain_cases(mu: float, R: int, full: bool) -> list[dict]:
-    base = dict(BASE, phi_init=GRAIN_PHI_INIT)
+    base = base_protocol().replace(phi_init=GRAIN_PHI_INIT)
     d_sps = (0.2, 0.14, 0.1, 0.083) if full else (0.2, 0.14, 0.1)
     cases = [
         ("g10_d0.2", 10, 0.2, {}),
         ("g20_d0.2", 20, 0.2, {}),
         ("g10_d0.2_reference", 10, 0.2, dict(rate=1e-5, phi_init=0.1)),
-        ("g10_d0.2_adaptive", 10, 0.2, dict(protocol="adaptive", inertial=1e-2, rate=2e-4)),
+        ("g10_d0.2_adaptive", 10, 0.2, dict(schedule="adaptive", inertial=1e-2, rate=2e-4)),
         ("g10_d0.2_dt0.02", 10, 0.2, dict(dt_frac=0.02)),
         ("g10_d0.2_dt0.05", 10, 0.2, dict(dt_frac=0.05)),
     ]
@@ -114,59 +124,42 @@ def grain_cases(mu: float, R: int, full: bool) -> list[dict]:
             (f"g{g}_d0.2_reference_ke_1e-16", g, 0.2, dict(rate=1e-5, phi_init=0.1, ke_per_mass=1e-16))
             for g in (10, 50)
         ]
-    return [
-        dict(family="grains", key=f"grains_mu{mu:g}_{k}", label=k, mu=mu, n=g, R=R, d_sp=d, knob=k, scene={**base, **o})
-        for k, g, d, o in cases
-    ]
+    return [_case("grains", f"grains_mu{mu:g}_{k}", k, mu, g, R, base, o, d_sp=d, knob=k) for k, g, d, o in cases]
 
 
-def library(d_sp: float):
-    from jamjax.grains import GrainLibrary, build_library
+def library(d_sp: float, libdir: Path, smoke: bool):
+    from jamjax.workflows import bench
 
-    path = ROOT / "out" / "libs" / f"rough_{d_sp:g}.npz"
-    if path.exists():
-        return GrainLibrary.load(path)
-    # every d_sp is carved from the same cached 500-subparticle packing (tiled periodically where the
-    # grain is wider than its box): the cost and convergence are what is studied here, and a packing
-    # without repetition at d_sp 0.1 (1,627 subparticles) would itself take longer than the study
-    from jamjax.grains import subparticle_packing
+    if smoke:  # lattice-carved stand-ins, never the study's grains
+        return bench.smoke_library(d_sp)
 
-    lib = build_library(
-        1, "sphere", d_sp=d_sp, surface="rough", seed=0, progress=False, packing=subparticle_packing(500, seed=0)
-    )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    lib.save(path)
-    return lib
+    def packing():
+        # every d_sp is carved from the same cached 500-subparticle packing (tiled periodically where the
+        # grain is wider than its box): the cost and convergence are what is studied here, and a packing
+        # without repetition at d_sp 0.1 would itself take longer than the study
+        from jamjax.grains import subparticle_packing
+
+        return subparticle_packing(500, seed=0)
+
+    return bench.rough_library(libdir / f"rough_{d_sp:g}.npz", d_sp, packing=packing)
 
 
-def run_case(case: dict, max_steps: int, progress: bool) -> dict:
-    from jamjax.engine.config import Scene
-    from jamjax.engine.engine import jam
+def run_case(case: dict, progress: bool, libdir: Path, smoke: bool) -> dict:
+    from jamjax.engine import Protocol, System, jam
+    from jamjax.grains import jam_library
+    from jamjax.workflows import bench
 
-    sc = dict(case["scene"], max_steps=max_steps)
+    protocol = Protocol(**case["protocol"])
     t0 = time.perf_counter()
     if case["family"] == "spheres":
-        res = jam(Scene(n=case["n"], mu=case["mu"], **sc), realizations=case["R"], progress=progress)
+        system = System(n=case["n"], mu=case["mu"], dtype=case["dtype"])
+        res = jam(system, protocol, realizations=case["R"], progress=progress)
     else:
-        from jamjax.engine.clumps import jam_library
-
-        lib = library(case["d_sp"])
-        res = jam_library(lib, n_grains=case["n"], mu=case["mu"], realizations=case["R"], progress=progress, **sc)
-    d = res.to_dict()
-    keep = (
-        "phi_J",
-        "phi_J_mean",
-        "phi_J_std",
-        "steps",
-        "converged",
-        "reason",
-        "wall_s",
-        "us_per_particle_step",
-        "contacts_per_particle",
-        "rebuilds",
-        "reallocations",
-    )
-    return {**{k: d[k] for k in keep}, "elapsed_s": time.perf_counter() - t0}
+        lib = library(case["d_sp"], libdir, smoke)
+        res = jam_library(lib, n_grains=case["n"], mu=case["mu"], realizations=case["R"], protocol=protocol,
+                          dtype=case["dtype"], progress=progress)  # fmt: skip
+    rec = bench.jam_record(res)
+    return {**rec, "elapsed_s": time.perf_counter() - t0}
 
 
 def reference_of(rec: dict, by_key: dict) -> dict | None:
@@ -247,8 +240,8 @@ def plot(recs: list[dict], path: Path, machine: str) -> None:
         return
     # top row: wall time as measured (other jobs shared the cores, and older rows ran the pure-JAX
     # pair law: see the load in the table); bottom row: particle-steps per realization (max steps x N),
-    # the load-, kernel- and R-independent cost (float32 is ~8-25 % cheaper per particle-step than
-    # float64, which this row does not show)
+    # the load-, kernel- and R-independent cost (it does not show that a float32 particle-step is
+    # cheaper than a float64 one)
     fig, axes = plt.subplots(2, len(groups), figsize=(max(7.5, 5.2 * len(groups)), 8.4), squeeze=False)
     for col, (fam, mu) in enumerate(groups):
         rs = [r for r in recs if r["family"] == fam and r["mu"] == mu and "error" in r]
@@ -291,14 +284,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", choices=("quick", "full"), default="quick")
     ap.add_argument("--only", choices=("spheres", "grains"), nargs="+", default=["spheres", "grains"])
-    ap.add_argument("--mu", type=float, nargs="+", default=[0.2, 0.0])
-    ap.add_argument("--n", type=int, default=400, help="spheres per realization")
-    ap.add_argument("--realizations", type=int, default=3)
+    ap.add_argument("--mu", type=float, nargs="+", default=None, help="frictions (default 0.2 0)")
+    ap.add_argument("--n", type=int, default=None, help="spheres per realization (default 400)")
+    ap.add_argument("--realizations", type=int, default=None, help="default 3")
     ap.add_argument("--cases", nargs="+", help="run only these case keys (or suffixes, e.g. default reference)")
-    ap.add_argument("--max-steps", type=int, default=1_500_000)
+    ap.add_argument("--max-steps", type=int, default=None, help="step budget of every case (default 1,500,000)")
     ap.add_argument("--max-minutes", type=float, default=None, help="start no new case after this long")
-    ap.add_argument("--out", type=Path, default=ROOT / "out" / "accuracy_vs_time.json")
-    ap.add_argument("--figure", type=Path, default=ROOT / "docs" / "figures" / "accuracy_vs_time.png")
+    ap.add_argument("--out", type=Path, default=None, help="default out/accuracy_vs_time.json")
+    ap.add_argument("--figure", type=Path, default=None, help="default docs/figures/accuracy_vs_time.png")
     ap.add_argument("--plot-only", action="store_true")
     ap.add_argument(
         "--also",
@@ -308,17 +301,35 @@ def main(argv=None) -> int:
         help="more result files of this script (other --n/--realizations) to show in the table and plot",
     )
     ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--smoke", action="store_true", help="three tiny cases, a few hundred increments (temp --out)")
     args = ap.parse_args(argv)
-    if args.n < 16 or args.realizations < 1:
-        ap.error("--n must be >= 16 and --realizations >= 1")
+    libdir = ROOT / "out" / "libs"
+    if args.smoke:
+        for key, val in SMOKE.items():
+            if getattr(args, key) is None:
+                setattr(args, key, val)
+        tmp = Path(tempfile.mkdtemp(prefix="accuracy_vs_time_"))
+        args.out, args.figure = args.out or tmp / "accuracy_vs_time.json", args.figure or tmp / "accuracy.png"
+    for key, val in dict(mu=[0.2, 0.0], n=400, realizations=3, max_steps=1_500_000).items():
+        if getattr(args, key) is None:
+            setattr(args, key, val)
+    args.out = args.out or ROOT / "out" / "accuracy_vs_time.json"
+    args.figure = args.figure or ROOT / "docs" / "figures" / "accuracy_vs_time.png"
+    if args.n < 16 or args.realizations < 1 or args.max_steps < 1:
+        ap.error("--n must be >= 16, --realizations and --max-steps >= 1")
 
-    import jax
+    from jamjax.workflows import bench
 
-    jax.config.update("jax_enable_x64", True)
-    from jamjax.workflows.provenance import load_results, machine_info, save_results
-
-    proto = {"preset": args.preset, "n": args.n, "realizations": args.realizations, "version": 1}
-    doc = load_results(args.out, proto, fresh=False)
+    proto = {
+        "preset": args.preset,
+        "n": args.n,
+        "realizations": args.realizations,
+        "max_steps": args.max_steps,
+        "base": dataclasses.asdict(base_protocol()),
+        "smoke": args.smoke,
+        "version": 2,
+    }
+    results = bench.ResultsFile(args.out, proto)
     cases = []
     for mu in args.mu:
         if "spheres" in args.only:
@@ -328,20 +339,19 @@ def main(argv=None) -> int:
             cases += grain_cases(mu, max(2, args.realizations - 1), args.preset == "full")
     if args.cases:
         cases = [c for c in cases if any(c["key"] == s or c["knob"] == s for s in args.cases)]
-    done = {r["key"] for r in doc["records"]}
+    for c in cases:
+        c["protocol"]["max_steps"] = args.max_steps
     t_start = time.perf_counter()
     if not args.plot_only:
-        todo = [c for c in cases if c["key"] not in done]
+        todo = [c for c in cases if c["key"] not in results]
         print(f"{len(cases)} cases, {len(cases) - len(todo)} already in {args.out}, {len(todo)} to run", flush=True)
         for i, c in enumerate(todo):
             if args.max_minutes is not None and time.perf_counter() - t_start > 60 * args.max_minutes:
                 print(f"--max-minutes {args.max_minutes} reached; {len(todo) - i} cases left (rerun to continue)")
                 break
             print(f"[{i + 1}/{len(todo)}] {c['key']}: {c['label']}", flush=True)
-            out = run_case(c, args.max_steps, args.progress)
-            rec = {**c, **out, "machine": machine_info()}
-            doc["records"].append(rec)
-            save_results(args.out, doc)
+            out = run_case(c, args.progress, libdir, args.smoke)
+            results.add(c["key"], {**c, **out})
             print(
                 f"    phi_J {out['phi_J_mean']:.4f} +- {out['phi_J_std']:.4f}  steps {max(out['steps']):,}  "
                 f"wall {out['wall_s']:.0f} s  converged {sum(out['converged'])}/{len(out['converged'])}",
@@ -349,7 +359,7 @@ def main(argv=None) -> int:
             )
     import json
 
-    merged = dict(doc, records=list(doc["records"]))
+    merged = dict(results.doc, records=list(results.records))
     for extra in args.also:
         merged["records"] += [
             r for r in json.loads(extra.read_text())["records"] if r["key"] not in {q["key"] for q in merged["records"]}
@@ -357,8 +367,7 @@ def main(argv=None) -> int:
     recs = annotate(merged)
     print(table(recs))
     if recs:
-        m = recs[-1]["machine"]
-        plot(recs, args.figure, f"{m['cpu_model']}, {m['cores']} cores, jax {m['jax_version']}, {m['date'][:10]}")
+        plot(recs, args.figure, bench.machine_line(recs[-1]["machine"]))
     return 0
 
 

@@ -415,14 +415,16 @@ def write_text(path: str | os.PathLike, text: str) -> Path:
 # ----------------------------------------------------------------------------------------------
 def rough_library(path: Path, d_sp: float = 0.2, packing=None, progress: bool = False):
     """The one-grain regular rough library (a sphere envelope of diameter ``1/d_sp``, seed 0) at ``path``,
-    built with :func:`jamjax.grains.build_library` and saved there when missing (from ``packing`` when
-    given, else from the cached subparticle packing of the default size)."""
+    built with :func:`jamjax.grains.build_library` and saved there when missing: from ``packing`` when
+    given (a :class:`~jamjax.grains.Packing`, or a function returning one, called only to build), else
+    from the cached subparticle packing of the default size."""
     from jamjax.grains import GrainLibrary, build_library
 
     path = Path(path)
     if path.is_file():
         return GrainLibrary.load(path)
     print(f"building the grain library {path} (regular rough sphere, d_sp {d_sp:g}) ...", flush=True)
+    packing = packing() if callable(packing) else packing
     lib = build_library(1, "sphere", d_sp=d_sp, surface="rough", seed=0, packing=packing, progress=progress)
     path.parent.mkdir(parents=True, exist_ok=True)
     lib.save(path)
