@@ -41,6 +41,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from jamjax.workflows import bench
+
 ROOT = Path(__file__).resolve().parents[1]
 GRAIN_PHI_INIT = 0.15  # grains: random insertion of their bounding spheres (<= ~0.19)
 SMOKE = dict(n=32, realizations=1, max_steps=200, mu=[0.2], cases=["default", "reference", "g10_d0.2"])
@@ -51,8 +53,6 @@ def base_protocol():
     default when the study began. The study then moved the sphere default to the phi 0.1 start with KE
     stop 1e-16 (``start_0.1_ke_1e-16``) and gave grains their slow-start reference. It is written into
     the results file, which refuses records made from another base."""
-    from jamjax.workflows import bench
-
     return bench.quick_protocol("spheres")
 
 
@@ -128,8 +128,6 @@ def grain_cases(mu: float, R: int, full: bool) -> list[dict]:
 
 
 def library(d_sp: float, libdir: Path, smoke: bool):
-    from jamjax.workflows import bench
-
     if smoke:  # lattice-carved stand-ins, never the study's grains
         return bench.smoke_library(d_sp)
 
@@ -147,7 +145,6 @@ def library(d_sp: float, libdir: Path, smoke: bool):
 def run_case(case: dict, progress: bool, libdir: Path, smoke: bool) -> dict:
     from jamjax.engine import Protocol, System, jam
     from jamjax.grains import jam_library
-    from jamjax.workflows import bench
 
     protocol = Protocol(**case["protocol"])
     t0 = time.perf_counter()
@@ -318,8 +315,7 @@ def main(argv=None) -> int:
     if args.n < 16 or args.realizations < 1 or args.max_steps < 1:
         ap.error("--n must be >= 16, --realizations and --max-steps >= 1")
 
-    from jamjax.workflows import bench
-
+    bench.enable_x64()  # the float32 case too
     proto = {
         "preset": args.preset,
         "n": args.n,

@@ -54,6 +54,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from jamjax.workflows import bench
+
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_CSV = ROOT.parent / "shared" / "data" / "augmented_dataset.csv"
 D_SPS = (0.2, 0.1)
@@ -64,7 +66,6 @@ SMOKE = dict(d_sp=[0.2, 0.25], mu=[0.2], grains=8, realizations=1, max_steps=200
 
 def preset_protocol(name: str):
     from jamjax.engine import Protocol
-    from jamjax.workflows import bench
 
     return Protocol.paper() if name == "paper" else bench.quick_protocol("grains")
 
@@ -228,7 +229,6 @@ def estimate(mu: float, lib: Path, proto: dict, done: list, compile_s: float) ->
 
 def run_one(d_sp: float, mu: float, lib: Path, proto: dict, progress: bool) -> dict:
     from jamjax.grains import jam_library
-    from jamjax.workflows import bench
 
     res = jam_library(
         str(lib), n_grains=proto["n_grains"], mu=mu, realizations=proto["realizations"], seed=proto["seed"],
@@ -378,8 +378,7 @@ def plot(records: list, paper: dict, path: Path, title: str) -> None:
 
 def main(argv=None) -> int:
     a = parse_args(argv)
-    from jamjax.workflows import bench
-
+    bench.enable_x64()  # --dtype float32 too
     proto = settings(a)
     pr = proto["protocol"]
     results = bench.ResultsFile(a.out, results_protocol(proto), a.fresh)

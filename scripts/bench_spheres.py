@@ -34,6 +34,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from jamjax.workflows import bench
+
 ROOT = Path(__file__).resolve().parents[1]
 MUS = (0.0, 0.1, 0.2, 0.5, 1.0)
 REALIZATIONS = {"paper": 3, "quick": 2}
@@ -42,7 +44,6 @@ SMOKE = dict(n=64, mu=[0.2], realizations=1, max_steps=300)
 
 def preset_protocol(name: str):
     from jamjax.engine import Protocol
-    from jamjax.workflows import bench
 
     return Protocol.paper() if name == "paper" else bench.quick_protocol("spheres")
 
@@ -106,7 +107,6 @@ def results_protocol(a: argparse.Namespace) -> dict:
 
 def run_one(a: argparse.Namespace, mu: float) -> dict:
     from jamjax.engine import jam
-    from jamjax.workflows import bench
 
     system, protocol, R = settings(a)
     res = jam(system.replace(mu=mu), protocol, realizations=R, seed=a.seed, progress=not a.no_progress)
@@ -162,8 +162,7 @@ def plot(records: list, path: Path, title: str) -> None:
 
 def main(argv=None) -> int:
     a = parse_args(argv)
-    from jamjax.workflows import bench
-
+    bench.enable_x64()  # --dtype float32 too
     _, protocol, R = settings(a)
     results = bench.ResultsFile(a.out, results_protocol(a), a.fresh)
     for mu in a.mu:

@@ -67,6 +67,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from jamjax.workflows import bench
+
 ROOT = Path(__file__).resolve().parents[1]
 
 RATE = 1e-6  # strain per increment while timing (the paper's)
@@ -189,8 +191,6 @@ def system(a, dtype: str = "float64"):
 
 def make_states(a) -> dict:
     """The starting states by name, each in the format of :func:`jamjax.workflows.bench.compressed_states`."""
-    from jamjax.workflows import bench
-
     out = {}
     for which in a.states:
         print(f"[{which}] preparing the starting state ...", flush=True)
@@ -206,7 +206,6 @@ def time_jamjax(a, states: dict, which: str, dtype: str, B: int, kernel: str) ->
     import numpy as np
 
     from jamjax.engine import Engine
-    from jamjax.workflows import bench
 
     eng = Engine(system(a, dtype), bench.timing_protocol(RATE, dtype), kernel=kernel, chunk=max(a.steps, a.warmup))
     st = bench.state_of(eng, states[which], [0] * B)
@@ -228,7 +227,6 @@ def time_jamjax(a, states: dict, which: str, dtype: str, B: int, kernel: str) ->
 def time_lammps(lmp_mod, a, states: dict, which: str) -> dict:
     from jamjax.engine import Engine
     from jamjax.lammps.run import sphere_commands, write_sphere_data
-    from jamjax.workflows import bench
 
     eng = Engine(system(a), bench.timing_protocol(RATE))  # its contact law, time step, drag and skin
     dt = eng.dt
@@ -278,11 +276,11 @@ def time_lammps(lmp_mod, a, states: dict, which: str) -> dict:
 
 def main(argv=None) -> int:
     a = parse_args(argv)
+    bench.enable_x64()  # --dtypes float32 too
     if a.jam:
         return main_jam(a)
     import numpy as np
 
-    from jamjax.workflows import bench
     from jamjax.workflows.provenance import machine_info, save_results
 
     lmp_mod, why = lammps_module(a)
@@ -352,8 +350,6 @@ def main(argv=None) -> int:
 # --jam: time to jam in both codes
 # ----------------------------------------------------------------------------------------------
 def load_library(a):
-    from jamjax.workflows import bench
-
     return bench.smoke_library() if a.smoke else bench.rough_library(a.library, 0.2)
 
 
@@ -370,7 +366,6 @@ def grain_phi_cap(library) -> float:
 def run_plan(a, library) -> list[dict]:
     """The runs to do: one dict per (case, part, code) with the protocol and the scene size."""
     from jamjax.engine import Protocol
-    from jamjax.workflows import bench
 
     plans = []
     for case in a.cases:
@@ -426,7 +421,6 @@ def run_key(a, plan: dict) -> str:
 def run_jamjax(a, plan: dict, library) -> dict:
     from jamjax.engine import System, jam
     from jamjax.grains import jam_library
-    from jamjax.workflows import bench
 
     if plan["case"] == "spheres":
         res = jam(
@@ -496,8 +490,6 @@ def run_lammps(a, plan: dict, library, partial: list, checkpoint) -> dict:
 
 
 def jam_table(a, plans: list[dict], results) -> str:
-    from jamjax.workflows.bench import mean_std
-
     rows = [
         "| case | comparison | code | protocol | phi_J (mean ± std) | jammed | steps (per realization) | "
         "wall (s) | time ratio jamjax / LAMMPS |",
@@ -523,7 +515,7 @@ def jam_table(a, plans: list[dict], results) -> str:
                 if r is None:
                     rows.append(f"| {label} | {part} | {code} | {proto} | not run | | | | |")
                     continue
-                m, sd = mean_std(r["phi_J"])
+                m, sd = bench.mean_std(r["phi_J"])
                 rt = ""
                 if ratio is not None and code == "jamjax":
                     # a run cut by its step budget makes the ratio a bound, not a measurement
@@ -561,8 +553,8 @@ def jam_table(a, plans: list[dict], results) -> str:
                     f"(time ratio {ratio:.3f} is a bound)"
                 )
             elif part == "switch" and ratio is not None:
-                mj, sj = mean_std(recs["jamjax"]["phi_J"])
-                ml, sl = mean_std(recs["lammps"]["phi_J"])
+                mj, sj = bench.mean_std(recs["jamjax"]["phi_J"])
+                ml, sl = bench.mean_std(recs["lammps"]["phi_J"])
                 spread = math.sqrt(sj**2 + sl**2)
                 ok = ratio <= 0.5 and abs(mj - ml) <= spread
                 verdicts.append(
@@ -574,8 +566,6 @@ def jam_table(a, plans: list[dict], results) -> str:
 
 
 def main_jam(a) -> int:
-    from jamjax.workflows import bench
-
     codes = set(a.codes)
     if "lammps" in codes:
         mod, why = lammps_module(a)
