@@ -1,54 +1,61 @@
-"""Batch efficiency (issue 7, "Accuracy vs time", item 4): what B realizations cost in one vmapped call
-against B serial runs, where one step's time goes, and B realizations spread over several devices.
+"""Batch efficiency: what B realizations cost in one vmapped call against B serial runs, where one step's
+time goes, and B realizations spread over several devices.
 
-Scene: N = 1000 Hertz-history spheres, mu = 0.2 (as scripts/bench_vs_lammps.py). Parts (``--parts``):
+Scene: ``--n`` Hertz-history spheres at friction ``--mu``. Parts (``--parts``):
 
-* ``batch``: ``max(--batches)`` distinct compressed states: random insertions at phi 0.25 compressed
-  together at ``--prep-rate`` (1e-4) strain per increment to phi ``--prep-phi`` (0.56), kept in
-  ``out/batch_efficiency_states.npz`` and reused when the parameters match. From them, ``--steps``
-  timed increments at a constant 1e-6 strain per increment with the stop disabled (``band = 1e-9``,
-  ``gain = 1e3``, as bench_vs_lammps): B = 1, 5, 10 realizations in one vmapped call, and the same 10
-  realizations one at a time. Every run carries the neighbour capacity of the 10-realization batch
-  (one ``Engine.init`` sliced), so the work per pair slot is the same and only the batching differs.
-  One compiled chunk per B, compile timed apart (a warm-up call). All cases are timed in
-  ``--repeats`` interleaved rounds, the fastest call of each kept, so that a shared machine's load
-  falls on all of them alike. Reported: µs per particle-step per realization, and the speedup
-  = (sum of the B serial walls) / (batched wall).
-* ``jam``: a full jam of a small scene (n = 64, mu = 0.2, the test suite's fast scene) for the same
-  realizations batched (``Engine.run(B)``) and serially (a fresh ``Engine`` per realization, as B calls
-  of ``jam`` would), compile included: what a user waits for. A batch runs until its slowest member has
-  jammed and rebuilds when any member needs to, so also its phi_J may differ from the serial run's at
+* ``batch``: ``max(--batches)`` distinct dense states, random insertions compressed together by the
+  engine to phi ``--prep-phi`` (:func:`jamjax.workflows.bench.compressed_states`, at ``--prep-rate``
+  strain per increment; kept beside the results and reused when the parameters match). From them,
+  ``--steps`` timed increments at a constant 1e-6 strain per increment with the stop disabled
+  (:func:`jamjax.workflows.bench.timing_protocol`, as scripts/bench_vs_lammps.py): B realizations in one
+  vmapped call for every B of ``--batches``, and the same realizations one at a time. Every run
+  carries the neighbour capacity of the largest batch (one ``Engine.state_from_arrays`` sliced), so
+  the work per pair slot is the same and only the batching differs. One compile per B, timed apart (a
+  warm-up call). All cases are timed in ``--repeats`` interleaved rounds, the fastest call of each kept
+  (:class:`jamjax.workflows.bench.TimedRun`), so that a shared machine's load falls on all of them
+  alike. Reported: µs per particle-step per realization, and the speedup = (sum of the B serial walls)
+  / (batched wall).
+* ``jam``: a full jam of a small scene (``--jam-n`` spheres, mu = 0.2,
+  :func:`jamjax.workflows.bench.fast_protocol`) for the same realizations batched (``Engine.run(B)``)
+  and serially (a fresh ``Engine`` per realization started from the same insertion, as B calls of
+  ``jam`` would), compile included: what a user waits for. A batch runs until its slowest member has
+  jammed and rebuilds when any member needs to, so its phi_J may differ from the serial run's at
   round-off level; the largest difference is reported.
-* ``profile``: one step of the compressed states split into pieces, each jitted on its own and timed
-  over ``--reps`` interleaved calls (median): integration (half kicks, drift, contact positions,
-  kinetic energy), the rebuild test, the neighbour-list update, the history remap, ``contact_forces``,
-  and the rest of the measurement (drag, virial, pressure); the remainder is the whole step, called
-  alone without a rebuild, minus those pieces. Update and remap run only at a rebuild: their per-step
-  cost is weighted by the rebuild rate measured in part ``batch``. Pieces called alone lose the fusion
-  across piece boundaries and pay a per-call cost, so they need not add up to the step inside the
-  compiled chunk; the table shows both.
+* ``profile``: one step of the dense states split into public pieces, each jitted on its own and
+  timed over ``--reps`` interleaved calls (median): integration (the model's half kicks, drift,
+  contact positions and kinetic energy), the neighbour-list update (jax-md ``nbrs.update``), the
+  history remap (:func:`jamjax.engine.contact.remap_history`), the contact forces (``Engine.forces``
+  without drag), the whole measurement (``Engine.forces`` with drag, kinetic energy, pressure) and the
+  controller (:func:`jamjax.engine.controller.pressure_control` and ``jammed``). Update and remap run
+  only at a rebuild: their per-step cost is weighted by the rebuild rate measured in part ``batch``.
+  The whole step is timed as one increment of ``Engine.advance`` from a state that does not rebuild
+  and from one that must; that call also carries the driver's per-call bookkeeping, and the rebuild
+  test is not timed on its own (the engine does not expose it): both are in the remainder, the whole
+  step minus the pieces. Pieces called alone lose the fusion across piece boundaries and pay a
+  per-call cost, so they need not add up to the step inside the compiled chunk; the table shows both.
 * ``devices`` (only with ``--devices N``): this script again, in a child process with
   ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (or in this process where N devices already
   exist, e.g. GPUs), timing B = N and the batches of ``--batches`` that N divides, on 1 device and
   spread over N (``jamjax.engine.devices.BatchPlacement(N)``, what ``Engine(devices=N)`` uses), and checking
   that both give the same positions.
 
-Results: ``out/batch_efficiency.json`` (``{"protocol", "records"}``, each record with the machine, the
-date and the 1-min load), written after each case (timed parts: after each interleaved round); a rerun
-skips the cases already there (``--redo PART`` re-measures a part, ``--fresh`` starts over). Markdown
-tables are printed at the end.
+Results: ``--out`` (``{"protocol", "records"}``, each record with the machine, the date and the 1-min
+load), written after each case (timed parts: after each interleaved round); a rerun skips the cases
+already there (``--redo PART`` re-measures a part, ``--fresh`` starts over). Markdown tables are printed
+at the end. ``--smoke`` runs every part but ``devices`` on 64 spheres for a few increments, into a temp
+folder. Results: docs/reports/batch.md.
 
 Usage::
 
-    nice -n 10 .venv/bin/python scripts/batch_efficiency.py --devices 2   # ~15 min on 2 cores at load 6
+    nice -n 10 .venv/bin/python scripts/batch_efficiency.py --devices 2
     ... --parts batch profile --steps 300 --batches 1 5 10 --reps 10
+    .venv/bin/python scripts/batch_efficiency.py --smoke
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import os
 import statistics
@@ -57,25 +64,53 @@ import sys
 import time
 from pathlib import Path
 
+from jamjax.workflows import bench
+
 ROOT = Path(__file__).resolve().parents[1]
 PARTS = ("batch", "jam", "profile", "devices")
 RATE = 1e-6  # strain per increment while timing
+DEFAULTS = dict(
+    n=1000,
+    prep_rate=5e-5,
+    steps=300,
+    warmup=20,
+    repeats=2,
+    batches=[1, 5, 10],
+    prep_phi=0.57,
+    reps=30,
+    profile_batches=[1, 5, 10],
+    jam_n=64,
+    jam_max_steps=60000,
+)
+SMOKE = dict(
+    n=64,
+    prep_rate=5e-4,
+    steps=10,
+    warmup=5,
+    repeats=1,
+    batches=[1, 2],
+    prep_phi=0.45,
+    reps=2,
+    profile_batches=[1],
+    jam_n=32,
+    jam_max_steps=200,
+)
 
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--n", type=int, default=1000)
+    p.add_argument("--n", type=int, default=None, help="spheres per realization (default 1000)")
     p.add_argument("--mu", type=float, default=0.2)
-    p.add_argument("--steps", type=int, default=300, help="timed increments per measurement")
-    p.add_argument("--warmup", type=int, default=20, help="untimed increments first (compiles)")
-    p.add_argument("--repeats", type=int, default=2, help="timed measurements per case (the fastest is kept)")
-    p.add_argument("--batches", type=int, nargs="+", default=[1, 5, 10])
-    p.add_argument("--prep-rate", type=float, default=1e-4, help="strain/increment making the compressed states")
-    p.add_argument("--prep-phi", type=float, default=0.56, help="packing fraction of the compressed states")
-    p.add_argument("--reps", type=int, default=30, help="calls per profiled piece")
-    p.add_argument("--profile-batches", type=int, nargs="+", default=[1, 5, 10])
-    p.add_argument("--jam-n", type=int, default=64, help="particles of the full-jam scene")
-    p.add_argument("--jam-max-steps", type=int, default=60000, help="step budget of the full-jam scene")
+    p.add_argument("--steps", type=int, default=None, help="timed increments per measurement (default 300)")
+    p.add_argument("--warmup", type=int, default=None, help="untimed increments first (compiles; default 20)")
+    p.add_argument("--repeats", type=int, default=None, help="timed measurements per case, the fastest kept (2)")
+    p.add_argument("--batches", type=int, nargs="+", default=None, help="default 1 5 10")
+    p.add_argument("--prep-rate", type=float, default=None, help="strain cap per increment making the dense states")
+    p.add_argument("--prep-phi", type=float, default=None, help="packing fraction of the dense states (0.57)")
+    p.add_argument("--reps", type=int, default=None, help="calls per profiled piece (default 30)")
+    p.add_argument("--profile-batches", type=int, nargs="+", default=None, help="default 1 5 10")
+    p.add_argument("--jam-n", type=int, default=None, help="particles of the full-jam scene (default 64)")
+    p.add_argument("--jam-max-steps", type=int, default=None, help="step budget of the full-jam scene (60000)")
     p.add_argument("--parts", nargs="+", choices=PARTS, default=["batch", "jam", "profile", "devices"])
     p.add_argument("--devices", type=int, default=None, help="also time B realizations over N devices")
     p.add_argument("--seed", type=int, default=0)
@@ -88,22 +123,29 @@ def parse_args(argv=None):
     )
     p.add_argument("--fresh", action="store_true", help="discard stored records")
     p.add_argument("--redo", nargs="+", choices=PARTS, default=[], help="discard the stored records of these parts")
+    p.add_argument("--smoke", action="store_true", help="every part but devices, tiny, in a temp folder")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
+    for key, val in (SMOKE if a.smoke else DEFAULTS).items():
+        if getattr(a, key) is None:
+            setattr(a, key, val)
     if a.out is None:
-        a.out = ROOT / "out" / ("batch_efficiency.json" if a.kernel == "jax" else f"batch_efficiency_{a.kernel}.json")
+        import tempfile
+
+        folder = Path(tempfile.mkdtemp(prefix="batch_efficiency_")) if a.smoke else ROOT / "out"
+        a.out = folder / ("batch_efficiency.json" if a.kernel == "jax" else f"batch_efficiency_{a.kernel}.json")
     if a.n < 2 or a.jam_n < 2 or a.jam_max_steps < 1 or a.steps < 1 or a.warmup < 1 or a.repeats < 1 or a.reps < 1:
         p.error("--n, --jam-n >= 2 and --steps, --warmup, --repeats, --reps, --jam-max-steps >= 1 are required")
     if any(b < 1 for b in a.batches + a.profile_batches):
         p.error("batch sizes must be >= 1")
     if "profile" in a.parts and max(a.profile_batches) > max(a.batches):
-        p.error("--profile-batches may not exceed the largest of --batches (the compressed states made)")
+        p.error("--profile-batches may not exceed the largest of --batches (the dense states made)")
     if not (math.isfinite(a.mu) and a.mu >= 0):
         p.error(f"--mu must be finite and >= 0, got {a.mu}")
     if not (0 < a.prep_rate <= 1e-2):
         p.error("--prep-rate must be in (0, 1e-2]")
-    if not (0.25 < a.prep_phi < 0.64):
-        p.error("--prep-phi must be in (0.25, 0.64)")
+    if not (0.3 < a.prep_phi < 0.64):
+        p.error("--prep-phi must be in (0.3, 0.64)")
     if a.devices is not None and a.devices < 2:
         p.error("--devices N needs N >= 2")
     if "devices" in a.parts and a.devices is None:
@@ -112,194 +154,55 @@ def parse_args(argv=None):
 
 
 def protocol(a) -> dict:
-    return {
-        "n": a.n,
-        "mu": a.mu,
-        "steps": a.steps,
-        "warmup": a.warmup,
-        "repeats": a.repeats,
-        "batches": sorted(a.batches),
-        "prep_rate": a.prep_rate,
-        "prep_phi": a.prep_phi,
-        "rate": RATE,
-        "reps": a.reps,
-        "jam_n": a.jam_n,
-        "jam_max_steps": a.jam_max_steps,
-        "seed": a.seed,
-        "kernel": a.kernel,
-    }
+    keys = ("n", "mu", "steps", "warmup", "repeats", "prep_rate", "prep_phi", "reps", "jam_n", "jam_max_steps",
+            "seed", "kernel")  # fmt: skip
+    return {**{k: getattr(a, k) for k in keys}, "batches": sorted(a.batches), "rate": RATE, "version": 2}
 
 
 # ----------------------------------------------------------------------------------------------
-# scenes, compressed states
+# scenes, dense states
 # ----------------------------------------------------------------------------------------------
-def timing_scene(a):
-    from jamjax.engine.config import Scene
+def system(a):
+    from jamjax.engine import System
 
-    # band=1e-9: no realization is ever held or stops while timed; gain=1e3: below p* the controller
-    # sits at the rate cap, a constant 1e-6 strain per increment (as bench_vs_lammps)
-    return Scene(n=a.n, mu=a.mu, phi_init=0.3, rate=RATE, band=1e-9, gain=1e3, seed=a.seed)
+    return System(n=a.n, mu=a.mu)
 
 
-def jam_scene(a):
-    from jamjax.engine.config import Scene
+def timing_engine(a):
+    """The engine every timed part shares (one compile per batch size serves parts batch and profile)."""
+    from jamjax.engine import Engine
 
-    return Scene(
-        n=a.jam_n,
-        mu=0.2,
-        phi_init=0.3,
-        rate=5e-4,
-        ke_per_mass=1e-14,
-        gain=3e-5,
-        max_steps=a.jam_max_steps,
-        seed=a.seed + 1,
-    )
+    return Engine(system(a), bench.timing_protocol(RATE), devices=1, kernel=a.kernel, chunk=max(a.steps, a.warmup))
 
 
-def compressed_states(a, log) -> dict:
-    """``max(batches)`` distinct compressed states (numpy), made once and kept beside the results.
-
-    Random insertions at phi 0.25 compressed together at ``--prep-rate`` strain per increment until
-    every box reaches ``--prep-phi``. The preparing scene's target pressure is 1e-3 so that the
-    controller never slows the compression (a p* of 1e-5 would hold a fast compression near phi 0.46,
-    where the collisional pressure already reaches it).
-    """
-    import jax.numpy as jnp
-    import numpy as np
-    from rich.progress import Progress
-
-    from jamjax.engine.config import Scene
-    from jamjax.engine.engine import Engine
-
+def dense_states(a, log) -> dict:
+    """``max(batches)`` distinct dense states (numpy), made once and kept beside the results."""
+    cache = a.out.with_name(a.out.stem + "_states.npz")
+    if a.fresh and not a.child and cache.exists():
+        cache.unlink()
     B = max(a.batches)
-    path = a.out.with_name(a.out.stem + "_states.npz")
-    meta = json.dumps({"n": a.n, "mu": a.mu, "B": B, "prep_rate": a.prep_rate, "prep_phi": a.prep_phi, "seed": a.seed})
-    if path.exists() and not a.fresh:
-        z = np.load(path)
-        if str(z["meta"]) == meta:
-            return {k: z[k] for k in z.files if k != "meta"} | {"info": json.loads(str(z["info"]))}
-    sc = Scene(n=a.n, mu=a.mu, phi_init=0.25, rate=a.prep_rate, p_target=1e-3, band=1e-9, gain=1e3, seed=a.seed)
-    eng = Engine(sc, chunk=250, devices=1, kernel=a.kernel)
-    t0 = time.perf_counter()
-    st = eng.init(B)
-    phi = lambda s: eng.model.solid_volume() / np.prod(np.asarray(s.box), axis=1)  # noqa: E731
-    k = 0
-    with Progress(transient=True) as prog:
-        task = prog.add_task(f"compressed states ({B} realizations, n={a.n}) to phi {a.prep_phi}", total=a.prep_phi)
-        while float(np.min(phi(st))) < a.prep_phi:
-            new, kk = eng._chunk_fn(st, jnp.asarray(k, jnp.int32), jnp.asarray(250, jnp.int32))
-            if bool(new.overflow):
-                raise RuntimeError("neighbour list overflowed while preparing the compressed states")
-            st, k = new, int(kk)
-            prog.update(task, completed=float(np.min(phi(st))))
-            if k > 100_000:
-                raise RuntimeError(f"compressed states: phi {a.prep_phi} not reached within 100,000 increments")
-    info = {
-        "steps": k,
-        "prep_s": time.perf_counter() - t0,
-        "phi": phi(st).tolist(),
-        "z": [2.0 * int(c) / a.n for c in np.asarray(st.contacts)],
-        "p_over_E": np.mean(np.asarray(st.pressure), axis=1).tolist(),
-    }
-    out = {
-        "s": np.asarray(st.dof.s),
-        "v": np.asarray(st.dof.v),
-        "w": np.asarray(st.dof.w) if st.dof.w is not None else np.zeros((B, a.n, 3)),
-        "box": np.asarray(st.box),
-    }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, meta=meta, info=json.dumps(info), **out)
+    log(f"dense states: {B} realizations of n={a.n} to phi {a.prep_phi} (cached in {cache.name})")
+    states = bench.compressed_states(system(a), a.prep_phi, B, a.seed, rate=a.prep_rate, kernel=a.kernel, cache=cache)
+    info = states["info"]
     log(
-        f"compressed states: {k} increments, {info['prep_s']:.0f} s, phi {min(info['phi']):.3f}, "
-        f"z {np.mean(info['z']):.2f}, p/E {np.mean(info['p_over_E']):.2e}"
+        f"dense states: {info['increments']} increments, {info['prep_s']:.0f} s, phi {min(info['phi']):.3f}, "
+        f"z {sum(info['contacts_per_particle']) / B:.2f}, p/E {sum(info['p_over_E']) / B:.2e} ({info['stop']})"
     )
-    return out | {"info": info}
-
-
-def full_state(eng, states):
-    """``Engine.init`` of all compressed states at once (their common, largest neighbour capacity)."""
-    import jax.numpy as jnp
-    import numpy as np
-
-    from jamjax.engine.engine import SphereDof
-
-    dt = eng.dtype
-    dof = SphereDof(
-        jnp.asarray(states["s"], dt),
-        jnp.asarray(states["v"], dt),
-        jnp.asarray(states["w"], dt) if eng.model.rotation else None,
-    )
-    return eng.init(len(states["box"]), dof_batch=dof, box_batch=np.asarray(states["box"]))
+    return states
 
 
 def take(st, lo, hi):
-    """Realizations ``lo:hi`` of a state (rank-0 batch-wide scalars kept)."""
+    """Realizations ``lo:hi`` of a state (the rank-0 batch-wide scalars kept)."""
     import jax
 
     return jax.tree_util.tree_map(lambda x: x[lo:hi] if x.ndim else x, st)
 
 
-class Chunk:
-    """One state advanced by the engine's compiled chunk: a warm-up call (compile), then timed calls.
-
-    The cases of a part are timed in interleaved rounds (one call of each case per round, the fastest
-    call kept), so that the load of a shared machine, which comes and goes, falls on all of them alike.
-    """
-
-    def __init__(self, a, eng, st):
-        import jax
-
-        self.a, self.eng = a, eng
-        t0 = time.perf_counter()
-        self.st, k = eng._chunk_fn(st, self._i(0), self._i(a.warmup))
-        jax.block_until_ready(self.st)
-        self.compile_s = time.perf_counter() - t0
-        self.k = int(k)
-        self.walls, self.rebuilds, self.loads = [], [], []
-
-    @staticmethod
-    def _i(x):
-        import jax.numpy as jnp
-
-        return jnp.asarray(x, jnp.int32)
-
-    def timed(self) -> None:
-        import jax
-
-        r0 = int(self.st.rebuilds)
-        t0 = time.perf_counter()
-        new, k2 = self.eng._chunk_fn(self.st, self._i(self.k), self._i(self.a.steps))
-        jax.block_until_ready(new)
-        self.walls.append(time.perf_counter() - t0)
-        self.loads.append(os.getloadavg()[0])
-        if bool(new.overflow) or int(k2) - self.k != self.a.steps:
-            raise RuntimeError(f"timing run invalid: overflow={bool(new.overflow)}, steps {int(k2) - self.k}")
-        self.rebuilds.append(int(new.rebuilds) - r0)
-        self.st, self.k = new, int(k2)
-
-    def record(self) -> dict:
-        B = self.st.box.shape[0]
-        wall = min(self.walls)
-        i = self.walls.index(wall)
-        return {
-            "B": B,
-            "steps": self.a.steps,
-            "wall_s": wall,
-            "walls_s": self.walls,
-            "warmup_incl_compile_s": self.compile_s,
-            "rebuilds": self.rebuilds[i],
-            "rebuilds_all": self.rebuilds,
-            "loads_1min": self.loads,
-            "neighbor_capacity": int(self.st.nbrs.idx.shape[-1]),
-            "us_per_particle_step": 1e6 * wall / (self.a.steps * self.eng.model.n_contact * B),
-        }
-
-
 def timed_rounds(a, rec, cases: dict, extra: dict) -> None:
-    """``repeats`` interleaved rounds over ``cases`` ({key: Chunk}); records written after each round."""
+    """``repeats`` interleaved rounds over ``cases`` ({key: TimedRun}); records written after each round."""
     for _ in range(a.repeats):
         for c in cases.values():
-            c.timed()
+            c.timed(a.steps)
         for key, c in cases.items():
             rec.add(key, {**extra[key], **c.record()})
 
@@ -307,38 +210,19 @@ def timed_rounds(a, rec, cases: dict, extra: dict) -> None:
 # ----------------------------------------------------------------------------------------------
 # parts
 # ----------------------------------------------------------------------------------------------
-class Recorder:
-    def __init__(self, a, log):
-        from jamjax.workflows.provenance import load_results, machine_info
+class Recorder(bench.ResultsFile):
+    """The results file, with the logger, the rounds check and ``--redo``."""
 
+    def __init__(self, a, log):
+        super().__init__(a.out, protocol(a), a.fresh and not a.child)
         self.a, self.log = a, log
-        self.machine = machine_info()
-        self.doc = load_results(a.out, protocol(a), a.fresh and not a.child)
-        self.doc.setdefault("machines", [])
-        self.doc["machines"].append(self.machine)
         if a.redo and not a.child:
-            self.doc["records"] = [r for r in self.doc["records"] if r.get("part") not in redo_parts(a.redo)]
+            self.discard(lambda r: r.get("part") not in redo_parts(a.redo))
 
     def done(self, key: str) -> bool:
         """Stored, and (timed cases) with all its rounds."""
         r = self.get(key)
         return r is not None and len(r.get("walls_s", [0] * self.a.repeats)) >= self.a.repeats
-
-    def get(self, key: str):
-        return next((r for r in self.doc["records"] if r.get("key") == key), None)
-
-    def add(self, key: str, rec: dict) -> None:
-        from jamjax.workflows.provenance import save_results
-
-        rec = {
-            "key": key,
-            **rec,
-            "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            "load_avg_1min": os.getloadavg()[0],
-            "machine": self.machine,
-        }
-        self.doc["records"] = [r for r in self.doc["records"] if r.get("key") != key] + [rec]
-        save_results(self.a.out, self.doc)
 
 
 def redo_parts(parts) -> set:
@@ -352,19 +236,16 @@ def redo_parts(parts) -> set:
     return {x for p in parts for x in names[p]}
 
 
-def part_batch(a, rec, states):
-    from jamjax.engine.engine import Engine
-
-    eng = Engine(timing_scene(a), devices=1, kernel=a.kernel)
-    full = full_state(eng, states)
+def part_batch(a, rec, eng, states):
+    full = bench.state_of(eng, states, range(len(states["box"])))
     cases, extra = {}, {}
     for B in sorted(set(a.batches)):
         if not rec.done(f"batch/B={B}"):
-            cases[f"batch/B={B}"] = Chunk(a, eng, take(full, 0, B))
+            cases[f"batch/B={B}"] = bench.TimedRun(eng, take(full, 0, B), a.warmup)
             extra[f"batch/B={B}"] = {"part": "batch"}
     for b in range(full.box.shape[0]):
         if not rec.done(f"serial/b={b}"):
-            cases[f"serial/b={b}"] = Chunk(a, eng, take(full, b, b + 1))
+            cases[f"serial/b={b}"] = bench.TimedRun(eng, take(full, b, b + 1), a.warmup)
             extra[f"serial/b={b}"] = {"part": "serial", "realization": b}
     rec.log(f"part batch: {len(cases)} cases compiled, {a.repeats} interleaved rounds of {a.steps} increments")
     timed_rounds(a, rec, cases, extra)
@@ -377,84 +258,58 @@ def part_batch(a, rec, states):
 
 
 def part_jam(a, rec):
-    import jax
-    import numpy as np
+    from jamjax.engine import Engine, System
 
-    from jamjax.engine.engine import Engine, random_insertion
-
-    sc = jam_scene(a)
+    sy = System(n=a.jam_n, mu=0.2)
+    pr = bench.fast_protocol(max_steps=a.jam_max_steps)
+    seed = a.seed + 1
     Bmax = max(a.batches)
+    starts = bench.inserted_states(sy, pr.phi_init, Bmax, seed)  # realization b: what Engine.init(B) places
     for b in range(Bmax):
         key = f"jam/serial/b={b}"
         if rec.done(key):
             continue
         t0 = time.perf_counter()
-        eng = Engine(sc, devices=1, kernel=a.kernel)  # fresh: what one more call of jam() costs, compile included
-        pos, L = random_insertion(sc.radius_array(), sc.phi_init, np.random.default_rng([sc.seed, b]))
-        dof = jax.tree_util.tree_map(lambda x: x[None], eng.model.init_dof(pos))
-        res, _ = eng.run(state=eng.init(1, dof_batch=dof, box_batch=L[None]))
+        eng = Engine(sy, pr, devices=1, kernel=a.kernel)  # fresh: what one more call of jam() costs, compile included
+        res, _ = eng.run(state=bench.state_of(eng, starts, [b]))
         wall = time.perf_counter() - t0
-        rec.add(
-            key,
-            {
-                "part": "jam_serial",
-                "realization": b,
-                "wall_s": wall,
-                "steps": res.steps[0],
-                "phi_J": res.phi_J[0],
-                "converged": res.converged[0],
-                "rebuilds": res.rebuilds,
-            },
-        )
+        rec.add(key, {"part": "jam_serial", "realization": b, "wall_s": wall, "steps": res.steps[0],
+                      "phi_J": res.phi_J[0], "converged": res.converged[0], "rebuilds": res.rebuilds})  # fmt: skip
         rec.log(f"jam serial realization {b}: {wall:.1f} s, {res.steps[0]} steps, phi_J {res.phi_J[0]:.5f}")
     for B in sorted(set(a.batches)):
         key = f"jam/batch/B={B}"
         if rec.done(key) or B == 1:  # B = 1 is serial realization 0
             continue
         t0 = time.perf_counter()
-        res, _ = Engine(sc, devices=1, kernel=a.kernel).run(B)
+        res, _ = Engine(sy, pr, devices=1, kernel=a.kernel).run(B, seed=seed)
         wall = time.perf_counter() - t0
-        rec.add(
-            key,
-            {
-                "part": "jam_batch",
-                "B": B,
-                "wall_s": wall,
-                "steps": res.steps,
-                "phi_J": res.phi_J,
-                "converged": res.converged,
-                "rebuilds": res.rebuilds,
-            },
-        )
+        rec.add(key, {"part": "jam_batch", "B": B, "wall_s": wall, "steps": res.steps, "phi_J": res.phi_J,
+                      "converged": res.converged, "rebuilds": res.rebuilds})  # fmt: skip
         rec.log(f"jam batched B={B}: {wall:.1f} s, steps max {max(res.steps)}, {res.rebuilds} rebuilds")
 
 
-def part_profile(a, rec, states):
+def profile_pieces(eng):
+    """The public pieces of one step, batched over lanes and jitted one by one: ``{name: function}``."""
     from functools import partial
 
     import jax
     import jax.numpy as jnp
 
     from jamjax.engine.contact import remap_history
-    from jamjax.engine.engine import Engine
+    from jamjax.engine.controller import jammed, pressure_control
 
-    eng = Engine(timing_scene(a), devices=1, kernel=a.kernel)
-    m, dt = eng.model, eng.dt
-    full = full_state(eng, states)
-    vm = jax.vmap
+    m, vm = eng.model, jax.vmap
 
-    def integrate_1(st):
-        dof = vm(lambda d, f: m.kick(d, f, 0.5 * dt))(st.dof, st.force)
+    def integrate_1(st):  # half kick, box, drift, contact positions
+        P = st.params
+        dof = vm(lambda d, f, dt: m.kick(d, f, 0.5 * dt))(st.dof, st.force, P.dt)
         box = st.box * (1.0 - st.strain)
-        dof = vm(lambda d, b: m.drift(d, dt, b))(dof, box)
+        dof = vm(m.drift)(dof, P.dt, box)
         return dof, box, vm(m.contact_positions)(dof, box)
 
-    def integrate_2(dof, f):
-        dof = vm(lambda d, ff: m.kick(d, ff, 0.5 * dt))(dof, f)
+    def integrate_2(dof, force, dt):  # half kick, kinetic energy
+        dof = vm(lambda d, f, h: m.kick(d, f, 0.5 * h))(dof, force, dt)
         return dof, vm(m.kinetic)(dof)[0]
-
-    def check(s_c, s_ref, box, box_ref):
-        return jnp.any(vm(eng._rebuild_needed)(s_c, s_ref, box, box_ref))
 
     def update(s_c, box, nbrs):
         return vm(lambda s, b, nb: nb.update(s, box=b))(s_c, box, nbrs)
@@ -462,53 +317,62 @@ def part_profile(a, rec, states):
     def remap(old_idx, hist, new_idx):
         return vm(partial(remap_history, n=m.n_contact))(old_idx, hist, new_idx)
 
-    def forces(dof, box, idx, hist):
-        return vm(
-            lambda d, b, i, h: eng.pair_forces(
-                eng.displacement, d.s, d.v, d.w, b, i, h, m.radius, m.body_mass, eng.law, eng.dt, eng.friction
-            )[:3]
-        )(dof, box, idx, hist)
+    def contact_forces(dof, box, idx, hist, params):
+        return vm(lambda d, b, i, h, p: eng.forces(d, b, i, h, p, drag=False))(dof, box, idx, hist, params)
 
-    def measure(dof, box, idx, hist):
-        return vm(eng._measure)(dof, box, idx, hist)
+    def measure(dof, box, idx, hist, params):  # forces with drag, kinetic energy, per-axis pressure
+        f, h, virial, contacts = vm(lambda d, b, i, hh, p: eng.forces(d, b, i, hh, p))(dof, box, idx, hist, params)
+        ke, kin = vm(m.kinetic)(dof)
+        return f, h, (virial + kin) / jnp.prod(box, axis=1)[:, None], ke, contacts
 
-    jit = {
-        k: jax.jit(f)
-        for k, f in dict(
-            integrate_1=integrate_1,
-            integrate_2=integrate_2,
-            check=check,
-            update=update,
-            remap=remap,
-            forces=forces,
-            measure=measure,
-        ).items()
-    }
-    step = jax.jit(lambda st: eng._step(jnp.asarray(1, jnp.int32), st))  # k = 1: not a pressure-read step
-    floor = jax.jit(lambda st: jnp.sum(st.ke))
+    def controller(st):  # the fixed-schedule update of the timing protocol, and the stop
+        P = st.params
+        pr = st.pressure / P.p_target[:, None]
+        read = (st.steps % P.read_every) == 0
+        strain, hold = pressure_control(pr, st.hold, st.strain, read, P.gain, P.rate, P.band, xp=jnp)
+        return strain, hold, jammed(pr, hold, st.ke, P.ke_stop, P.band, xp=jnp)
+
+    fns = dict(integrate_1=integrate_1, integrate_2=integrate_2, update=update, remap=remap,
+               contact_forces=contact_forces, measure=measure, controller=controller,
+               dispatch_floor=lambda st: jnp.sum(st.ke))  # fmt: skip
+    return {k: jax.jit(f) for k, f in fns.items()}
+
+
+def part_profile(a, rec, eng, states):
+    import jax
+
+    if eng.protocol.schedule != "fixed":
+        raise SystemExit("the profile times the fixed-schedule controller")
+    jit = profile_pieces(eng)
+    full = bench.state_of(eng, states, range(len(states["box"])))
+    vm = jax.vmap
+    one = lambda s: eng.advance(s, 1)[0]  # noqa: E731  (one increment through the public driver)
     for B in sorted(set(a.profile_batches)):
         key = f"profile/B={B}"
         if rec.done(key):
             continue
-        st, _ = eng._chunk_fn(take(full, 0, B), jnp.asarray(0, jnp.int32), jnp.asarray(a.warmup, jnp.int32))
+        st = bench.TimedRun(eng, take(full, 0, B), a.warmup).st
         dof, box, s_c = jit["integrate_1"](st)
         new = jit["update"](s_c, box, st.nbrs)
-        s_now = vm(m.contact_positions)(st.dof, st.box)  # a list just rebuilt here: the next step keeps it
-        fresh = dataclasses.replace(st, nbrs=jit["update"](s_now, st.box, st.nbrs), s_ref=s_now, box_ref=st.box)
+        s_now = vm(eng.model.contact_positions)(st.dof, st.box)  # a list just rebuilt here: the next step keeps it
+        nbrs = jit["update"](s_now, st.box, st.nbrs)
+        hist = None if st.hist is None else jit["remap"](st.nbrs.idx, st.hist, nbrs.idx)
+        fresh = dataclasses.replace(st, nbrs=nbrs, hist=hist, s_ref=s_now, box_ref=st.box)
         stale = dataclasses.replace(fresh, s_ref=fresh.s_ref + 0.5)  # every sphere "moved": the step rebuilds
-        keeps = int(step(fresh).rebuilds) == int(fresh.rebuilds)
-        if not (keeps and int(step(stale).rebuilds) == int(stale.rebuilds) + 1):
+        if not (
+            int(one(fresh).rebuilds) == int(fresh.rebuilds) and int(one(stale).rebuilds) == int(stale.rebuilds) + 1
+        ):
             raise RuntimeError("profile: the prepared states do not (not) rebuild as intended")
         calls = {
-            "dispatch_floor": (floor, (st,)),
+            "dispatch_floor": (jit["dispatch_floor"], (st,)),
             "integrate_1": (jit["integrate_1"], (st,)),
-            "rebuild_check": (jit["check"], (s_c, st.s_ref, box, st.box_ref)),
             "neighbor_update": (jit["update"], (s_c, box, st.nbrs)),
-            "contact_forces": (jit["forces"], (dof, box, new.idx, st.hist)),
-            "measure": (jit["measure"], (dof, box, new.idx, st.hist)),
-            "integrate_2": (jit["integrate_2"], (dof, st.force)),
-            "step_no_rebuild": (step, (fresh,)),
-            "step_with_rebuild": (step, (stale,)),
+            "contact_forces": (jit["contact_forces"], (dof, box, new.idx, st.hist, st.params)),
+            "measure": (jit["measure"], (dof, box, new.idx, st.hist, st.params)),
+            "integrate_2": (jit["integrate_2"], (dof, st.force, st.params.dt)),
+            "controller": (jit["controller"], (st,)),
+            "step_no_rebuild": (one, (fresh,)),
+            "step_with_rebuild": (one, (stale,)),
         }
         if st.hist is not None:
             calls["history_remap"] = (jit["remap"], (st.nbrs.idx, st.hist, new.idx))
@@ -524,19 +388,10 @@ def part_profile(a, rec, states):
         t.setdefault("history_remap", 0.0)
         chunk = rec.get(f"batch/B={B}")
         rebuild_rate = sum(chunk["rebuilds_all"]) / (chunk["steps"] * len(chunk["rebuilds_all"])) if chunk else None
-        rec.add(
-            key,
-            {
-                "part": "profile",
-                "B": B,
-                "n": a.n,
-                "seconds_per_call": t,
-                "rebuild_rate": rebuild_rate,
-                "chunk_us_per_step": 1e6 * chunk["wall_s"] / chunk["steps"] if chunk else None,
-            },
-        )
+        rec.add(key, {"part": "profile", "B": B, "n": a.n, "seconds_per_call": t, "rebuild_rate": rebuild_rate,
+                      "chunk_us_per_step": 1e6 * chunk["wall_s"] / chunk["steps"] if chunk else None})  # fmt: skip
         rec.log(
-            f"profile B={B}: step {1e6 * t['step_no_rebuild']:.0f} us without rebuild, "
+            f"profile B={B}: one increment {1e6 * t['step_no_rebuild']:.0f} us without rebuild, "
             f"{1e6 * t['step_with_rebuild']:.0f} us with"
         )
 
@@ -546,11 +401,10 @@ def part_devices(a, rec, states):
     import numpy as np
 
     from jamjax.engine.devices import BatchPlacement, spread
-    from jamjax.engine.engine import Engine
 
     N = a.devices
-    eng = Engine(timing_scene(a), devices=1, kernel=a.kernel)
-    full = full_state(eng, states)
+    eng = timing_engine(a)
+    full = bench.state_of(eng, states, range(len(states["box"])))
     place = BatchPlacement(N)
     for B in sorted({b for b in a.batches if b % N == 0} | ({N} if N <= max(a.batches) else set())):
         keys = {d: f"devices/N={N}/B={B}/d={d}" for d in (1, N)}
@@ -563,7 +417,7 @@ def part_devices(a, rec, states):
                 st = place.put(st, B)
                 if spread(st) != d:
                     raise RuntimeError(f"the state spans {spread(st)} devices, not {d}")
-            cases[key] = Chunk(a, eng, st)
+            cases[key] = bench.TimedRun(eng, st, a.warmup)
             extra[key] = {
                 "part": "devices",
                 "forced_host_devices": N,
@@ -576,7 +430,7 @@ def part_devices(a, rec, states):
         r = rec.get(keys[N])
         r["max_abs_ds_vs_1_device"] = float(np.max(np.abs(ends[N] - ends[1])))
         r["end_spread"] = spread(cases[keys[N]].st)
-        rec.add(keys[N], {k: v for k, v in r.items() if k not in ("key", "date", "load_avg_1min", "machine")})
+        rec.add(keys[N], {k: v for k, v in r.items() if k not in ("key", "machine")})
         for d, k in keys.items():
             r = rec.get(k)
             rec.log(
@@ -592,50 +446,19 @@ def run_devices(a, rec, log):
     from jamjax.engine.devices import forced_host_env
 
     if a.child or jax.local_device_count() >= a.devices:
-        part_devices(a, rec, compressed_states(a, log))
+        part_devices(a, rec, dense_states(a, log))
         return
     if jax.default_backend() != "cpu":
         raise SystemExit(
             f"--devices {a.devices}: only {jax.local_device_count()} {jax.default_backend()} "
             "device(s) here, and host devices can be forced on CPU only"
         )
-    argv = [
-        sys.executable,
-        str(Path(__file__).resolve()),
-        "--child",
-        "--parts",
-        "devices",
-        "--devices",
-        str(a.devices),
-        "--n",
-        str(a.n),
-        "--mu",
-        repr(a.mu),
-        "--steps",
-        str(a.steps),
-        "--warmup",
-        str(a.warmup),
-        "--repeats",
-        str(a.repeats),
-        "--prep-rate",
-        repr(a.prep_rate),
-        "--prep-phi",
-        repr(a.prep_phi),
-        "--reps",
-        str(a.reps),
-        "--jam-n",
-        str(a.jam_n),
-        "--jam-max-steps",
-        str(a.jam_max_steps),
-        "--seed",
-        str(a.seed),
-        "--out",
-        str(a.out),
-        "--kernel",
-        a.kernel,
-        "--batches",
-        *map(str, a.batches),
-    ]
+    argv = [sys.executable, str(Path(__file__).resolve()), "--child", "--parts", "devices", "--devices",
+            str(a.devices), "--n", str(a.n), "--mu", repr(a.mu), "--steps", str(a.steps), "--warmup", str(a.warmup),
+            "--repeats", str(a.repeats), "--prep-rate", repr(a.prep_rate), "--prep-phi", repr(a.prep_phi),
+            "--reps", str(a.reps), "--jam-n", str(a.jam_n), "--jam-max-steps", str(a.jam_max_steps), "--seed",
+            str(a.seed), "--out", str(a.out), "--kernel", a.kernel, "--batches", *map(str, a.batches),
+            "--profile-batches", *map(str, a.profile_batches)]  # fmt: skip
     log(f"part devices: child process with {a.devices} forced CPU host devices")
     env = forced_host_env(a.devices)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
@@ -651,27 +474,24 @@ def tables(doc: dict) -> str:
     R = {r["key"]: r for r in doc["records"]}
     pr = doc["protocol"]
     lines = []
-    ms = doc.get("machines") or [{}]
-    m = ms[-1]
+    m = doc["records"][-1]["machine"] if doc["records"] else {}
     lines.append(
-        f"{m.get('date', '?')[:10]}, {m.get('cpu_model', '?')}, {m.get('cores', '?')} cores, "
-        f"jax {m.get('jax_version', '?')} ({m.get('jax_backend', '?')}); n={pr['n']}, mu={pr['mu']}, "
-        f"{pr['steps']} timed increments (fastest of {pr['repeats']}), 1-min load at start "
-        f"{m.get('load_avg_1min', float('nan')):.1f}"
+        f"{bench.machine_line(m)}; n={pr['n']}, mu={pr['mu']}, {pr['steps']} timed increments "
+        f"(fastest of {pr['repeats']})"
     )
     serial = sorted((r for r in R.values() if r.get("part") == "serial"), key=lambda r: r["realization"])
     batch = sorted((r for r in R.values() if r.get("part") == "batch"), key=lambda r: r["B"])
     if batch:
         sti = R.get("states", {})
         desc = (
-            f"phi {min(sti['phi']):.3f}, z {sum(sti['z']) / len(sti['z']):.2f}, p/E "
+            f"phi {min(sti['phi']):.3f}, z {sum(sti['contacts_per_particle']) / len(sti['phi']):.2f}, p/E "
             f"{sum(sti['p_over_E']) / len(sti['p_over_E']):.1e}"
             if sti
             else ""
         )
         lines += [
             "",
-            f"**Fixed increments, compressed states ({desc})** (µs per particle-step per realization; the "
+            f"**Fixed increments, dense states ({desc})** (µs per particle-step per realization; the "
             "compile is not in the walls)",
             "",
             "| B | batched wall (s) | batched µs | serial wall, sum of B runs (s) | serial µs | speedup "
@@ -687,12 +507,12 @@ def tables(doc: dict) -> str:
                 lines.append(
                     f"| {B} | {r['wall_s']:.2f} | {r['us_per_particle_step']:.3f} | {sw:.2f} | {sus:.3f} | "
                     f"{sw / r['wall_s']:.2f} | {r['rebuilds']} / {sum(s['rebuilds'] for s in ser)} | "
-                    f"{r['load_avg_1min']:.1f} |"
+                    f"{r['machine']['load_avg_1min']:.1f} |"
                 )
             else:
                 lines.append(
                     f"| {B} | {r['wall_s']:.2f} | {r['us_per_particle_step']:.3f} | — | — | — | "
-                    f"{r['rebuilds']} / — | {r['load_avg_1min']:.1f} |"
+                    f"{r['rebuilds']} / — | {r['machine']['load_avg_1min']:.1f} |"
                 )
         comp = ", ".join(f"B={r['B']}: {r['warmup_incl_compile_s']:.1f} s" for r in batch)
         lines += ["", f"Compile + {pr['warmup']} warm-up increments: {comp}."]
@@ -736,14 +556,20 @@ def tables(doc: dict) -> str:
         net = lambda k: max(0.0, t[k] - floor)  # noqa: E731, B023  (used within this iteration)
         rows = [
             ("integration (half kicks, drift, contact positions, KE)", net("integrate_1") + net("integrate_2"), 1),
-            ("rebuild test", net("rebuild_check"), 1),
             ("neighbour-list update", net("neighbor_update"), f),
             ("history remap", net("history_remap"), f),
-            ("contact_forces", net("contact_forces"), 1),
-            ("rest of the measurement (drag, virial, pressure)", max(0.0, net("measure") - net("contact_forces")), 1),
+            ("contact forces (Engine.forces without drag)", net("contact_forces"), 1),
+            ("rest of the measurement (drag, KE, pressure)", max(0.0, net("measure") - net("contact_forces")), 1),
+            ("controller (pressure_control, jammed)", net("controller"), 1),
         ]
-        pieces = net("integrate_1") + net("integrate_2") + net("rebuild_check") + net("measure")
-        rows.append(("remainder: whole step alone − pieces above", net("step_no_rebuild") - pieces, 1))
+        pieces = net("integrate_1") + net("integrate_2") + net("measure") + net("controller")
+        rows.append(
+            (
+                "remainder: one increment of Engine.advance − pieces above (rebuild test, selects, driver)",
+                net("step_no_rebuild") - pieces,
+                1,
+            )
+        )
         step = net("step_no_rebuild") + (f or 0.0) * (t["step_with_rebuild"] - t["step_no_rebuild"])
         B = r["B"]
         lines += [
@@ -759,7 +585,7 @@ def tables(doc: dict) -> str:
             c = calls if calls is not None else float("nan")
             lines.append(f"| {name} | {1e6 * sec:.0f} | {c:.3f} | {1e6 * sec * c:.0f} | {100 * sec * c / step:.0f} % |")
         lines.append(
-            f"| whole step without rebuild / with rebuild | {1e6 * t['step_no_rebuild']:.0f} / "
+            f"| one increment of Engine.advance, without rebuild / with rebuild | {1e6 * t['step_no_rebuild']:.0f} / "
             f"{1e6 * t['step_with_rebuild']:.0f} | | | |"
         )
         if r.get("chunk_us_per_step"):
@@ -791,10 +617,7 @@ def tables(doc: dict) -> str:
 
 def main(argv=None) -> int:
     a = parse_args(argv)
-    import jax  # noqa: F401  (jamjax enables float64 at import)
     from rich.console import Console
-
-    import jamjax  # noqa: F401
 
     console = Console(stderr=True, width=140)
     log = lambda msg: console.log(msg)  # noqa: E731
@@ -802,21 +625,19 @@ def main(argv=None) -> int:
     if a.child:
         run_devices(a, rec, log)
         return 0
-    states = compressed_states(a, log) if {"batch", "profile"} & set(a.parts) else None
+    eng = timing_engine(a) if {"batch", "profile"} & set(a.parts) else None
+    states = dense_states(a, log) if eng is not None else None
     if states is not None:
         rec.add("states", {"part": "states", **states["info"]})
     if "batch" in a.parts:
-        part_batch(a, rec, states)
+        part_batch(a, rec, eng, states)
     if "jam" in a.parts:
         part_jam(a, rec)
     if "profile" in a.parts:
-        part_profile(a, rec, states)
+        part_profile(a, rec, eng, states)
     if "devices" in a.parts:
         run_devices(a, rec, log)
-    from jamjax.workflows.provenance import load_results
-
-    doc = load_results(a.out, protocol(a), False)
-    print(tables(doc))
+    print(tables(bench.ResultsFile(a.out, protocol(a)).doc))
     print(f"\nwrote {a.out}")
     return 0
 

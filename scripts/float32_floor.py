@@ -1,7 +1,7 @@
 """The kinetic-energy floor of float32 against float64 on a small packing held at the target pressure.
 
-64 frictional spheres (mu 0.2) are compressed with a fast protocol (:meth:`Protocol.default` from phi
-0.3 at 5e-4 strain per increment, controller gain 3e-5) in each dtype, with the kinetic-energy stop
+64 frictional spheres (mu 0.2) are compressed with a fast protocol
+(:func:`jamjax.workflows.bench.fast_protocol`) in each dtype, with the kinetic-energy stop
 removed: the engine is built with the float32 stop (:data:`jamjax.engine.FLOAT32_KE_FLOOR`, the lowest
 it accepts for float32) and the state's traced stop (``JamState.params.ke_stop``) is then set to zero,
 so the run never ends on KE. After every chunk in which the box is held at p*, the kinetic energy per
@@ -47,9 +47,9 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def floor_protocol(max_steps: int):
-    from jamjax.engine import FLOAT32_KE_FLOOR, Protocol
+    from jamjax.engine import FLOAT32_KE_FLOOR
 
-    return Protocol.default(phi_init=0.3, rate=5e-4, gain=3e-5, ke_per_mass=FLOAT32_KE_FLOOR, max_steps=max_steps)
+    return bench.fast_protocol(ke_per_mass=FLOAT32_KE_FLOOR, max_steps=max_steps)
 
 
 def measure(dtype: str, a: argparse.Namespace) -> dict:

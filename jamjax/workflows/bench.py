@@ -1,8 +1,9 @@
 """Library code that the benchmark scripts in ``scripts/`` share, one copy of each piece.
 
 * **Set-up.** :func:`enable_x64`, which a benchmark that may build a float32 engine calls first.
-* **Protocols.** :func:`quick_protocol`: the fast protocols that the benchmarks compare, written as
-  overrides of the :class:`~jamjax.engine.Protocol` presets; :func:`timing_protocol`: a compression
+* **Protocols.** :func:`quick_protocol`: the fast protocols that the benchmarks compare, and
+  :func:`fast_protocol`, that of a small scene, written as overrides of the
+  :class:`~jamjax.engine.Protocol` presets; :func:`timing_protocol`: a compression
   pinned at a constant strain per increment with the jamming stop disabled, for timing a fixed number
   of increments.
 * **Timing states.** :func:`compressed_states`: dense, not yet jammed sphere packings at a given
@@ -41,6 +42,7 @@ from jamjax.workflows.provenance import load_results, machine_info, save_results
 __all__ = [
     "enable_x64",
     "quick_protocol",
+    "fast_protocol",
     "timing_protocol",
     "compressed_states",
     "inserted_states",
@@ -92,6 +94,15 @@ def quick_protocol(case: str = "spheres"):
     if case == "grains":
         return Protocol.default_grains(rate=1e-4, ke_per_mass=1e-18, max_steps=300_000)
     raise ValueError(f"case must be 'spheres' or 'grains', got {case!r}")
+
+
+def fast_protocol(**overrides):
+    """The fast protocol of the test suite's small scene (64 frictional spheres): :meth:`Protocol.default`
+    from phi 0.3 at 5e-4 strain per increment, a controller gain of 3e-5 above the automatic one and a
+    KE stop of 1e-14; ``overrides`` replace any field."""
+    from jamjax.engine import Protocol
+
+    return Protocol.default(**{"phi_init": 0.3, "rate": 5e-4, "gain": 3e-5, "ke_per_mass": 1e-14, **overrides})
 
 
 def timing_protocol(rate: float = 1e-6, dtype: str = "float64"):
