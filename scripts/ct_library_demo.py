@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import time
@@ -63,7 +64,7 @@ def main() -> None:
         "command": f"scripts/ct_library_demo.py --size {a.size} --seed {a.seed} --min-separation-um "
         f"{a.min_separation_um}",
         "date": date.today().isoformat(),
-        "machine": f"{platform.machine()} {platform.processor()} {platform.system()} (2 shared cores)",
+        "machine": f"{platform.machine()} {platform.processor()} {platform.system()}, {os.cpu_count()} cores",
         "stack_shape": list(s.image.shape),
         "voxel_size_um": s.voxel_size_um,
         "packing_fraction": s.packing_fraction,

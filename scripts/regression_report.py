@@ -17,9 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from jamjax._io import write_atomic, write_json
 from jamjax.calibration import regression as st
 from jamjax.calibration.dataset import donev_rows, load_dataset
+from jamjax.workflows.bench import write_text
+from jamjax.workflows.provenance import save_results
 
 SOURCE_STYLE = {  # marker, colour, label (Fig. 17 groups by source)
     "this_work": ("o", "tab:blue", "this work (BPM grains, silica sand)"),
@@ -357,8 +358,8 @@ def main(argv=None) -> int:
     if not a.no_figures:
         rep["figures"] = figures(rep, df, Path(a.figures))
         print("\nfigures: " + ", ".join(rep["figures"]))
-    write_json(a.json, rep)
-    write_atomic(a.text, txt + "\n")
+    save_results(a.json, rep)
+    write_text(a.text, txt + "\n")
     print(f"wrote {a.json}, {a.text}")
     return 0
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Run a resumable jamjax study and plot it: the same as ``jamjax study`` (same options).
 
-    nice -n 10 .venv/bin/python scripts/run_study.py --preset quick            # ~3 min on 2 cores
+    nice -n 10 .venv/bin/python scripts/run_study.py --preset quick
     nice -n 10 .venv/bin/python scripts/run_study.py --preset paper --types regular_rough,regular_smooth
     .venv/bin/python scripts/run_study.py --preset quick --plot-only            # redraw the figures
 
