@@ -22,7 +22,7 @@ Cases run in priority order and the JSON (``--out``) is rewritten atomically aft
 run resumes where it stopped; ``--max-minutes`` stops starting new cases after that long. The Pareto
 plot (|phi_J - phi_ref| against wall time and particle-steps, the current default protocol starred,
 adaptive squares) goes to ``docs/figures/accuracy_vs_time.png`` and a markdown table is printed.
-``--smoke`` runs three tiny cases (the base and reference of 32 spheres, and 10 lattice-carved grains)
+``--smoke`` runs three tiny cases (the base and reference of 64 spheres, and 10 lattice-carved grains)
 for a few hundred increments, into a temp folder. Results: docs/reports/accuracy.md.
 
     nice -n 10 .venv/bin/python scripts/accuracy_vs_time.py                  # quick preset
@@ -37,7 +37,6 @@ import argparse
 import dataclasses
 import math
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -45,7 +44,7 @@ from jamjax.workflows import bench
 
 ROOT = Path(__file__).resolve().parents[1]
 GRAIN_PHI_INIT = 0.15  # grains: random insertion of their bounding spheres (<= ~0.19)
-SMOKE = dict(n=32, realizations=1, max_steps=200, mu=[0.2], cases=["default", "reference", "g10_d0.2"])
+SMOKE = dict(n=64, realizations=1, max_steps=200, mu=[0.2], cases=["default", "reference", "g10_d0.2"])
 
 
 def base_protocol():
@@ -305,7 +304,7 @@ def main(argv=None) -> int:
         for key, val in SMOKE.items():
             if getattr(args, key) is None:
                 setattr(args, key, val)
-        tmp = Path(tempfile.mkdtemp(prefix="accuracy_vs_time_"))
+        tmp = bench.smoke_folder(args.out, "accuracy_vs_time")
         args.out, args.figure = args.out or tmp / "accuracy_vs_time.json", args.figure or tmp / "accuracy.png"
     for key, val in dict(mu=[0.2, 0.0], n=400, realizations=3, max_steps=1_500_000).items():
         if getattr(args, key) is None:

@@ -92,7 +92,7 @@ SMOKE = dict(
     prep_phi=0.45,
     reps=2,
     profile_batches=[1],
-    jam_n=32,
+    jam_n=64,
     jam_max_steps=200,
 )
 
@@ -130,9 +130,7 @@ def parse_args(argv=None):
         if getattr(a, key) is None:
             setattr(a, key, val)
     if a.out is None:
-        import tempfile
-
-        folder = Path(tempfile.mkdtemp(prefix="batch_efficiency_")) if a.smoke else ROOT / "out"
+        folder = bench.smoke_folder(None, "batch_efficiency") if a.smoke else ROOT / "out"
         a.out = folder / ("batch_efficiency.json" if a.kernel == "jax" else f"batch_efficiency_{a.kernel}.json")
     if a.n < 2 or a.jam_n < 2 or a.jam_max_steps < 1 or a.steps < 1 or a.warmup < 1 or a.repeats < 1 or a.reps < 1:
         p.error("--n, --jam-n >= 2 and --steps, --warmup, --repeats, --reps, --jam-max-steps >= 1 are required")

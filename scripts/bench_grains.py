@@ -51,7 +51,6 @@ import csv
 import dataclasses
 import math
 import sys
-import tempfile
 from pathlib import Path
 
 from jamjax.workflows import bench
@@ -135,7 +134,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         for key, val in SMOKE.items():
             if getattr(a, key) is None:
                 setattr(a, key, val)
-        a.libdir = Path(tempfile.mkdtemp(prefix="bench_grains_"))
+        a.libdir = bench.smoke_folder(a.out, "bench_grains")
         a.out, a.figure = a.out or a.libdir / "bench_grains.json", a.figure or a.libdir / "bench_grains.png"
     a.d_sp = list(D_SPS) if a.d_sp is None else a.d_sp
     a.mu = list(MUS) if a.mu is None else a.mu

@@ -31,7 +31,6 @@ import argparse
 import dataclasses
 import math
 import sys
-import tempfile
 from pathlib import Path
 
 from jamjax.workflows import bench
@@ -72,7 +71,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         for key, val in SMOKE.items():
             if getattr(a, key) is None:
                 setattr(a, key, val)
-        tmp = Path(tempfile.mkdtemp(prefix="bench_spheres_"))
+        tmp = bench.smoke_folder(a.out, "bench_spheres")
         a.out, a.figure = a.out or tmp / "bench_spheres.json", a.figure or tmp / "bench_spheres.png"
     a.n = 1000 if a.n is None else a.n
     a.mu = list(MUS) if a.mu is None else a.mu

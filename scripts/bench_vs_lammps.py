@@ -21,7 +21,8 @@ warm-up that compiles it (:class:`jamjax.workflows.bench.TimedRun`), for every b
 (``--batches``, B copies of the state), dtype and pair kernel. The reported cost is wall time /
 (steps x N x B) in microseconds; the start and end pressures of both codes are kept as a cross-check.
 
-Without a usable ``lammps`` module (or with ``--lammps off``) only the jamjax half runs (exit status 0).
+Without a usable ``lammps`` module (or with ``--lammps off``) only the jamjax half runs (exit status 0);
+``--codes`` picks the codes that run, here and with ``--jam``.
 
 ``--jam``: time to jam, side by side
 ------------------------------------
@@ -52,7 +53,7 @@ Usage::
     ... --steps 3000 --states dense dilute --batches 1 4 --dtypes float64 float32
     LD_LIBRARY_PATH=$PWD/.venv/lib nice -n 10 .venv/bin/python scripts/bench_vs_lammps.py --jam
     ... --jam --cases spheres --n 400 --codes jamjax
-    .venv/bin/python scripts/bench_vs_lammps.py --smoke [--jam]      # tiny, seconds, no LAMMPS
+    .venv/bin/python scripts/bench_vs_lammps.py --smoke           # both halves, tiny; --lammps on adds LAMMPS
 """
 
 from __future__ import annotations
@@ -111,12 +112,22 @@ def parse_args(argv=None):
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None, help="step-timing results (default out/bench_vs_lammps.json)")
-    p.add_argument("--smoke", action="store_true", help="a tiny run of the whole code path (temp --out, no LAMMPS)")
+    p.add_argument(
+        "--smoke",
+        action="store_true",
+        help="a tiny run of the whole code path: both halves unless --jam (temp outputs, no LAMMPS)",
+    )
     j = p.add_argument_group("--jam: time to jam in both codes")
     j.add_argument("--jam", action="store_true", help="run the time-to-jam comparison instead of the step timing")
     j.add_argument("--cases", nargs="+", choices=("spheres", "grains"), default=["spheres", "grains"])
     j.add_argument("--parts", nargs="+", choices=("like", "switch"), default=["like", "switch"])
-    j.add_argument("--codes", nargs="+", choices=("jamjax", "lammps"), default=["jamjax", "lammps"])
+    p.add_argument(
+        "--codes",
+        nargs="+",
+        choices=("jamjax", "lammps"),
+        default=["jamjax", "lammps"],
+        help="which codes run (both halves)",
+    )
     j.add_argument("--grains", type=int, default=None, help="grains per packing (default 50)")
     j.add_argument("--switch-grains", type=int, default=None, help="grains in the switch comparison (default --grains)")
     j.add_argument("--library", type=Path, default=ROOT / "out" / "lib_rough_0.2.npz")
@@ -150,7 +161,7 @@ def parse_args(argv=None):
             setattr(a, key, val)
     if a.lammps is None:
         a.lammps = "off" if a.smoke else "auto"
-    tmp = Path(tempfile.mkdtemp(prefix="bench_vs_lammps_")) if a.smoke else ROOT / "out"
+    tmp = bench.smoke_folder(a.out or a.jam_out, "bench_vs_lammps") if a.smoke else ROOT / "out"
     a.out = a.out or tmp / "bench_vs_lammps.json"
     a.jam_out = a.jam_out or tmp / "bench_vs_lammps_jam.json"
     if a.like_rate is not None and not 0 < a.like_rate <= 1e-2:
@@ -279,11 +290,17 @@ def main(argv=None) -> int:
     bench.enable_x64()  # --dtypes float32 too
     if a.jam:
         return main_jam(a)
+    main_steps(a)
+    return main_jam(a) if a.smoke else 0  # a smoke run covers both halves
+
+
+def main_steps(a) -> None:
+    """The step timing: both codes from the same starting states."""
     import numpy as np
 
     from jamjax.workflows.provenance import machine_info, save_results
 
-    lmp_mod, why = lammps_module(a)
+    lmp_mod, why = lammps_module(a) if "lammps" in a.codes else (None, "not requested (--codes)")
     if lmp_mod is None:
         print(
             f"LAMMPS not used ({why}).\nInstall it with `.venv/bin/pip install lammps mpich` and run with "
@@ -301,7 +318,7 @@ def main(argv=None) -> int:
                 f"(p/E start {np.mean(r['p_over_E_start']):.3e})",
                 flush=True,
             )
-        for kernel in a.kernels:
+        for kernel in a.kernels if "jamjax" in a.codes else []:
             for dtype in a.dtypes:
                 for B in a.batches:
                     r = time_jamjax(a, states, which, dtype, B, kernel)
@@ -343,7 +360,6 @@ def main(argv=None) -> int:
             f"{r['us_per_particle_step']:.3f} | {ratio} | {r.get('rebuilds', '—')} |"
         )
     print(f"\nwrote {a.out}")
-    return 0
 
 
 # ----------------------------------------------------------------------------------------------

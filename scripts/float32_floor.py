@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-import tempfile
 from pathlib import Path
 
 from jamjax.workflows import bench
@@ -38,7 +37,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     a = p.parse_args(argv)
     if a.smoke:
         a.max_steps, a.chunk = a.max_steps or 400, a.chunk or 200
-        a.out = a.out or Path(tempfile.mkdtemp(prefix="float32_floor_")) / "float32_floor.json"
+        a.out = a.out or bench.smoke_folder(None, "float32_floor") / "float32_floor.json"
     a.max_steps, a.chunk = a.max_steps or 40_000, a.chunk or 2000
     a.out = a.out or ROOT / "out" / "float32_floor.json"
     if a.max_steps < 1 or a.chunk < 1:

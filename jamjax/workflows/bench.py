@@ -18,7 +18,7 @@
   (:func:`jamjax.workflows.provenance.load_results` / :func:`~jamjax.workflows.provenance.save_results`),
   each record stamped with :func:`~jamjax.workflows.provenance.machine_info`.
 * **Records and text.** :func:`jam_record` (the fields of a :class:`~jamjax.engine.JamResult` the
-  benchmarks keep), :func:`mean_std`, :func:`machine_line`, :func:`write_text`.
+  benchmarks keep), :func:`mean_std`, :func:`machine_line`, :func:`write_text`, :func:`smoke_folder`.
 * **Grain libraries.** :func:`rough_library` (the one-grain regular rough library, built and kept on
   disk) and :func:`smoke_library` (a tiny one carved from a lattice, for smoke runs).
 
@@ -56,6 +56,7 @@ __all__ = [
     "mean_std",
     "machine_line",
     "write_text",
+    "smoke_folder",
     "rough_library",
     "smoke_library",
 ]
@@ -428,6 +429,15 @@ def machine_line(m: dict) -> str:
         f"{f' (load {load:.1f})' if isinstance(load, (int, float)) else ''}, jax {m.get('jax_version', '?')} "
         f"({m.get('jax_backend', '?')}), engine {m.get('engine_commit', '?')}"
     )
+
+
+def smoke_folder(out: str | os.PathLike | None, name: str) -> Path:
+    """Where a ``--smoke`` run writes its files: beside ``out`` when one was given, else a new temp folder."""
+    if out is not None:
+        return Path(out).parent
+    import tempfile
+
+    return Path(tempfile.mkdtemp(prefix=f"{name}_smoke_"))
 
 
 def write_text(path: str | os.PathLike, text: str) -> Path:
