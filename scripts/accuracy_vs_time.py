@@ -314,7 +314,6 @@ def main(argv=None) -> int:
     if args.n < 16 or args.realizations < 1 or args.max_steps < 1:
         ap.error("--n must be >= 16, --realizations and --max-steps >= 1")
 
-    bench.enable_x64()  # the float32 case too
     proto = {
         "preset": args.preset,
         "n": args.n,

@@ -377,7 +377,6 @@ def plot(records: list, paper: dict, path: Path, title: str) -> None:
 
 def main(argv=None) -> int:
     a = parse_args(argv)
-    bench.enable_x64()  # --dtype float32 too
     proto = settings(a)
     pr = proto["protocol"]
     results = bench.ResultsFile(a.out, results_protocol(proto), a.fresh)

@@ -161,7 +161,6 @@ def plot(records: list, path: Path, title: str) -> None:
 
 def main(argv=None) -> int:
     a = parse_args(argv)
-    bench.enable_x64()  # --dtype float32 too
     _, protocol, R = settings(a)
     results = bench.ResultsFile(a.out, results_protocol(a), a.fresh)
     for mu in a.mu:

@@ -287,7 +287,6 @@ def time_lammps(lmp_mod, a, states: dict, which: str) -> dict:
 
 def main(argv=None) -> int:
     a = parse_args(argv)
-    bench.enable_x64()  # --dtypes float32 too
     if a.jam:
         return main_jam(a)
     main_steps(a)

@@ -82,8 +82,6 @@ def main(argv=None) -> int:
     a = parse_args(argv)
     from jamjax.workflows.provenance import machine_info, save_results
 
-    bench.enable_x64()  # the float32 engine runs first
-
     rows = []
     for dtype in ("float32", "float64"):
         r = measure(dtype, a)

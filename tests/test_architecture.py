@@ -94,3 +94,15 @@ def test_code_carries_no_issue_numbers_or_dates():
                 if pat.search(line) and "%Y-%m-%d" not in line:
                     hits.append(f"{p.relative_to(ROOT)}:{k}: {line.strip()}")
     assert not hits, "\n".join(hits)
+
+
+def test_float32_frictional_engine_without_x64():
+    """A float32 system never turns x64 on, and its frictional jam (history remapped at every rebuild,
+    keyed by particle pair) still runs: the pair keys fall back to int32."""
+    out = _python(
+        "import jax, jamjax as jj\n"
+        "pr = jj.Protocol(phi_init=0.3, rate=5e-4, ke_per_mass=1e-10, gain=3e-5, max_steps=3000)\n"
+        "r = jj.jam(jj.System(n=64, mu=0.3, dtype='float32'), pr, realizations=1, workers=1)\n"
+        "print(jax.config.jax_enable_x64, r.engine['effects']['friction'], r.steps[0] > 0, r.rebuilds > 0)\n"
+    )
+    assert out.split() == ["False", "True", "True", "True"]

@@ -182,9 +182,16 @@ def hertz_energy(geom: PairGeometry, params: ContactParams) -> jnp.ndarray:
 
 
 def pair_keys(idx: jnp.ndarray, n: int) -> jnp.ndarray:
-    """Key ``i * n + j`` (int64) of each neighbour-list slot ``idx = (2, M)``; padding -> max int."""
-    i, j = idx[0].astype(jnp.int64), idx[1].astype(jnp.int64)
-    big = jnp.iinfo(jnp.int64).max
+    """Key ``i * n + j`` of each neighbour-list slot ``idx = (2, M)``; padding -> the largest key.
+
+    int64 where JAX has it (x64 on); a float32 system without x64 gets int32 keys, which hold every
+    pair of up to 46,340 contact spheres (refused beyond).
+    """
+    kind = jnp.int64 if jax.config.jax_enable_x64 else jnp.int32
+    big = jnp.iinfo(kind).max
+    if n * n > big:
+        raise ValueError(f"{n} contact spheres need 64-bit pair keys: turn on jax_enable_x64 (float64 does)")
+    i, j = idx[0].astype(kind), idx[1].astype(kind)
     return jnp.where(idx[0] < n, jnp.minimum(i, j) * n + jnp.maximum(i, j), big)
 
 

@@ -1,6 +1,5 @@
 """Library code that the benchmark scripts in ``scripts/`` share, one copy of each piece.
 
-* **Set-up.** :func:`enable_x64`, which a benchmark that may build a float32 engine calls first.
 * **Protocols.** :func:`quick_protocol`: the fast protocols that the benchmarks compare, and
   :func:`fast_protocol`, that of a small scene, written as overrides of the
   :class:`~jamjax.engine.Protocol` presets; :func:`timing_protocol`: a compression
@@ -40,7 +39,6 @@ import numpy as np
 from jamjax.workflows.provenance import load_results, machine_info, save_results
 
 __all__ = [
-    "enable_x64",
     "quick_protocol",
     "fast_protocol",
     "timing_protocol",
@@ -60,20 +58,6 @@ __all__ = [
     "rough_library",
     "smoke_library",
 ]
-
-
-def enable_x64() -> None:
-    """Turn on JAX's 64-bit mode (process-wide) before the first engine is built.
-
-    The engine turns it on for a float64 system only, but a frictional float32 engine needs it too:
-    its tangential-history remap keys neighbour pairs with 64-bit integers
-    (:func:`jamjax.engine.contact.pair_keys`) and fails at the first rebuild without it. float32
-    arrays stay float32.
-    """
-    import jax
-
-    if not jax.config.jax_enable_x64:
-        jax.config.update("jax_enable_x64", True)
 
 
 # ----------------------------------------------------------------------------------------------
