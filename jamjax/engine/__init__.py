@@ -39,6 +39,10 @@ _EXPORTS = {
     "jam": "jamjax.engine.engine",
     "jam_sweep": "jamjax.engine.engine",
     "JamResult": "jamjax.engine.result",
+    "horizon_sensitivity": "jamjax.engine.sensitivity",
+    "rollout": "jamjax.engine.sensitivity",
+    "Sensitivity": "jamjax.engine.sensitivity",
+    "LaneState": "jamjax.engine.sensitivity",
 }
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 __all__ = list(_EXPORTS)

@@ -645,6 +645,39 @@ class Engine:
             ))  # fmt: skip
         return out
 
+    # gradients -------------------------------------------------------------------------------
+    def increment(self, dof, force, box, idx, hist, params: StepParams, strain=0.0):
+        """One velocity-Verlet increment of one lane (arrays without the batch axis) at an imposed strain.
+
+        The arithmetic of an increment of :meth:`advance`, without what makes a jam: no pressure
+        controller (``strain`` is imposed: per axis (3,) or one value for all, > 0 compresses, 0 holds
+        the box), no neighbour-list rebuild (``idx`` is used as given: the caller keeps the motion
+        within the skin) and no jam test. Half kick with ``force``, box scaled by ``1 - strain``,
+        drift, forces at the new positions (half-step velocities in the velocity-dependent terms, as
+        LAMMPS), half kick. Returns ``(dof, force, hist, box, pressure (3,), ke, contacts)``.
+
+        Pure and traceable: ``jit``, ``vmap``, ``lax.scan`` and ``jax.grad`` apply, with either kernel
+        (:mod:`jamjax.engine.sensitivity` differentiates a horizon of these increments). The forces
+        use :func:`jamjax.engine.native.minimum_image`, so derivatives in the fractional positions
+        are the plain ones that chain through the trajectory.
+        """
+        from .native import minimum_image
+        from .pairs import pick_kernel
+
+        # the engine's kernel on a minimum image with the plain derivative: jax-md's displacement
+        # (self.pair) passes fractional tangents through unscaled, which a trajectory cannot chain
+        pair = pair_function(pick_kernel(self.kernel)[1], self.effects, minimum_image)
+        m, P = self.model, params
+        dof = m.kick(dof, force, 0.5 * P.dt)
+        box = box * (1.0 - jnp.asarray(strain, box.dtype))
+        dof = m.drift(dof, P.dt, box)
+        f, hist, virial, c = m.forces(dof, box, idx, hist, pair, P.contact, P.dt, P.tau_drag)
+        _, kin = m.kinetic(dof)
+        p = (virial + kin) / jnp.prod(box)  # measured at half-step velocities, as in the engine's step
+        dof = m.kick(dof, f, 0.5 * P.dt)
+        ke, _ = m.kinetic(dof)
+        return dof, f, hist, box, p, ke, c
+
 
 class _Progress:
     """A rich progress bar on stderr showing steps, packing fraction and p / p* (no-op when disabled)."""

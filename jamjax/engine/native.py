@@ -12,6 +12,13 @@ is batched with ``vmap_method="broadcast_all"``; the kernel loops over the batch
 coefficients and the time step are a traced buffer, not attributes, so they can vary per batch
 member and across calls without a new compile.
 
+Derivatives: an FFI call has no derivative of its own, so :func:`contact_forces_native` is a
+``jax.custom_jvp`` whose value is the C++ call and whose tangent is the JVP of the pure-JAX law at the
+same arguments (the same arithmetic, so the same derivative). ``jax.grad``, ``jax.jacrev`` and
+``jax.hessian`` follow from it (JAX linearises and transposes the rule), under ``jit`` and ``vmap``.
+The tangent runs on :func:`minimum_image`, the kernel's minimum image with the plain derivative in the
+fractional positions.
+
 Build: the first use compiles the C++ source with the system C++ compiler (``$CXX`` or ``g++``)
 against the FFI headers shipped with jaxlib, into ``$JAMJAX_CACHE`` (default ``~/.cache/jamjax``),
 keyed by a hash of the source, the compiler and jaxlib's version, once per machine. ``make install``
@@ -28,7 +35,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
-from functools import lru_cache
+from functools import lru_cache, partial
 from pathlib import Path
 
 import jax
@@ -36,7 +43,7 @@ import jax.numpy as jnp
 
 from .._cache import cache_dir
 
-__all__ = ["available", "build", "load", "contact_forces_native", "NativeBuildError"]
+__all__ = ["available", "build", "load", "contact_forces_native", "minimum_image", "NativeBuildError"]
 
 _SRC = Path(__file__).with_name("csrc") / "hertz.cc"
 _TARGETS = {
@@ -166,16 +173,39 @@ def contact_forces_native(
     contact coefficients and ``dt`` travel as one traced buffer, so vmapping over them (a friction
     sweep) needs no new compile. ``damping=False`` passes zero damping, which is what the pure-JAX
     path computes without the damping terms.
+
+    Differentiable (``jax.jvp``, ``jax.grad``, ``jax.jacfwd``/``jacrev``, ``jax.hessian``, under
+    ``jit`` and ``vmap``) with respect to every floating-point argument: positions, velocities,
+    angular velocities, springs, box, radii, masses, offsets, the coefficients in ``params`` and
+    ``dt``. The value is the C++ call; the derivative is that of the pure-JAX law, the same
+    arithmetic (see :func:`_kernel_jvp`), on the minimum image of :func:`minimum_image`: the plain
+    derivative in the fractional positions (the one finite differences see), not jax-md's real-space
+    convention. ``idx``, ``active`` and the contact count are integers or
+    booleans and carry no tangent; ``friction`` and ``damping`` are static structure.
     """
     del displacement
     load()
     dtype = s.dtype
+    n = s.shape[0]
+    cast = lambda x: None if x is None else jnp.asarray(x, dtype)  # noqa: E731
+    radius = jnp.broadcast_to(cast(radius), (n,))
+    body_mass = jnp.broadcast_to(cast(body_mass), (n,))
+    active = jnp.ones(n, bool) if active is None else jnp.asarray(active, bool)
+    box = jnp.broadcast_to(cast(box), (3,))
+    # one dtype throughout, so that the tangents of the law have the dtypes of the kernel's outputs
+    params = jax.tree_util.tree_map(cast, params)
+    args = (cast(vel), cast(omega) if friction else None, box, jnp.asarray(idx, jnp.int32))
+    hist = cast(hist) if friction else hist
+    return _kernel(bool(friction), bool(damping), s, *args, hist, radius, body_mass, params, cast(dt), active,
+                   cast(offset))  # fmt: skip
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _kernel(friction, damping, s, vel, omega, box, idx, hist, radius, body_mass, params, dt, active, offset):
+    """The FFI call on normalised arguments (one dtype, ``box`` (3,), ``radius``/``body_mass``/``active`` (N,))."""
+    dtype = s.dtype
     name = "float64" if dtype == jnp.float64 else "float32"
     n, m = s.shape[0], idx.shape[1]
-    radius = jnp.broadcast_to(jnp.asarray(radius, dtype), (n,))
-    body_mass = jnp.broadcast_to(jnp.asarray(body_mass, dtype), (n,))
-    active = jnp.ones(n, bool) if active is None else jnp.asarray(active, bool)
-    box = jnp.broadcast_to(jnp.asarray(box, dtype), (3,))
     zero = jnp.zeros((), dtype)
     gn, gt = (params.gamma_n, params.gamma_t) if damping else (zero, zero)
     law = jnp.stack([jnp.asarray(x, dtype) for x in (params.kn, params.kt, gn, gt, params.mu, dt)])
@@ -188,23 +218,63 @@ def contact_forces_native(
         sds((3,), dtype),
         sds((), jnp.int32),
     )
-    call = jax.ffi.ffi_call(_TARGETS[(bool(friction), name)], out, vmap_method="broadcast_all")
+    call = jax.ffi.ffi_call(_TARGETS[(friction, name)], out, vmap_method="broadcast_all")
     f, tq, h_new, virial, contacts = call(
         s,
         vel,
         omega if friction else one,
         box,
-        idx.astype(jnp.int32),
+        idx,
         hist if friction else one,
         radius,
         body_mass,
         active,
-        one if offset is None else jnp.asarray(offset, dtype),
+        one if offset is None else offset,
         law,
     )
     if not friction:
         return f, None, hist, virial, contacts
     return f, tq, h_new, virial, contacts
+
+
+@_kernel.defjvp
+def _kernel_jvp(friction, damping, primals, tangents):
+    """Value from the C++ call, tangent from the pure-JAX law (``jax.jvp`` of
+    :func:`jamjax.engine.pairs.contact_forces` at the same arguments, on the kernel's own geometry
+    :func:`minimum_image`).
+
+    The two compute the same function operation for operation (``tests/test_native.py``), so the law's
+    derivative is the kernel's. Under ``jax.jvp`` XLA drops the parts of the law's value that the
+    tangent does not need; under reverse mode JAX linearises and transposes this rule, so ``jax.grad``
+    runs the kernel forward and the law's transposed tangent backward. Higher orders differentiate
+    this rule again: the value through the kernel, the tangent through the (pure-JAX) law.
+    """
+    from .pairs import contact_forces
+
+    out = _kernel(friction, damping, *primals)
+
+    def law(s, vel, omega, box, idx, hist, radius, body_mass, params, dt, active, offset):
+        return contact_forces(minimum_image, s, vel, omega, box, idx, hist, radius, body_mass, params, dt,
+                              friction, active=active, offset=offset, damping=damping)  # fmt: skip
+
+    _, tangent = jax.jvp(law, primals, tangents)
+    return out, tangent
+
+
+def minimum_image(ra, rb, box=1.0, **unused):
+    """``r_a - r_b`` in real space from fractional positions on a diagonal periodic box: the geometry the
+    kernel implements, with the plain derivative.
+
+    The value is that of ``jax_md.space.periodic_general(fractional_coordinates=True)`` (the engine's
+    displacement). Its derivative is not: jax-md's ``transform`` carries a custom JVP that passes a
+    fractional tangent through without multiplying it by the box, so that ``jax.grad`` of an energy
+    in fractional coordinates returns real-space forces. Chained through a trajectory held in
+    fractional coordinates, that is off by the box side; here ``d(r_a - r_b) = box d(s_a - s_b) +
+    (s_a - s_b) d box``, which is what finite differences see. Signature of a jax-md displacement
+    (``box`` by keyword, other keywords ignored), so :func:`jamjax.engine.pairs.contact_forces` takes it.
+    """
+    del unused
+    return (jnp.mod(ra - rb + 0.5, 1.0) - 0.5) * box
 
 
 if __name__ == "__main__":  # `python -m jamjax.engine.native`: build now (make install), print where
