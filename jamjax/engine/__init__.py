@@ -10,7 +10,10 @@
 * :mod:`~jamjax.engine.controller`: the pressure controller;
 * :mod:`~jamjax.engine.engine`: :class:`Engine`, :func:`jam`, :func:`jam_sweep`;
   :mod:`~jamjax.engine.result`: :class:`JamResult`;
-* :mod:`~jamjax.engine.devices`: spreading a batch over devices.
+* :mod:`~jamjax.engine.parallel`: jobs spread over worker processes (every core busy);
+  :mod:`~jamjax.engine.devices`: a batch spread over devices;
+* :mod:`~jamjax.engine.sensitivity`: gradients over short horizons through the engine;
+* :mod:`~jamjax.engine.io`, :mod:`~jamjax.engine.figures`: packings to files, a jam's history plotted.
 
 Names are imported on first use, so ``import jamjax.engine`` stays cheap.
 """

@@ -49,6 +49,7 @@ from .config import Effects, Protocol, System
 from .contact import ContactParams, remap_history
 from .controller import jammed as _jammed
 from .controller import pressure_control
+from .native import minimum_image
 from .pairs import pair_function, pick_kernel
 from .result import JamResult
 
@@ -187,7 +188,9 @@ class Engine:
         self.placement = BatchPlacement(devices)
         self.kernel, kernel_fn = pick_kernel(kernel)
         self.displacement, _ = space.periodic_general(jnp.ones(3), fractional_coordinates=True)
-        self.pair = pair_function(kernel_fn, self.effects, self.displacement)
+        # the pairs' geometry with the plain derivative (jax-md's displacement scales fractional tangents
+        # for grad-of-energy forces, which is wrong through a trajectory); the neighbour list keeps jax-md's
+        self.pair = pair_function(kernel_fn, self.effects, minimum_image)
         # time scales and the controller gain, from the system's nominal coefficients (mu does not enter)
         nominal = system.contact_params()
         self.contact_time = float(model.contact_time(nominal, protocol))
@@ -847,12 +850,7 @@ class Engine:
         use :func:`jamjax.engine.native.minimum_image`, so derivatives in the fractional positions
         are the plain ones that chain through the trajectory.
         """
-        from .native import minimum_image
-        from .pairs import pick_kernel
-
-        # the engine's kernel on a minimum image with the plain derivative: jax-md's displacement
-        # (self.pair) passes fractional tangents through unscaled, which a trajectory cannot chain
-        pair = pair_function(pick_kernel(self.kernel)[1], self.effects, minimum_image)
+        pair = self.pair
         m, P = self.model, params
         dof = m.kick(dof, force, 0.5 * P.dt)
         box = box * (1.0 - jnp.asarray(strain, box.dtype))
