@@ -4,7 +4,11 @@ Every ``notebooks/*.ipynb`` is picked up by name, so a new notebook is tested wi
 file. Execution goes through ``scripts/run_notebooks.py``'s :func:`execute_notebook`: a fresh kernel per
 notebook whose working directory and ``JAMJAX_NB_OUT`` are a temporary folder; ``JAMJAX_CACHE`` is one
 temporary folder for the whole session, so the subparticle packing is built once (by the first notebook
-that needs it). About 6 minutes on 2 shared cores (README "Studies and notebooks").
+that needs it).
+
+The notebooks run in quick mode (``JAMJAX_NB_QUICK=1``, read by each notebook's first code cell into
+``QUICK``): every cell and figure, the same code on smaller systems. ``JAMJAX_NB_QUICK=0 pytest
+tests/test_notebooks.py`` runs them in full mode, as a user gets them. Run times: docs/reports/notebooks.md.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ def _load_runner():
 
 runner = _load_runner()
 NOTEBOOKS = runner.notebook_paths()
+QUICK = os.environ.get("JAMJAX_NB_QUICK", "1").strip() != "0"  # quick unless asked for full mode
 _SKIP_DIRS = {".git", ".venv", "__pycache__", ".pytest_cache", ".ipynb_checkpoints"}
 
 
@@ -73,6 +78,27 @@ def test_committed_without_outputs(path):
     )
 
 
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_reads_the_quick_flag_first(path):
+    """The first code cell sets ``QUICK`` from ``JAMJAX_NB_QUICK``, so that the test can shrink every notebook."""
+    nb = nbformat.read(path, as_version=4)
+    first = next(c for c in nb.cells if c.cell_type == "code")
+    assert "JAMJAX_NB_QUICK" in first.source and "QUICK = " in first.source, (
+        f"{path.name}: its first code cell must read JAMJAX_NB_QUICK into QUICK (see notebooks/01_jam_spheres.ipynb)"
+    )
+
+
+def test_quick_mode_reaches_the_kernel(tmp_path):
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell("import os; print(os.environ['JAMJAX_NB_QUICK'])")])
+    src = tmp_path / "flag.ipynb"
+    nbformat.write(nb, src)
+    for quick, want in ((True, "1"), (False, "0")):
+        run = runner.execute_notebook(src, tmp_path / f"out_{want}", timeout=60, quick=quick)
+        assert run.status == "ok" and run.quick is quick, run.error
+        out = nbformat.read(run.executed, as_version=4).cells[0].outputs
+        assert [o.get("text", "").strip() for o in out] == [want]
+
+
 def test_a_failing_cell_is_reported(tmp_path):
     nb = nbformat.v4.new_notebook(
         cells=[nbformat.v4.new_code_cell("x = 1"), nbformat.v4.new_code_cell("raise ValueError('boom in cell 2')")]
@@ -89,7 +115,7 @@ def test_a_failing_cell_is_reported(tmp_path):
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_notebook_executes(path, tmp_path, packing_cache):
     before = _repo_files()
-    run = runner.execute_notebook(path, tmp_path, cache_dir=packing_cache, timeout=600)
+    run = runner.execute_notebook(path, tmp_path, cache_dir=packing_cache, timeout=600, quick=QUICK)
     if run.status != "ok":
         pytest.fail(
             f"{path.name} failed after {run.wall_s} s (executed copy: {run.executed}):\n{run.error}", pytrace=False
