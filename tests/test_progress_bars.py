@@ -13,7 +13,7 @@ from jamjax.workflows.study import Case, CaseOutcome, StudySettings, StudySpec, 
 
 def test_engine_bar():
     with _Progress(10, enabled=True) as bar:
-        bar.update(5, 0.6, 1.0, 1, 2)
+        bar.update(5, (0.6, 1.0), 1, 2)
 
 
 def test_ct_bar():
@@ -35,3 +35,9 @@ def test_study_bar(tmp_path):
     spec = StudySpec("bars", [Case("regular_rough", 0.2, 0.0, 2)], StudySettings(n_grains=4))
     recs = run_study(spec, tmp_path, fake, progress=True)
     assert len(recs) == 1
+
+
+def test_engine_jobs_bar_with_time_remaining():
+    with _Progress(3, enabled=True, unit="jobs") as bar:
+        bar.update(1, None, 1, 3)
+        bar.update(2, (0.6, 0.99), 2, 3)
