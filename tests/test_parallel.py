@@ -34,3 +34,19 @@ def test_two_workers_give_the_one_process_results():
     assert spread.realizations_index == [0, 1, 2]
     assert spread.steps == here.steps == [3000] * 3
     assert max(abs(a - b) for a, b in zip(spread.phi_J, here.phi_J)) < 1e-9
+
+
+@pytest.mark.slow
+def test_a_jam_function_on_workers_compiles_once_per_worker():
+    """A closed loop's jam function on a worker pool: the workers keep their engines between calls,
+    so two frictions cost one compile per worker, and each call jams the same insertions."""
+    from jamjax.calibration import sphere_jam_function
+
+    f = sphere_jam_function(n=64, realizations=2, seed=SEED, protocol=FAST.replace(max_steps=300), workers=2)
+    try:
+        a, b = f(0.1), f(0.4)
+    finally:
+        f.close()
+    assert (a.mu, b.mu) == (0.1, 0.4) and a.engine["workers"] == b.engine["workers"] == 2
+    assert b.engine["compilations"] == 2  # one per worker, over both calls
+    assert a.realizations_index == b.realizations_index == [0, 1]

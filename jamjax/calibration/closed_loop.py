@@ -108,7 +108,13 @@ JamFunction = Callable[[float], object]
 
 
 def sphere_jam_function(
-    n: int = 200, realizations: int = 2, seed: int = 0, protocol=None, progress: bool = False, **system_kw
+    n: int = 200,
+    realizations: int = 2,
+    seed: int = 0,
+    protocol=None,
+    progress: bool = False,
+    workers: int | None = None,
+    **system_kw,
 ) -> JamFunction:
     """Jam function for monodisperse frictional spheres: ``f(mu) -> JamResult``.
 
@@ -123,16 +129,16 @@ def sphere_jam_function(
         raise ValueError(f"n must be an integer >= 2, got {n!r}")
     if not isinstance(realizations, (int, np.integer)) or realizations < 1:
         raise ValueError(f"realizations must be an integer >= 1, got {realizations!r}")
+    from functools import partial
+
     from jamjax.engine import Engine, System
+    from jamjax.engine.engine import jam_function
+    from jamjax.engine.parallel import default_workers
 
-    eng = Engine(System(n=int(n), mu=1.0, **system_kw), protocol)  # friction compiled in; mu set per call
-
-    def f(mu: float):
-        return eng.run_sweep([float(mu)], int(realizations), seed=int(seed), progress=progress)[0][0]
-
-    f.engine = eng  # type: ignore[attr-defined]
-    f.description = f"monodisperse spheres, n = {n}, {realizations} realizations, seed {seed}"  # type: ignore[attr-defined]
-    return f
+    factory = partial(Engine, System(n=int(n), mu=1.0, **system_kw), protocol)  # friction compiled in; mu per call
+    w = workers if workers is not None else default_workers(int(realizations))
+    return jam_function(factory, int(realizations), int(seed), progress, w,
+                         f"monodisperse spheres, n = {n}, {realizations} realizations, seed {seed}")  # fmt: skip
 
 
 @dataclass

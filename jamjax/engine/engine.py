@@ -53,8 +53,8 @@ from .native import minimum_image
 from .pairs import pair_function, pick_kernel
 from .result import JamResult
 
-__all__ = ["JamState", "StepParams", "Engine", "Snapshot", "jam", "jam_sweep", "run_jobs_on", "lane_state",
-           "snapshot"]  # fmt: skip
+__all__ = ["JamState", "StepParams", "Engine", "Snapshot", "jam", "jam_sweep", "run_jobs_on", "jam_function",
+           "lane_state", "snapshot"]  # fmt: skip
 
 _HISTORY_MAX = 400  #: rows kept in a result's history; older rows are thinned by two when it fills
 
@@ -715,7 +715,8 @@ class Engine:
                     report(None, means)
                 if callback is not None:
                     callback(k, st)
-        info = dict(lanes=B, batch_steps=k, rebuilds=int(st.rebuilds), reallocations=reallocs)
+        info = dict(lanes=B, batch_steps=k, rebuilds=int(st.rebuilds), reallocations=reallocs,
+                    compilations=self.compilations)  # fmt: skip
         return records, info, st
 
     def _jobs_state(self, jobs: list[tuple[float, int]], ids: list[int], seed: int) -> JamState:
@@ -813,7 +814,7 @@ class Engine:
             kernel=self.kernel, dt=self.dt, contact_time=self.contact_time, gain=self.gain,
             n_contact=self.model.n_contact, n_bodies=self.model.n_bodies, effects=dataclasses.asdict(self.effects),
             devices=self.placement.describe(info["lanes"]), lanes=info["lanes"], batch_steps=info["batch_steps"],
-            workers=info.get("workers", 1),
+            workers=info.get("workers", 1), compilations=info.get("compilations", self.compilations),
         )  # fmt: skip
         groups: dict[float, list[dict]] = {}
         for rec in recs:
@@ -944,35 +945,65 @@ class _Progress:
 def run_jobs_on(
     factory: Callable[[], Engine], jobs: Sequence[tuple[float | None, int]], seed: int = 0, lanes: int | None = None,
     workers: int | None = None, progress: bool = False, engine: Engine | None = None, snapshots: list | None = None,
+    pool=None,
 ) -> list[JamResult]:  # fmt: skip
     """Jobs ``(mu, realization)`` on ``workers`` processes (default :func:`~jamjax.engine.parallel.default_workers`:
     every core on CPU), each building its engine with ``factory()`` and running ``lanes`` lanes with
     refill (default: all its jobs at once with one worker, one lane per worker otherwise). One
     :class:`JamResult` per mu. ``engine`` (default ``factory()``) describes the results; a list given as
-    ``snapshots`` receives each job's final :class:`Snapshot`, in job order."""
+    ``snapshots`` receives each job's final :class:`Snapshot`, in job order. A
+    :class:`~jamjax.engine.parallel.WorkerPool` given as ``pool`` runs them (its workers keep their
+    compiled engines from one call to the next: a closed loop over mu compiles once per worker)."""
     from .parallel import default_workers, run_parallel
 
     engine = factory() if engine is None else engine
     jobs = engine.check_jobs(jobs)
-    workers = default_workers(len(jobs)) if workers is None else int(workers)
+    workers = (pool.workers if pool is not None else default_workers(len(jobs))) if workers is None else int(workers)
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     keep = snapshots is not None
-    if workers == 1 or len(jobs) == 1:
+    if pool is None and (workers == 1 or len(jobs) == 1):
         snaps: dict = {}
         collect = (lambda j, one: snaps.__setitem__(j, snapshot(one, 0))) if keep else None
         results, _ = engine.run_jobs(jobs, seed, lanes, progress, on_finish=collect)
         if keep:
             snapshots.extend(snaps[j] for j in range(len(jobs)))
         return results
+    per = 1 if lanes is None else int(lanes)
     with _Progress(len(jobs), enabled=progress, unit="jobs") as bar:
-        records, info, wall = run_parallel(
-            factory, jobs, seed, min(workers, len(jobs)), 1 if lanes is None else int(lanes),
-            progress=lambda n: bar.update(n, None, n, len(jobs)), keep=keep,
-        )  # fmt: skip
+        tick = lambda n: bar.update(n, None, n, len(jobs))  # noqa: E731
+        if pool is not None:
+            records, info, wall = pool.run(jobs, seed, per, tick, keep)
+        else:
+            records, info, wall = run_parallel(factory, jobs, seed, min(workers, len(jobs)), per, tick, keep=keep)
     if keep:
         snapshots.extend(records[j].pop("snapshot") for j in range(len(jobs)))
     return engine._results_from_records([records[j] for j in range(len(jobs))], wall, seed, info)
+
+
+def jam_function(factory: Callable[[], Engine], R: int, seed: int = 0, progress: bool = False, workers: int = 1,
+                 description: str = ""):  # fmt: skip
+    """``f(mu) -> JamResult``: ``R`` realizations (the same insertions every call) at friction ``mu`` on
+    ``factory``'s engine, compiled once: here, or on a worker pool started at the first call whose
+    workers keep their engines (``f.close()`` stops it). ``f.engine`` is this process's engine."""
+    eng = factory()
+    pool = None
+
+    def f(mu: float) -> JamResult:
+        nonlocal pool
+        jobs = [(float(mu), r) for r in range(R)]
+        if workers > 1 and pool is None:
+            from .parallel import WorkerPool
+
+            pool = WorkerPool(factory, min(workers, R))
+        return run_jobs_on(factory, jobs, seed, workers=workers, progress=progress, engine=eng, pool=pool)[0]
+
+    def close() -> None:
+        if pool is not None:
+            pool.close()
+
+    f.engine, f.close, f.description = eng, close, description  # type: ignore[attr-defined]
+    return f
 
 
 def jam(

@@ -21,7 +21,7 @@ import queue
 import time
 from collections.abc import Callable, Sequence
 
-__all__ = ["default_workers", "available_cores", "run_parallel"]
+__all__ = ["default_workers", "available_cores", "WorkerPool", "run_parallel"]
 
 
 def available_cores() -> list[int]:
@@ -50,14 +50,27 @@ def default_workers(n_jobs: int) -> int:
     return max(1, min(len(available_cores()), n_jobs))
 
 
-def _worker(factory: Callable, jobs: Sequence, seed: int, lanes: int, todo, events, core: int | None, keep: bool):
-    """One worker process: pin, build the engine, pull jobs from ``todo`` until it is empty."""
+_ENGINES: dict = {}  #: a worker process's engines, by pool: built once, reused by every run of its pool
+
+
+def _pin(cores) -> None:
+    """Worker initializer: take the next core from the shared list (one core per worker)."""
+    try:
+        core = cores.get_nowait()
+    except queue.Empty:
+        return
     if core is not None and hasattr(os, "sched_setaffinity"):
         try:
             os.sched_setaffinity(0, {core})
         except OSError:  # a core taken away since: run unpinned rather than fail
             pass
-    engine = factory()
+
+
+def _worker(key: str, factory: Callable, jobs: Sequence, seed: int, lanes: int, todo, events, keep: bool):
+    """One worker's share of a run: its pool's engine (built on first use), jobs from ``todo`` until empty."""
+    if key not in _ENGINES:
+        _ENGINES[key] = factory()
+    engine = _ENGINES[key]
 
     def next_job():
         try:
@@ -73,35 +86,50 @@ def _worker(factory: Callable, jobs: Sequence, seed: int, lanes: int, todo, even
     return records, info
 
 
-def run_parallel(
-    factory: Callable, jobs: Sequence[tuple[float, int]], seed: int, workers: int, lanes: int = 1,
-    progress: Callable | None = None, pin: bool = True, keep: bool = False,
-) -> tuple[dict[int, dict], dict, float]:  # fmt: skip
-    """Run ``jobs`` on ``workers`` processes of ``lanes`` lanes each; ``({job id: record}, info, wall)``.
+class WorkerPool:
+    """``workers`` processes that keep their engines between runs (one compile per worker, not per run).
 
     ``factory()`` builds the engine in each worker (it must be picklable: e.g. ``functools.partial`` of
-    :class:`~jamjax.engine.Engine` with its arguments). ``progress(n_done)`` is called in this process
-    as jobs finish; ``keep`` brings each job's final snapshot back in its record. An exception in a worker
-    is raised here; Ctrl-C stops every worker.
+    :class:`~jamjax.engine.Engine` with its arguments). Workers are spawned (JAX is not fork-safe) and
+    pinned one per core where there are enough cores. Use as a context manager, or :meth:`close`.
     """
-    import multiprocessing as mp
-    from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 
-    if workers < 1 or lanes < 1:
-        raise ValueError(f"workers and lanes must be >= 1, got {workers} and {lanes}")
-    ctx = mp.get_context("spawn")
-    cores = available_cores() if pin else [None]
-    t0 = time.perf_counter()
-    with ctx.Manager() as manager:
-        todo, events = manager.Queue(), manager.Queue()
+    def __init__(self, factory: Callable, workers: int, pin: bool = True):
+        import multiprocessing as mp
+        import uuid
+        from concurrent.futures import ProcessPoolExecutor
+
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.factory, self.workers = factory, int(workers)
+        self._key = uuid.uuid4().hex
+        ctx = mp.get_context("spawn")
+        self._manager = ctx.Manager()
+        cores = available_cores()
+        pins = self._manager.Queue()
+        for w in range(self.workers):
+            pins.put(cores[w] if pin and len(cores) >= self.workers else None)
+        self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_pin, initargs=(pins,))
+
+    def run(
+        self, jobs: Sequence[tuple[float, int]], seed: int = 0, lanes: int = 1, progress: Callable | None = None,
+        keep: bool = False,
+    ) -> tuple[dict[int, dict], dict, float]:  # fmt: skip
+        """Run ``jobs`` on the workers, ``lanes`` lanes each, from one shared queue;
+        ``({job id: record}, info, wall)``. ``progress(n_done)`` is called here as jobs finish; ``keep``
+        brings each job's final snapshot back in its record. A worker's exception is raised here."""
+        from concurrent.futures import FIRST_EXCEPTION, wait
+
+        if lanes < 1:
+            raise ValueError(f"lanes must be >= 1, got {lanes}")
+        t0 = time.perf_counter()
+        todo, events = self._manager.Queue(), self._manager.Queue()
         for j in range(len(jobs)):
             todo.put(j)
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+        futures = [self._pool.submit(_worker, self._key, self.factory, list(jobs), seed, lanes, todo, events, keep)
+                   for _ in range(min(self.workers, len(jobs)))]  # fmt: skip
+        n_done = 0
         try:
-            futures = [pool.submit(_worker, factory, list(jobs), seed, lanes, todo, events,
-                                   cores[w % len(cores)] if len(cores) >= workers else None, keep)
-                       for w in range(workers)]  # fmt: skip
-            n_done = 0
             while True:
                 finished, running = wait(futures, timeout=0.5, return_when=FIRST_EXCEPTION)
                 while True:
@@ -117,23 +145,40 @@ def run_parallel(
                         raise f.exception()
                 if not running:
                     break
-            outs = [f.result() for f in futures]
         except BaseException:  # a failed worker or Ctrl-C (which the workers receive too): stop queued work
-            pool.shutdown(wait=False, cancel_futures=True)
+            self.close(wait=False)
             raise
-        pool.shutdown()
-    records: dict[int, dict] = {}
-    infos = []
-    for recs, info in outs:
-        records.update(recs)
-        if info is not None:
-            infos.append(info)
-    missing = sorted(set(range(len(jobs))) - set(records))
-    if missing:
-        raise RuntimeError(f"jobs {missing} were not run by any worker")
-    info = dict(
-        lanes=sum(i["lanes"] for i in infos), batch_steps=max(i["batch_steps"] for i in infos),
-        rebuilds=sum(i["rebuilds"] for i in infos), reallocations=sum(i["reallocations"] for i in infos),
-        workers=len(infos),
-    )  # fmt: skip
-    return records, info, time.perf_counter() - t0
+        records: dict[int, dict] = {}
+        infos = []
+        for recs, info in (f.result() for f in futures):
+            records.update(recs)
+            if info is not None:
+                infos.append(info)
+        missing = sorted(set(range(len(jobs))) - set(records))
+        if missing:
+            raise RuntimeError(f"jobs {missing} were not run by any worker")
+        info = dict(
+            lanes=sum(i["lanes"] for i in infos), batch_steps=max(i["batch_steps"] for i in infos),
+            rebuilds=sum(i["rebuilds"] for i in infos), reallocations=sum(i["reallocations"] for i in infos),
+            workers=len(infos), compilations=sum(i["compilations"] for i in infos),
+        )  # fmt: skip
+        return records, info, time.perf_counter() - t0
+
+    def close(self, wait: bool = True) -> None:
+        self._pool.shutdown(wait=wait, cancel_futures=True)
+        self._manager.shutdown()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def run_parallel(
+    factory: Callable, jobs: Sequence[tuple[float, int]], seed: int, workers: int, lanes: int = 1,
+    progress: Callable | None = None, pin: bool = True, keep: bool = False,
+) -> tuple[dict[int, dict], dict, float]:  # fmt: skip
+    """Run ``jobs`` once on a fresh :class:`WorkerPool` of ``workers`` processes; ``({job id: record}, info, wall)``."""
+    with WorkerPool(factory, workers, pin) as pool:
+        return pool.run(jobs, seed, lanes, progress, keep)

@@ -18,7 +18,7 @@ import numpy as np
 
 from jamjax.engine import Engine, JamResult, Protocol, System
 from jamjax.engine.clumps import ClumpModel
-from jamjax.engine.engine import run_jobs_on
+from jamjax.engine.engine import jam_function, run_jobs_on
 
 __all__ = ["select_grains", "default_realizations", "library_engine", "grain_engine", "jam_library",
            "jam_library_sweep", "library_jam_function"]  # fmt: skip
@@ -125,20 +125,18 @@ def jam_library_sweep(
 
 def library_jam_function(
     library, n_grains: int = 50, realizations: int | None = None, seed: int = 0, protocol: Protocol | None = None,
-    progress: bool = False, **kw,
+    progress: bool = False, workers: int | None = None, **kw,
 ):  # fmt: skip
     """``f(mu) -> JamResult`` jamming ``library`` at friction mu: the calibration closed loop's hook.
 
     Every call jams the same selections and insertions (common random numbers, so differences
-    between calls come from mu) with one engine, compiled once for every mu.
+    between calls come from mu). One engine, compiled once, serves every mu: in this process, or in
+    each of ``workers`` worker processes (default: one per core on CPU) that keep theirs between calls.
     """
+    from jamjax.engine.parallel import default_workers
+
     library = _load(library)
     R = default_realizations(library) if realizations is None else realizations
-    _, eng = library_engine(library, _system(n_grains, 1.0, kw.pop("dtype", "float64"), kw), R, seed, protocol)
-
-    def f(mu: float) -> JamResult:
-        return eng.run_sweep([float(mu)], R, seed=seed, progress=progress)[0][0]
-
-    f.engine = eng  # type: ignore[attr-defined]
-    f.description = f"{n_grains} grains from a {len(library)}-grain library, {R} realizations"  # type: ignore[attr-defined]
-    return f
+    factory = partial(grain_engine, library, _system(n_grains, 1.0, kw.pop("dtype", "float64"), kw), R, seed, protocol)
+    return jam_function(factory, R, seed, progress, workers if workers is not None else default_workers(R),
+                         f"{n_grains} grains from a {len(library)}-grain library, {R} realizations")  # fmt: skip
