@@ -208,3 +208,29 @@ def test_native_takes_traced_coefficients_per_batch_member():
         assert_same(ref, [x[b] for x in batched], 1e-11)
     f(jax.tree_util.tree_map(lambda x: x * 1.01, stacked))
     assert f._cache_size() == 1
+
+
+def test_unwritable_cache_falls_back_to_the_jax_law(tmp_path):
+    """$JAMJAX_CACHE under a regular file: the kernel cannot be built or cached there. 'auto' warns and runs
+    the pure-JAX law (the result says so); an explicit 'native' is a clear error, not a crash."""
+    import subprocess
+    import sys
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    code = (
+        "import warnings, jamjax as jj\n"
+        "from jamjax.engine.native import NativeBuildError\n"
+        "with warnings.catch_warnings(record=True) as w:\n"
+        "    warnings.simplefilter('always')\n"
+        "    eng = jj.Engine(jj.System(n=64))\n"
+        "print(eng.kernel, any('not available' in str(x.message) for x in w))\n"
+        "try:\n"
+        "    jj.Engine(jj.System(n=64), kernel='native')\n"
+        "except (NativeBuildError, OSError) as e:\n"
+        "    print('refused', type(e).__name__)\n"
+    )
+    env = {**__import__("os").environ, "JAMJAX_CACHE": str(blocker / "cache")}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == ["jax", "True", "refused", "NativeBuildError"]

@@ -90,8 +90,15 @@ def build(cache_dir: Path | None = None) -> Path:
     lib = (_cache_dir() if cache_dir is None else Path(cache_dir)) / key / "libjamjax_hertz.so"
     if lib.exists():
         return lib
-    lib.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
+    try:
+        lib.parent.mkdir(parents=True, exist_ok=True)
+        tmpdir = tempfile.TemporaryDirectory(dir=lib.parent)
+    except OSError as e:
+        raise NativeBuildError(
+            f"cannot write the native kernel under {lib.parent} ({e}); point $JAMJAX_CACHE at a writable "
+            "folder, or use Engine(..., kernel='jax') / `--kernel jax`"
+        ) from e
+    with tmpdir as tmp:
         out = Path(tmp) / lib.name
         cmd = [
             cxx,
