@@ -287,18 +287,29 @@ class Engine:
                 if dof_batch is None
                 else np.asarray(jax.vmap(lambda d: self.model.contact_positions(d, b_alloc))(dof_batch))
             )
-            lists = [nf.allocate(jnp.asarray(s), box=b_alloc) for s in s_alloc]
-            best = max(lists, key=lambda nb: nb.idx.shape[1])
-            cell_lists = (
-                lists if dof_batch is None else lists + [nf.allocate(jnp.asarray(s), box=b_alloc) for s in s_batch]
-            )
-            caps = [nb.cell_list_capacity for nb in cell_lists if nb.cell_list_capacity is not None]
-            if caps:
-                best = dataclasses.replace(best, cell_list_capacity=max(caps))
-            template = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (len(lists),) + x.shape), best)
-            nbrs = jax.vmap(lambda s, b, nb: nb.update(s, box=b))(
-                jnp.asarray(s_batch, self.dtype), jnp.asarray(box_batch, self.dtype), template
-            )
+            B = len(s_alloc)
+
+            def lists_from(sample):
+                best = max(sample, key=lambda nb: nb.idx.shape[1])
+                caps = [nb.cell_list_capacity for nb in sample if nb.cell_list_capacity is not None]
+                if caps:
+                    best = dataclasses.replace(best, cell_list_capacity=max(caps))
+                template = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), best)
+                return jax.vmap(lambda s, b, nb: nb.update(s, box=b))(
+                    jnp.asarray(s_batch, self.dtype), jnp.asarray(box_batch, self.dtype), template
+                )
+
+            # an eager allocation costs seconds (jax-md runs it op by op): size the lists from the first
+            # lane, and allocate every lane only when another lane does not fit them
+            first = [nf.allocate(jnp.asarray(s_alloc[0]), box=b_alloc)]
+            if dof_batch is not None:
+                first.append(nf.allocate(jnp.asarray(s_batch[0]), box=b_alloc))
+            nbrs = lists_from(first)
+            if B > 1 and bool(np.any(np.asarray(nbrs.error.code) & _OVERFLOW_BITS)):
+                every = [nf.allocate(jnp.asarray(s), box=b_alloc) for s in s_alloc]
+                if dof_batch is not None:
+                    every += [nf.allocate(jnp.asarray(s), box=b_alloc) for s in s_batch]
+                nbrs = lists_from(every)
         if bool(np.any(np.asarray(nbrs.error.code) & _OVERFLOW_BITS)):
             raise RuntimeError("neighbour list overflowed right after allocation (increase capacity_multiplier)")
         # jax-md makes new cell-list functions at every allocation; they are static pytree data, so a
@@ -331,7 +342,7 @@ class Engine:
         dof_batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[dofs[r] for r in reals])
         box_batch = np.stack([boxes[r] for r in reals])
         params = [self.step_params(mu, r) for mu in mu_list for r in range(realizations)]
-        return self._make_state(dof_batch, box_batch, params, reals)
+        return self._make_state(dof_batch, box_batch, params, reals, apart=True)
 
     def state_from_arrays(
         self, positions, box, mu: float | None = None, velocities=None, angular_velocities=None
@@ -366,7 +377,11 @@ class Engine:
         dof_batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *dofs)
         return self._make_state(dof_batch, L, [self.step_params(mu)] * B, [0] * B)
 
-    def _make_state(self, dof_batch, box_batch, params: list[StepParams], reals: list[int]) -> JamState:
+    def _make_state(
+        self, dof_batch, box_batch, params: list[StepParams], reals: list[int], apart: bool = False
+    ) -> JamState:
+        """A state of these lanes; forces and pressures computed at once unless ``apart`` (a random
+        insertion at rest with no body touching another: every force and pressure is exactly zero)."""
         B = len(params)
         box_batch = jnp.asarray(box_batch, self.dtype)
         volume = np.array([self.model.solid_volume(r) for r in reals])
@@ -383,6 +398,8 @@ class Engine:
             volume=jnp.asarray(volume, self.dtype), job=jnp.arange(B, dtype=jnp.int32), overflow=jnp.zeros((), bool),
             rebuilds=jnp.zeros((), jnp.int32),
         )  # fmt: skip
+        if apart:
+            return self.placement.put(st, B)
         with _quiet_jax_md():
             return self.placement.put(self._refresh_fn(st), B)  # lanes spread over the devices
 
@@ -728,7 +745,7 @@ class Engine:
         dof_batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[made[r][0] for r in reals])
         box_batch = np.stack([made[r][1] for r in reals])
         params = [self.step_params(mu, r) for mu, r in jobs]
-        st = self._make_state(dof_batch, box_batch, params, reals)
+        st = self._make_state(dof_batch, box_batch, params, reals, apart=True)
         return dataclasses.replace(st, job=jnp.asarray(ids, jnp.int32))
 
     def _refill(self, st: JamState, b: int, job_id: int, job: tuple[float, int], seed: int, mult: float):
