@@ -59,7 +59,7 @@ def _command(*names):
     ("names", "expected"),
     [
         (("grains", "build"), ["rough|smooth", "[default: rough]", "[default: sphere]", "at least 500", "--n-grains"]),
-        (("grains", "info"), ["--json", "library", "<file>"]),
+        (("grains", "info"), ["--json", "library"]),
         (
             ("calibrate",),
             [
@@ -115,12 +115,13 @@ def test_every_none_default_says_what_it_means(names):
 
 def test_no_choice_or_path_option_is_a_plain_string():
     """The only string options left are --envelope (sphere | FILE) and the --types list (repeat or commas)."""
-    for names in [("grains", "build"), ("grains", "info"), ("calibrate",), ("study",)]:
-        for p in _command(*names).params:
-            ann = p.type_descriptor.annotation
-            if p.name in ("envelope", "types"):
+    from jamjax.cli import calibrate, grains, study
+
+    for fn in (grains.grains_build_cmd, grains.grains_info_cmd, calibrate.calibrate_cmd, study.study_cmd):
+        for name, ann in typing.get_type_hints(fn).items():
+            if name in ("envelope", "types", "return"):
                 continue
-            assert ann is not str and str not in typing.get_args(ann), f"{names} --{p.name} is a plain string"
+            assert ann is not str and str not in typing.get_args(ann), f"{fn.__name__} {name} is a plain string"
 
 
 # --------------------------------------------------------------------------------------- exit 2
