@@ -2,9 +2,10 @@
 
 Exit codes: 0 every case of the study is recorded; 3 cases remain (``--max-cases``, or cases that were not
 run): rerun the same command to resume; 2 a bad command line (an unknown preset or grain type, a missing
-file, irregular grains without ``--envelopes``, an ``--out`` folder holding a study with other settings),
-with the usage; 1 a runtime failure (an unreadable study folder, an engine failure), with its message on
-stderr and no traceback; 130 interrupted (finished cases are kept).
+file, irregular grains without ``--envelopes``, an ``--out`` folder holding a study with other settings, an
+unknown ``--executor``, a malformed ``--scheduler`` or one without ``--executor dask``), with the usage; 1 a
+runtime failure (an unreadable study folder, an engine failure, Dask not installed, a scheduler that does
+not answer), with its message on stderr and no traceback; 130 interrupted (finished cases are kept).
 stdout holds only the result (the summary, or the JSON with ``--json``); the progress bar and the
 per-case log lines go to stderr.
 """
@@ -12,7 +13,9 @@ per-case log lines go to stderr.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
+import re
 import sys
 from enum import StrEnum
 from pathlib import Path
@@ -29,6 +32,36 @@ class Preset(StrEnum):
     paper = "paper"
 
 
+class ExecutorKind(StrEnum):
+    """``jamjax.workflows.executors.EXECUTORS``: where the cases run."""
+
+    local = "local"
+    dask = "dask"
+
+
+@dataclasses.dataclass(frozen=True)
+class SchedulerAddress:
+    """A Dask scheduler address: ``tcp://host:port`` (or another Dask protocol: ``tls://``, ``ucx://``, ...), or
+    ``host:port`` (tcp)."""
+
+    # not a str subclass: typer would take a str subclass (a sequence) for a list option
+    address: str
+
+    def __str__(self) -> str:
+        return self.address
+
+
+_ADDRESS = re.compile(r"(?:[A-Za-z][A-Za-z0-9+.-]*://)?(?:\[[0-9A-Fa-f:.]+\]|[^\s/:\[\]]+)(?::\d{1,5})?")
+
+
+def _scheduler(value: str) -> SchedulerAddress:
+    """``--scheduler``: an address of the form Dask takes (checked here: exit 2, not a connection timeout)."""
+    value = value.strip()
+    if not _ADDRESS.fullmatch(value):
+        raise typer.BadParameter(f"{value!r} is not a scheduler address (tcp://host:port)")
+    return SchedulerAddress(value)
+
+
 class GrainType(StrEnum):
     """Grain types of Table 2 (``jamjax.workflows.study.GRAIN_TYPES``)."""
 
@@ -40,10 +73,10 @@ class GrainType(StrEnum):
 _TYPES = "|".join(t.value for t in GrainType)
 
 
-def _types(value: list[str] | None) -> list[GrainType] | None:
-    """``--types`` repeated and/or comma-separated, each one of :class:`GrainType`."""
+def _types(value: list[str] | None) -> list[GrainType]:
+    """``--types`` repeated and/or comma-separated, each one of :class:`GrainType`; [] when not given."""
     if not value:
-        return None
+        return []  # not None: typer at its floor (0.15.4) takes len() of what a list option's callback returns
     names = [t.strip() for v in value for t in v.split(",") if t.strip()]
     bad = [t for t in names if t not in GrainType.__members__]
     if bad:
@@ -158,6 +191,20 @@ def study_cmd(
     max_cases: int | None = typer.Option(
         None, "--max-cases", min=1, help="Run at most this many new cases.", show_default="all that remain"
     ),
+    executor: ExecutorKind = typer.Option(
+        ExecutorKind.local,
+        "--executor",
+        help="Where the cases run: local (this process, one after the other) or dask (one task per case on a "
+        "Dask cluster; pip install 'jamjax[dask]').",
+    ),
+    scheduler: SchedulerAddress | None = typer.Option(
+        None,
+        "--scheduler",
+        metavar="ADDRESS",
+        parser=_scheduler,
+        help="With --executor dask: the scheduler of a running cluster (tcp://host:8786).",
+        show_default="a local cluster, one worker per core",
+    ),
     plot_only: bool = typer.Option(False, "--plot-only", help="Only (re)draw the figures from the results."),
     plot: bool = typer.Option(True, "--plot/--no-plot", help="Draw Figs. 12-14, 16 analogues."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar (stderr)."),
@@ -166,6 +213,8 @@ def study_cmd(
     """Run a resumable study (grain type x d_sp x mu x realizations); results.csv loads with the dataset.
 
     stdout holds only the result (the summary, or the JSON with --json); progress and log lines go to stderr.
+    --executor dask runs each case as a task on a Dask cluster (local, or --scheduler ADDRESS); the results
+    merge into the same files here.
     Exit codes: 0 all cases done, 3 cases remain (rerun to resume), 2 bad parameters, 1 any other failure.
     """
     from jamjax.workflows import study as _study
@@ -183,10 +232,21 @@ def study_cmd(
             "`jamjax ct library`); or leave them out with --types regular_rough --types regular_smooth",
             param_hint="--envelopes",
         )
+    if scheduler is not None and executor != ExecutorKind.dask:
+        raise typer.BadParameter("a scheduler address needs --executor dask", param_hint="--scheduler")
     folder = out if out is not None else Path("out") / f"study_{preset.value}"
     _check_folder(folder, spec)
+    from jamjax.workflows.executors import make_executor
+
     try:
-        with contextlib.redirect_stdout(sys.stderr):  # anything a stage prints is a log line, not the result
+        # a Dask cluster starts (or is connected to) only when there is a case to run
+        ex = make_executor(executor.value, scheduler and scheduler.address) if not plot_only else None
+    except ImportError as exc:
+        fail(exc)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--scheduler") from exc
+    try:
+        with contextlib.redirect_stdout(sys.stderr), ex or contextlib.nullcontext():  # prints are log lines
             rep = _study.run_and_plot(
                 preset.value,
                 folder,
@@ -201,6 +261,7 @@ def study_cmd(
                 run=not plot_only,
                 progress=progress,
                 log=log,
+                executor=ex,
                 **overrides,
             )
     except KeyboardInterrupt:

@@ -1,7 +1,9 @@
-"""Work made of many jams: resumable studies and the provenance of every measured number."""
+"""Work made of many jams: resumable studies, the executors that run their cases, and the provenance
+of every measured number."""
 
 from __future__ import annotations
 
+from jamjax.workflows.executors import DaskExecutor, Executor, LocalExecutor
 from jamjax.workflows.provenance import load_results, machine_info, save_results
 from jamjax.workflows.study import (
     Case,
@@ -24,6 +26,9 @@ __all__ = [
     "preset",
     "run_study",
     "run_and_plot",
+    "Executor",
+    "LocalExecutor",
+    "DaskExecutor",
     "read_records",
     "results_frame",
     "plot_study",

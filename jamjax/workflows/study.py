@@ -12,10 +12,15 @@ jammed in ``realizations`` vmapped packings of ``n_grains`` grains) run under on
 
 **Resumability.** After each case, ``cases.jsonl`` and then ``results.csv`` are rewritten whole via a
 temp file in the same folder and ``os.replace`` (atomic on POSIX), so a kill at any moment (even
-``kill -9``) leaves both files valid and loses at most the case in flight (its realizations are one
-vmapped batch). ``cases.jsonl`` is authoritative: a restart skips every case recorded there and
+``kill -9``) leaves both files valid and loses at most the cases in flight (a case's realizations
+are one vmapped batch). ``cases.jsonl`` is authoritative: a restart skips every case recorded there and
 regenerates ``results.csv`` from it (the two differ only when the kill fell between the two writes).
 Libraries and morphology files are written the same way and reused.
+
+**Where the cases run.** Each case is one task for an executor (:mod:`jamjax.workflows.executors`):
+in this process one after the other (the default), or on a Dask cluster, where a case runs its
+realizations in the worker that got it. Either way only this process writes the files above, merging
+each record as its case finishes.
 
 A case whose realizations all fail to jam is recorded with ``status = "not_jammed"`` (and no dataset
 row); a restart skips it unless ``retry_failed=True``. Realizations that did not jam are left out of
@@ -33,15 +38,19 @@ import dataclasses
 import json
 import math
 import os
+import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from jamjax._io import TEMP_GLOB, jsonable, write_atomic
 from jamjax.engine.config import Protocol
+
+if TYPE_CHECKING:
+    from jamjax.workflows.executors import Executor
 
 __all__ = [
     "GRAIN_TYPES",
@@ -56,6 +65,8 @@ __all__ = [
     "read_records",
     "results_frame",
     "default_case_fn",
+    "DefaultCaseFn",
+    "run_case",
     "plot_study",
     "build_case_library",
     "case_morphology",
@@ -398,27 +409,54 @@ def case_morphology(case: Case, settings: StudySettings, folder: Path, library) 
     return m
 
 
-def default_case_fn(envelopes: str | os.PathLike | None = None) -> CaseFn:
+#: The jam functions of the default case function in a process that received it pickled (a Dask
+#: worker): shared by every copy there, so the next case of the same library reuses the compiled engine.
+_SHARED_JAM_FNS: dict = {}
+_JAM_LOCK = threading.Lock()
+
+
+class DefaultCaseFn:
     """The real case function: library (cached) -> morphology (cached) -> jam (:mod:`jamjax.grains.jam`).
 
     The cases of one library (grain type and d_sp) at different mu share one compiled engine
-    (:func:`jamjax.grains.library_jam_function`), and the same insertions.
+    (:func:`jamjax.grains.library_jam_function`), and the same insertions; one library's engine is
+    kept at a time. It pickles (without its engines) to run on other processes: the copies in one
+    process share that process's engine.
     """
-    jam_fns: dict = {}
 
-    def fn(case: Case, settings: StudySettings, folder: Path) -> CaseOutcome:
+    def __init__(self, envelopes: str | os.PathLike | None = None):
+        self.envelopes = envelopes
+        self._jam_fns: dict = {}
+
+    def __getstate__(self) -> dict:
+        return {"envelopes": self.envelopes}
+
+    def __setstate__(self, state: dict) -> None:
+        self.envelopes = state["envelopes"]
+        # each task unpickles its own copy: a per-copy cache would compile the engine for every case
+        self._jam_fns = _SHARED_JAM_FNS
+
+    def __repr__(self) -> str:
+        return f"DefaultCaseFn(envelopes={self.envelopes!r})"
+
+    def __call__(self, case: Case, settings: StudySettings, folder: Path) -> CaseOutcome:
         from jamjax.grains import library_jam_function
 
-        lib = build_case_library(case, settings, folder, envelopes)
+        folder = Path(folder)
+        lib = build_case_library(case, settings, folder, self.envelopes)
         morph = case_morphology(case, settings, folder, lib)
-        key = (case.library_key, case.realizations)
-        if key not in jam_fns:
-            jam_fns.clear()  # keep one library's engine alive at a time
-            jam_fns[key] = library_jam_function(
-                lib, n_grains=settings.n_grains, realizations=case.realizations, seed=settings.seed,
-                protocol=settings.jam, dtype=settings.dtype,
-            )  # fmt: skip
-        res = jam_fns[key](case.mu)
+        # the engine depends on the library file, R and the settings (a worker may serve several studies)
+        key = (str(_library_path(folder, case).resolve()), case.realizations, json.dumps(jsonable(settings.to_dict())))
+        with _JAM_LOCK:  # one engine per process, not safe to share between threads
+            if key not in self._jam_fns:
+                for old in self._jam_fns.values():
+                    old.close()  # its worker processes, if it started any
+                self._jam_fns.clear()  # keep one library's engine alive at a time
+                self._jam_fns[key] = library_jam_function(
+                    lib, n_grains=settings.n_grains, realizations=case.realizations, seed=settings.seed,
+                    protocol=settings.jam, dtype=settings.dtype,
+                )  # fmt: skip
+            res = self._jam_fns[key](case.mu)
         d = res.to_dict()
         details = {
             k: d.get(k)
@@ -437,7 +475,19 @@ def default_case_fn(envelopes: str | os.PathLike | None = None) -> CaseFn:
         }
         return CaseOutcome(res.phi_J, res.converged, morph, details)
 
-    return fn
+
+def default_case_fn(envelopes: str | os.PathLike | None = None) -> CaseFn:
+    """The real case function (:class:`DefaultCaseFn`); irregular grains need ``envelopes``."""
+    return DefaultCaseFn(envelopes)
+
+
+def run_case(case_fn: CaseFn, case: Case, settings: StudySettings, folder: Path) -> tuple[CaseOutcome, float]:
+    """One task of a study: ``case_fn`` on ``case``, checked, and its wall time (where it ran)."""
+    t0 = time.perf_counter()
+    out = case_fn(case, settings, folder)
+    if not isinstance(out, CaseOutcome):
+        raise ValueError(f"case function returned {type(out).__name__}, not a CaseOutcome")
+    return out, time.perf_counter() - t0
 
 
 def _record(case: Case, out: CaseOutcome, wall: float) -> dict:
@@ -496,14 +546,29 @@ def run_study(
     retry_failed: bool = False,
     max_cases: int | None = None,
     log: Callable[[str], None] | None = None,
+    executor: Executor | None = None,
 ) -> dict[str, dict]:
     """Run the cases of ``spec`` not yet recorded in ``out_dir``; return all records (key -> record).
 
     ``case_fn(case, settings, folder) -> CaseOutcome`` defaults to :func:`default_case_fn` (regular
     grains only; irregular ones need ``default_case_fn(envelopes=...)``). ``max_cases`` stops after
-    that many newly run cases. Exceptions from ``case_fn`` propagate after the finished cases are
-    saved (they are saved as they finish), so a restart resumes where it stopped.
+    that many newly run cases.
+
+    ``executor`` (:mod:`jamjax.workflows.executors`) runs each case as one task: a
+    :class:`~jamjax.workflows.executors.LocalExecutor` (the default) in this process, one after the
+    other; a :class:`~jamjax.workflows.executors.DaskExecutor` on a cluster, where ``case_fn`` must
+    pickle and ``out_dir`` be reachable from the workers if ``case_fn`` uses it (the default one caches
+    libraries there). The executor is the caller's to close. Whatever runs the cases, the records are
+    merged here, in this process, as each case finishes: the same ``cases.jsonl`` records and
+    ``results.csv`` rows, in the order the cases finish.
+
+    An exception from ``case_fn`` propagates after the finished cases are saved (they are saved as
+    they finish) and the cases not finished are cancelled, so a restart resumes where it stopped.
     """
+    from jamjax.workflows.executors import Executor, LocalExecutor
+
+    if executor is not None and not isinstance(executor, Executor):
+        raise TypeError(f"executor must be a jamjax.workflows.executors.Executor, got {type(executor).__name__}")
     folder = Path(out_dir)
     folder.mkdir(parents=True, exist_ok=True)
     _clean_stale_temps(folder)
@@ -518,6 +583,7 @@ def run_study(
     say(f"{len(spec.cases) - len(todo)} of {len(spec.cases)} cases already done in {folder}; {len(todo)} to run")
     if not todo:
         return records
+    executor = executor if executor is not None else LocalExecutor()
 
     from rich.console import Console
     from rich.progress import (
@@ -542,24 +608,30 @@ def run_study(
     )
     with bar:
         task = bar.add_task("study", total=len(todo), name=spec.name, case="")
-        for case in todo:
-            bar.update(task, case=case.key)
-            t0 = time.perf_counter()
-            out = case_fn(case, spec.settings, folder)
-            if not isinstance(out, CaseOutcome):
-                raise ValueError(f"case function returned {type(out).__name__}, not a CaseOutcome")
-            records[case.key] = _record(case, out, time.perf_counter() - t0)
-            _write_outputs(folder, records)
-            r = records[case.key]
-            say(
-                f"{case.key}: "
-                + (
-                    f"phi_J = {r['phi_j']:.4f} ({r['n_jammed']}/{case.realizations} jammed, {r['wall_s']:.0f} s)"
-                    if r["status"] == "ok"
-                    else "no realization jammed"
+        pending: dict = {}  # future -> case, until its record is saved
+        try:
+            for case in todo:
+                pending[executor.submit(run_case, case_fn, case, spec.settings, folder, name=case.key)] = case
+            for fut in executor.as_completed(list(pending)):
+                case = pending[fut]
+                bar.update(task, case=case.key)  # the case running (local) or just finished (elsewhere)
+                out, wall = fut.result()
+                records[case.key] = _record(case, out, wall)
+                _write_outputs(folder, records)
+                del pending[fut]
+                r = records[case.key]
+                say(
+                    f"{case.key}: "
+                    + (
+                        f"phi_J = {r['phi_j']:.4f} ({r['n_jammed']}/{case.realizations} jammed, {r['wall_s']:.0f} s)"
+                        if r["status"] == "ok"
+                        else "no realization jammed"
+                    )
                 )
-            )
-            bar.advance(task)
+                bar.advance(task)
+        except BaseException:
+            executor.cancel(list(pending))  # the finished cases are saved; a restart runs the rest
+            raise
     return records
 
 
@@ -733,11 +805,13 @@ def run_and_plot(
     run: bool = True,
     progress: bool = True,
     log: Callable[[str], None] | None = print,
+    executor: Executor | None = None,
     **overrides: Any,
 ) -> dict:
     """What ``jamjax study`` and ``scripts/run_study.py`` do: build the preset, run what is left, plot.
 
-    Returns a JSON-ready summary: folder, files, counts, the dataset rows and the figures.
+    ``executor`` runs the cases (:func:`run_study`; default: in this process). Returns a JSON-ready
+    summary: folder, files, counts, the dataset rows and the figures.
     """
     spec = preset(preset_name, grain_types=grain_types, d_sps=d_sps, mus=mus, realizations=realizations, **overrides)
     if envelopes is None and any(c.grain_type == "irregular" for c in spec.cases) and run:
@@ -757,6 +831,7 @@ def run_and_plot(
             retry_failed=retry_failed,
             max_cases=max_cases,
             log=log,
+            executor=executor,
         )
     else:
         records = read_records(folder / "cases.jsonl")
