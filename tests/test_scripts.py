@@ -61,6 +61,7 @@ CASES = [
     _case("bench_grains", "bench_grains.py", ["--no-progress", "--out", "{dir}/r.json"], {"r.json": RESULTS}),
     _case("accuracy_vs_time", "accuracy_vs_time.py", ["--no-progress", "--out", "{dir}/r.json"], {"r.json": RESULTS}),
     _case("batch_efficiency", "batch_efficiency.py", ["--out", "{dir}/r.json"], {"r.json": RESULTS}),
+    _case("sphere_ladder", "sphere_ladder.py", ["--no-progress", "--out", "{dir}/r.json"], {"r.json": RESULTS}),
     _case("float32_floor", "float32_floor.py", ["--out", "{dir}/r.json"], {"r.json": FLOOR}),
     _case(
         "bench_vs_lammps",
