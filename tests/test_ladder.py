@@ -19,7 +19,8 @@ def test_a_compressed_crystal_has_twelve_contacts_and_no_rattler():
     x, box = _fcc(3, 0.999)
     z, rattlers = ladder.contact_numbers(x, np.full(len(x), 0.5), box, frictional=False)
     assert z == pytest.approx(12.0) and rattlers == 0
-    z, rattlers = ladder.contact_numbers(x * 1.002, np.full(len(x), 0.5), box * 1.002, frictional=True)  # nothing touches
+    # expanded: nothing touches
+    z, rattlers = ladder.contact_numbers(x * 1.002, np.full(len(x), 0.5), box * 1.002, frictional=True)
     assert z == 0.0 and rattlers == len(x)
 
 
