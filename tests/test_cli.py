@@ -177,6 +177,7 @@ def test_study_folder_with_other_settings_is_a_bad_out(tmp_path):
 def test_unreadable_library_exits_1(tmp_path):
     lib = _garbage(tmp_path / "lib.npz")
     _failed_cleanly(_invoke(["grains", "info", lib]), 1)
+    _failed_cleanly(_invoke(["jam", "--library", lib, "--grains", "4"]), 1)
     _failed_cleanly(_invoke(["calibrate", "--target-phi", "0.55", *GRAIN, "--verify", "--library", lib]), 1)
 
 

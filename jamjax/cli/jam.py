@@ -122,7 +122,10 @@ def jam_cmd(
         if library is not None:
             from jamjax.grains import GrainLibrary, default_realizations, grain_engine
 
-            lib = GrainLibrary.load(library)
+            try:
+                lib = GrainLibrary.load(library)
+            except (ValueError, OSError, KeyError) as exc:  # an unreadable file, as in the other commands: exit 1
+                fail(f"cannot read the grain library {library}: {exc}")
             R = realizations if realizations is not None else default_realizations(lib)
             system = System(n=grains, mu=max(mus), dtype=dtype.value)
             factory = partial(grain_engine, lib, system, R, seed, protocol, kernel=kernel.value)
