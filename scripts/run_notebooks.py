@@ -24,6 +24,7 @@ in a fraction of the time; the numbers are not meant to be read. Without ``--qui
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import resource
 import sys
@@ -148,6 +149,8 @@ def main(argv=None) -> int:
     cache = Path(os.environ.get("JAMJAX_CACHE", files / "cache"))
     summary_path = out / "run.json"
     config = {"script": "run_notebooks", "timeout_s": args.timeout, "quick": args.quick}
+    if args.resume and summary_path.exists() and json.loads(summary_path.read_text()).get("protocol") != config:
+        ap.error(f"--resume: {summary_path} was written with another --timeout or --quick; rerun without --resume")
     doc = load_results(summary_path, config, fresh=not args.resume)
     done = {r["notebook"] for r in doc["records"] if r["status"] == "ok"}
     doc["records"] = [r for r in doc["records"] if r["notebook"] in done]

@@ -24,7 +24,7 @@ from jamjax.workflows import study
 from jamjax.workflows.study import Case, CaseOutcome, StudySettings, StudySpec
 
 ROOT = Path(__file__).resolve().parents[1]
-NOTEBOOKS = ["01_jam_spheres", "02_build_grains_and_jam", "03_morphology", "04_calibrate_mu"]
+NOTEBOOKS = sorted(p.stem for p in (ROOT / "notebooks").glob("*.ipynb"))
 MORPH = {"sphericity": 0.9, "roundness": 0.8, "roughness": 0.03}
 
 
