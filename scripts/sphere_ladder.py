@@ -181,6 +181,10 @@ def report(a, results) -> str:
             f"{ref if ref is not None else '—'} | {diff(c)} | {diff(d)} | {conv(c)} / {conv(d)} |"
         )
     machines = sorted({bench.machine_line(r["machine"]) for r in results.records})
+    # the commands that made the records (a rerun of the same continues where they stopped)
+    commands = sorted(
+        {r["machine"]["command"].replace("python ", "nice -n 5 .venv/bin/python ", 1) for r in results.records}
+    )
     rlp = SONG_2008["rlp"]
     lines = [
         "# Report: the frictional-sphere ladder (phi_J and z against mu, two protocols)",
@@ -202,7 +206,7 @@ def report(a, results) -> str:
         "To regenerate (resumable):",
         "",
         "```bash",
-        "nice -n 5 .venv/bin/python scripts/sphere_ladder.py " + " ".join(sys.argv[1:]),
+        *commands,
         "```",
         "",
         *rows,
