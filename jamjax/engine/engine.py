@@ -204,6 +204,7 @@ class Engine:
         self.r_cut = model.cutoff + protocol.skin
         self.neighbor_fn = self._neighbor_fn(capacity_multiplier)
         self._cell_list_fns: dict = {}
+        self._capacity_seen: dict = {}  # the largest list capacities allocated so far, per static layout
         self.compilations = 0  #: times the chunk was traced (compiled); one serves every mu
         self._chunk_fn = jax.jit(self._run_chunk)
         self._refresh_fn = jax.jit(self._refresh)
@@ -290,10 +291,21 @@ class Engine:
             B = len(s_alloc)
 
             def lists_from(sample):
+                # the capacities are static shapes of the compiled chunk: they are rounded up to a coarse
+                # size and never shrink, so that another insertion (another realization, a refilled lane,
+                # a worker's next job) fits the lists already compiled instead of compiling new ones
                 best = max(sample, key=lambda nb: nb.idx.shape[1])
+                layout = (
+                    float(best.cell_size) if best.cell_size is not None else None,
+                    box_alloc,
+                    nf is self.neighbor_fn,
+                )
+                seen_occ, seen_cap = self._capacity_seen.get(layout, (0, 0))
+                occ = max(_round_up(best.max_occupancy), seen_occ)
                 caps = [nb.cell_list_capacity for nb in sample if nb.cell_list_capacity is not None]
-                if caps:
-                    best = dataclasses.replace(best, cell_list_capacity=max(caps))
+                cap = max([-(-c // 4) * 4 for c in caps] + [seen_cap]) if caps else None  # per-cell slots
+                best = dataclasses.replace(best, max_occupancy=occ, cell_list_capacity=cap)
+                self._capacity_seen[layout] = (occ, cap or 0)
                 template = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), best)
                 return jax.vmap(lambda s, b, nb: nb.update(s, box=b))(
                     jnp.asarray(s_batch, self.dtype), jnp.asarray(box_batch, self.dtype), template
@@ -905,6 +917,12 @@ def lane_state(st: JamState, b: int) -> JamState:
     """Lane ``b`` of ``st`` as a one-lane state (batch axis kept, length 1)."""
     one = jax.tree_util.tree_map(lambda x: x[b : b + 1], dataclasses.replace(st, overflow=None, rebuilds=None))
     return dataclasses.replace(one, overflow=st.overflow, rebuilds=st.rebuilds)
+
+
+def _round_up(n: int) -> int:
+    """``n`` rounded up to a multiple of a sixteenth of the power of two below it (at most 12.5 % more)."""
+    step = max(1, 2 ** (int(n).bit_length() - 1) // 16)
+    return -(-int(n) // step) * step
 
 
 def _lane_where(mask, a, b):
