@@ -1,8 +1,19 @@
-"""Work made of many jams: resumable studies and the provenance of every measured number."""
+"""Work made of many jams: resumable studies, the sand-to-mu calibration, and the provenance of every
+measured number."""
 
 from __future__ import annotations
 
 from jamjax.workflows.provenance import load_results, machine_info, save_results
+from jamjax.workflows.sand_to_mu import (
+    SandSettings,
+    SandToMu,
+    Target,
+    calibrate_grains,
+    format_sand_report,
+    plot_sand_to_mu,
+    read_jams,
+    search_mu,
+)
 from jamjax.workflows.study import (
     Case,
     CaseOutcome,
@@ -30,4 +41,12 @@ __all__ = [
     "machine_info",
     "load_results",
     "save_results",
+    "Target",
+    "SandSettings",
+    "SandToMu",
+    "calibrate_grains",
+    "search_mu",
+    "read_jams",
+    "format_sand_report",
+    "plot_sand_to_mu",
 ]
