@@ -24,7 +24,12 @@ from typer.testing import CliRunner
 from jamjax.cli import app
 from jamjax.workflows import sand_to_mu as s2m
 
-TABLE1 = Path(__file__).resolve().parents[2] / "shared" / "data" / "lab_astm_d7481_table1.csv"
+SHARED_TABLE1 = Path(__file__).resolve().parents[2] / "shared" / "data" / "lab_astm_d7481_table1.csv"
+#: Table 1 of the paper (five as-poured silica sand trials), the layout of lab_astm_d7481_table1.csv
+TABLE1_CSV = (
+    "trial,mass_g,density_g_cm3,density_uncertainty_g_cm3\n1,29.2085,1.532,0.032\n2,30.2597,1.577,0.053\n"
+    "3,29.4492,1.586,0.033\n4,25.9499,1.588,0.030\n5,27.8265,1.551,0.019\n"
+)
 D_SP = 0.25
 PACKING_N = 256  # an fcc lattice of 4^3 cells: seeded into the cache, so no packing is jammed here
 SEG = {"min_separation_um": 78.0, "ref_d50_um": 230.0, "ref_sigma_ln": 0.15}  # suits the synthetic grains
@@ -123,8 +128,17 @@ def test_search_stops_at_the_jam_budget_and_on_a_jam_where_nothing_jammed():
     assert out["status"] == "not_jammed" and "mu = 0.2" in out["message"]
 
 
-def test_target_from_the_lab_trials_of_table1():
-    t = s2m.Target.from_lab_trials(TABLE1)
+@pytest.fixture(scope="module")
+def table1(tmp_path_factory):
+    p = tmp_path_factory.mktemp("lab") / "table1.csv"
+    p.write_text(TABLE1_CSV)
+    if SHARED_TABLE1.is_file():  # the shipped transcription says the same
+        assert SHARED_TABLE1.read_text().split() == TABLE1_CSV.split()
+    return p
+
+
+def test_target_from_the_lab_trials_of_table1(table1):
+    t = s2m.Target.from_lab_trials(table1)
     assert t.phi == pytest.approx(1.5668 / 2.65) and round(t.phi, 3) == 0.591  # Section 2's phi_J
     assert t.std == pytest.approx(0.0334 / 2.65)  # the mean of the trials' uncertainties (Table 1)
     for bad in (0.0, 1.2, float("nan")):
@@ -181,7 +195,8 @@ def test_sweep_pairs_the_realizations(setup):
     assert lo["realizations_index"] == hi["realizations_index"] and lo["n_total"] == setup["settings"].realizations
     assert all(lo["converged"]) and all(hi["converged"])
     assert lo["phi"] > hi["phi"] + 2 * TOL  # friction loosens: the midpoint is a reachable target
-    assert setup["run"]._jam_fn.engine.compilations == 1  # one compile for every mu
+    # one compile for every mu (a neighbour-list reallocation, new shapes, would add one)
+    assert setup["run"]._jam_fn.engine.compilations == 1 + sum(r["reallocations"] for r in setup["sweep"])
 
 
 def test_converges_to_a_target_it_can_reach(setup):
@@ -201,8 +216,36 @@ def test_converges_to_a_target_it_can_reach(setup):
     assert json.loads((run.folder / "report.json").read_text())["mu"] == rep["mu"]
     head = Path(rep["figure"]).read_bytes()[:24]
     assert head[:8] == b"\x89PNG\r\n\x1a\n" and struct.unpack(">II", head[16:24])[0] > 400
-    assert run._jam_fn.engine.compilations == 1
+    assert run._jam_fn.engine.compilations == 1 + sum(r["reallocations"] for r in recorded.values())
     setup["converged"] = (target, rep)
+
+
+def test_an_interrupted_search_resumes_from_its_recorded_jams(setup, monkeypatch):
+    run = setup["run"]
+    lo, hi = setup["sweep"]
+    before = s2m.read_jams(run.folder)
+    # a reachable target as far as possible from every recorded phi_J: the search must jam again
+    grid = np.linspace(hi["phi"] + TOL, lo["phi"] - TOL, 41)
+    target = s2m.Target(float(max(grid, key=lambda p: min(abs(p - r["phi"]) for r in before.values()))))
+    real = run.jam
+
+    def killed_after_one(mu):  # the process dies right after its first new jam is recorded
+        known = s2m._mu_key(mu) in run.records
+        rec = real(mu)
+        if not known:
+            raise KeyboardInterrupt
+        return rec
+
+    monkeypatch.setattr(run, "jam", killed_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        run.calibrate(target, tol=TOL, max_jams=10)
+    monkeypatch.undo()
+    mid = s2m.read_jams(run.folder)
+    (done,) = set(mid) - set(before)  # exactly the finished jam was kept, whole
+    rep = run.calibrate(target, tol=TOL, max_jams=10)
+    assert rep["status"] == "converged", rep["message"]
+    assert done in [j["mu"] for j in rep["jams"]]  # replayed, not jammed again
+    assert rep["new_jams"] == len(s2m.read_jams(run.folder)) - len(mid)
 
 
 def test_unreachable_target_reports_the_simulated_range(setup):
@@ -215,7 +258,7 @@ def test_unreachable_target_reports_the_simulated_range(setup):
     assert "finer d_sp" in rep["message"]
 
 
-def test_cli_resumes_and_refuses_other_arguments(setup):
+def test_cli_resumes_and_refuses_other_arguments(setup, table1):
     folder, stack = setup["run"].folder, setup["stack"]
     n_before = len(s2m.read_jams(folder))
     r = invoke(_cli_args(stack, folder, "--target-phi", 0.9, "--target-std", 0.01, "--json"))
@@ -230,7 +273,7 @@ def test_cli_resumes_and_refuses_other_arguments(setup):
     assert len(s2m.read_jams(folder)) == n_before
     r = invoke(_cli_args(stack, folder, "--target-phi", 0.5, "--grains", 7))
     assert r.exit_code == 2 and "other arguments" in r.output and "n_grains" in r.output
-    r = invoke(_cli_args(stack, folder, "--target-phi", 0.5, "--lab-trials", TABLE1))
+    r = invoke(_cli_args(stack, folder, "--target-phi", 0.5, "--lab-trials", table1))
     assert r.exit_code == 2 and "exactly one of" in r.output
 
 

@@ -348,6 +348,7 @@ def _jam_record(res, mu: float, order: int, wall_s: float) -> dict:
         "kernel": res.kernel,
         "workers": res.engine.get("workers"),
         "compilations": res.engine.get("compilations"),
+        "reallocations": int(res.reallocations),
     }
 
 
@@ -995,7 +996,8 @@ def plot_sand_to_mu(report: Mapping[str, Any], path: str | os.PathLike, *, dpi: 
         ax.axhspan(t["phi"] - t["std"], t["phi"] + t["std"], color="C3", alpha=0.15, lw=0, label="target $\\pm$ std")
     if abs(float(report["tol"]) - t["std"]) > 1e-12:
         for s in (-1, 1):
-            ax.axhline(t["phi"] + s * float(report["tol"]), color="C3", lw=0.8, ls=":")
+            tol_label = f"tolerance $\\pm$ {float(report['tol']):.3g}" if s > 0 else None
+            ax.axhline(t["phi"] + s * float(report["tol"]), color="C3", lw=0.8, ls=":", label=tol_label)
     if jams:
         xs, ys = [r["mu"] for r in jams], [r["phi"] for r in jams]
         es = [r["phi_std"] or 0.0 for r in jams]
