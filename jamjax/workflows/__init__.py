@@ -1,8 +1,9 @@
-"""Work made of many jams: resumable studies, the sand-to-mu calibration, and the provenance of every
-measured number."""
+"""Work made of many jams: resumable studies, the executors that run their cases, the sand-to-mu
+calibration, and the provenance of every measured number."""
 
 from __future__ import annotations
 
+from jamjax.workflows.executors import DaskExecutor, Executor, LocalExecutor
 from jamjax.workflows.provenance import load_results, machine_info, save_results
 from jamjax.workflows.sand_to_mu import (
     SandSettings,
@@ -35,6 +36,9 @@ __all__ = [
     "preset",
     "run_study",
     "run_and_plot",
+    "Executor",
+    "LocalExecutor",
+    "DaskExecutor",
     "read_records",
     "results_frame",
     "plot_study",
