@@ -284,3 +284,58 @@ def test_cli_choices_are_the_executors():
     from jamjax.cli.study import ExecutorKind
 
     assert [e.value for e in ExecutorKind] == list(executors.EXECUTORS) == ["local", "dask"]
+
+
+# ----------------------------------------------------------------------------------------------
+# engine jobs as executor tasks (ExecutorPool: the sand-to-mu search on a cluster)
+# ----------------------------------------------------------------------------------------------
+def _sphere_factory():
+    from functools import partial
+
+    from scenes import FAST
+
+    from jamjax.engine import Engine, System
+
+    # budget-limited jobs: cheap, still distinct per realization
+    return partial(Engine, System(n=64, mu=0.4), FAST.replace(max_steps=3000))
+
+
+def test_executor_pool_gives_the_in_process_jams_and_compiles_once():
+    from scenes import SEED
+
+    from jamjax.engine.engine import jam_function
+
+    factory = _sphere_factory()
+    here = jam_function(factory, 2, SEED, workers=1)
+    pooled = jam_function(factory, 2, SEED, workers=1,
+                          pool_factory=lambda f: executors.ExecutorPool(f, LocalExecutor()))  # fmt: skip
+    for mu in (0.1, 0.4):
+        a, b = here(mu), pooled(mu)
+        assert b.mu == mu and b.realizations_index == a.realizations_index == [0, 1]
+        assert b.steps == a.steps == [3000, 3000]
+        assert max(abs(x - y) for x, y in zip(a.phi_J, b.phi_J)) < 1e-9
+        assert a.phi_J[0] != a.phi_J[1]  # two insertions, not one run twice
+    assert b.engine["compilations"] == 1  # the pool's engine served both frictions
+    with pytest.raises(TypeError, match="Executor"):
+        executors.ExecutorPool(factory, "dask")
+    with pytest.raises(ValueError, match="lanes"):
+        executors.ExecutorPool(factory, LocalExecutor()).run([(0.1, 0)], lanes=2)
+
+
+@pytest.mark.slow
+def test_executor_pool_on_dask_spreads_realizations_and_keeps_the_engines(cluster):
+    from scenes import SEED
+
+    from jamjax.engine.engine import jam_function
+
+    factory = _sphere_factory()
+    here = jam_function(factory, 2, SEED, workers=1)
+    with DaskExecutor(cluster) as ex:
+        f = jam_function(factory, 2, SEED, workers=1, pool_factory=lambda fac: executors.ExecutorPool(fac, ex))
+        a, b = f(0.1), f(0.4)
+        f.close()
+    ref = here(0.4)
+    for res in (a, b):  # each worker that ran a task compiled once, over both frictions
+        assert 1 <= res.engine["workers"] <= 2 and res.engine["compilations"] == res.engine["workers"]
+    assert a.realizations_index == b.realizations_index == [0, 1]
+    assert max(abs(x - y) for x, y in zip(b.phi_J, ref.phi_J)) < 1e-9

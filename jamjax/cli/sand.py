@@ -15,6 +15,7 @@ stdout holds only the result (the text, or the JSON with ``--json``); progress g
 
 from __future__ import annotations
 
+import contextlib
 from enum import StrEnum
 from pathlib import Path
 
@@ -22,6 +23,7 @@ import typer
 
 from jamjax.cli._app import app, fail, nonnegative, positive, report_json
 from jamjax.cli.physical import _BRIGHT, _MINV, _RESAMPLE, _SEP, _SMOOTH, _THR, _VOXEL, Basis
+from jamjax.cli.study import ExecutorKind, SchedulerAddress, _scheduler
 
 
 class ProtocolName(StrEnum):
@@ -153,7 +155,22 @@ def calibrate_grains_cmd(
         "--workers",
         callback=_at_least(1),
         show_default="$JAMJAX_WORKERS, else one per core",
-        help="Worker processes the realizations spread over.",
+        help="Worker processes the realizations spread over (with --executor dask and no --scheduler: the "
+        "local cluster's workers).",
+    ),
+    executor: ExecutorKind = typer.Option(
+        ExecutorKind.local,
+        "--executor",
+        help="Where the realizations of each mu run: local (worker processes on this machine) or dask (one "
+        "task per realization on a Dask cluster; pip install 'jamjax[dask]').",
+    ),
+    scheduler: SchedulerAddress | None = typer.Option(
+        None,
+        "--scheduler",
+        metavar="ADDRESS",
+        parser=_scheduler,
+        help="With --executor dask: the scheduler of a running cluster (tcp://host:8786).",
+        show_default="a local cluster, --workers workers or one per core",
     ),
     out: Path | None = typer.Option(
         None,
@@ -196,6 +213,12 @@ def calibrate_grains_cmd(
         raise typer.BadParameter("give --psd or --ref-d50-um, not both")
     if ref_sigma_ln is not None and ref_d50_um is None:
         raise typer.BadParameter("--ref-sigma-ln needs --ref-d50-um")
+    if scheduler is not None and executor != ExecutorKind.dask:
+        raise typer.BadParameter("a scheduler address needs --executor dask", param_hint="--scheduler")
+    if scheduler is not None and workers is not None:
+        raise typer.BadParameter(
+            "--workers sizes a local cluster: leave it out with --scheduler", param_hint="--workers"
+        )
     try:
         if lab_trials is not None:
             target = s2m.Target.from_lab_trials(lab_trials, solid_density)
@@ -236,16 +259,26 @@ def calibrate_grains_cmd(
     if out is None:
         out = Path("out") / "calibrate-grains" / f"{stack.stem}_dsp{d_sp:g}{'_quick' if quick else ''}"
     log = _logger(progress)
+    ex = None
+    if executor == ExecutorKind.dask:
+        from jamjax.workflows.executors import make_executor
+
+        try:  # the cluster starts (or is connected to) at the first jam that is not recorded
+            kw = {} if scheduler is not None or workers is None else {"n_workers": workers}
+            ex = make_executor("dask", scheduler and scheduler.address, **kw)
+        except ImportError as exc:
+            fail(exc)
     try:
-        run = s2m.SandToMu(stack, settings, out, workers=workers, progress=progress, log=log)
+        run = s2m.SandToMu(stack, settings, out, workers=workers, executor=ex, progress=progress, log=log)
     except s2m.FolderMismatch as exc:
         raise typer.BadParameter(str(exc), param_hint="--out") from exc
     except (ValueError, OSError) as exc:
         fail(exc)
     if log is not None:
-        log(f"calibrate-grains: working in {out} ({len(run.records)} jams recorded there)")
+        where = f" on {ex!r}" if ex is not None else ""
+        log(f"calibrate-grains: working in {out} ({len(run.records)} jams recorded there){where}")
     try:
-        with run:
+        with run, ex or contextlib.nullcontext():
             rep = run.calibrate(target, tol=tol, max_jams=max_jams, figure=figure)
         text = report_json(rep, None)
     except VoxelSizeError as exc:

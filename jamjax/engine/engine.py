@@ -999,21 +999,27 @@ def run_jobs_on(
 
 
 def jam_function(factory: Callable[[], Engine], R: int, seed: int = 0, progress: bool = False, workers: int = 1,
-                 description: str = ""):  # fmt: skip
+                 description: str = "", pool_factory: Callable | None = None):  # fmt: skip
     """``f(mu) -> JamResult``: ``R`` realizations (the same insertions every call) at friction ``mu`` on
     ``factory``'s engine, compiled once: here, or on a worker pool started at the first call whose
-    workers keep their engines (``f.close()`` stops it). ``f.engine`` is this process's engine."""
+    workers keep their engines (``f.close()`` stops it). ``f.engine`` is this process's engine.
+    ``pool_factory(factory)`` builds that pool instead of a
+    :class:`~jamjax.engine.parallel.WorkerPool` of ``workers`` processes (e.g.
+    :class:`jamjax.workflows.executors.ExecutorPool`, the jobs as tasks of a Dask cluster)."""
     eng = factory()
     pool = None
 
     def f(mu: float) -> JamResult:
         nonlocal pool
         jobs = [(float(mu), r) for r in range(R)]
-        if workers > 1 and pool is None:
+        if pool is None and pool_factory is not None:
+            pool = pool_factory(factory)
+        elif workers > 1 and pool is None:
             from .parallel import WorkerPool
 
             pool = WorkerPool(factory, min(workers, R))
-        return run_jobs_on(factory, jobs, seed, workers=workers, progress=progress, engine=eng, pool=pool)[0]
+        n = pool.workers if pool is not None else workers
+        return run_jobs_on(factory, jobs, seed, workers=n, progress=progress, engine=eng, pool=pool)[0]
 
     def close() -> None:
         if pool is not None:

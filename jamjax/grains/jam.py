@@ -125,13 +125,15 @@ def jam_library_sweep(
 
 def library_jam_function(
     library, n_grains: int = 50, realizations: int | None = None, seed: int = 0, protocol: Protocol | None = None,
-    progress: bool = False, workers: int | None = None, **kw,
+    progress: bool = False, workers: int | None = None, pool_factory=None, **kw,
 ):  # fmt: skip
     """``f(mu) -> JamResult`` jamming ``library`` at friction mu: the calibration closed loop's hook.
 
     Every call jams the same selections and insertions (common random numbers, so differences
     between calls come from mu). One engine, compiled once, serves every mu: in this process, or in
-    each of ``workers`` worker processes (default: one per core on CPU) that keep theirs between calls.
+    each of ``workers`` worker processes (default: one per core on CPU) that keep theirs between calls,
+    or in the workers of the pool ``pool_factory(engine factory)`` builds
+    (:func:`jamjax.engine.engine.jam_function`).
     """
     from jamjax.engine.parallel import default_workers
 
@@ -139,4 +141,5 @@ def library_jam_function(
     R = default_realizations(library) if realizations is None else realizations
     factory = partial(grain_engine, library, _system(n_grains, 1.0, kw.pop("dtype", "float64"), kw), R, seed, protocol)
     return jam_function(factory, R, seed, progress, workers if workers is not None else default_workers(R),
-                         f"{n_grains} grains from a {len(library)}-grain library, {R} realizations")  # fmt: skip
+                         f"{n_grains} grains from a {len(library)}-grain library, {R} realizations",
+                         pool_factory=pool_factory)  # fmt: skip

@@ -12,6 +12,11 @@ order the tasks finish, into the study folder's files; only the submitting proce
   such as a ``dask_jobqueue.SLURMCluster``. A worker that dies mid-task loses that task only: the
   scheduler runs it again on another worker.
 
+:class:`ExecutorPool` runs the jobs of one engine (a friction and a realization each) as tasks of an
+executor, in the place of the engine's :class:`~jamjax.engine.parallel.WorkerPool`: each worker process
+builds the engine once and keeps it for every later task of the pool, so a closed loop over mu (the
+sand-to-mu search) compiles once per worker.
+
 A new executor is a subclass of :class:`Executor` with ``submit`` and ``as_completed``; the futures
 it returns need only ``result()``. Anything sent to another process must pickle: the case function
 (:func:`~jamjax.workflows.study.default_case_fn` does; a test's fake must be defined at module level).
@@ -27,7 +32,7 @@ import uuid
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, Protocol, TypeVar
 
-__all__ = ["Executor", "LocalExecutor", "DaskExecutor", "EXECUTORS", "make_executor", "DASK_MISSING"]
+__all__ = ["Executor", "LocalExecutor", "DaskExecutor", "ExecutorPool", "EXECUTORS", "make_executor", "DASK_MISSING"]
 
 T = TypeVar("T")
 F = TypeVar("F", bound="FutureLike")
@@ -287,3 +292,87 @@ def make_executor(kind: str = "local", scheduler: str | None = None, **kw: Any) 
     if kind == "dask":
         return DaskExecutor(scheduler, **kw)
     raise ValueError(f"unknown executor {kind!r}; choose from {EXECUTORS}")
+
+
+# ------------------------------------------------------------------------------------------------
+# Engine jobs as executor tasks
+# ------------------------------------------------------------------------------------------------
+#: The engines of this process, one per pool key: a worker builds a pool's engine at its first task.
+_POOL_ENGINES: dict[str, Any] = {}
+
+
+def _pool_job(key: str, factory: Callable, jobs: list, j: int, seed: int, keep: bool) -> tuple[dict, dict, int]:
+    """One job of an :class:`ExecutorPool` in the process that runs it: its record, the run's info, the pid."""
+    if key not in _POOL_ENGINES:
+        _POOL_ENGINES[key] = factory()
+    records, info, _ = _POOL_ENGINES[key].run_records(list(jobs), [j], lambda: None, seed, keep=keep)
+    return records[j], dict(info), os.getpid()
+
+
+class ExecutorPool:
+    """A pool for :func:`jamjax.engine.engine.run_jobs_on` (and the jam functions built on it) whose jobs
+    run as tasks of an :class:`Executor`: one task per job ``(mu, realization)``, one lane each.
+
+    ``factory()`` builds the engine where a task runs (it must pickle for a Dask cluster); each worker
+    process builds it once per pool and keeps it. :meth:`close` forgets this process's engine; the
+    executor belongs to the caller, who closes it.
+    """
+
+    def __init__(self, factory: Callable, executor: Executor):
+        if not isinstance(executor, Executor):
+            raise TypeError(f"executor must be a jamjax Executor, got {type(executor).__name__}")
+        self.factory, self.executor = factory, executor
+        self._key = f"pool-{uuid.uuid4().hex}"
+
+    @property
+    def workers(self) -> int:
+        """Worker processes the tasks can spread over (1 for an executor without a cluster)."""
+        client = getattr(self.executor, "client", None)
+        if client is None:
+            return 1
+        return max(1, len(client.scheduler_info().get("workers", {})))
+
+    def run(
+        self, jobs: Sequence[tuple[float, int]], seed: int = 0, lanes: int = 1, progress: Callable | None = None,
+        keep: bool = False,
+    ) -> tuple[dict[int, dict], dict, float]:  # fmt: skip
+        """As :meth:`jamjax.engine.parallel.WorkerPool.run`: ``({job id: record}, info, wall)``; a task's
+        exception is raised here, after the other tasks are cancelled. ``lanes`` is 1 (one job a task)."""
+        import time
+
+        if lanes != 1:
+            raise ValueError(f"an executor pool runs one job per task (lanes 1), got lanes = {lanes}")
+        t0 = time.perf_counter()
+        jobs = list(jobs)
+        futures = [self.executor.submit(_pool_job, self._key, self.factory, jobs, j, seed, keep, name=f"job{j}")
+                   for j in range(len(jobs))]  # fmt: skip
+        index = {id(f): j for j, f in enumerate(futures)}
+        records: dict[int, dict] = {}
+        infos: dict[int, dict] = {}
+        try:
+            for n, fut in enumerate(self.executor.as_completed(futures), 1):
+                rec, info, pid = fut.result()
+                records[index[id(fut)]] = rec
+                old = infos.setdefault(pid, {"lanes": 1, "batch_steps": 0, "rebuilds": 0, "reallocations": 0})
+                old["batch_steps"] = max(old["batch_steps"], info["batch_steps"])
+                old["rebuilds"] += info["rebuilds"]
+                old["reallocations"] += info["reallocations"]
+                old["compilations"] = info["compilations"]  # the engine's own count, cumulative
+                if progress is not None:
+                    progress(n)
+        except BaseException:
+            self.executor.cancel(futures)
+            raise
+        info = dict(
+            lanes=len(infos), batch_steps=max(i["batch_steps"] for i in infos.values()),
+            rebuilds=sum(i["rebuilds"] for i in infos.values()),
+            reallocations=sum(i["reallocations"] for i in infos.values()), workers=len(infos),
+            compilations=sum(i["compilations"] for i in infos.values()),
+        )  # fmt: skip
+        return records, info, time.perf_counter() - t0
+
+    def close(self, wait: bool = True) -> None:
+        _POOL_ENGINES.pop(self._key, None)
+
+    def __repr__(self) -> str:
+        return f"ExecutorPool({self.executor!r})"

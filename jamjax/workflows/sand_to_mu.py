@@ -17,7 +17,8 @@ ones reach? The paper's path, each step the one its section describes:
    safeguarded secant / regula-falsi search picks, until the simulated phi_J lies within the target's
    uncertainty. Every mu jams the *same* grain selections and insertions (paired realizations), so
    differences between mus come from mu; one compiled engine serves every mu
-   (:func:`jamjax.grains.library_jam_function`, worker processes over the cores).
+   (:func:`jamjax.grains.library_jam_function`, worker processes over the cores, or tasks on a Dask
+   cluster through :class:`jamjax.workflows.executors.ExecutorPool`).
 6. **Answer**: the simulated mu whose phi_J is within the band, with ``mu_std`` from the target's std
    and the standard error of the simulated mean propagated through the local, paired slope
    d phi_J / d mu. When no mu in ``[0, mu_max]`` gets there, the answer is *unreachable* with the
@@ -582,6 +583,9 @@ class SandToMu:
     one mu (recorded, and reused when recorded); :meth:`sweep` jams several; :meth:`calibrate` runs the
     search for a :class:`Target`. The jam function is built on the first jam that is not recorded and
     serves every later mu and target (one compile per worker process); :meth:`close` stops its workers.
+    The realizations of each mu run on ``workers`` worker processes of this machine, or, with an
+    ``executor`` (:mod:`jamjax.workflows.executors`, e.g. a ``DaskExecutor``), as one task each on its
+    workers (:class:`~jamjax.workflows.executors.ExecutorPool`); the executor is the caller's to close.
     """
 
     def __init__(
@@ -591,15 +595,21 @@ class SandToMu:
         out_dir: str | os.PathLike,
         *,
         workers: int | None = None,
+        executor=None,
         progress: bool = False,
         log: Callable[[str], None] | None = _log_default,
     ):
+        from jamjax.workflows.executors import Executor
+
+        if executor is not None and not isinstance(executor, Executor):
+            raise TypeError(f"executor must be a jamjax Executor (or None), got {type(executor).__name__}")
         self.stack = Path(stack)
         if not self.stack.exists():
             raise ValueError(f"stack {self.stack} does not exist")
         self.settings = settings
         self.folder = Path(out_dir)
         self.workers = workers
+        self.executor = executor
         self.progress = progress
         self._say = log or (lambda s: None)
         self.library = None
@@ -759,11 +769,14 @@ class SandToMu:
     def _jam_function(self):
         if self._jam_fn is None:
             from jamjax.grains import library_jam_function
+            from jamjax.workflows.executors import ExecutorPool
 
-            s = self.settings
+            s, ex = self.settings, self.executor
+            pool_factory = None if ex is None else (lambda factory: ExecutorPool(factory, ex))
             self._jam_fn = library_jam_function(
                 self.prepare().library, n_grains=s.n_grains, realizations=s.realizations, seed=s.seed,
                 protocol=s.jam_protocol, progress=self.progress, workers=self.workers, dtype=s.dtype,
+                pool_factory=pool_factory,
             )  # fmt: skip
         return self._jam_fn
 
@@ -913,13 +926,14 @@ def calibrate_grains(
     tol: float | None = None,
     max_jams: int = 8,
     workers: int | None = None,
+    executor=None,
     progress: bool = False,
     figure: str | os.PathLike | None = None,
     log: Callable[[str], None] | None = _log_default,
 ) -> dict:
     """The whole path in one call: :class:`SandToMu` on ``stack`` with ``settings`` in ``out_dir``,
     prepared, calibrated to ``target`` (:meth:`SandToMu.calibrate`), its workers closed."""
-    with SandToMu(stack, settings, out_dir, workers=workers, progress=progress, log=log) as run:
+    with SandToMu(stack, settings, out_dir, workers=workers, executor=executor, progress=progress, log=log) as run:
         return run.calibrate(target, tol=tol, max_jams=max_jams, figure=figure)
 
 
