@@ -41,9 +41,15 @@ TABLE1_CSV = (
 #: The synthetic stack: 13 um voxels as the paper's scan; number-median 275 um and sigma 0.272 give the
 #: mass-basis stand-in PSD of Section 2 (median 343.7 um = 275 exp(3 sigma^2), +-3 sigma = 152-777 um).
 STACK = {"shape": (128, 128, 128), "voxel_um": 13.0, "d50_um": 275.0, "sigma_ln": 0.272, "seed": 0}
-#: What each case jams (per d_sp): grains per box, realizations, compression, search budget.
-CASE = {"grains": 20, "realizations": 2, "protocol": "fast", "max_jams": 4}
-MAX_JAMS = {0.2: 4, 0.1: 3}
+#: What each case jams: grains per box, realizations, compression, search budget, and whether the
+#: subparticle packing the grains are carved from comes from the fast packing protocol (``--quick``,
+#: its other sizes given explicitly). At d_sp 0.1 a grain has about five times the exposed subparticles
+#: of d_sp 0.2, so its boxes hold fewer grains and its search has fewer jams.
+CASES = {
+    0.2: {"grains": 20, "realizations": 2, "protocol": "fast", "max_jams": 4, "quick_packing": False},
+    0.1: {"grains": 10, "realizations": 2, "protocol": "fast", "max_jams": 2, "quick_packing": True},
+}
+DEFAULT_CASE = CASES[0.1]
 
 
 def _jamjax() -> list[str]:
@@ -59,9 +65,11 @@ def stack_command(out: Path) -> list[str]:
 
 
 def case_command(out: Path, d_sp: float, table: Path) -> list[str]:
+    c = CASES.get(d_sp, DEFAULT_CASE)
     return [*_jamjax(), "calibrate-grains", str(out / "stack.tif"), "--d-sp", f"{d_sp:g}",
-            "--lab-trials", str(table), "--grains", str(CASE["grains"]), "--realizations", str(CASE["realizations"]),
-            "--protocol", CASE["protocol"], "--max-jams", str(MAX_JAMS.get(d_sp, CASE["max_jams"])),
+            "--lab-trials", str(table), *(["--quick"] if c["quick_packing"] else []),
+            "--grains", str(c["grains"]), "--realizations", str(c["realizations"]),
+            "--protocol", c["protocol"], "--max-jams", str(c["max_jams"]),
             "--out", str(out / f"dsp{d_sp:g}"), "--json"]  # fmt: skip
 
 
@@ -206,7 +214,6 @@ def write_report(out: Path, d_sps: list[float], table: Path, info: dict, path: P
 
     t = Target.from_lab_trials(table)
     s = STACK
-    proto = protocol_preset(CASE["protocol"])
     cpu = info.get("lscpu", {})
     lines = [
         "# The paper's silica sand through `jamjax calibrate-grains`",
@@ -234,12 +241,23 @@ def write_report(out: Path, d_sps: list[float], table: Path, info: dict, path: P
         _show(stack_command(out)),
         "```",
         "",
-        f"* Jams: {CASE['grains']} grains per periodic box and {CASE['realizations']} realizations per mu "
-        f"(the paper: 50 and 10), the `{CASE['protocol']}` compression (strain rate {proto.rate:g} per "
-        f"increment, KE stop {proto.ke_per_mass:g}, at most {proto.max_steps:,} steps; the paper's is "
-        "slower, Section 5), mu in [0, 1]. The same insertions at every mu (paired realizations).",
-        "",
     ]
+    for d in d_sps:
+        c = CASES.get(d, DEFAULT_CASE)
+        proto = protocol_preset(c["protocol"])
+        lines.append(
+            f"* Jams at d_sp {d:g}: {c['grains']} grains per periodic box and {c['realizations']} realizations "
+            f"per mu (the paper: 50 and 10), the `{c['protocol']}` compression (strain rate {proto.rate:g} per "
+            f"increment, KE stop {proto.ke_per_mass:g}, at most {proto.max_steps:,} steps; the paper's is "
+            f"slower, Section 5), at most {c['max_jams']} search jams, mu in [0, 1]"
+            + (
+                "; the subparticle packing from the fast packing protocol (`--quick`, every other size given)"
+                if c["quick_packing"]
+                else ""
+            )  # fmt: skip
+            + ". The same insertions at every mu (paired realizations)."
+        )
+    lines.append("")
     for d in d_sps:
         lines += _case_section(out, d, table)
     lines += [

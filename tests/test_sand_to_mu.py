@@ -242,10 +242,15 @@ def test_an_interrupted_search_resumes_from_its_recorded_jams(setup, monkeypatch
     monkeypatch.undo()
     mid = s2m.read_jams(run.folder)
     (done,) = set(mid) - set(before)  # exactly the finished jam was kept, whole
+    lines = []
+    monkeypatch.setattr(run, "_say", lines.append)
     rep = run.calibrate(target, tol=TOL, max_jams=10)
     assert rep["status"] == "converged", rep["message"]
     assert done in [j["mu"] for j in rep["jams"]]  # replayed, not jammed again
     assert rep["new_jams"] == len(s2m.read_jams(run.folder)) - len(mid)
+    # progress: each new jam announced with the time so far and, from the recorded jams' times, the rest
+    eta = [ln for ln in lines if ln.startswith("jam at mu")]
+    assert len(eta) == rep["new_jams"] and all("elapsed" in ln and "per jam" in ln for ln in eta), lines
 
 
 def test_unreachable_target_reports_the_simulated_range(setup):
@@ -289,3 +294,41 @@ def test_a_folder_of_another_stack_is_refused_and_bad_records_are_named(setup, t
     (bad / "jams.jsonl").write_text('{"mu": 0.1}\n')
     with pytest.raises(ValueError, match="jams.jsonl:1"):
         s2m.read_jams(bad)
+
+
+def test_jams_as_executor_tasks_match_the_worker_jams(setup, tmp_path):
+    """With an executor (here the local one: the Dask path is tests/test_executors.py's) each realization
+    is one task; the jams are the same insertions and agree with the recorded ones up to the chaos that
+    amplifies rounding (one lane per task instead of a vmapped pair)."""
+    from jamjax.workflows.executors import LocalExecutor
+
+    lo, _ = setup["sweep"]
+    folder = tmp_path / "run"
+    shutil.copytree(setup["run"].folder, folder)
+    (folder / "jams.jsonl").unlink()
+    with s2m.SandToMu(setup["stack"], setup["settings"], folder, executor=LocalExecutor(), log=None) as run:
+        rec = run.jam(0.0)
+        assert run._jam_fn.engine is not None and run.new_jams == 1
+    assert rec["realizations_index"] == lo["realizations_index"] and rec["n_converged"] == lo["n_converged"]
+    assert max(abs(a - b) for a, b in zip(rec["phi_J"], lo["phi_J"])) < 0.01
+    assert s2m.read_jams(folder)[0.0]["phi_J"] == rec["phi_J"]
+    with pytest.raises(TypeError, match="Executor"):
+        s2m.SandToMu(setup["stack"], setup["settings"], folder, executor="dask", log=None)
+
+
+@pytest.mark.parametrize(
+    ("extra", "says"),
+    [
+        (["--scheduler", "tcp://127.0.0.1:8786"], "needs --executor dask"),
+        (["--executor", "dask", "--scheduler", "tcp://127.0.0.1:8786", "--workers", "2"], "--workers"),
+        (["--executor", "ray"], "ray"),
+        (["--executor", "dask", "--scheduler", "not an address"], "scheduler address"),
+    ],
+)
+def test_cli_executor_options_are_checked_before_any_work(tmp_path, extra, says):
+    stack = tmp_path / "stack.tif"
+    stack.write_bytes(b"not read: the options fail first")
+    r = invoke(["calibrate-grains", stack, "--d-sp", 0.2, "--target-phi", 0.59, "--out", tmp_path / "o", *extra])
+    flat = " ".join(r.output.replace("│", " ").split())  # the error panel wraps its lines
+    assert r.exit_code == 2 and says in flat, r.output
+    assert not (tmp_path / "o").exists()

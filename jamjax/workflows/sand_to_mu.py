@@ -860,18 +860,21 @@ class SandToMu:
         S, RD, RH = self.descriptors
         theta = get_coefficients("refit").theta
         new_before = self.new_jams
-        timer = {"start": time.perf_counter(), "walls": []}
+        timer = {"start": time.perf_counter(), "walls": [], "calls": 0}
         self._say(
             f"target phi_J = {target.phi:.4f} +- {target.std:.4f} ({target.source}); tolerance {tol:.4g}; "
             f"start mu = {first['mu_start']:.4g} ({first['start']}); at most {max_jams} search jams + 2"
         )
 
         def jam(mu: float) -> dict:
+            # the estimate: at most max_jams search jams + 2 (slope, range) in all, each as long as the jams
+            # timed so far in this call, or as the recorded ones (a resumed run) when there are none yet
             known = _mu_key(mu) in self.records
+            left = max_jams + 2 - timer["calls"]
+            timer["calls"] += 1
             if not known:
-                done = len(timer["walls"])
-                left = max_jams + 2 - done
-                per = np.mean(timer["walls"]) if timer["walls"] else None
+                walls = timer["walls"] or [r["wall_s"] for r in self.records.values() if r.get("wall_s")]
+                per = float(np.mean(walls)) if walls else None
                 eta = f", remaining <= {_hms(per * left)} ({_hms(per)} per jam)" if per is not None else ""
                 self._say(f"jam at mu = {_mu_key(mu):g}: elapsed {_hms(time.perf_counter() - timer['start'])}{eta}")
             t = time.perf_counter()
