@@ -42,9 +42,9 @@ TABLE1_CSV = (
 #: mass-basis stand-in PSD of Section 2 (median 343.7 um = 275 exp(3 sigma^2), +-3 sigma = 152-777 um).
 STACK = {"shape": (128, 128, 128), "voxel_um": 13.0, "d50_um": 275.0, "sigma_ln": 0.272, "seed": 0}
 #: What each case jams: grains per box, realizations, compression, search budget, and whether the
-#: subparticle packing the grains are carved from comes from the fast packing protocol (``--quick``,
-#: its other sizes given explicitly). At d_sp 0.1 a grain has about five times the exposed subparticles
-#: of d_sp 0.2, so its boxes hold fewer grains and its search has fewer jams.
+#: grains are carved from ``--quick``'s small fast subparticle packing (its other sizes given explicitly)
+#: instead of one sized for d_sp, whose jam takes long here. At d_sp 0.1 a grain has about five times the
+#: exposed subparticles of d_sp 0.2, so its boxes hold fewer grains and its search has fewer jams.
 CASES = {
     0.2: {"grains": 20, "realizations": 2, "protocol": "fast", "max_jams": 4, "quick_packing": False},
     0.1: {"grains": 10, "realizations": 2, "protocol": "fast", "max_jams": 2, "quick_packing": True},
@@ -132,13 +132,6 @@ def _case_section(out: Path, d_sp: float, table: Path) -> list[str]:
     rep = json.loads(rep_path.read_text()) if rep_path.is_file() else None
     if not folder.is_dir():
         return [*lines, "Not run: the machine's time went to the cases above.", ""]
-    if runs:
-        lines.append(
-            "Runs of the command (a rerun resumes): "
-            + "; ".join(f"exit {r['exit']} after {r['wall_s'] / 60:.1f} min" for r in runs)
-            + f"; {sum(r['wall_s'] for r in runs) / 60:.1f} min in all."
-        )
-        lines.append("")
     lib_path, morph_path = folder / "bpm_library.json", folder / "morphology.json"
     if lib_path.is_file():
         lib = json.loads(lib_path.read_text())
@@ -170,6 +163,12 @@ def _case_section(out: Path, d_sp: float, table: Path) -> list[str]:
         lines.append(f"* the search started at mu = {rep['eqn13']['mu_start']:g} ({rep['eqn13']['start']})")
         lines.append("")
     jams = sorted(read_jams(folder).values(), key=lambda r: r.get("order", 0)) if folder.is_dir() else []
+    if runs:
+        lines.append(
+            f"Jams: {len(jams)}, {sum(r['wall_s'] for r in jams) / 60:.1f} min in all; exit status of the "
+            "script's runs of the command (a rerun resumes): " + ", ".join(str(r["exit"]) for r in runs) + "."
+        )
+        lines.append("")
     if jams:
         lines += ["| order | mu | phi_J mean +- sd | per realization | jammed | steps (max) | wall (min) |",
                   "|---|---|---|---|---|---|---|"]  # fmt: skip
@@ -251,7 +250,9 @@ def write_report(out: Path, d_sps: list[float], table: Path, info: dict, path: P
             f"increment, KE stop {proto.ke_per_mass:g}, at most {proto.max_steps:,} steps; the paper's is "
             f"slower, Section 5), at most {c['max_jams']} search jams, mu in [0, 1]"
             + (
-                "; the subparticle packing from the fast packing protocol (`--quick`, every other size given)"
+                "; the grains carved from `--quick`'s subparticle packing (300 subparticles from the fast packing "
+                "protocol, every other size given: smaller than a grain at this d_sp, so it is tiled periodically "
+                "inside each grain, which repeats its structure)"
                 if c["quick_packing"]
                 else ""
             )  # fmt: skip
@@ -265,9 +266,13 @@ def write_report(out: Path, d_sps: list[float], table: Path, info: dict, path: P
         "",
         "* A mu found here belongs to these settings: few grains, two realizations and a compression much "
         "faster than the paper's, which jams looser. It shows the path, not the paper's friction.",
-        "* Section 7: eqn (13) limits mu to positive values, and coarse BPM grains are rougher than sand. When "
-        "the frictionless grains jam below the target no friction helps; a finer d_sp (smoother grains) or a "
-        "slower compression does.",
+        "* The cases differ in more than d_sp: the d_sp 0.1 boxes hold half the grains and its grains are carved "
+        "from a small packing tiled inside each grain, so a difference between their phi_J is not the effect of "
+        "d_sp alone.",
+        "* Section 7: mu is limited to positive values, so when the frictionless grains jam below the target no "
+        "friction helps. The paper's remedy is a small d_sp, whose grains are closer in morphology to the real "
+        "ones; a slower compression also jams denser. Whether either reaches the target for these grains only "
+        "a run can tell: larger boxes, more realizations, the `default` or `paper` compression.",
         "",
     ]
     path.parent.mkdir(parents=True, exist_ok=True)
