@@ -63,6 +63,9 @@ CASES = [
     _case("batch_efficiency", "batch_efficiency.py", ["--out", "{dir}/r.json"], {"r.json": RESULTS}),
     _case("float32_floor", "float32_floor.py", ["--out", "{dir}/r.json"], {"r.json": FLOOR}),
     _case(
+        "morphology_choices", "morphology_choices.py", ["--no-progress", "--out", "{dir}"], {"results.json": RESULTS}
+    ),
+    _case(
         "bench_vs_lammps",
         "bench_vs_lammps.py",
         ["--lammps", "off", "--no-progress", "--out", "{dir}/steps.json", "--jam-out", "{dir}/jam.json"],
