@@ -17,9 +17,10 @@ residuals against the 24 published values:
 * projection plane: least principal axis (``pca``) or a scan for the maximum projected area;
 * resolution (px per grain diameter).
 
-Grid: a factorial in window x iterations x corner surface x projection at 900 px per grain, one factor
-at a time around the current ``paper`` preset for the rest, then a targeted search (finer windows and
-other resolutions around the best combination of the factorial).  Each combination's measurements are
+Grid: a factorial in window x iterations x projection at 900 px per grain with corners on the fitted
+surface, one factor at a time around the current ``paper`` preset for the rest (corner surface,
+resolution, more windows), then a targeted search (finer windows, other resolutions and corner
+surfaces around the best combination of the first two).  Each combination's measurements are
 recorded atomically in ``--out`` (``results.json``) as soon as they are done, so a rerun continues.
 
 Score: each residual (computed - published) is divided by the spread (population std) of that
@@ -33,6 +34,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import json
 import platform
 import subprocess
 import sys
@@ -161,6 +163,9 @@ def score(grains: dict[str, dict], norm: str, published: dict | None = None) -> 
     allr = [x for v in res.values() for x in v]
     out["rms_all"] = float(np.sqrt(np.mean(np.square(allr))))
     out["score"] = float(np.sqrt(np.mean([(x / SCALE[d]) ** 2 for d, v in res.items() for x in v])))
+    out["score_rd_rh"] = float(
+        np.sqrt(np.mean([(x / SCALE[d]) ** 2 for d, v in res.items() if d != "sphericity" for x in v]))
+    )
     return out
 
 
@@ -219,21 +224,19 @@ def tiny_grain():
 FACTORIAL = {
     "window": (0.25, 0.375, 0.5, 0.625, 0.75, 1.0),
     "it": (0, 3),
-    "corner": (None, 0.1),
     "orientation": ("pca", "max_area"),
 }
 ONE_AT_A_TIME = {
     "window": (0.1, 0.175, 1.5),
-    "corner": (0.25,),
+    "corner": (0.1, 0.25),
     "px_per_grain": (450.0, 1350.0),
 }
 
 
 def factorial_grid() -> list[Choice]:
     out = [
-        Choice(window=w, it=i, corner=c, orientation=o)
+        Choice(window=w, it=i, orientation=o)
         for o in FACTORIAL["orientation"]
-        for c in FACTORIAL["corner"]
         for i in FACTORIAL["it"]
         for w in FACTORIAL["window"]
     ]
@@ -264,6 +267,24 @@ def combinations(doc: dict, grain_keys: set[str], keys: set[str] | None = None) 
         for c in by.values()
         if grain_keys <= set(c["grains"])
     ]
+
+
+def choice_from_key(key: str) -> Choice:
+    """The :class:`Choice` whose ``key`` this is (e.g. ``w0.5_it0_cfit_pca_px900``)."""
+    try:
+        w, it, c, *o, px = key.split("_")
+        ch = Choice(
+            window=float(w[1:]),
+            it=int(it[2:]),
+            corner=None if c == "cfit" else float(c[1:]),
+            orientation="_".join(o),
+            px_per_grain=float(px[2:]),
+        )
+    except (ValueError, IndexError) as exc:
+        raise SystemExit(f"not a choice key: {key!r} ({exc})") from exc
+    if ch.key != key:
+        raise SystemExit(f"not a choice key: {key!r} (reads back as {ch.key!r})")
+    return ch
 
 
 def choice_of(rec: dict) -> Choice:
@@ -327,11 +348,52 @@ def _residual_rows(grains: dict[str, dict], norm: str) -> list[str]:
 def _score_cells(s: dict) -> str:
     return (
         f"{s['rms_sphericity']:.3f} | {s['rms_roundness']:.3f} | {s['rms_roughness']:.4f} | "
-        f"{s['rms_all']:.3f} | {s['score']:.2f}"
+        f"{s['rms_all']:.3f} | {s['score']:.2f} | {s['score_rd_rh']:.2f}"
     )
 
 
-def write_report(recs: list[dict], m: dict, path: Path, command: str, elapsed_s: float | None) -> None:
+def spread_rows(recs: list[dict], other: list[dict], other_seed: int, norm_of: dict[str, str]) -> list[str]:
+    """How much the descriptors move when the grains come from another packing seed (same choice)."""
+    theirs = {r["key"]: r for r in other}
+    rows = [
+        f"## Grain-to-grain spread: the same choices on grains from packing seed {other_seed}",
+        "",
+        "The paper measured one grain per d_sp; another grain built the same way gives other values. "
+        "Differences (seed "
+        f"{other_seed} - this run's seed) on the grains both runs measured, and each choice's score on the other "
+        "grains (same normaliser):",
+        "",
+        "| combination | normaliser | grain | d chi_S | d chi_RD | d chi_RH | score here | score there |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in recs:
+        o = theirs.get(r["key"])
+        if o is None:
+            continue
+        n = norm_of.get(r["key"], M.ROUGHNESS_NORM)
+        common = sorted(set(r["grains"]) & set(o["grains"]))
+        if not common:
+            continue
+        here = score({g: r["grains"][g] for g in common}, n)["score"]
+        there = score({g: o["grains"][g] for g in common}, n)["score"]
+        for i, g in enumerate(common):
+            d = [a - b for a, b in zip(computed(o["grains"][g], n), computed(r["grains"][g], n), strict=True)]
+            tail = f"{here:.2f} | {there:.2f}" if i == 0 else " | "
+            rows.append(
+                f"| {choice_of(r).label() if i == 0 else ''} | `{n}` | {g} | {d[0]:+.3f} | {d[1]:+.3f} | "
+                f"{d[2]:+.4f} | {tail} |"
+            )
+    return rows + [""]
+
+
+def write_report(
+    recs: list[dict],
+    m: dict,
+    path: Path,
+    command: str,
+    elapsed_s: float | None,
+    spread: tuple[list[dict], int] | None = None,
+) -> None:
     by_key = {r["key"]: r for r in recs}
     best_rec, best_norm, best_s = best_of(recs)
     cur = by_key.get(DEFAULT.key)
@@ -359,15 +421,17 @@ def write_report(recs: list[dict], m: dict, path: Path, command: str, elapsed_s:
         "of that descriptor's 8 published values ("
         + ", ".join(f"{SYMBOL[d]} {SCALE[d]:.3f}" for d in DESCRIPTORS)
         + "), and the score is the RMS of the 24 scaled residuals (0 = the table exactly; 1 = errors as large "
-        "as the table's own variation). `RMS all` is the plain RMS of the 24 unscaled residuals (dominated by "
-        "chi_RD).",
+        "as the table's own variation). `score RD+RH` is the same over the 16 chi_RD and chi_RH values only: "
+        "chi_S depends on the grain, the projection plane and the resolution, not on the smoothing, so "
+        "it ranks the smoothing choices without the grains' chi_S mismatch. `RMS all` is the plain RMS of "
+        "the 24 unscaled residuals (dominated by chi_RD).",
         "",
         "Normalisers: " + "; ".join(f"`{k}` = {v}" for k, v in NORMALISERS.items()) + ".",
         "",
         "## Best combination vs the current `paper` preset",
         "",
-        "| combination | normaliser | RMS chi_S | RMS chi_RD | RMS chi_RH | RMS all | score |",
-        "|---|---|---|---|---|---|---|",
+        "| combination | normaliser | RMS chi_S | RMS chi_RD | RMS chi_RH | RMS all | score | score RD+RH |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     if cur_s is not None:
         L.append(f"| current `paper` preset: {DEFAULT.label()} | `{M.ROUGHNESS_NORM}` | {_score_cells(cur_s)} |")
@@ -377,14 +441,22 @@ def write_report(recs: list[dict], m: dict, path: Path, command: str, elapsed_s:
     if cur is not None:
         L += ["", f"### Current `paper` preset: {DEFAULT.label()}, roughness / D_2D/2", ""]
         L += _residual_rows(cur["grains"], M.ROUGHNESS_NORM)
-        L += ["", "### The roughness normalisers at the current preset's pipeline", ""]
-        L += ["| normaliser | RMS chi_RH | score |", "|---|---|---|"]
+    L += ["", "### The roughness normalisers", ""]
+    L += ["| pipeline | normaliser | RMS chi_RH | score |", "|---|---|---|---|"]
+    for name, r in (("current", cur), ("best", best_rec)):
+        if r is None:
+            continue
         for n in NORMALISERS:
-            s = score(cur["grains"], n)
-            L.append(f"| `{n}` ({NORMALISERS[n]}) | {s['rms_roughness']:.4f} | {s['score']:.2f} |")
+            s = score(r["grains"], n)
+            L.append(f"| {name} | `{n}` ({NORMALISERS[n]}) | {s['rms_roughness']:.4f} | {s['score']:.2f} |")
+    if spread is not None:
+        L += [""] + spread_rows(recs, spread[0], spread[1], {best_rec["key"]: best_norm})
     # one factor at a time around the current preset
     L += ["", "## One factor at a time around the current preset (roughness / D_2D/2)", ""]
-    L += ["| factor | value | RMS chi_S | RMS chi_RD | RMS chi_RH | RMS all | score |", "|---|---|---|---|---|---|---|"]
+    L += [
+        "| factor | value | RMS chi_S | RMS chi_RD | RMS chi_RH | RMS all | score | score RD+RH |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for f in ("window", "it", "corner", "orientation", "px_per_grain"):
         rows = [r for r in recs if _differs_only_in(choice_of(r), f)]
         for r in sorted(rows, key=lambda r: str(getattr(choice_of(r), f))):
@@ -396,8 +468,8 @@ def write_report(recs: list[dict], m: dict, path: Path, command: str, elapsed_s:
         "",
         "## Every combination, best first (each with its best normaliser)",
         "",
-        "| rank | combination | normaliser | RMS chi_S | RMS chi_RD | RMS chi_RH | RMS all | score |",
-        "|---|---|---|---|---|---|---|---|",
+        "| rank | combination | normaliser | RMS chi_S | RMS chi_RD | RMS chi_RH | RMS all | score | score RD+RH |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     ranked = sorted(
         ((r, min(NORMALISERS, key=lambda n, r=r: score(r["grains"], n)["score"])) for r in recs),
@@ -445,6 +517,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--build-only", action="store_true", help="only build (or check) the grain files")
     ap.add_argument("--no-targeted", action="store_true", help="skip the targeted search after the factorial")
     ap.add_argument("--smoke", "--tiny", action="store_true", help="one tiny grain, two choices (a few seconds)")
+    ap.add_argument("--only", nargs="+", metavar="KEY", help="measure only these choice keys (no targeted search)")
+    ap.add_argument("--spread", metavar="DIR", help="OUT folder of a run on grains of another packing seed")
     ap.add_argument("--fresh", action="store_true", help="discard the records in OUT/results.json")
     ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True)
     a = ap.parse_args(argv)
@@ -470,6 +544,9 @@ def main(argv: list[str] | None = None) -> int:
         if a.build_only:
             return 0
         choices = factorial_grid()
+        if a.only:
+            known = {c.key: c for c in choices + targeted_grid(DEFAULT)}
+            choices = [known[k] if k in known else choice_from_key(k) for k in a.only]
     rpath = out / "results.json"
     doc = load_results(rpath, proto, a.fresh)
     if not a.report_only:
@@ -502,7 +579,7 @@ def main(argv: list[str] | None = None) -> int:
                     bar.advance(task)
 
         run(choices)
-        if not a.smoke and not a.no_targeted:
+        if not a.smoke and not a.no_targeted and not a.only:
             factorial_keys = {c.key for c in choices}
             best, _, _ = best_of(combinations(doc, set(grains), factorial_keys))
             run(targeted_grid(choice_of(best)))
@@ -511,7 +588,11 @@ def main(argv: list[str] | None = None) -> int:
     if not combos:
         print("no combination has been measured on every grain yet", file=sys.stderr)
         return 1
-    write_report(combos, proto, report, command, None if a.report_only else time.perf_counter() - t0)
+    spread = None
+    if a.spread:
+        sdoc = json.loads((Path(a.spread) / "results.json").read_text())
+        spread = (combinations(sdoc, {r["grain"] for r in sdoc["records"]}), sdoc["protocol"]["seed"])
+    write_report(combos, proto, report, command, None if a.report_only else time.perf_counter() - t0, spread)
     best_rec, best_norm, best_s = best_of(combos)
     print(f"best: {best_rec['key']} / {best_norm}: score {best_s['score']:.3f} (rms all {best_s['rms_all']:.4f})")
     print(f"wrote {rpath} and {report}")
