@@ -181,19 +181,20 @@ def _parse_grain_key(k: str) -> tuple[str, float]:
 # ------------------------------------------------------------------------------------------------
 # grains
 # ------------------------------------------------------------------------------------------------
-def load_or_build(folder: Path, surface: str, d_sp: float, seed: int, progress: bool):
+def load_or_build(folder: Path, surface: str, d_sp: float, seed: int, progress: bool, n: int | None = None):
     """The regular grain (sphere envelope, one grain, packing seed ``seed``) from ``folder`` or built.
 
     The packing is ``jamjax.grains``' default (size and protocol); when random insertion cannot reach
     that protocol's starting packing fraction, it starts from ``FALLBACK_PHI_INIT`` instead (the
-    grain's provenance records the protocol).
+    grain's provenance records the protocol).  ``n`` overrides the packing size (a smaller packing is
+    tiled by the carving, see ``docs/grains.md``).
     """
     from jamjax.grains import GrainLibrary, build_grain, default_packing_size, packing_protocol, subparticle_packing
 
     path = folder / f"{surface}_{d_sp:g}.npz"
     if path.is_file():
         return GrainLibrary.load(path)[0]
-    n = default_packing_size(d_sp)
+    n = default_packing_size(d_sp) if n is None else int(n)
     try:
         pack = subparticle_packing(n, seed=seed, progress=progress)
     except ValueError as exc:
@@ -209,6 +210,19 @@ def load_or_build(folder: Path, surface: str, d_sp: float, seed: int, progress: 
 
 #: Starting packing fraction of a subparticle packing when the default start cannot be inserted.
 FALLBACK_PHI_INIT = 0.25
+
+
+def grain_summary(grain: Any) -> dict[str, Any]:
+    """What the report says about a grain: its size and the packing it was carved from."""
+    pk = grain.provenance.get("packing", {})
+    return {
+        "n": grain.n,
+        "packing_n": pk.get("n"),
+        "seed": pk.get("seed"),
+        "box": float(np.mean(pk.get("box", [float("nan")]))),
+        "D": 1.0 / grain.d_sp,
+        "phi_init": (pk.get("protocol") or {}).get("phi_init"),
+    }
 
 
 def tiny_grain():
@@ -393,6 +407,7 @@ def write_report(
     command: str,
     elapsed_s: float | None,
     spread: tuple[list[dict], int] | None = None,
+    grain_info: dict[str, Any] | None = None,
 ) -> None:
     by_key = {r["key"]: r for r in recs}
     best_rec, best_norm, best_s = best_of(recs)
@@ -436,6 +451,26 @@ def write_report(
     if cur_s is not None:
         L.append(f"| current `paper` preset: {DEFAULT.label()} | `{M.ROUGHNESS_NORM}` | {_score_cells(cur_s)} |")
     L.append(f"| **best**: {choice_of(best_rec).label()} | `{best_norm}` | {_score_cells(best_s)} |")
+    if grain_info:
+        L += [
+            "",
+            "## The grains",
+            "",
+            "| grain | subparticles | packing n (seed) | packing box side | grain D | packing phi_init |",
+            "|---|---|---|---|---|---|",
+        ]
+        for gk in gks:
+            gi = grain_info.get(gk)
+            if gi is not None:
+                L.append(
+                    f"| {gk} | {gi['n']} | {gi['packing_n']} ({gi['seed']}) | {gi['box']:.2f} | {gi['D']:.2f} | "
+                    f"{gi['phi_init']} |"
+                )
+        L += [
+            "",
+            "A grain wider than its packing's box is carved from tiled periodic images of the packing "
+            "(docs/grains.md).",
+        ]
     L += ["", f"### Best: {choice_of(best_rec).label()}, roughness / {NORMALISERS[best_norm]}", ""]
     L += _residual_rows(best_rec["grains"], best_norm)
     if cur is not None:
@@ -512,6 +547,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--grains", default=None, help="folder of the grain libraries (default: OUT/grains)")
     ap.add_argument("--d-sp", type=float, nargs="+", default=[0.2, 0.143, 0.1, 0.083])
     ap.add_argument("--seed", type=int, default=0, help="packing seed of every grain")
+    ap.add_argument(
+        "--packing-n",
+        nargs="+",
+        default=[],
+        metavar="D_SP=N",
+        help="packing size for these d_sp instead of the default (e.g. 0.083=1627: carved from tiled images)",
+    )
     ap.add_argument("--report", default=str(ROOT / "docs" / "reports" / "morphology-choices.md"))
     ap.add_argument("--report-only", action="store_true", help="write the report from the records so far")
     ap.add_argument("--build-only", action="store_true", help="only build (or check) the grain files")
@@ -536,11 +578,15 @@ def main(argv: list[str] | None = None) -> int:
         proto = {"seed": a.seed}
         report = Path(a.report)
         grains = {}
+        try:
+            sizes = {float(k): int(v) for k, v in (x.split("=") for x in a.packing_n)}
+        except ValueError:
+            ap.error(f"--packing-n takes D_SP=N pairs, got {a.packing_n}")
         if not a.report_only:
             for s in ("rough", "smooth"):
                 for d in a.d_sp:
                     print(f"grain {s} d_sp={d:g}", file=sys.stderr)
-                    grains[_grain_key(s, d)] = load_or_build(gdir, s, d, a.seed, a.progress)
+                    grains[_grain_key(s, d)] = load_or_build(gdir, s, d, a.seed, a.progress, sizes.get(d))
         if a.build_only:
             return 0
         choices = factorial_grid()
@@ -592,7 +638,14 @@ def main(argv: list[str] | None = None) -> int:
     if a.spread:
         sdoc = json.loads((Path(a.spread) / "results.json").read_text())
         spread = (combinations(sdoc, {r["grain"] for r in sdoc["records"]}), sdoc["protocol"]["seed"])
-    write_report(combos, proto, report, command, None if a.report_only else time.perf_counter() - t0, spread)
+    if not grains and not a.smoke:
+        from jamjax.grains import GrainLibrary
+
+        gdir = Path(a.grains) if a.grains else out / "grains"
+        grains = {f.stem: GrainLibrary.load(f)[0] for f in sorted(gdir.glob("*.npz")) if f.stem in want}
+    info = {gk: grain_summary(g) for gk, g in grains.items()}
+    elapsed = None if a.report_only else time.perf_counter() - t0
+    write_report(combos, proto, report, command, elapsed, spread, info)
     best_rec, best_norm, best_s = best_of(combos)
     print(f"best: {best_rec['key']} / {best_norm}: score {best_s['score']:.3f} (rms all {best_s['rms_all']:.4f})")
     print(f"wrote {rpath} and {report}")
