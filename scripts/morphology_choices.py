@@ -189,20 +189,30 @@ def load_or_build(folder: Path, surface: str, d_sp: float, seed: int, progress: 
     grain's provenance records the protocol).  ``n`` overrides the packing size (a smaller packing is
     tiled by the carving, see ``docs/grains.md``).
     """
-    from jamjax.grains import GrainLibrary, build_grain, default_packing_size, packing_protocol, subparticle_packing
+    from jamjax.grains import (
+        GrainLibrary,
+        build_grain,
+        default_packing_size,
+        packing_cache_path,
+        packing_protocol,
+        subparticle_packing,
+    )
 
     path = folder / f"{surface}_{d_sp:g}.npz"
     if path.is_file():
         return GrainLibrary.load(path)[0]
     n = default_packing_size(d_sp) if n is None else int(n)
-    try:
-        pack = subparticle_packing(n, seed=seed, progress=progress)
-    except ValueError as exc:
-        if "could not insert" not in str(exc):
-            raise
-        print(f"  {exc}; starting the packing from phi {FALLBACK_PHI_INIT}", file=sys.stderr)
-        proto = packing_protocol(phi_init=FALLBACK_PHI_INIT)
-        pack = subparticle_packing(n, seed=seed, progress=progress, protocol=proto)
+    fallback = packing_protocol(phi_init=FALLBACK_PHI_INIT)
+    if not packing_cache_path(n, seed).is_file() and packing_cache_path(n, seed, fallback).is_file():
+        pack = subparticle_packing(n, seed=seed, progress=progress, protocol=fallback)  # made by an earlier run
+    else:
+        try:
+            pack = subparticle_packing(n, seed=seed, progress=progress)
+        except ValueError as exc:
+            if "could not insert" not in str(exc):
+                raise
+            print(f"  {exc}; starting the packing from phi {FALLBACK_PHI_INIT}", file=sys.stderr)
+            pack = subparticle_packing(n, seed=seed, progress=progress, protocol=fallback)
     grain = build_grain("sphere", d_sp=d_sp, surface=surface, seed=seed, packing=pack, name=f"{surface}_{d_sp:g}")
     GrainLibrary([grain]).save(path)
     return grain
