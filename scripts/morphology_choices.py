@@ -385,7 +385,7 @@ def spread_rows(recs: list[dict], other: list[dict], other_seed: int, norm_of: d
         "The paper measured one grain per d_sp; another grain built the same way gives other values. "
         "Differences (seed "
         f"{other_seed} - this run's seed) on the grains both runs measured, and each choice's score on the other "
-        "grains (same normaliser):",
+        "grains (same normaliser; both scores over these shared grains only, so they differ from the tables above):",
         "",
         "| combination | normaliser | grain | d chi_S | d chi_RD | d chi_RH | score here | score there |",
         "|---|---|---|---|---|---|---|---|",
@@ -407,7 +407,14 @@ def spread_rows(recs: list[dict], other: list[dict], other_seed: int, norm_of: d
                 f"| {choice_of(r).label() if i == 0 else ''} | `{n}` | {g} | {d[0]:+.3f} | {d[1]:+.3f} | "
                 f"{d[2]:+.4f} | {tail} |"
             )
+    rows += ["", "Measured by: " + "; ".join(f"`{c}`" for c in _commands(other))]
     return rows + [""]
+
+
+def _commands(recs: list[dict]) -> list[str]:
+    """The distinct command lines that made the records, in order of first use."""
+    seen = [g.get("machine", {}).get("command") for r in recs for g in r["grains"].values()]
+    return list(dict.fromkeys(c for c in seen if c))
 
 
 def write_report(
@@ -438,8 +445,13 @@ def write_report(
         f"* Machine: {_lscpu_model()}, {machine_info()['cores']} cores (shared with other jobs)",
         "* Versions: " + ", ".join(f"{k} {v}" for k, v in ver.items()),
         f"* Date: {datetime.date.today().isoformat()}"
-        + ("" if elapsed_s is None else f"; this run {elapsed_s / 60:.1f} min"),
+        + f"; the measurements took {sum(g['seconds'] for r in recs for g in r['grains'].values()) / 60:.1f} min "
+        "of wall time in all (nice, shared cores; the grain builds are not counted)"
+        + ("" if elapsed_s is None else f"; this invocation {elapsed_s / 60:.1f} min"),
         f"* Command: `{command}`",
+        "* The records were measured by: "
+        + "; ".join(f"`{c}`" for c in _commands(recs))
+        + " (the same settings give the same record whichever run made it)",
         f"* Records: {len(recs)} combinations x {len(gks)} grains, each x {len(NORMALISERS)} roughness normalisers",
         "",
         "**Score.** Residual = computed - published. Each residual is divided by the spread (population std) "
@@ -466,20 +478,22 @@ def write_report(
             "",
             "## The grains",
             "",
-            "| grain | subparticles | packing n (seed) | packing box side | grain D | packing phi_init |",
-            "|---|---|---|---|---|---|",
+            "| grain | subparticles | packing n (seed) | packing box side | grain D | tiled | packing phi_init |",
+            "|---|---|---|---|---|---|---|",
         ]
         for gk in gks:
             gi = grain_info.get(gk)
             if gi is not None:
                 L.append(
                     f"| {gk} | {gi['n']} | {gi['packing_n']} ({gi['seed']}) | {gi['box']:.2f} | {gi['D']:.2f} | "
-                    f"{gi['phi_init']} |"
+                    f"{'yes' if gi['D'] + 1.0 > gi['box'] else 'no'} | {gi['phi_init']} |"
                 )
         L += [
             "",
-            "A grain wider than its packing's box is carved from tiled periodic images of the packing "
-            "(docs/grains.md).",
+            "A grain wider than its packing's box less one subparticle (`tiled`) is carved from tiled "
+            "periodic images of the packing, so its structure repeats (docs/grains.md); `--packing-n` sets "
+            "that on purpose where a packing of the default size was not affordable. A packing starts from "
+            "phi_init 0.25 where random insertion could not reach the default start.",
         ]
     L += ["", f"### Best: {choice_of(best_rec).label()}, roughness / {NORMALISERS[best_norm]}", ""]
     L += _residual_rows(best_rec["grains"], best_norm)
