@@ -69,7 +69,7 @@ NORMALISERS = {
     "d2d": "D_2D",
     "rcirc": "D_2D,c/2 (circumscribed radius)",
     "rins": "D_2D,i/2 (inscribed radius)",
-    "dsp": "d_sp (subparticle diameter)",
+    "dsp": "the subparticle diameter in px",
 }
 
 
@@ -385,7 +385,7 @@ def spread_rows(recs: list[dict], other: list[dict], other_seed: int, norm_of: d
         "The paper measured one grain per d_sp; another grain built the same way gives other values. "
         "Differences (seed "
         f"{other_seed} - this run's seed) on the grains both runs measured, and each choice's score on the other "
-        "grains (same normaliser; both scores over these shared grains only, so they differ from the tables above):",
+        "grains (same normaliser; both scores over the grains both runs measured):",
         "",
         "| combination | normaliser | grain | d chi_S | d chi_RD | d chi_RH | score here | score there |",
         "|---|---|---|---|---|---|---|---|",
@@ -447,7 +447,7 @@ def write_report(
         f"* Date: {datetime.date.today().isoformat()}"
         + f"; the measurements took {sum(g['seconds'] for r in recs for g in r['grains'].values()) / 60:.1f} min "
         "of wall time in all (nice, shared cores; the grain builds are not counted)"
-        + ("" if elapsed_s is None else f"; this invocation {elapsed_s / 60:.1f} min"),
+        + ("" if elapsed_s is None or elapsed_s < 60 else f"; this invocation {elapsed_s / 60:.1f} min"),
         f"* Command: `{command}`",
         "* The records were measured by: "
         + "; ".join(f"`{c}`" for c in _commands(recs))
