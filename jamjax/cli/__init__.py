@@ -5,7 +5,7 @@ Each command imports its stage when it runs, so ``jamjax --help`` does not pay f
 
 from __future__ import annotations
 
-from jamjax.cli import calibrate, grains, jam, morph, physical, study  # noqa: F401  (they register commands)
+from jamjax.cli import calibrate, grains, jam, moduli, morph, physical, study  # noqa: F401  (they register commands)
 from jamjax.cli._app import app
 
 __all__ = ["app", "main"]

@@ -1,0 +1,274 @@
+"""Is a jammed state rigid? The stability certificate and the vibrational spectrum.
+
+A packing that stopped moving (the engine's kinetic-energy stop) is not necessarily rigid: an
+unjammed assembly comes to rest too. It is rigid when, once rattlers are removed, its stiffness
+matrix (:mod:`jamjax.mechanics.stiffness`) has no zero modes other than the trivial ones: the three
+global translations of a periodic box (always exact zero modes) and, for frictionless bodies,
+rotations that move none of a body's contact spheres (spheres; the axis of a straight chain), which
+are removed from the basis altogether (O'Hern, Silbert, Liu & Nagel, PRE 68, 011306, 2003).
+
+The spectrum is that of the **dynamical matrix** ``D = M^(-1/2) K M^(-1/2)`` (``M`` the masses and
+world-frame inertia tensors), so translations and rotations are compared in one unit (frequency
+squared, reduced: ``E d / m``) and its eigenvalues are ``omega^2`` (the density of states of
+:func:`spectrum`). The trivial translations are deflated exactly (``D + c V V^T`` with ``V`` the
+mass-weighted translations, which are left and right null vectors of ``D`` in a periodic box).
+
+* **frictionless** (K symmetric): the eigenvalues of D. A floppy mode costs nothing to first order;
+  the compressive pre-stress makes it slightly negative, so *zero modes* count the non-trivial
+  eigenvalues at or below ``tol`` times the mean diagonal of D (zero or negative), ``negative_modes``
+  the negative ones among them.
+* **frictional** (K not symmetric, see the stiffness module): zero modes are the near-zero *singular
+  values* of D (directions that cost no force at all); ``lowest_eigenvalue`` is that of the symmetric
+  part ``(D + D^T)/2``, the second-order work of Hill's stability criterion (positive for every
+  non-trivial displacement: stable). Both are required for ``stable``.
+
+Dense matrices use LAPACK; large (sparse) ones ``scipy.sparse.linalg.eigsh`` in shift-invert mode
+around zero for the lowest few eigenvalues, with the translations removed by a Rayleigh-Ritz step
+(for singular values: ``eigsh`` of the symmetric ``[[0, D], [D^T, 0]]``, whose eigenvalues are +-s).
+
+The isostatic reference ``z_iso = 2 f / c``: ``f`` non-trivial degrees of freedom per body, ``c`` force
+components per contact (1 frictionless, d = 3 frictional), so 2d = 6 for frictionless spheres, d + 1 = 4
+for frictional spheres (the mu -> inf limit; Somfai, van Hecke, Ellenbroek & van Saarloos, PRE 75,
+020301, 2007) and 12 for frictionless rigid grains; ``z`` counts contact points (subparticle contacts
+for grains). With ``n_m`` fully mobilised contacts, whose Coulomb condition ``|f_t| = mu f_n`` is one more
+equation on the forces, the *generalised* isostatic count is ``z_iso + 2 n_m / (c N)`` (Shundyak, van
+Hecke & van Saarloos, PRE 75, 010301, 2007; Henkes, van Hecke & van Saarloos, EPL 90, 14003, 2010).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .stiffness import DIM, Stiffness, stiffness_matrix
+
+__all__ = ["certify", "spectrum", "dynamical_matrix", "Spectrum", "SOLVERS"]
+
+SOLVERS = ("auto", "dense", "eigsh")
+#: Above this many degrees of freedom ``solver="auto"`` uses eigsh.
+DENSE_EIG_MAX = 3000
+
+
+@dataclasses.dataclass(frozen=True)
+class Spectrum:
+    """Non-trivial spectrum of the dynamical matrix (ascending): ``eigenvalues`` (symmetric part for a
+    frictional K), ``singular_values`` (frictional K only, else None), ``scale`` (mean diagonal of D),
+    and whether it is ``complete`` (dense) or the lowest ``k`` (eigsh)."""
+
+    eigenvalues: np.ndarray
+    singular_values: np.ndarray | None
+    scale: float
+    complete: bool
+    solver: str
+
+
+def _mass_inv_sqrt(M: sp.csr_matrix) -> sp.csr_matrix:
+    """``M^(-1/2)`` of a block-diagonal mass matrix (blocks found from its sparsity: one per body)."""
+    n = M.shape[0]
+    if n == 0:
+        return sp.csr_matrix((0, 0))
+    ncomp, labels = sp.csgraph.connected_components(M != 0, directed=False)
+    out = sp.lil_matrix((n, n))
+    for c in range(ncomp):
+        idx = np.flatnonzero(labels == c)
+        blk = M[idx][:, idx].toarray()
+        w, v = np.linalg.eigh(blk)
+        if np.any(w <= 0):
+            raise ValueError("the mass matrix is not positive definite")
+        out[np.ix_(idx, idx)] = (v / np.sqrt(w)) @ v.T
+    return out.tocsr()
+
+
+def dynamical_matrix(S: Stiffness) -> tuple:
+    """``(D, V)``: ``M^(-1/2) K M^(-1/2)`` (same storage as ``S.K``) and an orthonormal basis (n, t) of the
+    trivial modes in mass-weighted coordinates: the global translations and the local mechanisms of
+    two-contact frictional bodies (:class:`~jamjax.mechanics.stiffness.Stiffness`)."""
+    W = _mass_inv_sqrt(S.mass)
+    if sp.issparse(S.K):
+        D = (W @ S.K @ W).tocsr()
+    else:
+        Wd = W.toarray()
+        D = Wd @ S.K @ Wd
+    X = np.hstack([S.trivial, S.mechanisms])
+    V = np.asarray(S.mass @ (W @ X))  # M^(1/2) x = M M^(-1/2) x
+    q = np.linalg.qr(V)[0] if V.size else V
+    return D, q
+
+
+def _scale(D) -> float:
+    d = D.diagonal() if sp.issparse(D) else np.diag(D)
+    return float(np.mean(d)) if d.size else 0.0
+
+
+def _dense_spectrum(D: np.ndarray, V: np.ndarray, symmetric: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Spectrum of D on the orthogonal complement of the trivial modes V (exact projection)."""
+    Q = sla.null_space(V.T) if V.size else np.eye(D.shape[0])
+    Dq = Q.T @ D @ Q
+    ev = np.sort(sla.eigvalsh(0.5 * (Dq + Dq.T)))
+    sv = None if symmetric else np.sort(sla.svdvals(Dq))
+    return ev, sv
+
+
+def _ritz(A, X: np.ndarray, V: np.ndarray, k: int) -> np.ndarray:
+    """Eigenvalues of ``A`` on span(X) with span(V) projected out (Rayleigh-Ritz), the lowest ``k``."""
+    Y = X - V @ (V.T @ X)
+    U, s, _ = np.linalg.svd(Y, full_matrices=False)
+    Q = U[:, : min(k, int(np.sum(s > 1e-6)))]
+    H = Q.T @ (A @ Q)
+    return np.sort(np.linalg.eigvalsh(0.5 * (H + H.T)))
+
+
+def _eigsh_lowest(A, V: np.ndarray, k: int, scale: float) -> np.ndarray:
+    n, t = A.shape[0], V.shape[1]
+    kk = min(n - 1, k + t)
+    sigma = -1e-6 * scale if scale > 0 else -1e-12
+    A = sp.csc_matrix(A)
+    _, X = spla.eigsh(A, k=kk, sigma=sigma, which="LM")
+    return _ritz(A, X, V, k)
+
+
+def _sparse_spectrum(D: sp.csr_matrix, V: np.ndarray, symmetric: bool, k: int, scale: float):
+    sym = 0.5 * (D + D.T)
+    ev = _eigsh_lowest(sym, V, k, scale)
+    sv = None
+    if not symmetric:
+        n = D.shape[0]
+        A = sp.bmat([[None, D], [D.T, None]], format="csc")
+        Z = np.zeros_like(V)
+        Va = np.vstack([np.hstack([V, Z]), np.hstack([Z, V])])
+        kk = min(2 * n - 1, 2 * k + 2 * V.shape[1])
+        _, X = spla.eigsh(A, k=kk, sigma=1e-6 * scale if scale > 0 else 1e-12, which="LM")
+        vals = _ritz(A, X, Va, 2 * k)
+        sv = np.sort(np.abs(vals))[::2][:k]  # +-s pairs
+    return ev, sv
+
+
+def spectrum(
+    source, state=None, lane: int = 0, *, solver: str = "auto", k: int = 12, stiffness: Stiffness | None = None, **kw
+) -> Spectrum:
+    """The non-trivial spectrum of the dynamical matrix (every eigenvalue for ``solver="dense"``, the lowest
+    ``k`` for ``"eigsh"``); ``kw`` go to :func:`~jamjax.mechanics.stiffness.stiffness_matrix`."""
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    S = stiffness if stiffness is not None else stiffness_matrix(source, state, lane, **kw)
+    D, V = dynamical_matrix(S)
+    n = D.shape[0]
+    scale = _scale(D)
+    symmetric = not S.friction
+    if n <= V.shape[1]:
+        return Spectrum(np.zeros(0), None if symmetric else np.zeros(0), scale, True, "dense")
+    if solver == "auto":
+        solver = "dense" if n <= DENSE_EIG_MAX else "eigsh"
+    if solver == "eigsh" and n - V.shape[1] <= k + 1:
+        solver = "dense"  # too few modes for a partial solve
+    if solver == "dense":
+        Dd = D.toarray() if sp.issparse(D) else np.asarray(D)
+        ev, sv = _dense_spectrum(Dd, V, symmetric)
+        return Spectrum(ev, sv, scale, True, "dense")
+    Ds = D if sp.issparse(D) else sp.csr_matrix(D)
+    ev, sv = _sparse_spectrum(Ds, V, symmetric, k, scale)
+    return Spectrum(ev, sv, scale, False, "eigsh")
+
+
+def certify(
+    source,
+    state=None,
+    lane: int = 0,
+    *,
+    sliding: str = "free",
+    tol: float = 1e-8,
+    solver: str = "auto",
+    k: int = 12,
+    stiffness: Stiffness | None = None,
+    **kw,
+) -> dict:
+    """Stability certificate of one packing: an engine, its state and a lane, or a :class:`Packing`.
+
+    Returns a dict: ``stable`` (no non-trivial zero mode, and for a frictional K a positive-definite
+    symmetric part; a packing whose bodies are all rattlers is not stable), ``rattlers`` (body
+    indices), ``z`` (mean contact number of the non-rattlers, contact points), ``z_iso`` (the isostatic
+    reference: 2d frictionless spheres, d + 1 frictional, ``2 f / c`` in general), ``z_iso_mobilised``
+    (generalised isostaticity with the mobilised contacts), ``zero_modes``, ``negative_modes``,
+    ``lowest_eigenvalue`` (lowest non-trivial eigenvalue of the dynamical matrix, or of its symmetric
+    part), ``lowest_singular_value`` (frictional), ``trivial_modes``, ``rattler_load`` (the fraction of the
+    pressure carried by contacts left out with the rattlers), the sizes, ``reason`` (why not
+    stable, or None) and the settings. ``tol`` is relative to the mean diagonal of the dynamical
+    matrix. ``kw`` go to :func:`~jamjax.mechanics.stiffness.stiffness_matrix` (``method``,
+    ``min_contacts``, ``mobilised_tol``, ...).
+    """
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol must be a positive number, got {tol!r}")
+    S = stiffness if stiffness is not None else stiffness_matrix(source, state, lane, sliding=sliding, **kw)
+    net, kept = S.network, S.kept
+    backbone = int(np.count_nonzero(~S.rattlers))
+    contacts = int(np.count_nonzero(kept))
+    z = 2.0 * contacts / backbone if backbone else 0.0
+    c = DIM if S.friction else 1
+    f_nt = (S.n / backbone) if backbone else float(S.dof_per_body)
+    z_iso = 2.0 * f_nt / c
+    n_mob = int(np.count_nonzero(net.mobilised & kept))
+    rep = dict(
+        stable=False,
+        rattlers=np.flatnonzero(S.rattlers).tolist(),
+        n_rattlers=int(np.count_nonzero(S.rattlers)),
+        z=z,
+        z_iso=z_iso,
+        z_iso_mobilised=(z_iso + 2.0 * n_mob / (c * backbone)) if (S.friction and backbone) else None,
+        zero_modes=0,
+        negative_modes=0,
+        lowest_eigenvalue=None,
+        lowest_singular_value=None,
+        trivial_modes=(DIM if backbone else 0) + S.trivial_rotations + S.mechanisms.shape[1],
+        struts=int(S.mechanisms.shape[1]),
+        bodies=S.packing.n_bodies,
+        backbone=backbone,
+        contacts=contacts,
+        mobilised=n_mob,
+        dof=S.n,
+        friction=S.friction,
+        sliding=S.sliding if S.friction else None,
+        asymmetry=S.asymmetry() if S.n else 0.0,
+        pressure=S.pressure,
+        rattler_load=S.rattler_load,
+        method=S.method,
+        solver=None,
+        tol=tol,
+        reason=None,
+    )
+    if backbone < 2 or S.n <= DIM:
+        rep["reason"] = "no rigid backbone: every body is a rattler (an unjammed, or dilute, packing)"
+        # nothing holds any body: every degree of freedom but the global translations is free
+        rep["zero_modes"] = max(0, S.packing.n_bodies * S.dof_per_body - DIM)
+        return rep
+    sp_ = spectrum(None, solver=solver, k=k, stiffness=S)
+    rep["solver"] = sp_.solver
+    thr = tol * sp_.scale
+    ev = sp_.eigenvalues
+    rep["lowest_eigenvalue"] = float(ev[0]) if ev.size else None
+    if S.friction:
+        sv = sp_.singular_values
+        rep["lowest_singular_value"] = float(sv[0]) if sv.size else None
+        rep["zero_modes"] = int(np.count_nonzero(sv <= thr))
+        rep["negative_modes"] = int(np.count_nonzero(ev < -thr))
+        ok = rep["zero_modes"] == 0 and (ev.size == 0 or ev[0] > thr)
+    else:
+        rep["zero_modes"] = int(np.count_nonzero(ev <= thr))
+        rep["negative_modes"] = int(np.count_nonzero(ev < -thr))
+        ok = rep["zero_modes"] == 0
+    if not sp_.complete and ok and ev.size and not S.friction and ev[-1] <= thr:
+        ok = False  # every mode the partial solve found is zero: there may be more
+    rep["stable"] = bool(ok and sp_.scale > 0)
+    if not rep["stable"]:
+        parts = []
+        if rep["zero_modes"]:
+            parts.append(f"{rep['zero_modes']} non-trivial zero mode(s)")
+        if rep["negative_modes"]:
+            parts.append(f"{rep['negative_modes']} of them negative (unstable)")
+        if S.friction and ev.size and ev[0] <= thr:
+            parts.append("the symmetric part of the stiffness is not positive definite (second-order work)")
+        rep["reason"] = "; ".join(parts) or "no stiffness"
+    return rep
