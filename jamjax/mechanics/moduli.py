@@ -217,7 +217,8 @@ def _affine_springs(engine, st, strains: np.ndarray) -> np.ndarray:
         nrm = r / np.maximum(np.linalg.norm(r, axis=1, keepdims=True), 1e-300)
         du = branch * e  # affine: (F - 1) (centre_i - centre_j) for a diagonal strain
         dt_ = du - np.sum(du * nrm, axis=1, keepdims=True) * nrm
-        touching = ok & (np.linalg.norm(hist[b], axis=1) > 0)
+        radius = np.asarray(model.radius, float)
+        touching = ok & (np.linalg.norm(r, axis=1) < radius[ic] + radius[jc])
         hist[b][touching] += dt_[touching]
     return hist
 

@@ -134,7 +134,7 @@ class ContactNetwork:
     """Every touching pair of contact spheres of different bodies (``i < j``), at rest.
 
     ``r0 = x_i - x_j`` (nearest image), ``oi``/``oj`` the spheres' world offsets from their bodies'
-    centres, ``spring`` the tangential spring of the force on i, ``fn``/``ft`` the normal force
+    centres, ``spring`` the stored tangential spring of the force on i (the law projects it), ``fn``/``ft`` the normal force
     magnitude and tangential force vector on i (capped), ``mobilised`` the contacts at the cap.
     """
 
@@ -200,9 +200,8 @@ def contact_network(packing: Packing, mobilised_tol: float = 1e-6) -> ContactNet
     r_eff = R[i] * R[j] / (R[i] + R[j])
     poly = np.sqrt(delta * r_eff)
     fn = float(prm.kn) * poly * delta
-    spring = _springs_for(p, i, j)
-    spring = spring - np.sum(spring * n, axis=1, keepdims=True) * n
-    ft = -poly[:, None] * float(prm.kt) * spring
+    spring = _springs_for(p, i, j)  # kept as stored: the law projects it onto the (new) tangent plane
+    ft = -poly[:, None] * float(prm.kt) * (spring - np.sum(spring * n, axis=1, keepdims=True) * n)
     mobilised = np.zeros(len(i), bool)
     if p.friction:
         mag = np.linalg.norm(ft, axis=1)
