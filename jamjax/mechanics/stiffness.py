@@ -134,8 +134,9 @@ class ContactNetwork:
     """Every touching pair of contact spheres of different bodies (``i < j``), at rest.
 
     ``r0 = x_i - x_j`` (nearest image), ``oi``/``oj`` the spheres' world offsets from their bodies'
-    centres, ``spring`` the stored tangential spring of the force on i (the law projects it), ``fn``/``ft`` the normal force
-    magnitude and tangential force vector on i (capped), ``mobilised`` the contacts at the cap.
+    centres, ``spring`` the stored tangential spring of the force on i (the law projects it),
+    ``fn``/``ft`` the normal force magnitude and tangential force vector on i (capped), ``mobilised``
+    the contacts at the cap.
     """
 
     i: np.ndarray
