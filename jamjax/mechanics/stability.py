@@ -3,15 +3,15 @@
 A packing that stopped moving (the engine's kinetic-energy stop) is not necessarily rigid: an
 unjammed assembly comes to rest too. It is rigid when, once rattlers are removed, its stiffness
 matrix (:mod:`jamjax.mechanics.stiffness`) has no zero modes other than the trivial ones: the three
-global translations of a periodic box (always exact zero modes) and, for frictionless bodies,
-rotations that move none of a body's contact spheres (spheres; the axis of a straight chain), which
-are removed from the basis altogether (O'Hern, Silbert, Liu & Nagel, PRE 68, 011306, 2003).
+global translations of a periodic box (exact zero modes: momentum conservation), rotations that move
+none of a frictionless body's contact spheres (spheres; the axis of a straight chain), which are not in
+the basis at all (O'Hern, Silbert, Liu & Nagel, PRE 68, 011306, 2003), and the local mechanism of each
+two-contact frictional body (a turn about its chord).
 
 The spectrum is that of the **dynamical matrix** ``D = M^(-1/2) K M^(-1/2)`` (``M`` the masses and
 world-frame inertia tensors), so translations and rotations are compared in one unit (frequency
 squared, reduced: ``E d / m``) and its eigenvalues are ``omega^2`` (the density of states of
-:func:`spectrum`). The trivial translations are deflated exactly (``D + c V V^T`` with ``V`` the
-mass-weighted translations, which are left and right null vectors of ``D`` in a periodic box).
+:func:`spectrum`), taken on the orthogonal complement of the (mass-weighted) trivial modes.
 
 * **frictionless** (K symmetric): the eigenvalues of D. A floppy mode costs nothing to first order;
   the compressive pre-stress makes it slightly negative, so *zero modes* count the non-trivial
@@ -22,9 +22,10 @@ mass-weighted translations, which are left and right null vectors of ``D`` in a 
   part ``(D + D^T)/2``, the second-order work of Hill's stability criterion (positive for every
   non-trivial displacement: stable). Both are required for ``stable``.
 
-Dense matrices use LAPACK; large (sparse) ones ``scipy.sparse.linalg.eigsh`` in shift-invert mode
-around zero for the lowest few eigenvalues, with the translations removed by a Rayleigh-Ritz step
-(for singular values: ``eigsh`` of the symmetric ``[[0, D], [D^T, 0]]``, whose eigenvalues are +-s).
+Dense matrices use LAPACK on an exact projection onto that complement; large (sparse) ones
+``scipy.sparse.linalg.eigsh`` in shift-invert mode just below zero for the lowest few eigenvalues, the
+trivial modes removed by a Rayleigh-Ritz step (for singular values: ``eigsh`` of the symmetric
+``[[0, D], [D^T, 0]]``, whose eigenvalues are +-s).
 
 The isostatic reference ``z_iso = 2 f / c``: ``f`` non-trivial degrees of freedom per body, ``c`` force
 components per contact (1 frictionless, d = 3 frictional), so 2d = 6 for frictionless spheres, d + 1 = 4
