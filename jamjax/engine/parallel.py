@@ -1,0 +1,184 @@
+"""Every core busy: the jobs of a jam spread over worker processes, one per core by default.
+
+On CPU one process runs its lanes on one core (the native kernel loops over the batch on one thread),
+so :func:`run_parallel` starts ``workers`` processes (spawned, as JAX is not fork-safe; each pinned to
+its own core where the platform allows), each building its own engine from a picklable ``factory``
+and running the refill loop (:meth:`jamjax.engine.Engine.run_records`) on its lanes. The jobs sit in
+one shared queue: a worker's lane that finishes takes the next job anyone has not started, so the
+load balances itself. A job's result does not depend on which worker ran it beyond rounding: a
+worker pinned to one core compiles loops XLA would split over several cores as one, so its sums can
+round differently from a run in the parent process.
+
+:func:`default_workers` is the rule used when ``workers`` is not given: as many as cores (and jobs)
+on a CPU backend, one on an accelerator (its batch is the parallelism), and ``$JAMJAX_WORKERS``
+overrides both.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import time
+from collections.abc import Callable, Sequence
+
+__all__ = ["default_workers", "available_cores", "WorkerPool", "run_parallel"]
+
+
+def available_cores() -> list[int]:
+    """The cores this process may run on (its affinity mask where the platform has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return sorted(os.sched_getaffinity(0))
+    return list(range(os.cpu_count() or 1))
+
+
+def default_workers(n_jobs: int) -> int:
+    """Worker processes for ``n_jobs`` jobs: ``$JAMJAX_WORKERS`` if set, else one per core on CPU (at most
+    one per job), else 1 (an accelerator's parallelism is its batch)."""
+    env = os.environ.get("JAMJAX_WORKERS")
+    if env:
+        try:
+            n = int(env)
+        except ValueError:
+            raise ValueError(f"JAMJAX_WORKERS must be an integer >= 1, got {env!r}") from None
+        if n < 1:
+            raise ValueError(f"JAMJAX_WORKERS must be an integer >= 1, got {env!r}")
+        return max(1, min(n, n_jobs))
+    import jax
+
+    if jax.default_backend() != "cpu":
+        return 1
+    return max(1, min(len(available_cores()), n_jobs))
+
+
+_ENGINES: dict = {}  #: a worker process's engines, by pool: built once, reused by every run of its pool
+
+
+def _pin(cores) -> None:
+    """Worker initializer: take the next core from the shared list (one core per worker)."""
+    try:
+        core = cores.get_nowait()
+    except queue.Empty:
+        return
+    if core is not None and hasattr(os, "sched_setaffinity"):
+        try:
+            os.sched_setaffinity(0, {core})
+        except OSError:  # a core taken away since: run unpinned rather than fail
+            pass
+
+
+def _worker(key: str, factory: Callable, jobs: Sequence, seed: int, lanes: int, todo, events, keep: bool):
+    """One worker's share of a run: its pool's engine (built on first use), jobs from ``todo`` until empty."""
+    if key not in _ENGINES:
+        _ENGINES[key] = factory()
+    engine = _ENGINES[key]
+
+    def next_job():
+        try:
+            return todo.get_nowait()
+        except queue.Empty:
+            return None
+
+    first = [j for j in (next_job() for _ in range(lanes)) if j is not None]
+    if not first:
+        return {}, None
+    records, info, _ = engine.run_records(list(jobs), first, next_job, seed, keep=keep,
+                                          report=lambda j, means=None: j is not None and events.put(j))  # fmt: skip
+    return records, info
+
+
+class WorkerPool:
+    """``workers`` processes that keep their engines between runs (one compile per worker, not per run).
+
+    ``factory()`` builds the engine in each worker (it must be picklable: e.g. ``functools.partial`` of
+    :class:`~jamjax.engine.Engine` with its arguments). Workers are spawned (JAX is not fork-safe) and
+    pinned one per core where there are enough cores. Use as a context manager, or :meth:`close`.
+    """
+
+    def __init__(self, factory: Callable, workers: int, pin: bool = True):
+        import multiprocessing as mp
+        import uuid
+        from concurrent.futures import ProcessPoolExecutor
+
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.factory, self.workers = factory, int(workers)
+        self._key = uuid.uuid4().hex
+        ctx = mp.get_context("spawn")
+        self._manager = ctx.Manager()
+        cores = available_cores()
+        pins = self._manager.Queue()
+        for w in range(self.workers):
+            pins.put(cores[w] if pin and len(cores) >= self.workers else None)
+        self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_pin, initargs=(pins,))
+
+    def run(
+        self, jobs: Sequence[tuple[float, int]], seed: int = 0, lanes: int = 1, progress: Callable | None = None,
+        keep: bool = False,
+    ) -> tuple[dict[int, dict], dict, float]:  # fmt: skip
+        """Run ``jobs`` on the workers, ``lanes`` lanes each, from one shared queue;
+        ``({job id: record}, info, wall)``. ``progress(n_done)`` is called here as jobs finish; ``keep``
+        brings each job's final snapshot back in its record. A worker's exception is raised here."""
+        from concurrent.futures import FIRST_EXCEPTION, wait
+
+        if lanes < 1:
+            raise ValueError(f"lanes must be >= 1, got {lanes}")
+        t0 = time.perf_counter()
+        todo, events = self._manager.Queue(), self._manager.Queue()
+        for j in range(len(jobs)):
+            todo.put(j)
+        futures = [self._pool.submit(_worker, self._key, self.factory, list(jobs), seed, lanes, todo, events, keep)
+                   for _ in range(min(self.workers, len(jobs)))]  # fmt: skip
+        n_done = 0
+        try:
+            while True:
+                finished, running = wait(futures, timeout=0.5, return_when=FIRST_EXCEPTION)
+                while True:
+                    try:
+                        events.get_nowait()
+                    except queue.Empty:
+                        break
+                    n_done += 1
+                    if progress is not None:
+                        progress(n_done)
+                for f in finished:
+                    if f.exception() is not None:
+                        raise f.exception()
+                if not running:
+                    break
+        except BaseException:  # a failed worker or Ctrl-C (which the workers receive too): stop queued work
+            self.close(wait=False)
+            raise
+        records: dict[int, dict] = {}
+        infos = []
+        for recs, info in (f.result() for f in futures):
+            records.update(recs)
+            if info is not None:
+                infos.append(info)
+        missing = sorted(set(range(len(jobs))) - set(records))
+        if missing:
+            raise RuntimeError(f"jobs {missing} were not run by any worker")
+        info = dict(
+            lanes=sum(i["lanes"] for i in infos), batch_steps=max(i["batch_steps"] for i in infos),
+            rebuilds=sum(i["rebuilds"] for i in infos), reallocations=sum(i["reallocations"] for i in infos),
+            workers=len(infos), compilations=sum(i["compilations"] for i in infos),
+        )  # fmt: skip
+        return records, info, time.perf_counter() - t0
+
+    def close(self, wait: bool = True) -> None:
+        self._pool.shutdown(wait=wait, cancel_futures=True)
+        self._manager.shutdown()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def run_parallel(
+    factory: Callable, jobs: Sequence[tuple[float, int]], seed: int, workers: int, lanes: int = 1,
+    progress: Callable | None = None, pin: bool = True, keep: bool = False,
+) -> tuple[dict[int, dict], dict, float]:  # fmt: skip
+    """Run ``jobs`` once on a fresh :class:`WorkerPool` of ``workers`` processes; ``({job id: record}, info, wall)``."""
+    with WorkerPool(factory, workers, pin) as pool:
+        return pool.run(jobs, seed, lanes, progress, keep)

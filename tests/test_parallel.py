@@ -1,0 +1,52 @@
+"""Jobs spread over worker processes (jamjax.engine.parallel): every job runs once, on any worker, and
+gives what it gives in one process; the workers rule and its override."""
+
+from __future__ import annotations
+
+import pytest
+from scenes import FAST, SEED
+
+from jamjax.engine import System, jam
+from jamjax.engine.parallel import available_cores, default_workers
+
+
+def test_default_workers_rule(monkeypatch):
+    monkeypatch.delenv("JAMJAX_WORKERS", raising=False)
+    assert default_workers(1) == 1
+    assert default_workers(100) == len(available_cores())  # CPU: one per core
+    monkeypatch.setenv("JAMJAX_WORKERS", "3")
+    assert default_workers(2) == 2 and default_workers(10) == 3
+    for bad in ("0", "two"):
+        monkeypatch.setenv("JAMJAX_WORKERS", bad)
+        with pytest.raises(ValueError, match="JAMJAX_WORKERS"):
+            default_workers(4)
+
+
+@pytest.mark.slow
+def test_two_workers_give_the_one_process_results():
+    """Three realizations on two worker processes (one lane each, one shared queue) equal the same
+    three run one after another on one lane in this process: same steps, phi_J to rounding (a worker
+    is pinned to one core, and XLA splits some loops by the cores it sees: the sums round differently)."""
+    sy, pr = System(n=64, mu=0.2), FAST.replace(max_steps=3000)  # budget-limited jobs: cheap, still distinct
+    here = jam(sy, pr, realizations=3, seed=SEED, workers=1, lanes=1)
+    spread = jam(sy, pr, realizations=3, seed=SEED, workers=2)
+    assert spread.engine["workers"] == 2 and spread.engine["lanes"] == 2
+    assert spread.realizations_index == [0, 1, 2]
+    assert spread.steps == here.steps == [3000] * 3
+    assert max(abs(a - b) for a, b in zip(spread.phi_J, here.phi_J)) < 1e-9
+
+
+@pytest.mark.slow
+def test_a_jam_function_on_workers_compiles_once_per_worker():
+    """A closed loop's jam function on a worker pool: the workers keep their engines between calls,
+    so two frictions cost one compile per worker, and each call jams the same insertions."""
+    from jamjax.calibration import sphere_jam_function
+
+    f = sphere_jam_function(n=64, realizations=2, seed=SEED, protocol=FAST.replace(max_steps=300), workers=2)
+    try:
+        a, b = f(0.1), f(0.4)
+    finally:
+        f.close()
+    assert (a.mu, b.mu) == (0.1, 0.4) and a.engine["workers"] == b.engine["workers"] == 2
+    assert b.engine["compilations"] == 2  # one per worker, over both calls
+    assert a.realizations_index == b.realizations_index == [0, 1]
