@@ -275,10 +275,12 @@ def strain_probe(
     P = dataclasses.replace(
         P, contact=contact, ke_stop=jnp.full_like(P.ke_stop, -1.0), band=jnp.full_like(P.band, 0.49),
         tau_drag=P.tau_drag if tau_drag is None else jnp.full_like(P.tau_drag, float(tau_drag)),
+        max_steps=jnp.maximum(P.max_steps, int(increments)),
     )  # fmt: skip
+    # every copy is a running job (a finished run leaves its lanes without one) with a fresh step count
     st = dataclasses.replace(
         st, box=jnp.asarray(box, st.box.dtype), params=P, hold=jnp.ones_like(st.hold), done=jnp.zeros_like(st.done),
-        strain=jnp.zeros_like(st.strain), steps=jnp.zeros_like(st.steps),
+        strain=jnp.zeros_like(st.strain), steps=jnp.zeros_like(st.steps), job=jnp.arange(k + 1, dtype=st.job.dtype),
     )  # fmt: skip
     if st.hist is not None:
         st = dataclasses.replace(st, hist=jnp.asarray(_affine_springs(engine, st, all_e), st.hist.dtype))
