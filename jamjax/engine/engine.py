@@ -152,6 +152,11 @@ class Engine:
         of local devices that divides the batch, an ``int`` or a list of devices is used as given.
     chunk:
         Increments per compiled call between the driver's checks (progress, overflow).
+    certify:
+        Give every finished job its stability certificate (:func:`jamjax.mechanics.lane_certificate`:
+        rattlers, ``z`` of the rest against the isostatic count, zero modes, lowest non-trivial
+        eigenvalue), carried by the results as ``JamResult.certificate``. On by default; ``False``
+        skips it (the results then say ``stable = None``), for jams whose packings are not used.
     """
 
     def __init__(
@@ -166,6 +171,7 @@ class Engine:
         chunk: int = 2000,
         capacity_multiplier: float = 1.3,
         phi_alloc: float = 0.72,
+        certify: bool = True,
     ):
         from .devices import BatchPlacement
 
@@ -201,6 +207,9 @@ class Engine:
         self.chunk = int(chunk)
         self.capacity_multiplier = capacity_multiplier
         self.phi_alloc = phi_alloc
+        if not isinstance(certify, bool):
+            raise TypeError(f"certify must be True or False, got {certify!r}")
+        self.certify = certify
         self.r_cut = model.cutoff + protocol.skin
         self.neighbor_fn = self._neighbor_fn(capacity_multiplier)
         self._cell_list_fns: dict = {}
@@ -813,7 +822,16 @@ class Engine:
             reason = f"not jammed: step budget {pr.max_steps} exhausted ({'; '.join(why) or 'stopped early'})"
         return dict(mu=float(np.asarray(st.params.contact.mu)[b]), realization=r, phi=phi, pressure=pressure.tolist(),
                     ke=ke, steps=int(np.asarray(st.steps)[b]), contacts=int(np.asarray(st.contacts)[b]),
-                    converged=done, reason=reason, history=None)  # fmt: skip
+                    converged=done, reason=reason, history=None, certificate=self.lane_certificate(st, b))  # fmt: skip
+
+    def lane_certificate(self, st: JamState, b: int) -> dict | None:
+        """The stability certificate of lane ``b`` (:func:`jamjax.mechanics.lane_certificate`), or None
+        when this engine was built with ``certify=False``."""
+        if not self.certify:
+            return None
+        from jamjax.mechanics.stability import lane_certificate
+
+        return lane_certificate(self, st, b)
 
     def results(self, st: JamState, wall: float = 0.0, reallocs: int = 0, history: dict | None = None,
                 seed: int | None = None) -> list[JamResult]:  # fmt: skip
@@ -844,6 +862,7 @@ class Engine:
                 ke_per_mass=[r["ke"] for r in rs], steps=[r["steps"] for r in rs],
                 contacts_per_particle=[2.0 * r["contacts"] / self.model.n_bodies for r in rs],
                 converged=[r["converged"] for r in rs], reason=[r["reason"] for r in rs], wall_s=wall,
+                certificate=None if any(r.get("certificate") is None for r in rs) else [r["certificate"] for r in rs],
                 rebuilds=info["rebuilds"], reallocations=info["reallocations"], mu=float(mu), seed=seed,
                 realizations_index=[r["realization"] for r in rs],
                 system=dataclasses.asdict(dataclasses.replace(self.system, mu=float(mu))),
@@ -884,13 +903,19 @@ class Engine:
 @dataclasses.dataclass
 class Snapshot:
     """What a finished job leaves (numpy, picklable): its degrees of freedom, box and parameters, as
-    one-lane arrays; enough to draw, export or restart the packing (``jamjax jam --xyz/--export-lammps``)."""
+    one-lane arrays; enough to draw, export or restart the packing (``jamjax jam --xyz/--export-lammps``)
+    and, with its tangential springs (``hist``, keyed by the neighbour-list slots ``idx``) and solid
+    ``volume``, to save its mechanical state (:func:`jamjax.mechanics.packing_from_state`,
+    ``jamjax jam --save-state``)."""
 
     dof: Any
     box: np.ndarray
     params: Any
     realization: np.ndarray
     job: np.ndarray
+    hist: np.ndarray | None = None
+    idx: np.ndarray | None = None
+    volume: np.ndarray | None = None
 
 
 def snapshot(st: JamState, b: int) -> Snapshot:
@@ -898,7 +923,8 @@ def snapshot(st: JamState, b: int) -> Snapshot:
     one = lambda x: np.asarray(x[b : b + 1])  # noqa: E731
     tree = partial(jax.tree_util.tree_map, one)
     return Snapshot(dof=tree(st.dof), box=one(st.box), params=tree(st.params), realization=one(st.realization),
-                    job=one(st.job))  # fmt: skip
+                    job=one(st.job), hist=None if st.hist is None else one(st.hist), idx=one(st.nbrs.idx),
+                    volume=one(st.volume))  # fmt: skip
 
 
 def lane_state(st: JamState, b: int) -> JamState:

@@ -4,6 +4,13 @@
 gives one per mu. ``to_dict()`` is the result JSON of ``jamjax jam``, with the stable keys ``phi_J``
 (one value per realization), ``phi_J_mean``, ``phi_J_std``, ``pressure_over_E`` (per axis), ``steps``,
 ``wall_s``, ``converged``, ``reason``, ``mu`` and ``kernel``.
+
+The kinetic-energy stop says a packing came to rest at the target pressure, not that it is rigid.
+Each realization therefore also carries its stability certificate (:mod:`jamjax.mechanics.stability`,
+``docs/mechanics.md``): ``stable`` (no zero modes beyond the trivial ones once rattlers are removed),
+``rattlers``, ``z`` (mean contact number of the non-rattlers), the isostatic reference ``z_iso`` it
+compares with and the ``lowest_eigenvalue`` of the dynamical matrix; ``certified_fraction`` is the
+fraction of realizations found stable.
 """
 
 from __future__ import annotations
@@ -38,6 +45,22 @@ class JamResult:
     extra: dict = dataclasses.field(default_factory=dict)  #: model-specific keys merged into to_dict()
     #: thinned per-chunk record, ``{"realizations": [{steps, phi, p_over_target, ke_per_mass} per realization]}``
     history: dict | None = None
+    #: stability certificate of each realization (:data:`jamjax.mechanics.CERTIFICATE_KEYS`); None if skipped
+    certificate: list | None = None
+
+    def _cert(self, key: str) -> list | None:
+        return None if self.certificate is None else [c.get(key) for c in self.certificate]
+
+    @property
+    def stable(self) -> list | None:
+        """Per realization: rigid (True), not (False), not decidable (None); None if not certified."""
+        return self._cert("stable")
+
+    @property
+    def certified_fraction(self) -> float | None:
+        """Fraction of the realizations whose packing is certified stable (None if not certified)."""
+        st = self.stable
+        return None if not st else sum(1 for s in st if s is True) / len(st)
 
     @property
     def phi_J_mean(self) -> float:
@@ -71,10 +94,17 @@ class JamResult:
                 f"NOT JAMMED: {sum(self.converged)} of {len(self.converged)} realizations jammed {about}; "
                 f"phi below is where each one stopped"
             ]
-        for b, (phi, st, z, why) in enumerate(zip(self.phi_J, self.steps, self.contacts_per_particle, self.reason)):
+        certs = self.certificate or [None] * len(self.phi_J)
+        for b, (phi, st, z, why, c) in enumerate(
+            zip(self.phi_J, self.steps, self.contacts_per_particle, self.reason, certs)
+        ):
             lines.append(
                 f"  realization {b}: {'phi_J' if why == 'jammed' else 'phi'} {phi:.4f}  steps {st:,}  z {z:.2f}  {why}"
+                + ("" if c is None else f"; {_certificate_line(c)}")
             )
+        if self.certificate is not None:
+            ok = sum(1 for s in self.stable if s is True)
+            lines.append(f"certified stable: {ok} of {len(self.certificate)} realizations")
         cost = self.us_per_particle_step()
         lines.append(
             f"wall {self.wall_s:.1f} s (incl. compile), "
@@ -92,4 +122,18 @@ class JamResult:
         d["kernel"] = self.kernel
         d["steps_per_s"] = float(np.max(self.steps)) / self.wall_s if self.wall_s > 0 and self.steps else None
         d["us_per_particle_step"] = self.us_per_particle_step()
+        for key in ("stable", "rattlers", "n_rattlers", "z", "z_iso", "zero_modes", "lowest_eigenvalue"):
+            d[key] = self._cert(key)
+        d["certified_fraction"] = self.certified_fraction
         return d
+
+
+def _certificate_line(c: dict) -> str:
+    """One realization's certificate in a few words."""
+    if c.get("stable") is None:
+        return str(c.get("reason"))
+    z = c.get("z")
+    about = f"{c.get('n_rattlers')} rattlers, z {z:.2f} (z_iso {c.get('z_iso'):g})" if z is not None else ""
+    if c["stable"]:
+        return f"stable: {about}"
+    return f"NOT STABLE ({c.get('reason')}): {about}"

@@ -21,6 +21,8 @@ _EXPORTS = {
     "stiffness_matrix": "jamjax.mechanics.stiffness",
     "voigt_strain": "jamjax.mechanics.stiffness",
     "certify": "jamjax.mechanics.stability",
+    "lane_certificate": "jamjax.mechanics.stability",
+    "CERTIFICATE_KEYS": "jamjax.mechanics.stability",
     "spectrum": "jamjax.mechanics.stability",
     "dynamical_matrix": "jamjax.mechanics.stability",
     "Spectrum": "jamjax.mechanics.stability",

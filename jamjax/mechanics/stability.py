@@ -47,7 +47,7 @@ import scipy.sparse.linalg as spla
 
 from .stiffness import DIM, Stiffness, stiffness_matrix
 
-__all__ = ["certify", "spectrum", "dynamical_matrix", "Spectrum", "SOLVERS"]
+__all__ = ["certify", "lane_certificate", "spectrum", "dynamical_matrix", "Spectrum", "SOLVERS", "CERTIFICATE_KEYS"]
 
 SOLVERS = ("auto", "dense", "eigsh")
 #: Above this many degrees of freedom ``solver="auto"`` uses eigsh.
@@ -273,3 +273,40 @@ def certify(
             parts.append("the symmetric part of the stiffness is not positive definite (second-order work)")
         rep["reason"] = "; ".join(parts) or "no stiffness"
     return rep
+
+
+#: What every jam result carries per realization (:func:`lane_certificate`), in this order.
+CERTIFICATE_KEYS = (
+    "stable", "reason", "rattlers", "n_rattlers", "z", "z_iso", "z_iso_mobilised", "zero_modes", "negative_modes",
+    "lowest_eigenvalue", "lowest_singular_value", "struts", "rattler_load", "contacts", "mobilised", "sliding",
+    "solver", "seconds",
+)  # fmt: skip
+
+
+def lane_certificate(engine, state, lane: int = 0, *, sliding: str = "free", tol: float = 1e-8) -> dict:
+    """The stability certificate of lane ``lane`` of an engine state, as a jam result carries it.
+
+    :func:`certify` with the per-contact (sparse) assembly, whose compiled blocks serve every packing
+    of a similar contact count, and the eigen-solver chosen by size (LAPACK on the full spectrum up to
+    :data:`DENSE_EIG_MAX` degrees of freedom, ``eigsh`` above). Returns the keys
+    :data:`CERTIFICATE_KEYS` (JSON-ready); ``seconds`` is the time it took. A float32 engine's state
+    is certified in float64 (the flag is set for this computation only). A packing the mechanics
+    cannot describe (a body model without mechanics, a box narrower than two sphere diameters) gets
+    ``stable = None`` and the reason; nothing is raised, so a long study is not lost to one lane.
+    """
+    import time
+
+    import jax
+
+    from .state import packing_from_state
+
+    t0 = time.perf_counter()
+    try:
+        with jax.enable_x64(True):
+            packing = packing_from_state(engine, state, lane)
+            rep = certify(packing, sliding=sliding, tol=tol, method="sparse")
+    except (TypeError, ValueError) as exc:
+        rep = dict(stable=None, reason=f"no certificate: {exc}")
+    out = {k: rep.get(k) for k in CERTIFICATE_KEYS}
+    out["seconds"] = time.perf_counter() - t0
+    return out

@@ -286,8 +286,10 @@ def _check(p: Packing) -> Packing:
 def packing_from_state(engine, state, lane: int = 0) -> Packing:
     """The :class:`Packing` of lane ``lane`` of an engine state (spheres or :class:`ClumpModel` grains).
 
-    The contact coefficients are the lane's own (its mu); the tangential springs are read from the
-    lane's neighbour-list slots (the pair ``(i, j)`` of a slot carries the spring of the force on i).
+    ``state`` is a :class:`~jamjax.engine.JamState` or a :class:`~jamjax.engine.Snapshot` (one lane, as
+    a finished job leaves it). The contact coefficients are the lane's own (its mu); the tangential
+    springs are read from the lane's neighbour-list slots (the pair ``(i, j)`` of a slot carries the
+    spring of the force on i).
     """
     import jax
 
@@ -298,11 +300,18 @@ def packing_from_state(engine, state, lane: int = 0) -> Packing:
     if not (isinstance(lane, (int, np.integer)) and 0 <= lane < B):
         raise ValueError(f"lane must be an integer in 0..{B - 1}, got {lane!r}")
     model = engine.model
+    if not isinstance(model, (SphereModel, ClumpModel)):
+        raise TypeError(f"no mechanics for body model {type(model).__name__} (spheres and ClumpModel grains)")
     box = np.asarray(state.box[lane], float)
     dof = jax.tree_util.tree_map(lambda x: x[lane], state.dof)
     mu = float(np.asarray(state.params.contact.mu)[lane])
     nu = engine.system.nu
-    idx = np.asarray(state.nbrs.idx[lane])
+    if hasattr(state, "nbrs"):
+        idx, volume = np.asarray(state.nbrs.idx[lane]), np.asarray(state.volume)[lane]
+    elif getattr(state, "idx", None) is not None and getattr(state, "volume", None) is not None:
+        idx, volume = np.asarray(state.idx[lane]), np.asarray(state.volume)[lane]
+    else:
+        raise TypeError(f"{type(state).__name__} has no neighbour list: give an engine state or a Snapshot")
     hist = None if state.hist is None else np.asarray(state.hist[lane], float)
     n_slots = model.n_contact
     if isinstance(model, SphereModel):
@@ -319,7 +328,7 @@ def packing_from_state(engine, state, lane: int = 0) -> Packing:
         common = dict(
             radii=np.asarray(model.radius, float)[keep],
             mass=np.asarray(dof.mass, float),
-            solid_volume=float(np.asarray(state.volume)[lane]),
+            solid_volume=float(volume),
             body=body,
             centres=(np.asarray(dof.s, float) % 1.0) * box,
             orientations=np.asarray(dof.q, float),
