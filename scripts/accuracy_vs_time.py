@@ -197,9 +197,9 @@ def label_of(rec: dict) -> str:
 
 def table(recs: list[dict]) -> str:
     lines = [
-        "| case | family | mu | N | phi_J (mean ± std) | R | converged | steps (max) | wall (s) | "
+        "| case | family | mu | N | phi_J (mean ± std) | R | converged | certified stable | steps (max) | wall (s) | "
         "load | \\|phi_J − ref\\| (± σ) | steps vs ref | phi_J − Silbert |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in recs:
         err = (
@@ -218,7 +218,8 @@ def table(recs: list[dict]) -> str:
             phi, silbert = f"**not jammed** (box at {r['phi_J_mean']:.4f} when the budget ran out)", "–"
         lines.append(
             f"| {label}{' **(default)**' if is_default(r) else ''} | {fam} | {r['mu']:g} | {r['n']} | {phi} "
-            f"| {len(r['phi_J'])} | {sum(r['converged'])}/{len(r['converged'])} | {max(r['steps']):,} | "
+            f"| {len(r['phi_J'])} | {sum(r['converged'])}/{len(r['converged'])} | {bench.certified(r)} | "
+            f"{max(r['steps']):,} | "
             f"{r['wall_s']:.0f} | {r['machine']['load_avg_1min']:.1f} | {err} | {sp} | {silbert} |"
         )
     return "\n".join(lines)

@@ -253,9 +253,9 @@ def _fmt_phi(r: dict) -> str:
 
 def table(records: list, paper: dict) -> str:
     rows = [
-        "| d_sp | mu | subparticles (exposed) per grain | R | jammed | steps (max) | wall (s) | "
+        "| d_sp | mu | subparticles (exposed) per grain | R | jammed | certified stable | steps (max) | wall (s) | "
         "µs / step / exposed sp | phi_J jamjax | phi_J paper (Table 3, R=5) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in sorted(records, key=lambda r: (-r["d_sp"], r["mu"])):
         ref = paper.get((round(r["d_sp"], 3), round(r["mu"], 3)))
@@ -264,15 +264,15 @@ def table(records: list, paper: dict) -> str:
             e = r["estimate"]
             rows.append(
                 f"| {r['d_sp']:g} | {r['mu']:g} | {e['subparticles_per_grain']} ({e['exposed_per_grain']}) | "
-                f"— | not run | ≈{e['steps']:,} (est.) | ≈{e['estimate_s']:.0f} (est.) | "
+                f"— | not run | — | ≈{e['steps']:,} (est.) | ≈{e['estimate_s']:.0f} (est.) | "
                 f"≈{e['us_per_exposed_step']:.2f} (est.) | skipped: estimate > limit | {ref_s} |"
             )
             continue
         G = r["grains"]
         rows.append(
             f"| {r['d_sp']:g} | {r['mu']:g} | {r['subparticles'][0] // G} ({r['exposed_subparticles'][0] // G}) | "
-            f"{r['realizations']} | {sum(r['converged'])}/{len(r['converged'])} | {max(r['steps']):,} | "
-            f"{r['wall_s']:.0f} | {r['us_per_exposed_step']:.3f} | {_fmt_phi(r)} | {ref_s} |"
+            f"{r['realizations']} | {sum(r['converged'])}/{len(r['converged'])} | {bench.certified(r)} | "
+            f"{max(r['steps']):,} | {r['wall_s']:.0f} | {r['us_per_exposed_step']:.3f} | {_fmt_phi(r)} | {ref_s} |"
         )
     return "\n".join(rows)
 

@@ -116,14 +116,15 @@ def run_one(a: argparse.Namespace, mu: float) -> dict:
 
 def table(records: list) -> str:
     rows = [
-        "| mu | phi_J (mean ± std) | R | converged | steps (max) | z | wall (s) | steps/s | µs/particle-step |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| mu | phi_J (mean ± std) | R | converged | certified stable | steps (max) | z | wall (s) | steps/s | "
+        "µs/particle-step |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in sorted(records, key=lambda r: r["mu"]):
         z = sum(r["contacts_per_particle"]) / len(r["contacts_per_particle"])
         rows.append(
             f"| {r['mu']:g} | {r['phi_J_mean']:.4f} ± {r['phi_J_std']:.4f} | {r['realizations']} | "
-            f"{sum(r['converged'])}/{len(r['converged'])} | {max(r['steps']):,} | {z:.2f} | "
+            f"{sum(r['converged'])}/{len(r['converged'])} | {bench.certified(r)} | {max(r['steps']):,} | {z:.2f} | "
             f"{r['wall_s']:.0f} | {r['steps_per_s']:.0f} | {r['us_per_particle_step']:.3f} |"
         )
     return "\n".join(rows)

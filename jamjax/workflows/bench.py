@@ -52,6 +52,7 @@ __all__ = [
     "jam_record",
     "JAM_KEYS",
     "mean_std",
+    "certified",
     "machine_line",
     "write_text",
     "smoke_folder",
@@ -388,6 +389,7 @@ JAM_KEYS = (
     "phi_J", "phi_J_mean", "phi_J_std", "steps", "wall_s", "converged", "reason", "contacts_per_particle",
     "pressure_over_E", "ke_per_mass", "rebuilds", "reallocations", "us_per_particle_step", "steps_per_s",
     "realizations", "kernel", "subparticles", "exposed_subparticles", "contact_slots", "phi_G", "grains",
+    "stable", "certified_fraction", "z", "z_iso", "n_rattlers",
 )  # fmt: skip
 
 
@@ -397,6 +399,15 @@ def jam_record(res) -> dict:
     rec = {k: d[k] for k in JAM_KEYS if k in d}
     rec["dt"] = d["engine"]["dt"]
     return rec
+
+
+def certified(rec: dict) -> str:
+    """The table cell "k/R": realizations certified stable (``stable``, the certificate every jam result
+    carries) out of all; "–" for a record made without the certificate."""
+    st = rec.get("stable")
+    if not st:
+        return "–"
+    return f"{sum(1 for s in st if s is True)}/{len(st)}"
 
 
 def mean_std(values: Sequence[float]) -> tuple[float, float]:

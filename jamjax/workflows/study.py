@@ -471,6 +471,11 @@ class DefaultCaseFn:
                 "subparticles",
                 "exposed_subparticles",
                 "us_per_particle_step",
+                "stable",
+                "certified_fraction",
+                "z",
+                "z_iso",
+                "n_rattlers",
             )
         }
         return CaseOutcome(res.phi_J, res.converged, morph, details)
