@@ -77,6 +77,12 @@ def jam_cmd(
     ),
     dtype: Dtype = typer.Option(Dtype.float64, "--dtype", help="Precision of positions, velocities and forces."),
     dt_frac: float = typer.Option(_P.dt_frac, "--dt-frac", help="Time step / Hertz contact time at p*."),
+    gain: float | None = typer.Option(
+        None,
+        "--gain",
+        help="Pressure controller gain: strain per increment per unit relative pressure error at p*.",
+        show_default="automatic (from the contact stiffness and the time step)",
+    ),
     max_steps: int = typer.Option(_P.max_steps, "--max-steps", help="Step budget; exhausted -> 'not jammed'."),
     paper: bool = typer.Option(
         False,
@@ -98,6 +104,18 @@ def jam_cmd(
         help="Write each jammed packing as LAMMPS input (STEM.data + STEM.in; STEM_mu<mu>_r<k> for several), "
         "to continue it in LAMMPS, e.g. on an MPI cluster.",
     ),
+    save_state: Path | None = typer.Option(
+        None,
+        "--save-state",
+        help="Write each packing as a state file for `jamjax moduli` (a .npz name; STEM_mu<mu>_r<k>.npz for "
+        "several jobs, STEM the name without .npz).",
+    ),
+    certify: bool = typer.Option(
+        True,
+        "--certify/--no-certify",
+        help="Certify each packing's stability (rattlers, z vs the isostatic count, zero modes); "
+        "--no-certify skips it (stable is then null).",
+    ),
     export_mode: ExportMode = typer.Option(
         ExportMode.rigid, "--export-mode", help="Grains: rigid bodies (fix rigid/small) or bonded BPM grains."
     ),
@@ -115,9 +133,12 @@ def jam_cmd(
     Exit codes: 0 jammed, 2 bad parameters, 3 not jammed, 1 any other failure.
     """
     mus = list(dict.fromkeys(float(m) for m in mu))
+    if save_state is not None and save_state.suffix != ".npz":
+        raise typer.BadParameter(f"--save-state must name a .npz file, got {save_state}")
     try:
         base = Protocol.paper() if paper else (_G if library is not None else _P)
-        changes = {k: v for k, v in (("rate", rate), ("phi_init", phi_init), ("ke_per_mass", ke_stop)) if v is not None}
+        changes = {k: v for k, v in (("rate", rate), ("phi_init", phi_init), ("ke_per_mass", ke_stop), ("gain", gain))
+                   if v is not None}  # fmt: skip
         protocol = base.replace(p_target=p_target, dt_frac=dt_frac, max_steps=max_steps, **changes)
         if library is not None:
             from jamjax.grains import GrainLibrary, default_realizations, grain_engine
@@ -125,20 +146,20 @@ def jam_cmd(
             lib = GrainLibrary.load(library)
             R = realizations if realizations is not None else default_realizations(lib)
             system = System(n=grains, mu=max(mus), dtype=dtype.value)
-            factory = partial(grain_engine, lib, system, R, seed, protocol, kernel=kernel.value)
+            factory = partial(grain_engine, lib, system, R, seed, protocol, kernel=kernel.value, certify=certify)
         else:
             from jamjax.engine import Engine
 
             R = realizations if realizations is not None else (3 if paper else 2)
             system = System(n=n if n is not None else (1000 if paper else _S.n), mu=max(mus), dtype=dtype.value)
-            factory = partial(Engine, system, protocol, kernel=kernel.value)
+            factory = partial(Engine, system, protocol, kernel=kernel.value, certify=certify)
         eng = factory()  # here first: a bad option fails before any worker starts
     except (ValueError, TypeError, OSError) as exc:
         raise typer.BadParameter(str(exc)) from exc
     from jamjax.engine.engine import run_jobs_on
 
     jobs = [(m, r) for m in mus for r in range(R)]
-    finals: list | None = [] if (xyz or export_lammps) else None  # each job's final packing
+    finals: list | None = [] if (xyz or export_lammps or save_state) else None  # each job's final packing
     try:
         results = run_jobs_on(factory, jobs, seed, lanes, workers, progress, engine=eng, snapshots=finals)
     except ValueError as exc:
@@ -154,6 +175,7 @@ def jam_cmd(
             "phi_J_mean": [r.phi_J_mean for r in results],
             "phi_J_std": [r.phi_J_std for r in results],
             "converged": [all(r.converged) for r in results],
+            "certified_fraction": [r.certified_fraction for r in results],
             "sweep": recs,
         }
     )
@@ -180,12 +202,26 @@ def jam_cmd(
             ]
         except ValueError as exc:
             raise typer.BadParameter(str(exc)) from exc
+    if save_state is not None:
+        from jamjax.mechanics.state import save_state as write_state
+
+        def state_path(j):
+            if len(jobs) == 1:
+                return save_state
+            mu, r = jobs[j]
+            return save_state.with_name(f"{save_state.stem}_mu{mu:g}_r{r}.npz")
+
+        try:
+            rec["states"] = [str(write_state(state_path(j), eng, snap, 0)) for j, snap in enumerate(finals)]
+        except OSError as exc:
+            fail(exc)
     text = report_json(rec, None if out is None else str(out))
     if json_out:
         typer.echo(text)
     else:
         typer.echo("\n".join(r.summary() for r in results))
-        for key, what in (("history_figure", "history plot"), ("xyz", "packings"), ("lammps", "LAMMPS input")):
+        for key, what in (("history_figure", "history plot"), ("xyz", "packings"), ("lammps", "LAMMPS input"),
+                          ("states", "state files")):  # fmt: skip
             if key in rec:
                 typer.echo(f"{what} written to {rec[key]}")
         if out is not None:
