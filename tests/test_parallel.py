@@ -34,6 +34,10 @@ def test_two_workers_give_the_one_process_results():
     assert spread.realizations_index == [0, 1, 2]
     assert spread.steps == here.steps == [3000] * 3
     assert max(abs(a - b) for a, b in zip(spread.phi_J, here.phi_J)) < 1e-9
+    # each worker certifies its own jobs; the certificates come back with the records
+    assert spread.certificate is not None and len(spread.certificate) == 3
+    assert [c["n_rattlers"] for c in spread.certificate] == [c["n_rattlers"] for c in here.certificate]
+    assert spread.stable == here.stable
 
 
 @pytest.mark.slow
