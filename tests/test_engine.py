@@ -149,6 +149,16 @@ def test_huge_initial_overlaps_stay_finite():
     assert np.all(np.asarray(st.box) > L_dense)  # the controller expands an over-pressured box
 
 
+def test_a_dense_insertion_finishes_without_overlaps():
+    """At the densest allowed start the last spheres need far more random tries than the first."""
+    from scipy.spatial import cKDTree
+
+    s, box = random_insertion(np.full(400, 0.5), 0.35, np.random.default_rng([0, 0]))
+    x = s * box
+    assert cKDTree(x, boxsize=box).query_pairs(1.0 - 1e-9) == set()
+    assert np.prod(box) == pytest.approx(400 * np.pi / 6 / 0.35)
+
+
 @pytest.mark.parametrize(
     "bad",
     [dict(n=1), dict(mu=-0.1), dict(mu=float("nan")), dict(dtype="float16"), dict(radii=(0.5, -1.0), n=2),

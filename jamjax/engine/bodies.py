@@ -224,5 +224,24 @@ def random_insertion(radii: np.ndarray, phi: float, rng: np.random.Generator, ma
             placed.append(i)
             break
         else:
-            raise ValueError(f"could not insert sphere {len(placed) + 1} of {len(radii)} at phi={phi}")
+            # the last spheres of a dense insertion can need far more tries: go on in vectorised batches
+            # (after the scalar tries, so every insertion that succeeded with those is unchanged)
+            x = _insert_batched(pos[placed], radii[placed], radii[i], L, rng)
+            if x is None:
+                raise ValueError(f"could not insert sphere {len(placed) + 1} of {len(radii)} at phi={phi}")
+            pos[i] = x
+            placed.append(i)
     return pos, np.full(3, L)
+
+
+def _insert_batched(placed: np.ndarray, r_placed: np.ndarray, r: float, L: float, rng: np.random.Generator,
+                    batch: int = 1024, batches: int = 256):  # fmt: skip
+    """A random fractional position that overlaps none of ``placed``, or None after ``batch * batches`` tries."""
+    for _ in range(batches):
+        x = rng.random((batch, 3))
+        d = placed[None, :, :] - x[:, None, :]
+        d -= np.round(d)
+        free = ~np.any(np.sum((d * L) ** 2, axis=2) < (r_placed[None, :] + r) ** 2, axis=1)
+        if free.any():
+            return x[int(np.argmax(free))]
+    return None
