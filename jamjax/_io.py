@@ -19,7 +19,7 @@ from typing import IO, Any
 
 import numpy as np
 
-__all__ = ["atomic_open", "write_atomic", "write_json", "jsonable", "TEMP_GLOB"]
+__all__ = ["atomic_open", "write_atomic", "write_json", "jsonable", "read_jsonl", "TEMP_GLOB"]
 
 #: Names of the temp files :func:`atomic_open` creates (``.<name>.<random>.tmp``); a kill leaves one behind.
 TEMP_GLOB = ".*.tmp"
@@ -81,3 +81,18 @@ def jsonable(x: Any) -> Any:
     if isinstance(x, (float, np.floating)):
         return float(x) if math.isfinite(float(x)) else None
     return x
+
+
+def read_jsonl(path: Path, keys: tuple[str, ...], missing: str) -> Iterator[dict]:
+    """The records of a JSON-lines file, one dict per non-blank line; raises ValueError naming the line
+    when a line is not valid JSON, or with ``missing`` when it lacks one of ``keys``."""
+    for i, line in enumerate(Path(path).read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}:{i}: not valid JSON ({exc})") from exc
+        if not isinstance(rec, dict) or not set(keys) <= rec.keys():
+            raise ValueError(f"{path}:{i}: {missing}")
+        yield rec

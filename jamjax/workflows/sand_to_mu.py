@@ -61,7 +61,7 @@ from typing import Any
 
 import numpy as np
 
-from jamjax._io import TEMP_GLOB, jsonable, write_atomic, write_json
+from jamjax._io import TEMP_GLOB, jsonable, read_jsonl, write_atomic, write_json
 from jamjax.engine.config import Protocol
 
 __all__ = [
@@ -303,18 +303,8 @@ def read_jams(folder: str | os.PathLike) -> dict[float, dict]:
     path = Path(folder) / "jams.jsonl"
     if not path.is_file():
         return {}
-    out: dict[float, dict] = {}
-    for i, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}:{i}: not valid JSON ({exc})") from exc
-        if not isinstance(rec, dict) or not {"mu", "phi_J", "converged"} <= rec.keys():
-            raise ValueError(f"{path}:{i}: a jam record needs 'mu', 'phi_J' and 'converged'")
-        out[_mu_key(rec["mu"])] = rec
-    return out
+    need = "a jam record needs 'mu', 'phi_J' and 'converged'"
+    return {_mu_key(rec["mu"]): rec for rec in read_jsonl(path, ("mu", "phi_J", "converged"), need)}
 
 
 def _write_jams(folder: Path, records: Mapping[float, dict]) -> None:

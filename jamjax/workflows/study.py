@@ -46,7 +46,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from jamjax._io import TEMP_GLOB, jsonable, write_atomic
+from jamjax._io import TEMP_GLOB, jsonable, read_jsonl, write_atomic
 from jamjax.engine.config import Protocol
 
 if TYPE_CHECKING:
@@ -273,18 +273,7 @@ def read_records(path: str | os.PathLike) -> dict[str, dict]:
         path = path / "cases.jsonl"
     if not path.exists():
         return {}
-    out: dict[str, dict] = {}
-    for i, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}:{i}: not valid JSON ({exc})") from exc
-        if not isinstance(rec, dict) or "key" not in rec or "status" not in rec:
-            raise ValueError(f"{path}:{i}: a case record needs 'key' and 'status'")
-        out[rec["key"]] = rec
-    return out
+    return {rec["key"]: rec for rec in read_jsonl(path, ("key", "status"), "a case record needs 'key' and 'status'")}
 
 
 def _dataset_row(rec: Mapping) -> dict | None:
