@@ -1,4 +1,5 @@
-"""The one folder where jamjax keeps what it can rebuild: the native kernel and subparticle packings.
+"""The one folder where jamjax keeps what it can rebuild: the native kernel, subparticle packings and
+XLA's compiled executables.
 
 ``$JAMJAX_CACHE`` when set, otherwise the platform's user cache folder (``platformdirs``; on Linux
 ``~/.cache/jamjax``). Never the working directory: a notebook run from anywhere finds the same cache.
@@ -9,7 +10,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["cache_dir"]
+__all__ = ["cache_dir", "enable_compilation_cache"]
+
+_OFF = ("0", "off", "false", "no")
+_compilation_cache: Path | None | bool = False  # False: not decided yet in this process
 
 
 def cache_dir(*parts: str) -> Path:
@@ -22,3 +26,44 @@ def cache_dir(*parts: str) -> Path:
 
         base = Path(platformdirs.user_cache_dir("jamjax", appauthor=False))
     return base.joinpath(*parts)
+
+
+def enable_compilation_cache() -> Path | None:
+    """Turn on JAX's persistent compilation cache (idempotent); the folder it uses, or ``None``.
+
+    An engine calls this when it is built, so a second run of the same scene, a worker process, or a
+    new ``Engine`` for a scene already compiled loads its executables instead of compiling them again.
+    The folder is ``$JAMJAX_XLA_CACHE``, otherwise ``<cache>/xla``; ``JAMJAX_XLA_CACHE=off`` leaves the
+    cache off, and a folder the user already gave JAX (``jax_compilation_cache_dir``) is kept.
+    """
+    global _compilation_cache
+    if _compilation_cache is not False:
+        return _compilation_cache  # type: ignore[return-value]
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    setting = os.environ.get("JAMJAX_XLA_CACHE", "").strip()
+    if setting.lower() in _OFF:
+        _compilation_cache = None
+        return None
+    if jax.config.jax_compilation_cache_dir:
+        _compilation_cache = Path(jax.config.jax_compilation_cache_dir)
+        return _compilation_cache
+    path = Path(setting) if setting else cache_dir("xla")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        import warnings
+
+        warnings.warn(f"cannot create the compilation cache {path} ({e}); compiling every run", stacklevel=2)
+        _compilation_cache = None
+        return None
+    cc.set_cache_dir(str(path))
+    # most of a run's compilations are small ones (jax-md's list allocation, op by op); loading them
+    # is still cheaper than compiling, so every executable is kept, not only those over JAX's 1 s
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    # JAX decides once per process whether the cache is on, at its first compilation: a compilation
+    # before this call (a jnp op in a notebook) would otherwise keep it off for the whole process
+    cc.reset_cache()
+    _compilation_cache = path
+    return path

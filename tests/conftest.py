@@ -1,4 +1,5 @@
-"""Shared test set-up: x64, and jams that several test modules read (each computed once per session).
+"""Shared test set-up: x64, one compilation cache per session, and jams that several test modules read
+(each computed once per session).
 
 The tests compare float64 arithmetic directly (jnp arrays built in the tests themselves), so they turn
 on JAX's x64 before any test runs; that jamjax turns it on by itself where it needs it is checked in
@@ -6,6 +7,8 @@ on JAX's x64 before any test runs; that jamjax turns it on by itself where it ne
 """
 
 import os
+import shutil
+import tempfile
 
 import jax
 import pytest
@@ -14,6 +17,15 @@ jax.config.update("jax_enable_x64", True)
 # jams run in the test process (one compile per module, no worker start-up); test_parallel.py spreads
 # jobs over worker processes on purpose
 os.environ.setdefault("JAMJAX_WORKERS", "1")
+# one compilation cache for this session, its subprocesses (CLI, notebooks, scripts, workers) included:
+# engines of one scene built by several tests compile it once. It starts empty, so a run of the suite
+# never leans on executables that an earlier run (or an older jamjax) left in the user's cache
+_XLA_CACHE = tempfile.mkdtemp(prefix="jamjax-test-xla-")
+os.environ["JAMJAX_XLA_CACHE"] = _XLA_CACHE
+
+
+def pytest_sessionfinish(session, exitstatus):
+    shutil.rmtree(_XLA_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

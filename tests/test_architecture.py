@@ -106,3 +106,53 @@ def test_float32_frictional_engine_without_x64():
         "print(jax.config.jax_enable_x64, r.engine['effects']['friction'], r.steps[0] > 0, r.rebuilds > 0)\n"
     )
     assert out.split() == ["False", "True", "True", "True"]
+
+
+def test_compilation_cache_serves_a_second_process(tmp_path):
+    """A second process building the same engine loads every executable from the persistent cache
+    (none compiled), and steps to the same state; ``JAMJAX_XLA_CACHE=off`` keeps the cache off. A jnp op
+    before the engine (JAX's first compile, which is when JAX decides on the cache) must not turn it off."""
+    import json
+    import os
+
+    code = (
+        "import json, jax, jax.numpy as jnp, jamjax as jj\n"
+        "ev = {'hit': 0, 'miss': 0}\n"
+        "def on(e, **k):\n"
+        "    if e.endswith('cache_hits'): ev['hit'] += 1\n"
+        "    if e.endswith('cache_misses'): ev['miss'] += 1\n"
+        "jax.monitoring.register_event_listener(on)\n"
+        "float(jnp.ones(3).sum())\n"
+        "eng = jj.Engine(jj.System(n=64, mu=0.2), jj.Protocol(phi_init=0.3), certify=False)\n"
+        "st, k, _ = eng.advance(eng.init(1, seed=3), 200)\n"
+        "print(json.dumps({**ev, 'phi': float(eng.phi(st)[0]), 'k': k}))\n"
+    )
+
+    def run(setting):
+        env = {**os.environ, "JAMJAX_XLA_CACHE": setting}
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT, env=env)
+        assert r.returncode == 0, r.stderr[-3000:]
+        return json.loads(r.stdout.splitlines()[-1])
+
+    cache = tmp_path / "xla"
+    first, second = run(str(cache)), run(str(cache))
+    assert first["miss"] > 0 and any(cache.iterdir())
+    assert second["miss"] == 0 and second["hit"] >= first["miss"] // 2
+    assert second["phi"] == first["phi"] and second["k"] == first["k"] == 200
+    off = run("off")
+    assert off["hit"] == off["miss"] == 0 and off["phi"] == first["phi"]
+
+
+def test_engine_loads_jax_md_without_its_neural_network_stack():
+    """The engine imports jax-md's space, partition and dataclasses only (not flax, e3nn-jax, rigid_body);
+    the rest of jax-md still imports on use in the same process, and a jax-md imported in full first is kept."""
+    out = _python(
+        "import sys, jamjax.engine.engine\n"
+        "print(sorted({'flax', 'e3nn_jax', 'jax_md.nn', 'jax_md.rigid_body', 'jax_md.energy'} & set(sys.modules)))\n"
+        "import jax_md\n"
+        "from jax_md import simulate\n"
+        "print(callable(jax_md.energy.soft_sphere_pair), callable(simulate.nve))\n"
+    )
+    assert out.splitlines() == ["[]", "True True"]
+    out = _python("import jax_md, jamjax.engine.engine\nprint(callable(jax_md.energy.soft_sphere_pair))\n")
+    assert out.strip() == "True"

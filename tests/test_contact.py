@@ -4,8 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax_md import space
 
+from jamjax._jaxmd import space
 from jamjax.engine.contact import (
     ContactParams,
     hertz_energy,

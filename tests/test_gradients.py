@@ -8,8 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax_md import space
 
+from jamjax._jaxmd import space
 from jamjax.engine import ContactParams, Engine, horizon_sensitivity, native, random_insertion, rollout
 from jamjax.engine.pairs import contact_forces
 from jamjax.engine.sensitivity import with_fresh_list

@@ -6,9 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax_md import space
 from scenes import FAST, SEED
 
+from jamjax._jaxmd import space
 from jamjax.engine import ContactParams, Engine, Protocol, System, native, random_insertion
 from jamjax.engine.pairs import contact_forces
 

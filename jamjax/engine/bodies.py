@@ -20,8 +20,8 @@ from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
-from jax_md import dataclasses as jdc
 
+from .._jaxmd import dataclasses as jdc
 from .._x64 import require_x64
 from .config import Protocol, System, contact_time, sphere_gain
 from .contact import ContactParams

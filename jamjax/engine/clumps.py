@@ -34,8 +34,8 @@ from collections.abc import Sequence
 
 import jax.numpy as jnp
 import numpy as np
-from jax_md import dataclasses as jdc
 
+from .._jaxmd import dataclasses as jdc
 from .bodies import BodyModel, model_dtype, random_insertion, wrap
 from .config import Protocol, System
 from .contact import ContactParams

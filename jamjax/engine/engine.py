@@ -41,9 +41,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jax_md import dataclasses as jdc
-from jax_md import partition, space
 
+from .._jaxmd import dataclasses as jdc
+from .._jaxmd import partition, space
 from .bodies import BodyModel, SphereModel, model_dtype
 from .config import Effects, Protocol, System
 from .contact import ContactParams, remap_history
@@ -173,8 +173,10 @@ class Engine:
         phi_alloc: float = 0.72,
         certify: bool = True,
     ):
+        from .._cache import enable_compilation_cache
         from .devices import BatchPlacement
 
+        enable_compilation_cache()
         protocol = Protocol.default() if protocol is None else protocol
         if not isinstance(system, System):
             raise TypeError(f"system must be a jamjax System, got {type(system).__name__}")

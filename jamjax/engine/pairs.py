@@ -16,8 +16,8 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-from jax_md import space
 
+from .._jaxmd import space
 from .config import Effects
 from .contact import ContactParams, normal_force, pair_geometry, tangential_force
 

@@ -41,8 +41,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jax_md import dataclasses as jdc
 
+from .._jaxmd import dataclasses as jdc
 from .contact import ContactParams
 
 __all__ = ["LaneState", "Sensitivity", "horizon_sensitivity", "rollout", "with_fresh_list", "WRT"]

@@ -237,8 +237,8 @@ def smooth_with_wall(
     """
     import jax
     import jax.numpy as jnp
-    from jax_md import space
 
+    from jamjax._jaxmd import space
     from jamjax._x64 import require_x64
 
     require_x64()  # the wall oscillation integrates in float64
