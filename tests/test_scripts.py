@@ -7,9 +7,9 @@ machine). The smoke modes exercise each script's whole code path on tiny scenes 
 increments; they measure nothing.
 
 The LAMMPS halves of ``bench_vs_lammps.py`` run only where the ``lammps`` module is usable (skipped
-otherwise). The subprocesses share one JAX compilation cache in a fresh temp folder of the session:
-most of a tiny run is the compile of the same small programs (jax-md's at import, the engine's
-neighbour lists and chunk). When the first test of this module needs a run, the first case starts
+otherwise). The subprocesses share the session's JAX compilation cache (``tests/conftest.py``): most
+of a tiny run is the compile of the same small programs (the engine's neighbour lists and chunk).
+When the first test of this module needs a run, the first case starts
 alone and fills the cache; then the others run, at most ``JAMJAX_SMOKE_WORKERS`` (default 2) at a
 time.
 ``--durations`` therefore shows waits, not each script's own time.
@@ -63,6 +63,7 @@ CASES = [
     _case("batch_efficiency", "batch_efficiency.py", ["--out", "{dir}/r.json"], {"r.json": RESULTS}),
     _case("sphere_ladder", "sphere_ladder.py", ["--no-progress", "--out", "{dir}/r.json"], {"r.json": RESULTS}),
     _case("bench_gpu", "bench_gpu.py", ["--out", "{dir}/r.json"], {"r.json": RESULTS}),
+    _case("throughput", "throughput.py", ["--out", "{dir}/r.json"], {"r.json": RESULTS}),
     _case("float32_floor", "float32_floor.py", ["--out", "{dir}/r.json"], {"r.json": FLOOR}),
     _case(
         "morphology_choices", "morphology_choices.py", ["--no-progress", "--out", "{dir}"], {"results.json": RESULTS}
@@ -97,15 +98,10 @@ CASES = [
 ]
 
 
-def _run(script: str, args: list[str], folder: Path, cache: Path) -> subprocess.CompletedProcess:
+def _run(script: str, args: list[str], folder: Path) -> subprocess.CompletedProcess:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
-    env.update(
-        MPLBACKEND="Agg",
-        JAX_COMPILATION_CACHE_DIR=str(cache),
-        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="-1",
-    )
+    env["MPLBACKEND"] = "Agg"
     folder.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, str(SCRIPTS / script), "--smoke", *(x.replace("{dir}", str(folder)) for x in args)]
     return subprocess.run(cmd, cwd=folder, env=env, capture_output=True, text=True, timeout=900)
@@ -118,7 +114,6 @@ def smoke_runs(request, tmp_path_factory):
     todo = [p for p in mine if LAMMPS_WHY is None or not p["name"].endswith("_lammps")]
     root = tmp_path_factory.mktemp("smoke")
     pool = ThreadPoolExecutor(max_workers=max(1, int(os.environ.get("JAMJAX_SMOKE_WORKERS", "2"))))
-    cache = root / "jax_cache"
     runs: dict = {}
     for p in todo:  # the first alone fills the compilation cache; the others wait for it, then share it
         first = next(iter(runs.values()), None)
@@ -126,7 +121,7 @@ def smoke_runs(request, tmp_path_factory):
         def job(p=p, first=first):
             if first is not None:
                 first.exception()  # waits; a failure there fails only its own test
-            return _run(p["script"], p["args"], root / p["name"], cache)
+            return _run(p["script"], p["args"], root / p["name"])
 
         runs[p["name"]] = pool.submit(job)
     yield {name: (fut, root / name) for name, fut in runs.items()}
