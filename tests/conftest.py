@@ -20,8 +20,10 @@ os.environ.setdefault("JAMJAX_WORKERS", "1")
 # one compilation cache for this session, its subprocesses (CLI, notebooks, scripts, workers) included:
 # engines of one scene built by several tests compile it once. It starts empty, so a run of the suite
 # never leans on executables that an earlier run (or an older jamjax) left in the user's cache
+# (JAMJAX_XLA_CACHE=off before pytest runs the suite without one)
 _XLA_CACHE = tempfile.mkdtemp(prefix="jamjax-test-xla-")
-os.environ["JAMJAX_XLA_CACHE"] = _XLA_CACHE
+if os.environ.get("JAMJAX_XLA_CACHE", "").strip().lower() not in ("0", "off", "false", "no"):
+    os.environ["JAMJAX_XLA_CACHE"] = _XLA_CACHE
 
 
 def pytest_sessionfinish(session, exitstatus):
