@@ -37,8 +37,9 @@ install: $(STAMP)
 jam: $(STAMP)
 	$(BIN)/jamjax jam --out out/default_jam.json
 
+# one pytest-xdist worker per core, a test module per worker (its module-scoped jams are made once)
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n auto --dist loadfile
 
 test-min: $(MIN_STAMP)  # the floors, a few minutes on 2 cores
 	$(VENV_MIN)/bin/python -m pytest -m "not slow and not lammps" -k "$(TEST_MIN_SKIP)" $(TEST_MIN)

@@ -59,6 +59,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--lammps-realizations", type=int, default=None, help="LAMMPS jams (default 2)")
     p.add_argument("--max-steps", type=int, default=None, help="step budget per jam (default: the protocol's)")
     p.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS))
+    p.add_argument("--no-lanes", action="store_true", help="skip the one-core row with lanes (the longest)")
+    p.add_argument("--no-certify", action="store_true", help="jam without the stability certificate")
     p.add_argument("--out", type=Path, default=None, help="results (default out/throughput.json)")
     p.add_argument("--report", type=Path, default=None, help="markdown table (default docs/reports/throughput.md)")
     p.add_argument("--fresh", action="store_true", help="ignore (and overwrite) records already in --out")
@@ -81,7 +83,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def _jamjax() -> list[str]:
     exe = Path(sys.executable).with_name("jamjax")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "jamjax.cli"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-c", "from jamjax.cli import main; main()"]
 
 
 def _pinned(cmd: list[str]) -> list[str]:
@@ -146,6 +148,8 @@ def _overrides(a) -> dict:
 
 def sphere_rows(a) -> dict:
     base = [*_jamjax(), "jam", "--n", str(a.n), "--mu", str(a.mu), "-r", str(a.realizations), "--no-progress"]
+    if a.no_certify:
+        base.append("--no-certify")
     if a.max_steps:
         base += ["--max-steps", str(a.max_steps)]
     for key, val in _overrides(a).items():
@@ -203,7 +207,8 @@ def lammps_row(a) -> dict | None:
 
 def run(a) -> dict:
     proto = {"n": a.n, "mu": a.mu, "realizations": a.realizations, "lanes": a.lanes,
-             "lammps_realizations": a.lammps_realizations, "protocol_overrides": _overrides(a)}  # fmt: skip
+             "lammps_realizations": a.lammps_realizations, "protocol_overrides": _overrides(a),
+             "certify": not a.no_certify}  # fmt: skip
     doc = load_results(a.out, proto, a.fresh)
     done = {rec["key"] for rec in doc["records"]}
 
@@ -219,7 +224,7 @@ def run(a) -> dict:
             store(key, rec)
     if "spheres" in a.parts:
         for key, row in sphere_rows(a).items():
-            if key not in done:
+            if key not in done and not (a.no_lanes and key == "spheres/one-core-lanes"):
                 store(key, row())
     if "lammps" in a.parts and "lammps/one-core" not in done:
         store("lammps/one-core", lammps_row(a))
@@ -254,7 +259,8 @@ def report(doc: dict, path: Path) -> str:
     if rows:
         one = rec.get("spheres/one-core")
         lines += [
-            f"## {pr['n']} spheres, mu = {pr['mu']:g}, the default protocol{f' ({changed})' if changed else ''}",
+            f"## {pr['n']} spheres, mu = {pr['mu']:g}, the default protocol{f' ({changed})' if changed else ''}"
+            f"{'' if pr.get('certify', True) else ', without the certificate (--no-certify)'}",
             "",
             "| run | packings | wall (s) | packings / hour | vs one core | mean phi_J | certified |",
             "|---|---|---|---|---|---|---|",
@@ -270,13 +276,23 @@ def report(doc: dict, path: Path) -> str:
             )
         if one and "spheres/all-cores" in rec:
             allc = rec["spheres/all-cores"]
-            lines += ["", f"All cores took {allc['wall_s'] / one['wall_s']:.2f}x the one-core wall for the same "
-                      f"{one['packings']} packings."]  # fmt: skip
+            x = allc["wall_s"] / one["wall_s"]
+            lines += ["", f"All cores took {x:.2f}x the one-core wall for the same {one['packings']} packings "
+                      f"(the goal: at most 0.55x on two cores; {'met' if x <= 0.55 else 'not met'})."]  # fmt: skip
+        if one and "lammps/one-core" in rec:
+            lam = rec["lammps/one-core"]
+            x = lam["packings_per_hour"] / one["packings_per_hour"]
+            lines += ["", f"On one core LAMMPS jams {x:.2f}x as many packings per hour as jamjax (both walls from "
+                      "process start to exit; jamjax's include compilation and the certificate)."]  # fmt: skip
         lines.append("")
     st = [k for k in ("startup/help", "startup/cold", "startup/warm", "startup/nocache") if k in rec]
     if st:
         lines += ["## Before the first step", "", "| what | wall (s) |", "|---|---|"]
         lines += [f"| {rec[k]['what']} | {rec[k]['wall_s']:.1f} |" for k in st]
+        if "startup/warm" in rec:
+            w = rec["startup/warm"]["wall_s"]
+            lines += ["", f"A second run reaches its 100th increment {w:.1f} s after it starts (the goal: at most 5 s; "
+                      f"{'met' if w <= 5 else 'not met'})."]  # fmt: skip
         lines.append("")
     text = "\n".join(lines)
     bench.write_text(path, text)

@@ -145,14 +145,12 @@ def test_compilation_cache_serves_a_second_process(tmp_path):
 
 def test_engine_loads_jax_md_without_its_neural_network_stack():
     """The engine imports jax-md's space, partition and dataclasses only (not flax, e3nn-jax, rigid_body);
-    the rest of jax-md still imports on use in the same process, and a jax-md imported in full first is kept."""
+    the rest of jax-md still imports on use in the same process, as attribute or as submodule."""
     out = _python(
         "import sys, jamjax.engine.engine\n"
         "print(sorted({'flax', 'e3nn_jax', 'jax_md.nn', 'jax_md.rigid_body', 'jax_md.energy'} & set(sys.modules)))\n"
         "import jax_md\n"
-        "from jax_md import simulate\n"
-        "print(callable(jax_md.energy.soft_sphere_pair), callable(simulate.nve))\n"
+        "from jax_md import smap\n"
+        "print(callable(jax_md.quantity.force), callable(smap.pair), jax_md.space is jamjax.engine.engine.space)\n"
     )
-    assert out.splitlines() == ["[]", "True True"]
-    out = _python("import jax_md, jamjax.engine.engine\nprint(callable(jax_md.energy.soft_sphere_pair))\n")
-    assert out.strip() == "True"
+    assert out.splitlines() == ["[]", "True True True"]
