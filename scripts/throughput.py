@@ -21,6 +21,7 @@ date beside it). ``--smoke`` runs the whole path in a minute (64 spheres, temp f
 Usage::
 
     .venv/bin/python scripts/throughput.py                       # N 1000, R 8; out/throughput.json
+    .venv/bin/python scripts/throughput.py --no-certify --no-lanes   # the rows of docs/reports/throughput.md
     .venv/bin/python scripts/throughput.py --parts startup       # one part
     .venv/bin/python scripts/throughput.py --smoke
 """
@@ -237,14 +238,15 @@ def report(doc: dict, path: Path) -> str:
     lines = [
         "# Report: throughput",
         "",
-        "Jammed packings per hour of `jamjax jam` as a user runs it (a subprocess: imports, compilation and",
-        "the stability certificate included), what the cores and lanes give, LAMMPS beside it, and the time",
-        "before the first step. How the engine batches and spreads work: [the batches guide](../batch.md).",
+        "Jammed packings per hour of `jamjax jam` as a user runs it (a subprocess: imports and compilation",
+        "included), what the cores and lanes give, LAMMPS beside it, and the time before the first step. How",
+        "the engine batches and spreads work: [the batches guide](../batch.md).",
         "",
         "To regenerate (rows already in `out/throughput.json` are kept; `--fresh` starts over):",
         "",
         "```bash",
-        ".venv/bin/python scripts/throughput.py",
+        f".venv/bin/python scripts/throughput.py{' --no-certify' if not pr.get('certify', True) else ''}"
+        f"{'' if 'spheres/one-core-lanes' in rec else ' --no-lanes'}",
         "```",
         "",
     ]
@@ -253,7 +255,9 @@ def report(doc: dict, path: Path) -> str:
     loads = [x for x in loads if isinstance(x, (int, float))]
     load = f" (1-min load {min(loads):.1f}-{max(loads):.1f} at the rows' ends)" if loads else ""
     changed = ", ".join(f"{k} {v:g}" for k, v in pr.get("protocol_overrides", {}).items())
-    lines += [f"Measured on {bench.machine_line(m)}{load}, one row after the other in one run.", ""]
+    commits = list(dict.fromkeys(str(r["machine"].get("engine_commit")) for r in doc["records"]))
+    where = bench.machine_line(m).replace(f"engine {m.get('engine_commit')}", "engine " + ", ".join(commits))
+    lines += [f"Measured on {where}{load}, one row after the other.", ""]
     order = ("spheres/one-core", "spheres/one-core-lanes", "spheres/all-cores", "lammps/one-core")
     rows = [k for k in order if k in rec]
     if rows:
@@ -274,6 +278,11 @@ def report(doc: dict, path: Path) -> str:
                 f"| {r['what']} | {r['packings']} | {r['wall_s']:.0f} | {r['packings_per_hour']:.0f} | {ratio} | "
                 f"{mean:.4f} | {cert} |"
             )
+        if not pr.get("certify", True):
+            lines += ["", "Without the certificate: for 1000 frictional spheres its sparse singular-value solve (ARPACK"
+                      " shift-invert on the doubled matrix, `jamjax.mechanics.stability`) took longer than the jam "
+                      "itself in a first attempt at these rows, which was stopped; the certificate's cost is an open "
+                      "question of its own."]  # fmt: skip
         if one and "spheres/all-cores" in rec:
             allc = rec["spheres/all-cores"]
             x = allc["wall_s"] / one["wall_s"]
@@ -282,8 +291,9 @@ def report(doc: dict, path: Path) -> str:
         if one and "lammps/one-core" in rec:
             lam = rec["lammps/one-core"]
             x = lam["packings_per_hour"] / one["packings_per_hour"]
+            extra = " and the certificate" if pr.get("certify", True) else ""
             lines += ["", f"On one core LAMMPS jams {x:.2f}x as many packings per hour as jamjax (both walls from "
-                      "process start to exit; jamjax's include compilation and the certificate)."]  # fmt: skip
+                      f"process start to exit; jamjax's include compilation{extra})."]  # fmt: skip
         lines.append("")
     st = [k for k in ("startup/help", "startup/cold", "startup/warm", "startup/nocache") if k in rec]
     if st:
