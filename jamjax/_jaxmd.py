@@ -1,8 +1,8 @@
 """jax-md's ``space``, ``partition`` and ``dataclasses``, without importing the rest of jax-md.
 
 ``import jax_md`` runs the package's ``__init__``, which imports every submodule, and with them its
-neural-network stack (flax, e3nn-jax, ...) and ``rigid_body``: about ten seconds at the start of every
-process (a CLI run, a worker, a notebook kernel), for the three small modules the engine uses. So when
+neural-network stack (flax, e3nn-jax, ...) and ``rigid_body``: seconds at the start of every process
+(a CLI run, a worker, a notebook kernel), for the three small modules the engine uses. So when
 jax-md is not imported yet, the package is registered without running its ``__init__``; any other
 submodule is imported on first use (a module ``__getattr__``), so ``import jax_md; jax_md.energy`` still
 works in the same process. When jax-md was imported in full before, it is used as it is.
