@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["cache_dir", "enable_compilation_cache"]
+__all__ = ["cache_dir", "compilation_cache_off", "enable_compilation_cache"]
 
 _OFF = ("0", "off", "false", "no")
 _compilation_cache: Path | None | bool = False  # False: not decided yet in this process
@@ -28,6 +28,11 @@ def cache_dir(*parts: str) -> Path:
     return base.joinpath(*parts)
 
 
+def compilation_cache_off() -> bool:
+    """Whether ``$JAMJAX_XLA_CACHE`` turns the compilation cache off (``0``, ``off``, ``false``, ``no``)."""
+    return os.environ.get("JAMJAX_XLA_CACHE", "").strip().lower() in _OFF
+
+
 def enable_compilation_cache() -> Path | None:
     """Turn on JAX's persistent compilation cache (idempotent); the folder it uses, or ``None``.
 
@@ -42,13 +47,13 @@ def enable_compilation_cache() -> Path | None:
     import jax
     from jax.experimental.compilation_cache import compilation_cache as cc
 
-    setting = os.environ.get("JAMJAX_XLA_CACHE", "").strip()
-    if setting.lower() in _OFF:
+    if compilation_cache_off():
         _compilation_cache = None
         return None
     if jax.config.jax_compilation_cache_dir:
         _compilation_cache = Path(jax.config.jax_compilation_cache_dir)
         return _compilation_cache
+    setting = os.environ.get("JAMJAX_XLA_CACHE", "").strip()
     path = Path(setting) if setting else cache_dir("xla")
     try:
         path.mkdir(parents=True, exist_ok=True)

@@ -13,6 +13,8 @@ import tempfile
 import jax
 import pytest
 
+from jamjax._cache import compilation_cache_off
+
 jax.config.update("jax_enable_x64", True)
 # jams run in the test process (one compile per module, no worker start-up); test_parallel.py spreads
 # jobs over worker processes on purpose
@@ -23,7 +25,7 @@ os.environ.setdefault("JAMJAX_WORKERS", "1")
 # (JAMJAX_XLA_CACHE=off before pytest runs the suite without one). Under pytest-xdist the controller
 # makes the folder and removes it; its workers inherit it through the environment
 _XLA_OWNER = "PYTEST_XDIST_WORKER" not in os.environ
-if _XLA_OWNER and os.environ.get("JAMJAX_XLA_CACHE", "").strip().lower() not in ("0", "off", "false", "no"):
+if _XLA_OWNER and not compilation_cache_off():
     os.environ["JAMJAX_XLA_CACHE"] = tempfile.mkdtemp(prefix="jamjax-test-xla-")
 else:
     _XLA_OWNER = False
