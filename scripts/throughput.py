@@ -46,7 +46,8 @@ PARTS = ("startup", "spheres", "lammps")
 SMOKE = dict(n=64, realizations=2, lanes=2, lammps_realizations=1, max_steps=60000)
 #: a protocol that jams 64 spheres in seconds (the tests' FAST scene), for --smoke only
 SMOKE_PROTOCOL = {"phi_init": 0.3, "rate": 5e-4, "gain": 3e-5, "ke_per_mass": 1e-14}
-_CLI_FLAG = {"phi_init": "--phi-init", "rate": "--rate", "gain": "--gain", "ke_per_mass": "--ke-stop"}
+_CLI_FLAG = {"phi_init": "--phi-init", "rate": "--rate", "gain": "--gain", "ke_per_mass": "--ke-stop",
+             "max_steps": "--max-steps"}  # fmt: skip
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -151,11 +152,8 @@ def sphere_rows(a) -> dict:
     base = [*_jamjax(), "jam", "--n", str(a.n), "--mu", str(a.mu), "-r", str(a.realizations), "--no-progress"]
     if a.no_certify:
         base.append("--no-certify")
-    if a.max_steps:
-        base += ["--max-steps", str(a.max_steps)]
     for key, val in _overrides(a).items():
-        if key != "max_steps":
-            base += [_CLI_FLAG[key], repr(val)]
+        base += [_CLI_FLAG[key], repr(val)]
     cores = os.cpu_count() or 1
     one_worker = ["--workers", "1", "--lanes"]
     return {
@@ -272,8 +270,8 @@ def report(doc: dict, path: Path) -> str:
         for k in rows:
             r = rec[k]
             ratio = f"{one['wall_s'] / r['wall_s'] * r['packings'] / one['packings']:.2f}x" if one else "–"
-            mean = sum(r["phi_J"]) / len(r["phi_J"])
-            cert = bench.certified(r) if "stable" in r else "–"
+            mean, _ = bench.mean_std(r["phi_J"])
+            cert = bench.certified(r)
             lines.append(
                 f"| {r['what']} | {r['packings']} | {r['wall_s']:.0f} | {r['packings_per_hour']:.0f} | {ratio} | "
                 f"{mean:.4f} | {cert} |"
