@@ -45,8 +45,9 @@ def main(argv=None) -> int:
     ap.add_argument("--fresh", action="store_true", help="discard stored records")
     ap.add_argument("--smoke", action="store_true", help="tiny everything: checks the code path in seconds")
     a = ap.parse_args(argv)
-    if a.smoke:
-        a.n, a.batches, a.steps, a.repeats, a.jam_lanes, a.jam_jobs = 64, [1, 2], 50, 1, 2, 3
+    if a.smoke:  # every loop once: one dtype (the first given), one batch size
+        a.n, a.batches, a.steps, a.repeats, a.jam_lanes, a.jam_jobs = 64, [2], 50, 1, 2, 3
+        a.dtypes = a.dtypes[:1]
     setup = {"n": a.n, "steps": a.steps, "kernel": "jax", "device": _device(), "smoke": a.smoke}
     store = bench.ResultsFile(Path(a.out), setup, a.fresh)
     for dtype in a.dtypes:

@@ -41,7 +41,7 @@ def test_quaternion_helpers():
     assert bool(jnp.all(jnp.isfinite(quat_exp(jnp.zeros(3)))))
 
 
-def two_grain_setup(grains, mu=0.0, gamma_n=0.0, L=40.0, gap=-0.05, q=None, spin=None, v=None):
+def two_grain_setup(grains, mu=0.0, gamma_n=0.0, L=20.0, gap=-0.05, q=None, spin=None, v=None):
     """Grains 0 and 1 along x, almost touching (gap in subparticle diameters between bounding spheres)."""
     sc = System(n=2, mu=mu, gamma_n=gamma_n)
     model = ClumpModel(sc, [[grains[0], grains[1]]])
@@ -155,7 +155,7 @@ def test_two_grain_collision_conserves_momentum_and_energy(grains):
 
     e0, p0 = energy(dof), (m[:, None] * np.asarray(dof.v)).sum(0)
     touched = 0
-    for _ in range(200):
+    for _ in range(100):  # the grains meet after ~200 steps; 2000 steps part them well before a periodic image
         dof, nbrs, nt = steps(dof, nbrs)
         touched += int(nt)
     assert touched > 0 and not bool(nbrs.did_buffer_overflow)

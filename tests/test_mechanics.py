@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from jamjax.engine import Engine, Protocol, System
 from jamjax.engine.contact import hertz_energy, pair_geometry
@@ -364,3 +365,37 @@ def test_sliding_contacts_soften_a_frictional_packing(frictional):
     stuck, slip, free = (elastic_tensor(p, sliding=s) for s in ("stuck", "slip", "free"))
     assert free.certificate["mobilised"] > 0
     assert stuck.shear_modulus > slip.shear_modulus > free.shear_modulus > 0
+
+
+def _matrix_with_trivial_and_zero_modes(n=90, zero_cols=(70, 71, 72), seed=0):
+    """A sparse non-symmetric D with D V = V^T D = 0 (V: three orthonormal 'translations' on the first 60
+    coordinates) and exact zero columns (bodies held only by sliding contacts) outside V's support."""
+    rng = np.random.default_rng(seed)
+    A = sp.random(n, n, density=0.08, random_state=seed) + sp.identity(n)
+    A = (A + 0.3 * sp.random(n, n, density=0.08, random_state=seed + 1).T).toarray()
+    A[A != 0] += 0.2 * rng.standard_normal(np.count_nonzero(A))
+    V = np.zeros((n, 3))
+    V[:60] = np.linalg.qr(rng.standard_normal((60, 3)))[0]
+    P = np.eye(n) - V @ V.T
+    D = P @ A @ P
+    D[:, list(zero_cols)] = 0.0
+    return sp.csr_matrix(D), V
+
+
+def test_sparse_singular_values_agree_with_lapack_with_exact_zero_modes():
+    """The bordered solve (and its doubled-matrix fallback) against the SVD on the complement of V, for a
+    matrix with three exact zero modes besides the trivial ones."""
+    from jamjax.mechanics.stability import _dense_spectrum, lowest_singular_values
+
+    D, V = _matrix_with_trivial_and_zero_modes()
+    scale = float(np.mean(D.diagonal()))
+    np.testing.assert_allclose(D @ V, 0.0, atol=1e-12)
+    _, exact = _dense_spectrum(D.toarray(), V, symmetric=False)
+    assert np.count_nonzero(exact < 1e-10 * scale) == 3
+    for method in ("bordered", "doubled"):
+        got = lowest_singular_values(D, V, 8, scale, method=method)
+        assert got.shape == (8,) and np.all(np.isfinite(got))
+        assert np.all(got[:3] < 1e-10 * scale), (method, got[:3])
+        np.testing.assert_allclose(got[3:], exact[3:8], rtol=1e-8, err_msg=method)
+    with pytest.raises(ValueError, match="method must be one of"):
+        lowest_singular_values(D, V, 8, scale, method="qr")

@@ -64,6 +64,7 @@ CASES = [
     _case("sphere_ladder", "sphere_ladder.py", ["--no-progress", "--out", "{dir}/r.json"], {"r.json": RESULTS}),
     _case("bench_gpu", "bench_gpu.py", ["--out", "{dir}/r.json"], {"r.json": RESULTS}),
     _case("throughput", "throughput.py", ["--out", "{dir}/r.json"], {"r.json": RESULTS}),
+    _case("certificate_cost", "certificate_cost.py", ["--out", "{dir}/r.json"], {"r.json": RESULTS}),
     _case("float32_floor", "float32_floor.py", ["--out", "{dir}/r.json"], {"r.json": FLOOR}),
     _case(
         "morphology_choices", "morphology_choices.py", ["--no-progress", "--out", "{dir}"], {"results.json": RESULTS}

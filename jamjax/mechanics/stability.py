@@ -23,9 +23,14 @@ squared, reduced: ``E d / m``) and its eigenvalues are ``omega^2`` (the density 
   non-trivial displacement: stable). Both are required for ``stable``.
 
 Dense matrices use LAPACK on an exact projection onto that complement; large (sparse) ones
-``scipy.sparse.linalg.eigsh`` in shift-invert mode just below zero for the lowest few eigenvalues, the
-trivial modes removed by a Rayleigh-Ritz step (for singular values: ``eigsh`` of the symmetric
-``[[0, D], [D^T, 0]]``, whose eigenvalues are +-s).
+``scipy.sparse.linalg.eigsh`` in shift-invert mode just below zero for the eigenvalues nearest zero (the
+lowest, when the symmetric part is positive definite; when it is not, negative ones are found and the
+verdict holds, but the most negative may lie farther out), the trivial modes removed by a Rayleigh-Ritz
+step. The lowest singular values come from one sparse LU of D bordered by the trivial modes and
+``eigsh`` of the inverse of its normal matrix, then a Rayleigh-Ritz step on D itself
+(:func:`lowest_singular_values`); ``eigsh`` of the symmetric ``[[0, D], [D^T, 0]]`` (eigenvalues +-s),
+much slower, remains the fallback. :func:`certify` takes the sparse path above a few hundred degrees
+of freedom, :func:`spectrum` (the whole spectrum) above a few thousand.
 
 The isostatic reference ``z_iso = 2 f / c``: ``f`` non-trivial degrees of freedom per body, ``c`` force
 components per contact (1 frictionless, d = 3 frictional), so 2d = 6 for frictionless spheres, d + 1 = 4
@@ -47,11 +52,21 @@ import scipy.sparse.linalg as spla
 
 from .stiffness import DIM, Stiffness, stiffness_matrix
 
-__all__ = ["certify", "lane_certificate", "spectrum", "dynamical_matrix", "Spectrum", "SOLVERS", "CERTIFICATE_KEYS"]
+__all__ = [
+    "certify", "lane_certificate", "spectrum", "dynamical_matrix", "lowest_singular_values", "Spectrum", "SOLVERS",
+    "CERTIFICATE_KEYS",
+]  # fmt: skip
 
 SOLVERS = ("auto", "dense", "eigsh")
-#: Above this many degrees of freedom ``solver="auto"`` uses eigsh.
+#: Above this many degrees of freedom :func:`spectrum`'s ``solver="auto"`` uses eigsh (below, the full
+#: spectrum, as a density of states wants it).
 DENSE_EIG_MAX = 3000
+#: Above this many degrees of freedom :func:`certify`'s ``solver="auto"`` uses eigsh: it needs only the
+#: lowest modes, and the sparse solves overtake LAPACK's full spectrum at a few hundred.
+CERTIFY_DENSE_MAX = 600
+#: The diagonal shift (relative to the mean diagonal) that keeps the bordered matrix of the sparse
+#: singular-value solve invertible; two orders below the smallest ``tol`` a certificate should use.
+BORDER_SHIFT = 1e-10
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,38 +138,120 @@ def _ritz(A, X: np.ndarray, V: np.ndarray, k: int) -> np.ndarray:
     return np.sort(np.linalg.eigvalsh(0.5 * (H + H.T)))
 
 
+def _splu(A):
+    """Sparse LU of a matrix whose pattern is symmetric (the contact network's): a minimum-degree order
+    of ``A + A^T`` with diagonal pivots where they are not too small. SuperLU's default (COLAMD, partial
+    pivoting) is for unsymmetric patterns and fills about twice as much here."""
+    return spla.splu(
+        sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.01, options=dict(SymmetricMode=True)
+    )
+
+
 def _eigsh_lowest(A, V: np.ndarray, k: int, scale: float) -> np.ndarray:
     n, t = A.shape[0], V.shape[1]
     kk = min(n - 1, k + t)
     sigma = -1e-6 * scale if scale > 0 else -1e-12
     A = sp.csc_matrix(A)
-    _, X = spla.eigsh(A, k=kk, sigma=sigma, which="LM")
+    lu = _splu(A - sigma * sp.identity(n))
+    inv = spla.LinearOperator(A.shape, matvec=lambda x: lu.solve(np.asarray(x).ravel()), dtype=float)
+    _, X = spla.eigsh(A, k=kk, sigma=sigma, which="LM", OPinv=inv)
     return _ritz(A, X, V, k)
 
 
-def _sparse_spectrum(D: sp.csr_matrix, V: np.ndarray, symmetric: bool, k: int, scale: float):
+def _singular_bordered(D: sp.csr_matrix, V: np.ndarray, k: int, scale: float) -> np.ndarray:
+    """The lowest ``k`` non-trivial singular values of D, from one sparse LU of the bordered matrix
+    ``B = [[D + eps I, c V], [c V^T, 0]]``.
+
+    D V = 0 and V^T D = 0 (the trivial modes are null on both sides; a strut's turn nearly so), so B is D
+    on the complement of V plus a block with singular values ``c`` (the scale). The shift ``eps``
+    (``BORDER_SHIFT`` times the scale, far below any threshold) keeps B invertible when D has exact zero
+    modes (a body held only by sliding contacts); it moves no singular value by more than ``eps``. The
+    largest eigenvalues of ``(B^T B)^-1`` (two triangular solves per product) are ``1 / s^2`` of the
+    smallest ``s``; a Rayleigh-Ritz step on D itself (the SVD of ``D Q``, never ``D^T D``) gives ``s`` to
+    the precision of
+    a product with D. Raises RuntimeError when SuperLU still finds B singular.
+    """
+    n, t = D.shape[0], V.shape[1]
+    c = scale if scale > 0 else 1.0
+    Vs = sp.csr_matrix(c * V)
+    B = sp.bmat([[D + BORDER_SHIFT * c * sp.identity(n), Vs], [Vs.T, None]], format="csc")
+    lu = _splu(B)
+    m = n + t
+    op = spla.LinearOperator((m, m), matvec=lambda x: lu.solve(lu.solve(np.asarray(x).ravel(), trans="T")), dtype=float)
+    kk = min(m - 1, k + t)
+    _, X = spla.eigsh(op, k=kk, which="LA")
+    # one more product (subspace iteration): the Lanczos vectors of the modes far below the largest
+    # 1 / s^2 (an exact zero mode's) carry its rounding; one pass brings them to the precision of the LU
+    X = np.linalg.qr(op.matmat(X))[0]
+    Y = X[:n] - V @ (V.T @ X[:n])
+    U, s, _ = np.linalg.svd(Y, full_matrices=False)
+    Q = U[:, s > 1e-6 * max(1.0, float(s.max(initial=0.0)))]
+    DQ = np.asarray(D @ Q)
+    DQ -= V @ (V.T @ DQ)  # on the complement on both sides, as the dense solve projects
+    return np.sort(np.linalg.svd(DQ, compute_uv=False))[:k]
+
+
+def _singular_doubled(D: sp.csr_matrix, V: np.ndarray, k: int, scale: float) -> np.ndarray:
+    """The lowest ``k`` non-trivial singular values of D from ``eigsh`` of ``[[0, D], [D^T, 0]]`` (eigenvalues
+    +-s), shift-invert just above zero. Works for a singular D, but its LU is expensive (the zero diagonal
+    defeats the fill-reducing order): the fallback when the bordered matrix is exactly singular."""
+    n = D.shape[0]
+    A = sp.bmat([[None, D], [D.T, None]], format="csc")
+    Z = np.zeros_like(V)
+    Va = np.vstack([np.hstack([V, Z]), np.hstack([Z, V])])
+    kk = min(2 * n - 1, 2 * k + 2 * V.shape[1])
+    _, X = spla.eigsh(A, k=kk, sigma=1e-6 * scale if scale > 0 else 1e-12, which="LM")
+    vals = _ritz(A, X, Va, 2 * k)
+    return np.sort(np.abs(vals))[::2][:k]  # +-s pairs
+
+
+SINGULAR_METHODS = ("bordered", "doubled")
+
+
+def lowest_singular_values(D, V: np.ndarray, k: int, scale: float, method: str = "bordered") -> np.ndarray:
+    """The lowest ``k`` singular values of the dynamical matrix ``D`` (sparse) on the orthogonal complement
+    of its trivial modes ``V`` (orthonormal columns, null on both sides of D); ``scale`` its mean diagonal.
+
+    ``method="bordered"`` (what :func:`spectrum` uses): one sparse LU of D bordered by V, falling back to
+    ``"doubled"`` when SuperLU finds that matrix singular; ``"doubled"``: ``eigsh`` of ``[[0, D], [D^T, 0]]``
+    (module docstring). Both end in a Rayleigh-Ritz step, so either is as precise as a product with D.
+    """
+    if method not in SINGULAR_METHODS:
+        raise ValueError(f"method must be one of {SINGULAR_METHODS}, got {method!r}")
+    D = sp.csr_matrix(D)
+    if method == "bordered":
+        try:
+            return _singular_bordered(D, V, k, scale)
+        except RuntimeError:  # SuperLU found the bordered matrix singular after all
+            pass
+    return _singular_doubled(D, V, k, scale)
+
+
+def _sparse_spectrum(D: sp.csr_matrix, V: np.ndarray, symmetric: bool, k: int, scale: float, singular: str):
     sym = 0.5 * (D + D.T)
     ev = _eigsh_lowest(sym, V, k, scale)
-    sv = None
-    if not symmetric:
-        n = D.shape[0]
-        A = sp.bmat([[None, D], [D.T, None]], format="csc")
-        Z = np.zeros_like(V)
-        Va = np.vstack([np.hstack([V, Z]), np.hstack([Z, V])])
-        kk = min(2 * n - 1, 2 * k + 2 * V.shape[1])
-        _, X = spla.eigsh(A, k=kk, sigma=1e-6 * scale if scale > 0 else 1e-12, which="LM")
-        vals = _ritz(A, X, Va, 2 * k)
-        sv = np.sort(np.abs(vals))[::2][:k]  # +-s pairs
+    sv = None if symmetric else lowest_singular_values(D, V, k, scale, method=singular)
     return ev, sv
 
 
 def spectrum(
-    source, state=None, lane: int = 0, *, solver: str = "auto", k: int = 12, stiffness: Stiffness | None = None, **kw
+    source,
+    state=None,
+    lane: int = 0,
+    *,
+    solver: str = "auto",
+    k: int = 12,
+    singular: str = "bordered",
+    stiffness: Stiffness | None = None,
+    **kw,
 ) -> Spectrum:
     """The non-trivial spectrum of the dynamical matrix (every eigenvalue for ``solver="dense"``, the lowest
-    ``k`` for ``"eigsh"``); ``kw`` go to :func:`~jamjax.mechanics.stiffness.stiffness_matrix`."""
+    ``k`` for ``"eigsh"``, whose singular values come from :func:`lowest_singular_values` with method
+    ``singular``); ``kw`` go to :func:`~jamjax.mechanics.stiffness.stiffness_matrix`."""
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    if singular not in SINGULAR_METHODS:
+        raise ValueError(f"singular must be one of {SINGULAR_METHODS}, got {singular!r}")
     S = stiffness if stiffness is not None else stiffness_matrix(source, state, lane, **kw)
     D, V = dynamical_matrix(S)
     n = D.shape[0]
@@ -171,7 +268,7 @@ def spectrum(
         ev, sv = _dense_spectrum(Dd, V, symmetric)
         return Spectrum(ev, sv, scale, True, "dense")
     Ds = D if sp.issparse(D) else sp.csr_matrix(D)
-    ev, sv = _sparse_spectrum(Ds, V, symmetric, k, scale)
+    ev, sv = _sparse_spectrum(Ds, V, symmetric, k, scale, singular)
     return Spectrum(ev, sv, scale, False, "eigsh")
 
 
@@ -203,6 +300,8 @@ def certify(
     """
     if not (np.isfinite(tol) and tol > 0):
         raise ValueError(f"tol must be a positive number, got {tol!r}")
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
     S = stiffness if stiffness is not None else stiffness_matrix(source, state, lane, sliding=sliding, **kw)
     net, kept = S.network, S.kept
     backbone = int(np.count_nonzero(~S.rattlers))
@@ -245,6 +344,8 @@ def certify(
         # nothing holds any body: every degree of freedom but the global translations is free
         rep["zero_modes"] = max(0, S.packing.n_bodies * S.dof_per_body - DIM)
         return rep
+    if solver == "auto":
+        solver = "dense" if S.n <= CERTIFY_DENSE_MAX else "eigsh"
     sp_ = spectrum(None, solver=solver, k=k, stiffness=S)
     rep["solver"] = sp_.solver
     thr = tol * sp_.scale
