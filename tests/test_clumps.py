@@ -71,13 +71,17 @@ def _replace(dof, **kw):
     return dataclasses.replace(dof, **kw)
 
 
+_FORCES: dict = {}  # id(engine) -> (engine, its jitted forces): one compile per engine and shape
+
+
 def forces_of(eng, model, dof, box, hist=None):
     s_c = model.contact_positions(dof, box)
     vol = [model.solid_volume(0)]
     nbrs, h = eng.allocate(s_c[None], box[None], vol, dof_batch=jax.tree_util.tree_map(lambda x: x[None], dof))
     hist = h[0] if h is not None else None
-    fn = jax.jit(lambda d, b, i, h: eng.forces(d, b, i, h, drag=False))
-    (F, T), hist, virial, contacts = fn(dof, box, nbrs.idx[0], hist)
+    if id(eng) not in _FORCES:  # the engine is kept with it, so its id is never reused
+        _FORCES[id(eng)] = (eng, jax.jit(lambda d, b, i, h: eng.forces(d, b, i, h, drag=False)))
+    (F, T), hist, virial, contacts = _FORCES[id(eng)][1](dof, box, nbrs.idx[0], hist)
     return F, T, virial, int(contacts), nbrs
 
 
