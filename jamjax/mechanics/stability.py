@@ -62,7 +62,7 @@ SOLVERS = ("auto", "dense", "eigsh")
 #: spectrum, as a density of states wants it).
 DENSE_EIG_MAX = 3000
 #: Above this many degrees of freedom :func:`certify`'s ``solver="auto"`` uses eigsh: it needs only the
-#: lowest modes, and the sparse solves overtake LAPACK's full spectrum at a few hundred.
+#: lowest modes, and the sparse solves overtake LAPACK's full spectrum near here (certificate cost report).
 CERTIFY_DENSE_MAX = 600
 #: The diagonal shift (relative to the mean diagonal) that keeps the bordered matrix of the sparse
 #: singular-value solve invertible; two orders below the smallest ``tol`` a certificate should use.
@@ -141,7 +141,7 @@ def _ritz(A, X: np.ndarray, V: np.ndarray, k: int) -> np.ndarray:
 def _splu(A):
     """Sparse LU of a matrix whose pattern is symmetric (the contact network's): a minimum-degree order
     of ``A + A^T`` with diagonal pivots where they are not too small. SuperLU's default (COLAMD, partial
-    pivoting) is for unsymmetric patterns and fills about twice as much here."""
+    pivoting) is for unsymmetric patterns and fills more on these matrices."""
     return spla.splu(
         sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.01, options=dict(SymmetricMode=True)
     )
