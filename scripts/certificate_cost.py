@@ -9,7 +9,7 @@ time limit (``--timeout``):
 * ``sparse``: ``certify(solver="eigsh")``, the sparse solves the certificate takes above
   ``CERTIFY_DENSE_MAX`` degrees of freedom (the bordered LU for the singular values);
 * ``doubled``: the same, with the singular values from the doubled matrix (the earlier path, now the
-  fallback), through ``spectrum(solver="eigsh", singular="doubled")``.
+  fallback): ``certify(solver="eigsh", singular="doubled")``.
 
 A solve past the limit is recorded as such. Records are resumable (``--fresh`` starts over) and the
 markdown table (``--report``) carries the machine and date.
@@ -33,22 +33,17 @@ from jamjax.workflows import bench
 ROOT = Path(__file__).resolve().parents[1]
 SOLVES = ("dense", "sparse", "doubled")
 
+#: solve -> (certify's solver, its singular-value method)
+_SETTINGS = {"dense": ("dense", "bordered"), "sparse": ("eigsh", "bordered"), "doubled": ("eigsh", "doubled")}
+
 _CHILD = """
 import json, sys, time
-import numpy as np
-from jamjax.mechanics import certify, load_state, spectrum, stiffness_matrix
-path, solve = sys.argv[1], sys.argv[2]
+from jamjax.mechanics import certify, load_state, stiffness_matrix
+path, solver, singular = sys.argv[1:4]
 S = stiffness_matrix(load_state(path), method="sparse")
 t0 = time.perf_counter()
-if solve == "doubled":
-    sp_ = spectrum(None, stiffness=S, solver="eigsh", singular="doubled")
-    thr = 1e-8 * sp_.scale  # certify's default tolerance
-    zero = int(np.count_nonzero(sp_.singular_values <= thr))
-    rep = {"stable": bool(zero == 0 and sp_.eigenvalues[0] > thr), "zero_modes": zero,
-           "lowest_singular_value": float(sp_.singular_values[0])}
-else:
-    c = certify(None, stiffness=S, solver="dense" if solve == "dense" else "eigsh")
-    rep = {k: c[k] for k in ("stable", "zero_modes", "lowest_singular_value")}
+c = certify(None, stiffness=S, solver=solver, singular=singular)
+rep = {k: c[k] for k in ("stable", "zero_modes", "lowest_singular_value")}
 rep["seconds"] = time.perf_counter() - t0
 rep["dof"] = S.n
 print(json.dumps(rep))
@@ -90,7 +85,7 @@ def packing(a, n: int) -> tuple[Path, dict]:
 
 
 def solve(a, path: Path, which: str) -> dict:
-    cmd = [sys.executable, "-c", _CHILD, str(path), which]
+    cmd = [sys.executable, "-c", _CHILD, str(path), *_SETTINGS[which]]
     try:
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=a.timeout, cwd=ROOT)
     except subprocess.TimeoutExpired:

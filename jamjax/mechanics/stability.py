@@ -281,6 +281,7 @@ def certify(
     tol: float = 1e-8,
     solver: str = "auto",
     k: int = 12,
+    singular: str = "bordered",
     stiffness: Stiffness | None = None,
     **kw,
 ) -> dict:
@@ -295,8 +296,8 @@ def certify(
     part), ``lowest_singular_value`` (frictional), ``trivial_modes``, ``rattler_load`` (the fraction of the
     pressure carried by contacts left out with the rattlers), the sizes, ``reason`` (why not
     stable, or None) and the settings. ``tol`` is relative to the mean diagonal of the dynamical
-    matrix. ``kw`` go to :func:`~jamjax.mechanics.stiffness.stiffness_matrix` (``method``,
-    ``min_contacts``, ``mobilised_tol``, ...).
+    matrix. ``solver``, ``k`` and ``singular`` go to :func:`spectrum`; ``kw`` to
+    :func:`~jamjax.mechanics.stiffness.stiffness_matrix` (``method``, ``min_contacts``, ``mobilised_tol``, ...).
     """
     if not (np.isfinite(tol) and tol > 0):
         raise ValueError(f"tol must be a positive number, got {tol!r}")
@@ -346,7 +347,7 @@ def certify(
         return rep
     if solver == "auto":
         solver = "dense" if S.n <= CERTIFY_DENSE_MAX else "eigsh"
-    sp_ = spectrum(None, solver=solver, k=k, stiffness=S)
+    sp_ = spectrum(None, solver=solver, k=k, singular=singular, stiffness=S)
     rep["solver"] = sp_.solver
     thr = tol * sp_.scale
     ev = sp_.eigenvalues
