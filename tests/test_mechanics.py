@@ -318,6 +318,10 @@ def test_eigsh_agrees_with_the_dense_spectrum(frictionless, frictional):
         np.testing.assert_allclose(part.eigenvalues[:6], dense.eigenvalues[:6], rtol=1e-7)
         if S.friction:
             np.testing.assert_allclose(part.singular_values[:4], dense.singular_values[:4], rtol=1e-7)
+            doubled = spectrum(None, stiffness=S, solver="eigsh", k=6, singular="doubled")
+            np.testing.assert_allclose(doubled.singular_values[:4], dense.singular_values[:4], rtol=1e-7)
+            with pytest.raises(ValueError, match="singular must be one of"):
+                spectrum(None, stiffness=S, solver="eigsh", singular="qr")
         c_dense, c_eigsh = certify(p, solver="dense"), certify(p, solver="eigsh")
         assert c_dense["stable"] == c_eigsh["stable"] and c_dense["zero_modes"] == c_eigsh["zero_modes"]
 
