@@ -72,7 +72,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def packing(a, n: int) -> tuple[Path, dict]:
-    """The jammed state file of ``n`` spheres (made once, then reused) and its jam record."""
+    """The jammed state file of ``n`` spheres and its jam record (jammed again on a resume: seed 0 gives the
+    same packing)."""
     from jamjax.engine import Engine, Protocol, System
     from jamjax.mechanics import save_state
 

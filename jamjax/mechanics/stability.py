@@ -168,8 +168,7 @@ def _singular_bordered(D: sp.csr_matrix, V: np.ndarray, k: int, scale: float) ->
     modes (a body held only by sliding contacts); it moves no singular value by more than ``eps``. The
     largest eigenvalues of ``(B^T B)^-1`` (two triangular solves per product) are ``1 / s^2`` of the
     smallest ``s``; a Rayleigh-Ritz step on D itself (the SVD of ``D Q``, never ``D^T D``) gives ``s`` to
-    the precision of
-    a product with D. Raises RuntimeError when SuperLU still finds B singular.
+    the precision of a product with D. Raises RuntimeError when SuperLU still finds B singular.
     """
     n, t = D.shape[0], V.shape[1]
     c = scale if scale > 0 else 1.0
