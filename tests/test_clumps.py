@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from jamjax.engine import Effects, Engine, Protocol, System
 from jamjax.engine.clumps import ClumpModel, quat_exp, quat_multiply, quat_rotate, random_quaternions
@@ -182,6 +183,21 @@ def compressed(grains):
         return_state=True,
     )
     return lib, res, st, eng
+
+
+def test_list_sizes_of_clumps_are_those_of_jax_mds_allocation(compressed):
+    """With the model's same-grain mask, the engine's numpy count of pairs is jax-md's allocation."""
+    lib, res, st, eng = compressed
+    for b in range(2):
+        dof = jax.tree_util.tree_map(lambda x, b=b: x[b], st.dof)
+        s = np.asarray(eng.model.contact_positions(dof, st.box[b]))
+        box = float(st.box[b, 0])
+        nb = eng.neighbor_fn.allocate(jnp.asarray(s), box=jnp.full(3, box))
+        cell, cap, occ = eng._list_sizes(eng.capacity_multiplier, s, box)
+        assert (float(cell), cap, occ) == (float(nb.cell_size), nb.cell_list_capacity, nb.max_occupancy)
+        # the mask matters here: without it every grain's own overlapping subparticles would count
+        unmasked = len(cKDTree(np.mod(s, 1.0) * box, boxsize=box).query_pairs(eng.r_cut))
+        assert occ < int(unmasked * eng.capacity_multiplier)
 
 
 def test_exposed_only_forces_equal_all_subparticles(compressed):

@@ -86,6 +86,29 @@ def test_result_json_keys(jammed):
     assert len(d["phi_J"]) == 2 and d["phi_J_mean"] == pytest.approx(np.mean(res.phi_J))
 
 
+def _jax_md_sizes(eng, s, box):
+    """What jax-md's own (op-by-op) allocation gives: ``(cell size, cell capacity, pair capacity)``."""
+    nb = eng.neighbor_fn.allocate(jnp.asarray(s, eng.dtype), box=jnp.full(3, box, eng.dtype))
+    return float(nb.cell_size), nb.cell_list_capacity, nb.max_occupancy
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_list_sizes_are_those_of_jax_mds_allocation(jammed, dtype):
+    """The engine counts cells and pairs in numpy instead of jax-md's eager allocation, by its rules: a
+    jammed state (dense, many cells full) and a dilute insertion get jax-md's capacities exactly."""
+    eng, res, st = jammed
+    if dtype == "float32":
+        eng = Engine(eng.system.replace(dtype="float32"), eng.protocol.replace(ke_per_mass=1e-12))
+    dilute = eng.init(1, seed=4)
+    for s, box in (
+        (np.asarray(st.dof.s[0]), float(st.box[0, 0])),
+        (np.asarray(dilute.dof.s[0]), float(dilute.box[0, 0])),
+    ):
+        cell, cap, occ = eng._list_sizes(eng.capacity_multiplier, s.astype(dtype), box)
+        assert cap is not None and occ > 0  # a cell list, and pairs to count
+        assert (float(cell), cap, occ) == _jax_md_sizes(eng, s, box)
+
+
 def test_history_survives_forced_rebuild_bit_for_bit(jammed):
     eng, res, st = jammed
     s_c = st.dof.s

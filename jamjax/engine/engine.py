@@ -63,6 +63,7 @@ _OVERFLOW_BITS = int(
     | partition.PartitionErrorCode.CELL_LIST_OVERFLOW
     | partition.PartitionErrorCode.CELL_SIZE_TOO_SMALL
 )
+_CELL_OVERFLOW = int(partition.PartitionErrorCode.CELL_LIST_OVERFLOW)
 
 
 @contextmanager
@@ -213,14 +214,20 @@ class Engine:
             raise TypeError(f"certify must be True or False, got {certify!r}")
         self.certify = certify
         self.r_cut = model.cutoff + protocol.skin
-        self.neighbor_fn = self._neighbor_fn(capacity_multiplier)
+        self._neighbor_fns: dict = {}
         self._cell_list_fns: dict = {}
+        self.neighbor_fn = self._neighbor_fn(capacity_multiplier)
         self._capacity_seen: dict = {}  # the largest list capacities allocated so far, per static layout
         self.compilations = 0  #: times the chunk was traced (compiled); one serves every mu
         self._chunk_fn = jax.jit(self._run_chunk)
         self._refresh_fn = jax.jit(self._refresh)
         self._measure_one = jax.jit(self._measure)
         self._lane_update = jax.jit(lambda nb, s, box: nb.update(s, box=box))
+        self._lanes_update = jax.jit(jax.vmap(lambda nb, s, box: nb.update(s, box=box)))
+        self._mask = None if model.mask_function is None else jax.jit(model.mask_function)
+        # allocation's array work, compiled (jax-md and eager vmap would run it op by op)
+        self._contact_positions_in = jax.jit(jax.vmap(model.contact_positions, in_axes=(0, None)))
+        self._remap_history = jax.jit(jax.vmap(partial(remap_history, n=model.n_contact)))
 
     # time scales ---------------------------------------------------------------------------
     def _quasistatic_rate(self) -> float:
@@ -262,17 +269,78 @@ class Engine:
 
     # neighbour lists -----------------------------------------------------------------------
     def _neighbor_fn(self, capacity_multiplier: float):
-        """jax-md OrderedSparse list on fractional coordinates; the model's mask drops same-body pairs."""
-        return partition.neighbor_list(
-            self.displacement,
-            jnp.ones(3),
-            self.r_cut,
-            dr_threshold=0.0,
-            capacity_multiplier=capacity_multiplier,
-            fractional_coordinates=True,
-            format=partition.NeighborListFormat.OrderedSparse,
-            custom_mask_function=self.model.mask_function,
+        """jax-md OrderedSparse list on fractional coordinates; the model's mask drops same-body pairs.
+        One per multiplier: the list's update function is static data of the compiled chunk."""
+        key = float(capacity_multiplier)
+        if key not in self._neighbor_fns:
+            self._neighbor_fns[key] = partition.neighbor_list(
+                self.displacement,
+                jnp.ones(3),
+                self.r_cut,
+                dr_threshold=0.0,
+                capacity_multiplier=capacity_multiplier,
+                fractional_coordinates=True,
+                format=partition.NeighborListFormat.OrderedSparse,
+                custom_mask_function=self.model.mask_function,
+            )
+        return self._neighbor_fns[key]
+
+    def _template(self, mult: float, position, cell, cell_cap, occupancy) -> partition.NeighborList:
+        """A list of the given static layout whose next ``update`` rebuilds it from scratch: its reference
+        positions are offset from ``position`` (the list's rebuild threshold is zero)."""
+        n = position.shape[-2]
+        key = (float(cell), float(mult))
+        if cell_cap is not None and key not in self._cell_list_fns:
+            # jax-md makes a new cell-list function at every allocation; it is static data of the
+            # compiled chunk, so lists of one layout share one object instead of retracing
+            self._cell_list_fns[key] = partition.cell_list(1.0, cell, mult)
+        return partition.NeighborList(
+            jnp.full(position.shape[:-2] + (2, occupancy), n, jnp.int32),
+            jnp.asarray(np.mod(np.asarray(position) + 0.25, 1.0), self.dtype),
+            partition.PartitionError(jnp.zeros(position.shape[:-2], jnp.uint8)),
+            cell_cap,
+            occupancy,
+            partition.NeighborListFormat.OrderedSparse,
+            cell,
+            self._cell_list_fns.get(key) if cell_cap is not None else None,
+            self._neighbor_fn(mult).update,
         )
+
+    def _list_sizes(self, mult: float, position: np.ndarray, box: float) -> tuple:
+        """``(cell size, cell capacity, pair capacity)`` that jax-md's ``allocate`` gives the fractional
+        ``position`` in a cubic box of side ``box``, by its rules (capacities = counts x multiplier).
+        jax-md allocates op by op, seconds per call and compiled anew for every shape; here the cells
+        and pairs are counted in numpy (scipy's periodic k-d tree)."""
+        from scipy.spatial import cKDTree
+
+        n = position.shape[0]
+        dt = np.dtype(self.dtype).type
+        cell = dt(self.r_cut) / dt(box)  # the cell side in fractional units, in the engine's dtype
+        frac = np.mod(np.asarray(position, np.float64), 1.0)
+        frac[frac >= 1.0] = 0.0  # -1e-17 wraps to 1.0 in floating point
+        if cell < 1.0 / 3.0:
+            per_side = int(np.floor(dt(1.0) / cell))
+            ijk = np.minimum((frac * per_side).astype(np.int64), per_side - 1)
+            filling = np.bincount(ijk @ np.array([1, per_side, per_side**2]), minlength=per_side**3)
+            cell_cap = int(filling.max() * mult)
+            candidates = n * 27 * cell_cap
+        else:
+            cell_cap, candidates = None, n * n  # no cell list: every pair is a candidate
+        pairs = cKDTree(frac * box, boxsize=box).query_pairs(self.r_cut, output_type="ndarray")
+        if self._mask is not None and len(pairs):
+            # the model's own mask, on jax-md's dense layout: row i lists its neighbours, n marks a gap
+            i = np.concatenate([pairs[:, 0], pairs[:, 1]])
+            j = np.concatenate([pairs[:, 1], pairs[:, 0]])
+            order = np.argsort(i, kind="stable")
+            i, j = i[order], j[order]
+            slot = np.arange(len(i)) - np.searchsorted(i, i)
+            dense = np.full((n, -(-(int(slot.max()) + 1) // 16) * 16), n, np.int32)  # few shapes to compile
+            dense[i, slot] = j
+            kept = np.asarray(self._mask(jnp.asarray(dense)))
+            n_pairs = int(np.sum(kept < n)) // 2
+        else:
+            n_pairs = len(pairs)
+        return cell, cell_cap, min(int(n_pairs * mult), candidates, n * (n - 1) // 2)
 
     def allocate(self, s_batch, box_batch, volume, hist=None, old_idx=None, capacity_multiplier=None, dof_batch=None):
         """Allocate batched neighbour lists sized for the dense state (Python, not jittable).
@@ -291,56 +359,44 @@ class Engine:
                 f"the box would shrink to {box_alloc:.2f} diameters, less than twice the neighbour cutoff "
                 f"({self.r_cut:.2f}): use more particles (n={self.system.n} is too few for a periodic box)"
             )
-        nf = self.neighbor_fn if capacity_multiplier is None else self._neighbor_fn(capacity_multiplier)
+        mult = self.capacity_multiplier if capacity_multiplier is None else float(capacity_multiplier)
         b_alloc = jnp.full(3, box_alloc, self.dtype)
         with _quiet_jax_md():
-            s_alloc = (
-                s_batch
-                if dof_batch is None
-                else np.asarray(jax.vmap(lambda d: self.model.contact_positions(d, b_alloc))(dof_batch))
-            )
-            B = len(s_alloc)
+            s_alloc = s_batch if dof_batch is None else np.asarray(self._contact_positions_in(dof_batch, b_alloc))
 
-            def lists_from(sample):
+            def lists_from(sizes):
                 # the capacities are static shapes of the compiled chunk: they are rounded up to a coarse
                 # size and never shrink, so that another insertion (another realization, a refilled lane,
                 # a worker's next job) fits the lists already compiled instead of compiling new ones
-                best = max(sample, key=lambda nb: nb.idx.shape[1])
-                layout = (
-                    float(best.cell_size) if best.cell_size is not None else None,
-                    box_alloc,
-                    nf is self.neighbor_fn,
-                )
+                cell = sizes[0][0]
+                layout = (float(cell), box_alloc, mult)
                 seen_occ, seen_cap = self._capacity_seen.get(layout, (0, 0))
-                occ = max(_round_up(best.max_occupancy), seen_occ)
-                caps = [nb.cell_list_capacity for nb in sample if nb.cell_list_capacity is not None]
+                occ = max(_round_up(max(s[2] for s in sizes)), seen_occ)
+                caps = [s[1] for s in sizes if s[1] is not None]
                 cap = max([-(-c // 4) * 4 for c in caps] + [seen_cap]) if caps else None  # per-cell slots
-                best = dataclasses.replace(best, max_occupancy=occ, cell_list_capacity=cap)
+                s, b = jnp.asarray(s_batch, self.dtype), jnp.asarray(box_batch, self.dtype)
+                nbrs = self._lanes_update(self._template(mult, s_batch, cell, cap, occ), s, b)
+                while cap is not None and np.any(np.asarray(nbrs.error.code) & _CELL_OVERFLOW):
+                    cap += 4  # a sphere on a cell face, binned otherwise by jax-md's float rounding
+                    nbrs = self._lanes_update(self._template(mult, s_batch, cell, cap, occ), s, b)
                 self._capacity_seen[layout] = (occ, cap or 0)
-                template = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), best)
-                return jax.vmap(lambda s, b, nb: nb.update(s, box=b))(
-                    jnp.asarray(s_batch, self.dtype), jnp.asarray(box_batch, self.dtype), template
-                )
+                return nbrs
 
-            # an eager allocation costs seconds (jax-md runs it op by op): size the lists from the first
-            # lane, and allocate every lane only when another lane does not fit them
-            first = [nf.allocate(jnp.asarray(s_alloc[0]), box=b_alloc)]
+            # size the lists from the first lane, and size them from every lane only when another lane
+            # does not fit them
+            sizes = [self._list_sizes(mult, s_alloc[0], box_alloc)]
             if dof_batch is not None:
-                first.append(nf.allocate(jnp.asarray(s_batch[0]), box=b_alloc))
-            nbrs = lists_from(first)
-            if B > 1 and bool(np.any(np.asarray(nbrs.error.code) & _OVERFLOW_BITS)):
-                every = [nf.allocate(jnp.asarray(s), box=b_alloc) for s in s_alloc]
+                sizes.append(self._list_sizes(mult, s_batch[0], box_alloc))
+            nbrs = lists_from(sizes)
+            if len(s_alloc) > 1 and bool(np.any(np.asarray(nbrs.error.code) & _OVERFLOW_BITS)):
+                sizes += [self._list_sizes(mult, s, box_alloc) for s in s_alloc[1:]]
                 if dof_batch is not None:
-                    every += [nf.allocate(jnp.asarray(s), box=b_alloc) for s in s_batch]
-                nbrs = lists_from(every)
+                    sizes += [self._list_sizes(mult, s, box_alloc) for s in s_batch[1:]]
+                nbrs = lists_from(sizes)
         if bool(np.any(np.asarray(nbrs.error.code) & _OVERFLOW_BITS)):
             raise RuntimeError("neighbour list overflowed right after allocation (increase capacity_multiplier)")
-        # jax-md makes new cell-list functions at every allocation; they are static pytree data, so a
-        # new object would retrace the compiled chunk. Lists of the same static layout share one.
-        key = (float(nbrs.cell_size), nbrs.cell_list_capacity, nbrs.max_occupancy, box_alloc, nf is self.neighbor_fn)
-        nbrs = dataclasses.replace(nbrs, cell_list_fn=self._cell_list_fns.setdefault(key, nbrs.cell_list_fn))
         if hist is not None:
-            hist = jax.vmap(partial(remap_history, n=self.model.n_contact))(old_idx, hist, nbrs.idx)
+            hist = self._remap_history(old_idx, hist, nbrs.idx)
         elif self.effects.friction:
             hist = jnp.zeros((nbrs.idx.shape[0], nbrs.idx.shape[2], 3), self.dtype)
         return nbrs, hist
