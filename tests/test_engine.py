@@ -92,6 +92,25 @@ def _jax_md_sizes(eng, s, box):
     return float(nb.cell_size), nb.cell_list_capacity, nb.max_occupancy
 
 
+@pytest.mark.parametrize("per_side", [0, 3, 7])
+def test_close_pairs_are_the_brute_force_pairs(per_side):
+    """The numpy cell list that sizes the lists finds every pair closer than the cutoff (minimum image)
+    exactly once, on the smallest grid (3 cells a side: the neighbour cells wrap) and without one."""
+    from jamjax.engine.engine import _close_pairs
+
+    frac = np.random.default_rng(per_side).random((300, 3))
+    box, r = 8.0, 8.0 / max(per_side, 2) * 0.99
+    i, j, filling = _close_pairs(frac, box, r, per_side)
+    d = frac[:, None] - frac[None]
+    d -= np.round(d)
+    near = np.linalg.norm(d, axis=-1) * box < r
+    expect = set(zip(*np.nonzero(np.triu(near, 1))))
+    assert len(i) == len(expect) and set(zip(i.tolist(), j.tolist())) == expect and np.all(i < j)
+    if per_side:
+        cells = np.minimum((frac * per_side).astype(int), per_side - 1)
+        assert filling == np.unique(cells, axis=0, return_counts=True)[1].max()
+
+
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
 def test_list_sizes_are_those_of_jax_mds_allocation(jammed, dtype):
     """The engine counts cells and pairs in numpy instead of jax-md's eager allocation, by its rules: a

@@ -310,36 +310,30 @@ class Engine:
         """``(cell size, cell capacity, pair capacity)`` that jax-md's ``allocate`` gives the fractional
         ``position`` in a cubic box of side ``box``, by its rules (capacities = counts x multiplier).
         jax-md allocates op by op, seconds per call and compiled anew for every shape; here the cells
-        and pairs are counted in numpy (scipy's periodic k-d tree)."""
-        from scipy.spatial import cKDTree
-
+        and pairs are counted in numpy (:func:`_close_pairs`)."""
         n = position.shape[0]
         dt = np.dtype(self.dtype).type
         cell = dt(self.r_cut) / dt(box)  # the cell side in fractional units, in the engine's dtype
         frac = np.mod(np.asarray(position, np.float64), 1.0)
         frac[frac >= 1.0] = 0.0  # -1e-17 wraps to 1.0 in floating point
-        if cell < 1.0 / 3.0:
-            per_side = int(np.floor(dt(1.0) / cell))
-            ijk = np.minimum((frac * per_side).astype(np.int64), per_side - 1)
-            filling = np.bincount(ijk @ np.array([1, per_side, per_side**2]), minlength=per_side**3)
-            cell_cap = int(filling.max() * mult)
+        per_side = int(np.floor(dt(1.0) / cell)) if cell < 1.0 / 3.0 else 0  # 0: no cell list (a small box)
+        i, j, filling = _close_pairs(frac, box, self.r_cut, per_side)
+        if per_side:
+            cell_cap = int(filling * mult)
             candidates = n * 27 * cell_cap
         else:
             cell_cap, candidates = None, n * n  # no cell list: every pair is a candidate
-        pairs = cKDTree(frac * box, boxsize=box).query_pairs(self.r_cut, output_type="ndarray")
-        if self._mask is not None and len(pairs):
+        if self._mask is not None and len(i):
             # the model's own mask, on jax-md's dense layout: row i lists its neighbours, n marks a gap
-            i = np.concatenate([pairs[:, 0], pairs[:, 1]])
-            j = np.concatenate([pairs[:, 1], pairs[:, 0]])
-            order = np.argsort(i, kind="stable")
-            i, j = i[order], j[order]
-            slot = np.arange(len(i)) - np.searchsorted(i, i)
+            rows, nbr = np.concatenate([i, j]), np.concatenate([j, i])
+            order = np.argsort(rows, kind="stable")
+            rows, nbr = rows[order], nbr[order]
+            slot = np.arange(len(rows)) - np.searchsorted(rows, rows)
             dense = np.full((n, -(-(int(slot.max()) + 1) // 16) * 16), n, np.int32)  # few shapes to compile
-            dense[i, slot] = j
-            kept = np.asarray(self._mask(jnp.asarray(dense)))
-            n_pairs = int(np.sum(kept < n)) // 2
+            dense[rows, slot] = nbr
+            n_pairs = int(np.sum(np.asarray(self._mask(jnp.asarray(dense))) < n)) // 2
         else:
-            n_pairs = len(pairs)
+            n_pairs = len(i)
         return cell, cell_cap, min(int(n_pairs * mult), candidates, n * (n - 1) // 2)
 
     def allocate(self, s_batch, box_batch, volume, hist=None, old_idx=None, capacity_multiplier=None, dof_batch=None):
@@ -1001,6 +995,42 @@ def lane_state(st: JamState, b: int) -> JamState:
     """Lane ``b`` of ``st`` as a one-lane state (batch axis kept, length 1)."""
     one = jax.tree_util.tree_map(lambda x: x[b : b + 1], dataclasses.replace(st, overflow=None, rebuilds=None))
     return dataclasses.replace(one, overflow=st.overflow, rebuilds=st.rebuilds)
+
+
+def _close_pairs(frac: np.ndarray, box: float, r_cut: float, per_side: int) -> tuple:
+    """The pairs ``i < j`` of fractional positions ``frac`` closer than ``r_cut`` in a periodic cubic
+    ``box``, and the fullest cell's count, on a grid of ``per_side`` cells a side (0: all pairs).
+
+    A cell list in numpy, as jax-md's: scipy's k-d tree would do it, but ``scipy.spatial`` costs about
+    a second to import in every process that jams.
+    """
+    n = len(frac)
+    if per_side == 0:
+        i, j = np.triu_indices(n, 1)
+        filling = 0
+    else:
+        ijk = np.minimum((frac * per_side).astype(np.int64), per_side - 1)
+        weights = np.array([1, per_side, per_side**2])
+        h = ijk @ weights
+        counts = np.bincount(h, minlength=per_side**3)
+        filling = int(counts.max())
+        order = np.argsort(h, kind="stable")
+        slot = np.arange(n) - (np.cumsum(counts) - counts)[h[order]]
+        table = np.full((per_side**3, filling), -1, np.int64)
+        table[h[order], slot] = order  # the particles of each cell, -1 pads
+        cells = np.stack(np.unravel_index(np.arange(per_side**3), (per_side,) * 3, order="F"), axis=1)
+        found_i, found_j = [], []
+        for shift in np.ndindex(3, 3, 3):
+            other = table[np.mod(cells + np.asarray(shift) - 1, per_side) @ weights]
+            a, b = np.broadcast_arrays(table[:, :, None], other[:, None, :])
+            keep = (a >= 0) & (a < b)  # b > a >= 0: a real pair, each once
+            found_i.append(a[keep])
+            found_j.append(b[keep])
+        i, j = np.concatenate(found_i), np.concatenate(found_j)
+    d = frac[i] - frac[j]
+    d -= np.round(d)
+    close = np.einsum("ij,ij->i", d, d) * box**2 < r_cut**2
+    return i[close], j[close], filling
 
 
 def _round_up(n: int) -> int:
