@@ -277,10 +277,8 @@ def report(doc: dict, path: Path) -> str:
                 f"{mean:.4f} | {cert} |"
             )
         if not pr.get("certify", True):
-            lines += ["", "Without the certificate: for 1000 frictional spheres its sparse singular-value solve (ARPACK"
-                      " shift-invert on the doubled matrix, `jamjax.mechanics.stability`) took longer than the jam "
-                      "itself in a first attempt at these rows, which was stopped; the certificate's cost is an open "
-                      "question of its own."]  # fmt: skip
+            lines += ["", "Without the certificate (`--no-certify`): these rows measure the jam alone; what the "
+                      "certificate adds, per size and solver: [certificate cost](certificate_cost.md)."]  # fmt: skip
         if one and "spheres/all-cores" in rec:
             allc = rec["spheres/all-cores"]
             x = allc["wall_s"] / one["wall_s"]
