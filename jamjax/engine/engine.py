@@ -291,8 +291,8 @@ class Engine:
         n = position.shape[-2]
         key = (float(cell), float(mult))
         if cell_cap is not None and key not in self._cell_list_fns:
-            # jax-md makes a new cell-list function at every allocation; it is static data of the
-            # compiled chunk, so lists of one layout share one object instead of retracing
+            # the cell-list function is static data of the compiled chunk: lists of one layout share
+            # one object (a new one would retrace the chunk)
             self._cell_list_fns[key] = partition.cell_list(1.0, cell, mult)
         return partition.NeighborList(
             jnp.full(position.shape[:-2] + (2, occupancy), n, jnp.int32),
@@ -309,8 +309,8 @@ class Engine:
     def _list_sizes(self, mult: float, position: np.ndarray, box: float) -> tuple:
         """``(cell size, cell capacity, pair capacity)`` that jax-md's ``allocate`` gives the fractional
         ``position`` in a cubic box of side ``box``, by its rules (capacities = counts x multiplier).
-        jax-md allocates op by op, seconds per call and compiled anew for every shape; here the cells
-        and pairs are counted in numpy (:func:`_close_pairs`)."""
+        jax-md allocates op by op, each op compiled anew for every shape; here the cells and pairs are
+        counted in numpy (:func:`_close_pairs`)."""
         n = position.shape[0]
         dt = np.dtype(self.dtype).type
         cell = dt(self.r_cut) / dt(box)  # the cell side in fractional units, in the engine's dtype
@@ -1001,8 +1001,8 @@ def _close_pairs(frac: np.ndarray, box: float, r_cut: float, per_side: int) -> t
     """The pairs ``i < j`` of fractional positions ``frac`` closer than ``r_cut`` in a periodic cubic
     ``box``, and the fullest cell's count, on a grid of ``per_side`` cells a side (0: all pairs).
 
-    A cell list in numpy, as jax-md's: scipy's k-d tree would do it, but ``scipy.spatial`` costs about
-    a second to import in every process that jams.
+    A cell list in numpy, as jax-md's: scipy's k-d tree would do it, but importing ``scipy.spatial`` is
+    a large part of the start-up of a process that jams.
     """
     n = len(frac)
     if per_side == 0:
