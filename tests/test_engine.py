@@ -128,6 +128,35 @@ def test_list_sizes_are_those_of_jax_mds_allocation(jammed, dtype):
         assert (float(cell), cap, occ) == _jax_md_sizes(eng, s, box)
 
 
+def test_list_slots_are_in_pair_order_whatever_grid_found_them():
+    """Lists of one state built on other cell grids and capacities (a lane inherits the batch's dense
+    lists, a job run alone starts from dilute ones) hold the same pairs in the same slots, sorted by
+    pair with the padding last: the pair forces are summed in one order whichever list a job has.
+    jax-md's own slot order follows the grid."""
+    eng = Engine(System(n=1000, mu=0.2), Protocol.default())
+    st = eng.init(1, seed=0)  # dilute: room for several grids of cells at least the cutoff wide
+    s, box, n = np.asarray(st.dof.s), st.box, eng.model.n_contact
+    mult = eng.capacity_multiplier
+    cell, cap, occ = eng._list_sizes(mult, s[0], float(box[0, 0]))
+    assert 1 / cell >= 12
+    slots, raw = [], []
+    for c, k, o in ((cell, cap, occ), (1.5 * cell, 4 * cap, occ + 50), (2.5 * cell, 12 * cap, occ + 17)):
+        template = eng._template(mult, s, c, k, o)
+        nb = eng._lanes_update(template, jnp.asarray(s), box)
+        assert not bool(nb.did_buffer_overflow)
+        idx = np.asarray(nb.idx[0])
+        real = int(np.sum(idx[0] < n))
+        assert np.all(idx[:, real:] == n)  # padding last
+        keys = np.asarray(pair_keys(jnp.asarray(idx[:, :real]), n))
+        assert np.all(np.diff(keys) > 0)  # ascending, each pair once
+        slots.append(idx[:, :real])
+        jax_md = np.asarray(jax.vmap(lambda nb, x, b: nb.update(x, box=b))(template, jnp.asarray(s), box).idx[0])
+        raw.append(jax_md[:, jax_md[0] < n])
+    assert slots[0].shape[1] > 100
+    assert all(np.array_equal(other, slots[0]) for other in slots[1:])
+    assert not all(np.array_equal(other, raw[0]) for other in raw[1:])  # what the sort takes away
+
+
 def test_history_survives_forced_rebuild_bit_for_bit(jammed):
     eng, res, st = jammed
     s_c = st.dof.s
@@ -390,15 +419,18 @@ def test_cli_json_stdout_is_only_the_result(tmp_path):
 
 def test_lane_refill_runs_every_job_and_keeps_the_lane_full(jammed):
     """Three realizations on two lanes: the lane whose job jams first takes the third. Every job gives
-    what it gives without refill (the first two bit for bit, being the same batch width as the fixture;
-    the third, refilled late, as run alone: same steps, phi_J to rounding), and the batch ran about the
-    sum of the jobs' increments over the lanes instead of waiting for the slowest."""
+    what it gives without refill, bit for bit (the first two as in the fixture's batch, the third,
+    refilled late into the batch's dense lists, as run alone from its own dilute ones, and a batch
+    member is the same alone), and
+    the batch ran about the sum of the jobs' increments over the lanes instead of waiting for the slowest."""
     eng, res, _ = jammed
     refill, _ = eng.run(3, seed=SEED, lanes=2)
     assert refill.converged == [True] * 3 and refill.realizations_index == [0, 1, 2]
     assert refill.phi_J[:2] == res.phi_J and refill.steps[:2] == res.steps
     (alone,), _ = eng.run_jobs([(None, 2)], seed=SEED)
-    assert refill.steps[2] == alone.steps[0] and abs(refill.phi_J[2] - alone.phi_J[0]) < 1e-9
+    assert refill.steps[2] == alone.steps[0] and refill.phi_J[2] == alone.phi_J[0]
+    (member,), _ = eng.run_jobs([(None, 1)], seed=SEED)  # a member of the fixture's batch, alone
+    assert member.steps[0] == res.steps[1] and member.phi_J[0] == res.phi_J[1]
     busy = refill.engine["batch_steps"]
     first = min(refill.steps[:2])
     assert busy == max(first + refill.steps[2], max(refill.steps[:2]))  # the lane freed first ran job 2

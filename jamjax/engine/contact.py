@@ -35,6 +35,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 __all__ = [
     "ContactParams",
@@ -45,6 +46,7 @@ __all__ = [
     "hertz_energy",
     "remap_history",
     "pair_keys",
+    "sort_pairs",
 ]
 
 
@@ -193,6 +195,18 @@ def pair_keys(idx: jnp.ndarray, n: int) -> jnp.ndarray:
         raise ValueError(f"{n} contact spheres need 64-bit pair keys: turn on jax_enable_x64 (float64 does)")
     i, j = idx[0].astype(kind), idx[1].astype(kind)
     return jnp.where(idx[0] < n, jnp.minimum(i, j) * n + jnp.maximum(i, j), big)
+
+
+def sort_pairs(idx: jnp.ndarray, n: int) -> jnp.ndarray:
+    """The slots of a neighbour list ``idx = (2, M)`` in ascending :func:`pair_keys` order, padding last.
+
+    A list's slot order otherwise follows the cell grid and capacity it was built with, which depend
+    on when the list was last allocated (a lane refilled into a batch's dense lists, a job run alone
+    from dilute lists): the pair forces would then be summed in another order and the trajectory
+    round differently. Sorted, the order depends only on which pairs the list holds.
+    """
+    _, i, j = lax.sort((pair_keys(idx, n), idx[0], idx[1]), num_keys=1)
+    return jnp.stack([i, j])
 
 
 def remap_history(old_idx: jnp.ndarray, old_hist: jnp.ndarray, new_idx: jnp.ndarray, n: int) -> jnp.ndarray:

@@ -46,7 +46,7 @@ from .._jaxmd import dataclasses as jdc
 from .._jaxmd import partition, space
 from .bodies import BodyModel, SphereModel, model_dtype
 from .config import Effects, Protocol, System
-from .contact import ContactParams, remap_history
+from .contact import ContactParams, remap_history, sort_pairs
 from .controller import jammed as _jammed
 from .controller import pressure_control
 from .native import minimum_image
@@ -222,8 +222,8 @@ class Engine:
         self._chunk_fn = jax.jit(self._run_chunk)
         self._refresh_fn = jax.jit(self._refresh)
         self._measure_one = jax.jit(self._measure)
-        self._lane_update = jax.jit(lambda nb, s, box: nb.update(s, box=box))
-        self._lanes_update = jax.jit(jax.vmap(lambda nb, s, box: nb.update(s, box=box)))
+        self._lane_update = jax.jit(self._update)
+        self._lanes_update = jax.jit(jax.vmap(self._update))
         self._mask = None if model.mask_function is None else jax.jit(model.mask_function)
         # allocation's array work, compiled (jax-md and eager vmap would run it op by op)
         self._contact_positions_in = jax.jit(jax.vmap(model.contact_positions, in_axes=(0, None)))
@@ -284,6 +284,12 @@ class Engine:
                 custom_mask_function=self.model.mask_function,
             )
         return self._neighbor_fns[key]
+
+    def _update(self, nb: partition.NeighborList, s, box) -> partition.NeighborList:
+        """jax-md's update of one lane's list, its slots in pair order (:func:`~jamjax.engine.contact.sort_pairs`):
+        a job's trajectory then does not depend on the grid or capacity of the list it inherited."""
+        new = nb.update(s, box=box)
+        return dataclasses.replace(new, idx=sort_pairs(new.idx, self.model.n_contact))
 
     def _template(self, mult: float, position, cell, cell_cap, occupancy) -> partition.NeighborList:
         """A list of the given static layout whose next ``update`` rebuilds it from scratch: its reference
@@ -535,7 +541,7 @@ class Engine:
             # the decision to run the update is batch-wide; but each lane keeps its own list until it needs
             # a new one, so no lane's trajectory depends on the others'.
             nbrs, hist, s_ref, box_ref = args
-            new = jax.vmap(lambda s, b, nb: nb.update(s, box=b))(s_c, box, nbrs)
+            new = jax.vmap(self._update)(nbrs, s_c, box)
             pick = partial(_lane_where, need_lane)
             if hist is not None:
                 hist = pick(jax.vmap(partial(remap_history, n=m.n_contact))(nbrs.idx, hist, new.idx), hist)
