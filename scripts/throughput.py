@@ -12,11 +12,18 @@ stability certificate count; its wall time is the subprocess's. Rows (``--parts`
   (a batch whose finished lanes take the next job), and on every core (the default: one worker per
   core). The last over the first is the all-cores speed-up;
 * ``lammps``: the same scene, protocol and insertions in LAMMPS on one core (``jamjax.lammps.run``,
-  ``--lammps-realizations`` jams one after the other), when its python module loads.
+  ``--lammps-realizations`` jams one after the other), when its python module loads;
+* ``grains``: the three rows of ``spheres`` for ``--grains`` G rigid grains of a one-grain library
+  (``jamjax jam --library``, the default grain protocol, ``--grain-realizations`` jams). The library is
+  ``--library``, by default the regular rough sphere grain at d_sp 0.2 (built once into the results'
+  folder by ``jamjax grains build`` when missing);
+* ``lammps-grains``: the same grains, protocol and insertions in LAMMPS ``fix rigid/small`` on one core
+  (``--lammps-realizations`` jams).
 
 One record per row is written atomically to ``--out`` as it finishes; a rerun skips stored rows
 (``--fresh`` starts over), and ``--report`` writes the markdown table from the records (machine and
-date beside it). ``--smoke`` runs the whole path in a minute (64 spheres, temp folder).
+date beside it). ``--smoke`` runs the whole path in about two minutes (64 spheres, 4 lattice-carved grains
+with a 300-increment budget and only the one-core grain row, temp folder).
 
 Usage::
 
@@ -42,8 +49,12 @@ from jamjax.workflows import bench
 from jamjax.workflows.provenance import load_results, machine_info, save_results
 
 ROOT = Path(__file__).resolve().parents[1]
-PARTS = ("startup", "spheres", "lammps")
-SMOKE = dict(n=64, realizations=2, lanes=2, lammps_realizations=1, max_steps=60000)
+PARTS = ("startup", "spheres", "lammps", "grains", "lammps-grains")
+SMOKE = dict(n=64, realizations=2, lanes=2, lammps_realizations=1, max_steps=60000, grains=4, grain_realizations=2,
+             grain_max_steps=300)  # fmt: skip
+#: how the default library is built (the grain of the paper's Table 3 at d_sp 0.2)
+LIBRARY_BUILD = ["grains", "build", "--envelope", "sphere", "--d-sp", "0.2", "--surface", "rough", "--n-grains", "1",
+                 "--seed", "0"]  # fmt: skip
 #: a protocol that jams 64 spheres in seconds (the tests' FAST scene), for --smoke only
 SMOKE_PROTOCOL = {"phi_init": 0.3, "rate": 5e-4, "gain": 3e-5, "ke_per_mass": 1e-14}
 _CLI_FLAG = {"phi_init": "--phi-init", "rate": "--rate", "gain": "--gain", "ke_per_mass": "--ke-stop",
@@ -60,6 +71,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--lanes", type=int, default=None, help="lanes of the one-core batch row (default 4)")
     p.add_argument("--lammps-realizations", type=int, default=None, help="LAMMPS jams (default 2)")
     p.add_argument("--max-steps", type=int, default=None, help="step budget per jam (default: the protocol's)")
+    p.add_argument("--grains", type=int, default=None, help="grains per packing in the grain rows (default 50)")
+    p.add_argument("--grain-realizations", type=int, default=None, help="jams per jamjax grain row (default 8)")
+    p.add_argument("--grain-max-steps", type=int, default=None, help="step budget per grain jam")
+    p.add_argument(
+        "--library",
+        type=Path,
+        default=None,
+        help="one-grain library of the grain rows (default: the rough d_sp 0.2 grain, built when missing)",
+    )
     p.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS))
     p.add_argument("--no-lanes", action="store_true", help="skip the one-core row with lanes (the longest)")
     p.add_argument("--no-certify", action="store_true", help="jam without the stability certificate")
@@ -68,7 +88,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--fresh", action="store_true", help="ignore (and overwrite) records already in --out")
     p.add_argument("--smoke", action="store_true", help="a tiny run of the whole code path (temp folder)")
     a = p.parse_args(argv)
-    defaults = SMOKE if a.smoke else dict(n=1000, realizations=8, lanes=4, lammps_realizations=2, max_steps=None)
+    defaults = SMOKE if a.smoke else dict(n=1000, realizations=8, lanes=4, lammps_realizations=2, max_steps=None,
+                                          grains=50, grain_realizations=8, grain_max_steps=None)  # fmt: skip
     for key, val in defaults.items():
         if getattr(a, key) is None:
             setattr(a, key, val)
@@ -77,9 +98,14 @@ def parse_args(argv=None) -> argparse.Namespace:
         a.out, a.report = a.out or tmp / "throughput.json", a.report or tmp / "throughput.md"
     a.out = a.out or ROOT / "out" / "throughput.json"
     a.report = a.report or ROOT / "docs" / "reports" / "throughput.md"
-    for key in ("n", "realizations", "lanes", "lammps_realizations"):
+    for key in ("n", "realizations", "lanes", "lammps_realizations", "grains", "grain_realizations"):
         if getattr(a, key) < 1:
             p.error(f"--{key.replace('_', '-')} must be >= 1")
+    for key in ("max_steps", "grain_max_steps"):
+        if getattr(a, key) is not None and getattr(a, key) < 1:
+            p.error(f"--{key.replace('_', '-')} must be >= 1")
+    if a.library is not None and not a.library.is_file():
+        p.error(f"--library {a.library} does not exist")
     return a
 
 
@@ -122,10 +148,10 @@ def startup_rows(a) -> dict:
     return rows
 
 
-def jam_row(a, what: str, cmd: list[str]) -> dict:
+def jam_row(a, what: str, cmd: list[str], ok=(0,)) -> dict:
     with tempfile.TemporaryDirectory(prefix="throughput_") as tmp:
         out = Path(tmp) / "jam.json"
-        wall, _ = timed([*cmd, "--out", str(out)])
+        wall, _ = timed([*cmd, "--out", str(out)], ok=ok)
         d = json.loads(out.read_text())
     phis = d["phi_J"] if isinstance(d["phi_J"], list) else [d["phi_J"]]
     return {
@@ -148,21 +174,64 @@ def _overrides(a) -> dict:
     return out
 
 
-def sphere_rows(a) -> dict:
-    base = [*_jamjax(), "jam", "--n", str(a.n), "--mu", str(a.mu), "-r", str(a.realizations), "--no-progress"]
+def _grain_overrides(a) -> dict:
+    """What the grain rows change of ``Protocol.default_grains()``: the step budget."""
+    return {"max_steps": a.grain_max_steps} if a.grain_max_steps else {}
+
+
+def batch_rows(a, part: str, base: list[str], ok=(0,)) -> dict:
+    """The one-core, one-core-with-lanes and all-cores rows of the jam command ``base``."""
     if a.no_certify:
-        base.append("--no-certify")
-    for key, val in _overrides(a).items():
-        base += [_CLI_FLAG[key], repr(val)]
+        base = [*base, "--no-certify"]
     cores = os.cpu_count() or 1
     one_worker = ["--workers", "1", "--lanes"]
     return {
-        "spheres/one-core": lambda: jam_row(a, "one core, one lane", _pinned([*base, *one_worker, "1"])),
-        "spheres/one-core-lanes": lambda: jam_row(
-            a, f"one core, {a.lanes} lanes with refill", _pinned([*base, *one_worker, str(a.lanes)])
+        f"{part}/one-core": lambda: jam_row(a, "one core, one lane", _pinned([*base, *one_worker, "1"]), ok),
+        f"{part}/one-core-lanes": lambda: jam_row(
+            a, f"one core, {a.lanes} lanes with refill", _pinned([*base, *one_worker, str(a.lanes)]), ok
         ),
-        "spheres/all-cores": lambda: jam_row(a, f"all cores ({cores} workers, the default)", base),
+        f"{part}/all-cores": lambda: jam_row(a, f"all cores ({cores} workers, the default)", base, ok),
     }
+
+
+def sphere_rows(a) -> dict:
+    base = [*_jamjax(), "jam", "--n", str(a.n), "--mu", str(a.mu), "-r", str(a.realizations), "--no-progress"]
+    for key, val in _overrides(a).items():
+        base += [_CLI_FLAG[key], repr(val)]
+    return batch_rows(a, "spheres", base)
+
+
+def library(a) -> Path:
+    """The grain rows' library: ``--library``, else the default one in the results' folder (built if missing)."""
+    if a.library is not None:
+        return a.library
+    path = a.out.parent / "lib_rough_0.2.npz"
+    if not path.is_file():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if a.smoke:  # a lattice-carved stand-in: the smoke run checks the code path, not the grain
+            bench.smoke_library(0.2).save(path)
+        else:
+            print(f"building the grain library {path} (once)", file=sys.stderr, flush=True)
+            timed([*_jamjax(), *LIBRARY_BUILD, "--out", str(path)])
+    return path
+
+
+def grain_settings(a) -> dict:
+    """What a grain row was measured with (kept in each grain record: a rerun with other settings redoes it)."""
+    lib = library(a)
+    return {"grains": a.grains, "mu": a.mu, "realizations": a.grain_realizations, "lanes": a.lanes,
+            "lammps_realizations": a.lammps_realizations, "protocol_overrides": _grain_overrides(a),
+            "library": str(lib.relative_to(ROOT) if lib.is_relative_to(ROOT) else lib),
+            "library_build": None if a.library or a.smoke else " ".join(["jamjax", *LIBRARY_BUILD])}  # fmt: skip
+
+
+def grain_rows(a) -> dict:
+    base = [*_jamjax(), "jam", "--library", str(library(a)), "--grains", str(a.grains), "--mu", str(a.mu)]
+    base += ["-r", str(a.grain_realizations), "--no-progress"]
+    if a.grain_max_steps:
+        base += ["--max-steps", str(a.grain_max_steps)]
+    # a smoke run's budget is too short to jam: the CLI then exits 3 and still writes its JSON
+    return batch_rows(a, "grains", base, ok=(0, 3) if a.smoke else (0,))
 
 
 _LAMMPS_CHILD = """
@@ -181,19 +250,41 @@ print(json.dumps(rows))
 """
 
 
-def lammps_row(a) -> dict | None:
+_LAMMPS_GRAINS_CHILD = """
+import json, sys, time
+from jamjax.engine import Protocol, System
+from jamjax.grains import GrainLibrary
+from jamjax.lammps.run import jam_grains
+lib, g, mu, R = GrainLibrary.load(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
+pr = Protocol.default_grains(**json.loads(sys.argv[5]))
+rows = []
+for r in range(R):
+    t0 = time.perf_counter()
+    res = jam_grains(lib, System(n=g, mu=mu), pr, realization=r)
+    rows.append({"phi_J": res.phi_J, "steps": res.steps, "wall_s": time.perf_counter() - t0, "converged": res.converged,
+                 "lammps_version": res.lammps_version})
+print(json.dumps(rows))
+"""
+
+
+def lammps_row(a, grains: bool = False) -> dict | None:
     from jamjax.lammps.run import lammps_available
 
     _, why = lammps_available()
     if why is not None:
         print(f"LAMMPS row skipped: {why}", file=sys.stderr)
         return None
-    cmd = [sys.executable, "-c", _LAMMPS_CHILD, str(a.n), str(a.mu), str(a.lammps_realizations)]
-    cmd.append(json.dumps(_overrides(a)))
+    if grains:
+        cmd = [sys.executable, "-c", _LAMMPS_GRAINS_CHILD, str(library(a)), str(a.grains), str(a.mu)]
+        cmd += [str(a.lammps_realizations), json.dumps(_grain_overrides(a))]
+    else:
+        cmd = [sys.executable, "-c", _LAMMPS_CHILD, str(a.n), str(a.mu), str(a.lammps_realizations)]
+        cmd.append(json.dumps(_overrides(a)))
     wall, r = timed(_pinned(cmd))
     jams = json.loads(r.stdout.splitlines()[-1])
     return {
-        "what": "LAMMPS, one core (1 MPI rank), the same law, protocol and insertions",
+        "what": f"LAMMPS, one core (1 MPI rank{', fix rigid/small' if grains else ''}), the same law, protocol and "
+        "insertions",
         "wall_s": wall,
         "packings": len(jams),
         "packings_per_hour": 3600.0 * len(jams) / wall,
@@ -227,7 +318,67 @@ def run(a) -> dict:
                 store(key, row())
     if "lammps" in a.parts and "lammps/one-core" not in done:
         store("lammps/one-core", lammps_row(a))
+    if {"grains", "lammps-grains"} & set(a.parts):
+        settings = grain_settings(a)
+        stale = {r["key"] for r in doc["records"] if r["key"].startswith("grains/") and r.get("settings") != settings}
+        doc["records"] = [r for r in doc["records"] if r["key"] not in stale]
+        done -= stale
+        rows = grain_rows(a) if "grains" in a.parts else {}
+        if "lammps-grains" in a.parts:
+            rows["grains/lammps-one-core"] = lambda: lammps_row(a, grains=True)
+        if a.smoke:  # the grains' batch rows run the spheres' code: one row of each kind is enough here
+            rows = {k: v for k, v in rows.items() if k not in ("grains/one-core-lanes", "grains/all-cores")}
+        for key, row in rows.items():
+            if key not in done and not (a.no_lanes and key == "grains/one-core-lanes"):
+                rec = row()
+                store(key, None if rec is None else {**rec, "settings": settings})
     return doc
+
+
+def batch_table(
+    rec: dict, part: str, lammps_key: str, certify: bool, title: str, note: str = "", goal: float | None = None
+) -> list[str]:
+    """The markdown table of one part's rows (one core, lanes, all cores, LAMMPS) and what it shows."""
+    keys = [f"{part}/one-core", f"{part}/one-core-lanes", f"{part}/all-cores", lammps_key]
+    rows = [k for k in keys if k in rec]
+    if not rows:
+        return []
+    one = rec.get(f"{part}/one-core")
+    lines = [
+        f"{title}{'' if certify else ', without the certificate (--no-certify)'}",
+        "",
+        *([note, ""] if note else []),
+        "| run | packings | wall (s) | packings / hour | vs one core | mean phi_J | certified |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for k in rows:
+        r = rec[k]
+        ratio = f"{one['wall_s'] / r['wall_s'] * r['packings'] / one['packings']:.2f}x" if one else "–"
+        mean, _ = bench.mean_std(r["phi_J"])
+        lines.append(
+            f"| {r['what']} | {r['packings']} | {r['wall_s']:.0f} | {r['packings_per_hour']:.0f} | {ratio} | "
+            f"{mean:.4f} | {bench.certified(r)} |"
+        )
+    if not certify:
+        lines += ["", "Without the certificate (`--no-certify`): these rows measure the jam alone; what the "
+                  "certificate adds, per size and solver: [certificate cost](certificate_cost.md)."]  # fmt: skip
+    if one and f"{part}/all-cores" in rec:
+        allc = rec[f"{part}/all-cores"]
+        x = allc["wall_s"] / one["wall_s"]
+        steps = [sum(r["steps"]) if isinstance(r.get("steps"), list) else None for r in (one, allc)]
+        work = (f" The all-cores run stepped {steps[1] / steps[0]:.2f}x the increments of the one-core run (the "
+                "same realizations, jammed along other paths)." if None not in steps and steps[0] != steps[1]
+                else "")  # fmt: skip
+        aim = f" (the goal: at most {goal:g}x on two cores; {'met' if x <= goal else 'not met'})" if goal else ""
+        lines += ["", f"All cores took {x:.2f}x the one-core wall for the same {one['packings']} packings{aim}.{work}"]
+    if one and lammps_key in rec:
+        lam = rec[lammps_key]
+        x = lam["packings_per_hour"] / one["packings_per_hour"]
+        extra = " and the certificate" if certify else ""
+        lines += ["", f"On one core LAMMPS jams {x:.2f}x as many packings per hour as jamjax (both walls from "
+                  f"process start to exit; jamjax's include compilation{extra})."]  # fmt: skip
+    lines.append("")
+    return lines
 
 
 def report(doc: dict, path: Path) -> str:
@@ -256,41 +407,23 @@ def report(doc: dict, path: Path) -> str:
     commits = list(dict.fromkeys(str(r["machine"].get("engine_commit")) for r in doc["records"]))
     where = bench.machine_line(m).replace(f"engine {m.get('engine_commit')}", "engine " + ", ".join(commits))
     lines += [f"Measured on {where}{load}, one row after the other.", ""]
-    order = ("spheres/one-core", "spheres/one-core-lanes", "spheres/all-cores", "lammps/one-core")
-    rows = [k for k in order if k in rec]
-    if rows:
-        one = rec.get("spheres/one-core")
-        lines += [
-            f"## {pr['n']} spheres, mu = {pr['mu']:g}, the default protocol{f' ({changed})' if changed else ''}"
-            f"{'' if pr.get('certify', True) else ', without the certificate (--no-certify)'}",
-            "",
-            "| run | packings | wall (s) | packings / hour | vs one core | mean phi_J | certified |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        for k in rows:
-            r = rec[k]
-            ratio = f"{one['wall_s'] / r['wall_s'] * r['packings'] / one['packings']:.2f}x" if one else "–"
-            mean, _ = bench.mean_std(r["phi_J"])
-            cert = bench.certified(r)
-            lines.append(
-                f"| {r['what']} | {r['packings']} | {r['wall_s']:.0f} | {r['packings_per_hour']:.0f} | {ratio} | "
-                f"{mean:.4f} | {cert} |"
-            )
-        if not pr.get("certify", True):
-            lines += ["", "Without the certificate (`--no-certify`): these rows measure the jam alone; what the "
-                      "certificate adds, per size and solver: [certificate cost](certificate_cost.md)."]  # fmt: skip
-        if one and "spheres/all-cores" in rec:
-            allc = rec["spheres/all-cores"]
-            x = allc["wall_s"] / one["wall_s"]
-            lines += ["", f"All cores took {x:.2f}x the one-core wall for the same {one['packings']} packings "
-                      f"(the goal: at most 0.55x on two cores; {'met' if x <= 0.55 else 'not met'})."]  # fmt: skip
-        if one and "lammps/one-core" in rec:
-            lam = rec["lammps/one-core"]
-            x = lam["packings_per_hour"] / one["packings_per_hour"]
-            extra = " and the certificate" if pr.get("certify", True) else ""
-            lines += ["", f"On one core LAMMPS jams {x:.2f}x as many packings per hour as jamjax (both walls from "
-                      f"process start to exit; jamjax's include compilation{extra})."]  # fmt: skip
-        lines.append("")
+    certify = pr.get("certify", True)
+    lines += batch_table(
+        rec, "spheres", "lammps/one-core", certify,
+        f"## {pr['n']} spheres, mu = {pr['mu']:g}, the default protocol{f' ({changed})' if changed else ''}",
+        goal=0.55,
+    )  # fmt: skip
+    gs = next((r["settings"] for k, r in rec.items() if k.startswith("grains/")), None)
+    if gs:
+        gchanged = ", ".join(f"{k} {v:g}" for k, v in gs["protocol_overrides"].items())
+        built = f" (built by `{gs['library_build']}`)" if gs.get("library_build") else ""
+        lines += batch_table(
+            rec, "grains", "grains/lammps-one-core", certify,
+            f"## {gs['grains']} rigid grains, mu = {gs['mu']:g}, the default grain protocol"
+            f"{f' ({gchanged})' if gchanged else ''}",
+            f"One grain shape, `{gs['library']}`{built}, jammed by `jamjax jam --library` with "
+            f"`--grains {gs['grains']}`.",
+        )  # fmt: skip
     st = [k for k in ("startup/help", "startup/cold", "startup/warm", "startup/nocache") if k in rec]
     if st:
         lines += ["## Before the first step", "", "| what | wall (s) |", "|---|---|"]

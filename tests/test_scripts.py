@@ -139,5 +139,8 @@ def test_smoke(name, script, args, outputs, smoke_runs):
         assert keys <= set(doc), f"{file} lacks {sorted(keys - set(doc))}"
         if keys == RESULTS:
             assert doc["records"] and all("key" in r and "machine" in r for r in doc["records"])
+            if name == "throughput":  # every part ran (the grain rows included)
+                stored = {r["key"] for r in doc["records"]}
+                assert {"startup/warm", "spheres/one-core", "spheres/all-cores", "grains/one-core"} <= stored
         else:
             assert doc["rows"]
