@@ -3,7 +3,8 @@ default protocol (compressed from dilute to p*) and by a protocol like Silbert's
 jammed at ``--p-high`` x p*, decompressed by ``--ladder`` per step, extrapolated to p -> 0), beside the
 published values (:mod:`jamjax.workflows.ladder`).
 
-Resumable: one record per (mu, protocol) is written atomically to ``--out`` as it finishes, a rerun
+Resumable: one record per (mu, protocol) is written atomically to ``--out`` (by default
+``docs/reports/data/sphere_ladder.json``, kept in the repository) as it finishes, a rerun
 skips what is stored (the stages of a decompression under way are saved as they finish, to watch; a
 rerun starts that decompression over); ``--fresh`` starts over. ``--report`` writes the markdown
 table (docs/reports/sphere-ladder.md) and the figure. ``--smoke`` runs the whole path in seconds (64
@@ -52,7 +53,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--fit", type=int, default=None, help="lowest pressures the p -> 0 fit uses (default 4)")
     p.add_argument("--max-steps", type=int, default=None, help="step budget per jam and per stage")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=None, help="results (default out/sphere_ladder.json)")
+    p.add_argument(
+        "--out", type=Path, default=None, help="results (default docs/reports/data/sphere_ladder.json, committed)"
+    )
     p.add_argument("--report", type=Path, default=None, help="markdown report (default docs/reports/sphere-ladder.md)")
     p.add_argument("--fresh", action="store_true", help="ignore (and overwrite) records already in --out")
     p.add_argument("--no-progress", action="store_true")
@@ -69,7 +72,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     a.realizations = 8 if a.realizations is None else a.realizations
     a.stages = 5 if a.stages is None else a.stages
     a.fit = min(4, a.stages + 1) if a.fit is None else a.fit
-    a.out = a.out or ROOT / "out" / "sphere_ladder.json"
+    # the records are committed beside the report: the ladder takes hours, spread over several sittings,
+    # and the report is regenerated from every record, not only from this run's
+    a.out = a.out or ROOT / "docs" / "reports" / "data" / "sphere_ladder.json"
     a.report = a.report or ROOT / "docs" / "reports" / "sphere-ladder.md"
     if a.n < 8:
         p.error(f"--n must be >= 8, got {a.n}")
