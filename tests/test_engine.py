@@ -9,7 +9,7 @@ import pytest
 from scenes import FAST, SEED
 
 from jamjax.engine import Effects, Engine, Protocol, System, jam, jam_sweep, random_insertion
-from jamjax.engine.contact import pair_keys
+from jamjax.engine.contact import pair_keys, sort_pairs
 
 
 def touching_pairs(st, eng, b=0):
@@ -155,6 +155,19 @@ def test_list_slots_are_in_pair_order_whatever_grid_found_them():
     assert slots[0].shape[1] > 100
     assert all(np.array_equal(other, slots[0]) for other in slots[1:])
     assert not all(np.array_equal(other, raw[0]) for other in raw[1:])  # what the sort takes away
+
+
+def test_sort_pairs_orders_by_pair_for_any_system_size():
+    """Slots in (min, max) pair order, padding last, without pair keys: 100,000 contact spheres, whose
+    keys would not fit 32 bits."""
+    n = 100_000
+    rng = np.random.default_rng(0)
+    pairs = np.unique(np.sort(rng.integers(0, n, (400, 2)), axis=1), axis=0)
+    pairs = pairs[pairs[:, 0] < pairs[:, 1]]
+    idx = np.concatenate([pairs[rng.permutation(len(pairs))].T, np.full((2, 37), n)], axis=1)
+    idx = idx[:, rng.permutation(idx.shape[1])].astype(np.int32)  # padding scattered, as jax-md never does
+    out = np.asarray(sort_pairs(jnp.asarray(idx), n))
+    assert np.array_equal(out[:, : len(pairs)], pairs.T) and np.all(out[:, len(pairs) :] == n)
 
 
 def test_history_survives_forced_rebuild_bit_for_bit(jammed):

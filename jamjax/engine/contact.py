@@ -203,9 +203,13 @@ def sort_pairs(idx: jnp.ndarray, n: int) -> jnp.ndarray:
     A list's slot order otherwise follows the cell grid and capacity it was built with, which depend
     on when the list was last allocated (a lane refilled into a batch's dense lists, a job run alone
     from dilute lists): the pair forces would then be summed in another order and the trajectory
-    round differently. Sorted, the order depends only on which pairs the list holds.
+    round differently. Sorted, the order depends only on which pairs the list holds. The sort is on the
+    pair ``(min, max)`` itself, not on its key, so that it needs no 64-bit keys for large systems.
     """
-    _, i, j = lax.sort((pair_keys(idx, n), idx[0], idx[1]), num_keys=1)
+    pad = idx[0] >= n
+    lo = jnp.where(pad, n, jnp.minimum(idx[0], idx[1]))
+    hi = jnp.where(pad, n, jnp.maximum(idx[0], idx[1]))
+    _, _, i, j = lax.sort((lo, hi, idx[0], idx[1]), num_keys=2)
     return jnp.stack([i, j])
 
 
