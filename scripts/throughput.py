@@ -236,31 +236,20 @@ def grain_rows(a) -> dict:
 
 _LAMMPS_CHILD = """
 import json, sys, time
+from functools import partial
 from jamjax.engine import Protocol, System
-from jamjax.lammps.run import jam_spheres
-n, mu, R = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
-pr = Protocol.default(**json.loads(sys.argv[4]))
+from jamjax.lammps.run import jam_grains, jam_spheres
+spec = json.loads(sys.argv[1])
+system = System(n=spec["n"], mu=spec["mu"])
+if spec["library"] is None:  # spheres
+    pr, jam = Protocol.default(**spec["overrides"]), jam_spheres
+else:
+    from jamjax.grains import GrainLibrary
+    pr, jam = Protocol.default_grains(**spec["overrides"]), partial(jam_grains, GrainLibrary.load(spec["library"]))
 rows = []
-for r in range(R):
+for r in range(spec["realizations"]):
     t0 = time.perf_counter()
-    res = jam_spheres(System(n=n, mu=mu), pr, realization=r)
-    rows.append({"phi_J": res.phi_J, "steps": res.steps, "wall_s": time.perf_counter() - t0, "converged": res.converged,
-                 "lammps_version": res.lammps_version})
-print(json.dumps(rows))
-"""
-
-
-_LAMMPS_GRAINS_CHILD = """
-import json, sys, time
-from jamjax.engine import Protocol, System
-from jamjax.grains import GrainLibrary
-from jamjax.lammps.run import jam_grains
-lib, g, mu, R = GrainLibrary.load(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
-pr = Protocol.default_grains(**json.loads(sys.argv[5]))
-rows = []
-for r in range(R):
-    t0 = time.perf_counter()
-    res = jam_grains(lib, System(n=g, mu=mu), pr, realization=r)
+    res = jam(system, pr, realization=r)
     rows.append({"phi_J": res.phi_J, "steps": res.steps, "wall_s": time.perf_counter() - t0, "converged": res.converged,
                  "lammps_version": res.lammps_version})
 print(json.dumps(rows))
@@ -274,13 +263,10 @@ def lammps_row(a, grains: bool = False) -> dict | None:
     if why is not None:
         print(f"LAMMPS row skipped: {why}", file=sys.stderr)
         return None
-    if grains:
-        cmd = [sys.executable, "-c", _LAMMPS_GRAINS_CHILD, str(library(a)), str(a.grains), str(a.mu)]
-        cmd += [str(a.lammps_realizations), json.dumps(_grain_overrides(a))]
-    else:
-        cmd = [sys.executable, "-c", _LAMMPS_CHILD, str(a.n), str(a.mu), str(a.lammps_realizations)]
-        cmd.append(json.dumps(_overrides(a)))
-    wall, r = timed(_pinned(cmd))
+    spec = {"n": a.grains if grains else a.n, "mu": a.mu, "realizations": a.lammps_realizations,
+            "overrides": _grain_overrides(a) if grains else _overrides(a),
+            "library": str(library(a)) if grains else None}  # fmt: skip
+    wall, r = timed(_pinned([sys.executable, "-c", _LAMMPS_CHILD, json.dumps(spec)]))
     jams = json.loads(r.stdout.splitlines()[-1])
     return {
         "what": f"LAMMPS, one core (1 MPI rank{', fix rigid/small' if grains else ''}), the same law, protocol and "
