@@ -118,6 +118,7 @@ def test_energy_conserved_without_damping_and_friction():
     r = jnp.array([0.5, 0.5])
     m = jnp.ones(2)
 
+    @jax.jit  # evaluated at each of the 3000 steps
     def energy(x, v):
         g = pair_geometry(x[0] - x[1], r[0], r[1])
         return 0.5 * jnp.sum(m[:, None] * v**2) + hertz_energy(g, law)

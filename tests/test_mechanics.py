@@ -24,7 +24,7 @@ from jamjax.mechanics import (
     stiffness_matrix,
     strain_probe,
 )
-from jamjax.mechanics.stiffness import ContactNetwork
+from jamjax.mechanics.stiffness import ContactNetwork, _block_fn, _contact_data, _pad
 
 JAM = Protocol(phi_init=0.3, rate=5e-4, ke_per_mass=1e-14, gain=3e-5)
 
@@ -165,6 +165,15 @@ def test_dense_and_sparse_assembly_agree(frictionless, frictional):
         assert np.abs(d.dense() - s.dense()).max() <= 1e-12 * scale
         for a, b in ((d.Xi, s.Xi), (d.Sx, s.Sx), (d.Se, s.Se), (d.virial, s.virial)):
             np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14 * scale)
+    # small contact sets compile the blocks without XLA's backend optimisations: the same numbers
+    p = frictionless[2]
+    net = contact_network(p)
+    data = _contact_data(net, np.ones(net.m, bool), _pad(net.m))
+    prm = p.contact_params()
+    args = (data, float(prm.kn), float(prm.kt), float(prm.mu))
+    plain, optimised = (_block_fn(False, False, "free", o)(*args) for o in (False, True))
+    for a, b in zip(plain, optimised):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-14 * np.abs(b).max())
 
 
 def test_stress_is_the_engines_pressure(frictionless, frictional):

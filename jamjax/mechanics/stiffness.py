@@ -53,7 +53,8 @@ freedom; ``method="sparse"`` differentiates one contact's force and torque with 
 bodies' degrees of freedom (a 6x6 or 12x12 block per contact, ``jax.vmap`` over contacts) and
 scatters the blocks into a ``scipy.sparse`` matrix. The same per-contact blocks give the strain
 derivatives that the elastic moduli need (:mod:`jamjax.mechanics.moduli`), as in jax-md's
-``elasticity`` module (affine term plus non-affine relaxation through K).
+``elasticity`` module (affine term plus non-affine relaxation through K). ``method="auto"`` assembles
+sparse; the dense assembly is the independent check the tests compare it with.
 
 Units: lengths in (sub)particle diameters, stresses in E, masses in the mass of a diameter-1 sphere.
 """
@@ -86,8 +87,10 @@ SLIDING = ("free", "slip", "stuck")
 METHODS = ("auto", "dense", "sparse")
 
 DIM = 3
-#: Above this many degrees of freedom ``method="auto"`` assembles sparse.
-DENSE_MAX_DOF = 2000
+#: Padded contact count from which the per-contact blocks are compiled with XLA's backend optimisations:
+#: below it the unoptimised program's slower runs cost less than what the optimisations add to every
+#: compile (a certificate or a moduli probe evaluates the blocks a few times per packing).
+OPTIMISE_FROM = 2048
 
 
 class MechanicsError(RuntimeError):
@@ -385,8 +388,10 @@ def _contact_data(net: ContactNetwork, sel: np.ndarray, n_pad: int) -> dict:
 
 
 @cache
-def _block_fn(rotation: bool, friction: bool, sliding: str):
-    """jit-compiled per-contact blocks ``(dF/dx, dV/dx, dF/de, dV/de, F0, V0)`` over a padded contact set."""
+def _block_fn(rotation: bool, friction: bool, sliding: str, optimise: bool = True):
+    """jit-compiled per-contact blocks ``(dF/dx, dV/dx, dF/de, dV/de, F0, V0)`` over a padded contact set;
+    ``optimise=False`` compiles without XLA's backend optimisations (for small contact sets, where the
+    compile outweighs many evaluations: :data:`OPTIMISE_FROM`)."""
     import jax
     import jax.numpy as jnp
 
@@ -402,6 +407,8 @@ def _block_fn(rotation: bool, friction: bool, sliding: str):
 
         return jax.vmap(one)(data)
 
+    if not optimise:  # the optimisations' compile time outweighs what they save on a small contact set
+        return jax.jit(blocks, compiler_options={"xla_backend_optimization_level": 0})
     return jax.jit(blocks)
 
 
@@ -546,8 +553,9 @@ def stiffness_matrix(
     sliding: how fully mobilised contacts respond (frictional packings): ``"free"``, ``"slip"`` or
         ``"stuck"`` (module docstring).
     method: ``"dense"`` (global forward-mode derivative), ``"sparse"`` (per-contact blocks scattered into
-        a scipy sparse matrix) or ``"auto"`` (dense for sphere packings up to :data:`DENSE_MAX_DOF`
-        degrees of freedom, sparse otherwise).
+        a scipy sparse matrix) or ``"auto"`` (sparse: its compiled blocks depend only on the contact law
+        and the padded contact count, so packings of every size share them, where the global map
+        compiles once per body count; ``"dense"`` stays as an independent check).
     reduced: True (default) drops rattlers, their contacts and trivial rotations; False keeps every
         body and every touching contact in the full basis (for inspection).
     min_contacts: the rattler threshold (module docstring for the defaults).
@@ -633,13 +641,14 @@ def stiffness_matrix(
         triv[:, a] = T.T @ np.tile(np.eye(f)[a], B)
     # the response, per contact or global
     if method == "auto":
-        method = "dense" if (not p.grains and n_full <= DENSE_MAX_DOF) else "sparse"
+        method = "sparse"
     prm = p.contact_params()
     kn, kt, mu = float(prm.kn), float(prm.kt), float(prm.mu)
     n_pad = _pad(int(np.count_nonzero(kept)))
     data = _contact_data(net, kept, n_pad)
     if method == "sparse":
-        Jx, Vx, Je, Ve, _, V0 = (np.asarray(a) for a in _block_fn(rotation, friction, sliding)(data, kn, kt, mu))
+        blocks = _block_fn(rotation, friction, sliding, n_pad >= OPTIMISE_FROM)
+        Jx, Vx, Je, Ve, _, V0 = (np.asarray(a) for a in blocks(data, kn, kt, mu))
         m = int(np.count_nonzero(kept))
         bi, bj = net.bi[kept], net.bj[kept]
         dofs = np.concatenate([bi[:, None] * f + np.arange(f), bj[:, None] * f + np.arange(f)], axis=1)
@@ -672,7 +681,10 @@ def stiffness_matrix(
             w = min(chunk, col - c0)
             dFs.append(np.asarray(dF)[:, :w])
             dVs.append(np.asarray(dV)[:, :w])
-        _, V0, dFe, dVe = cols_fn(np.zeros((n_full, 6)), np.eye(6), data, bi, bj, kn, kt, mu)
+        E = np.zeros((6, chunk))  # the strain columns in the same shape: one compile serves both
+        E[:, :6] = np.eye(6)
+        _, V0, dFe, dVe = cols_fn(np.zeros((n_full, chunk)), E, data, bi, bj, kn, kt, mu)
+        dFe, dVe = np.asarray(dFe)[:, :6], np.asarray(dVe)[:, :6]
         K = -(Tf.T @ np.concatenate(dFs, axis=1)) if col else np.zeros((0, 0))
         Sxr = np.concatenate(dVs, axis=1) if col else np.zeros((6, 0))
         Xi = Tf.T @ np.asarray(dFe)
