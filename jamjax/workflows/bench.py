@@ -350,11 +350,23 @@ class ResultsFile:
     :meth:`add` stamps the record with :func:`machine_info` and rewrites the file atomically, so an
     interrupted benchmark loses at most the case it was running and a rerun skips what is stored.
     Other top-level entries of :attr:`doc` (e.g. partial runs) are kept and saved with it.
+
+    Several processes may fill one file (e.g. one per core, each given other cases): every save takes
+    the file's lock, reads what the others stored since, and keeps their records beside its own (its own
+    win on a shared key; a record any of them discarded stays discarded).
     """
 
     def __init__(self, path: Path, protocol: dict, fresh: bool = False):
         self.path = Path(path)
-        self.doc = load_results(self.path, json.loads(json.dumps(protocol)), fresh)
+        self.protocol = json.loads(json.dumps(protocol))
+        self.doc = load_results(self.path, self.protocol, fresh)
+        self._mine: set[str] = set()  # keys this object added
+        self._dropped: set[str] = set()  # keys this object discarded
+        if fresh:  # starting over drops what the file held
+            try:
+                self._dropped = {r.get("key") for r in json.loads(self.path.read_text()).get("records", [])}
+            except (FileNotFoundError, json.JSONDecodeError, AttributeError):
+                pass
 
     @property
     def records(self) -> list[dict]:
@@ -370,15 +382,38 @@ class ResultsFile:
         """Store ``rec`` under ``key`` (replacing a stored one), with the machine, and save."""
         rec = {"key": key, **rec, "machine": machine_info()}
         self.doc["records"] = [r for r in self.records if r.get("key") != key] + [rec]
+        self._mine.add(key)
+        self._dropped.discard(key)
         self.save()
         return rec
 
     def discard(self, keep: Callable[[dict], bool]) -> None:
         """Drop every record for which ``keep(record)`` is false (not saved until the next :meth:`add`)."""
+        self._dropped |= {r.get("key") for r in self.records if not keep(r)}
         self.doc["records"] = [r for r in self.records if keep(r)]
 
     def save(self) -> None:
-        save_results(self.path, self.doc)
+        import fcntl
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.path.with_name(self.path.name + ".lock"), "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+            self._merge_from_disk()  # lock + merge: a record another process saved in between is kept
+            save_results(self.path, self.doc)
+
+    def _merge_from_disk(self) -> None:
+        """Take in the records another process saved to this file since it was read."""
+        try:
+            disk = json.loads(self.path.read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            return
+        if disk.get("protocol") != self.protocol:
+            return  # another protocol's file (``fresh`` overwrites it)
+        # the file's records (another process's included; one this object only read and no longer finds
+        # there was discarded by the other), then this object's own
+        merged = {r.get("key"): r for r in disk.get("records", []) if r.get("key") not in self._dropped}
+        merged.update({r.get("key"): r for r in self.records if r.get("key") in self._mine})
+        self.doc["records"] = list(merged.values())
 
 
 # ----------------------------------------------------------------------------------------------
