@@ -66,6 +66,7 @@ CASES = [
     _case("throughput", "throughput.py", ["--out", "{dir}/r.json"], {"r.json": RESULTS}),
     _case("certificate_cost", "certificate_cost.py", ["--out", "{dir}/r.json"], {"r.json": RESULTS}),
     _case("float32_floor", "float32_floor.py", ["--out", "{dir}/r.json"], {"r.json": FLOOR}),
+    _case("profile_tests", "profile_tests.py", ["--out", "{dir}/p.json"], {"p.json": {"run", "machine", "summary"}}),
     _case(
         "morphology_choices", "morphology_choices.py", ["--no-progress", "--out", "{dir}"], {"results.json": RESULTS}
     ),
@@ -142,5 +143,9 @@ def test_smoke(name, script, args, outputs, smoke_runs):
             if name == "throughput":  # every part ran (the grain rows included)
                 stored = {r["key"] for r in doc["records"]}
                 assert {"startup/warm", "spheres/one-core", "spheres/all-cores", "grains/one-core"} <= stored
+        elif name == "profile_tests":  # every test timed, and the compile events of the one that compiles
+            tests = doc["summary"]["tests"]
+            assert len(tests) > 1 and all(t["outcome"] == "passed" for t in tests.values())
+            assert max(t["compile_s"] for t in tests.values()) > 0 and doc["summary"]["functions"]
         else:
             assert doc["rows"]
