@@ -26,6 +26,20 @@ def test_two_writers_keep_each_others_records(tmp_path):
     b.add("x", {"v": 4})  # a shared key: the last writer's own record
     assert {r["key"]: r["v"] for r in json.loads(path.read_text())["records"]} == {"x": 4, "y": 2, "z": 3}
     assert "z" in ResultsFile(path, PROTO)  # a rerun skips what either stored
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json"]  # no lock or temp files left
+
+
+def test_partial_progress_goes_once_its_record_is_stored(tmp_path):
+    path = tmp_path / "r.json"
+    a, b = ResultsFile(path, PROTO), ResultsFile(path, PROTO)
+    a.doc.setdefault("partial", {})["x"] = [1, 2]
+    a.save()
+    b.doc.setdefault("partial", {})["y"] = [3]
+    b.save()
+    assert json.loads(path.read_text())["partial"] == {"x": [1, 2], "y": [3]}
+    a.add("x", {})
+    b.add("w", {})  # b's copy of x's progress is gone too
+    assert json.loads(path.read_text())["partial"] == {"y": [3]}
 
 
 def test_a_discarded_record_stays_discarded(tmp_path):

@@ -349,7 +349,8 @@ class ResultsFile:
     Opening refuses a file written under another ``protocol`` (unless ``fresh``, which starts over); every
     :meth:`add` stamps the record with :func:`machine_info` and rewrites the file atomically, so an
     interrupted benchmark loses at most the case it was running and a rerun skips what is stored.
-    Other top-level entries of :attr:`doc` (e.g. partial runs) are kept and saved with it.
+    Other top-level entries of :attr:`doc` are kept and saved with it; ``"partial"`` (a dict of the
+    progress of records under way, keyed like the records) loses an entry once that record is stored.
 
     Several processes may fill one file (e.g. one per core, each given other cases): every save takes
     the file's lock, reads what the others stored since, and keeps their records beside its own (its own
@@ -396,10 +397,13 @@ class ResultsFile:
         import fcntl
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        with open(self.path.with_name(self.path.name + ".lock"), "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        folder = os.open(self.path.parent, os.O_RDONLY)  # the folder is the lock: no lock file left behind
+        try:
+            fcntl.flock(folder, fcntl.LOCK_EX)
             self._merge_from_disk()  # lock + merge: a record another process saved in between is kept
             save_results(self.path, self.doc)
+        finally:
+            os.close(folder)  # releases the lock
 
     def _merge_from_disk(self) -> None:
         """Take in the records another process saved to this file since it was read."""
@@ -414,6 +418,10 @@ class ResultsFile:
         merged = {r.get("key"): r for r in disk.get("records", []) if r.get("key") not in self._dropped}
         merged.update({r.get("key"): r for r in self.records if r.get("key") in self._mine})
         self.doc["records"] = list(merged.values())
+        # "partial": progress of records under way, keyed like them; an entry goes once its record is stored
+        if isinstance(disk.get("partial"), dict) or isinstance(self.doc.get("partial"), dict):
+            partial = {**(disk.get("partial") or {}), **(self.doc.get("partial") or {})}
+            self.doc["partial"] = {k: v for k, v in partial.items() if k not in merged}
 
 
 # ----------------------------------------------------------------------------------------------
