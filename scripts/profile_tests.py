@@ -223,9 +223,7 @@ def main(argv=None) -> int:
         "machine": bench.machine_info(),
         "summary": summarise(tests, compile_s, saved, funs),
     }
-    from jamjax._io import write_json
-
-    write_json(a.out, doc)
+    bench.save_results(a.out, doc)
     bench.write_text(a.report, report(doc, a.top))
     print(f"wrote {a.out} and {a.report}", file=sys.stderr)
     return code
