@@ -24,8 +24,10 @@ namespace ffi = xla::ffi;
 
 namespace {
 
+// Kept out of line: inlined into Impl, GCC drops the __restrict__ of these parameters and reloads the
+// inputs after every store into force, torque and hist_out.
 template <typename T, bool kFriction>
-void Pairs(int64_t B, int64_t N, int64_t M, const T* __restrict__ s, const T* __restrict__ v,
+__attribute__((noinline)) void Pairs(int64_t B, int64_t N, int64_t M, const T* __restrict__ s, const T* __restrict__ v,
            const T* __restrict__ w, const T* __restrict__ box, const int32_t* __restrict__ idx,
            const T* __restrict__ hist, const T* __restrict__ radius, const T* __restrict__ mass,
            const bool* __restrict__ active, const T* __restrict__ offset, const T* __restrict__ law,
