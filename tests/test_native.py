@@ -109,48 +109,6 @@ def test_native_offsets_active_mask_and_vmap():
         assert_same(ref, [x[b] for x in batched], 1e-11)
 
 
-@pytest.mark.parametrize("friction", [True, False])
-@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
-def test_threaded_pair_loop_is_bitwise_the_single_thread_one(friction, dtype):
-    # enough slots that the loop splits (it keeps at least 512 slots per thread), offsets, an active mask,
-    # and a vmapped batch of two states
-    states = [dense_pairs(n=400, phi=0.64, seed=k, dtype=dtype) for k in (0, 1)]
-    m = min(st["idx"].shape[1] for st in states)
-    assert m >= 3 * 512
-    states = [dict(st, idx=st["idx"][:, :m], hist=st["hist"][:m]) for st in states]
-    stack = {k: jnp.stack([st[k] for st in states]) for k in states[0]}
-    rng = np.random.default_rng(7)
-    offset = jnp.asarray(rng.normal(0, 0.2, (2, 400, 3)), dtype)
-    active = jnp.asarray(rng.random((2, 400)) > 0.1)
-
-    @jax.jit
-    def run(s, v, w, box, idx, hist, r, bm, off, act):
-        def one(*a):
-            return native.contact_forces_native(None, *a[:6] if friction else (*a[:5], None), *a[6:8], LAW, 0.01,
-                                                friction, active=a[9], offset=a[8])  # fmt: skip
-
-        return jax.vmap(one)(s, v, w, box, idx, hist, r, bm, off, act)
-
-    args = [stack[k] for k in ("s", "vel", "omega", "box", "idx", "hist", "radius", "body_mass")] + [offset, active]
-    outs = {}
-    try:
-        for n in (1, 2, 3):
-            native.set_threads(n, [])
-            outs[n] = [None if x is None else np.asarray(x) for x in jax.block_until_ready(run(*args))]
-    finally:
-        native.set_threads(1)
-    assert int(outs[1][4].sum()) > 1000  # many touching pairs in each range
-    for n in (2, 3):
-        for name, a, b in zip(("force", "torque", "hist", "virial", "contacts"), outs[1], outs[n]):
-            if a is not None:
-                np.testing.assert_array_equal(b, a, err_msg=f"{name}, {n} threads")
-
-
-def test_set_threads_rejects_bad_counts():
-    with pytest.raises(ValueError, match="threads must be >= 1"):
-        native.set_threads(0)
-
-
 @pytest.mark.parametrize("case", ["coincident", "touching", "huge_overlap", "mu0", "mu10", "stiff"])
 def test_native_hard_cases_finite_and_equal(case):
     law = {

@@ -76,26 +76,3 @@ def test_workers_report_their_running_lanes_to_the_progress():
     reported = [m for _, m in calls if m is not None]
     assert reported, calls
     assert all(0.05 < phi < 0.75 and 0.0 <= p < 1e3 for phi, p in reported)
-
-
-@pytest.mark.slow
-def test_the_last_busy_worker_spreads_its_pair_loop_over_the_idle_cores():
-    """Three jobs on two pinned workers: once one worker has no job left, the other runs its native pair
-    loop on both cores, and every record is bitwise the one a single worker gives."""
-    from functools import partial
-
-    from jamjax.engine import Engine
-    from jamjax.engine.parallel import run_parallel
-
-    if len(available_cores()) < 2:
-        pytest.skip("needs two cores")
-    # 400 dense-enough spheres: enough pair slots that the loop splits
-    sy, pr = System(n=400, mu=0.2), FAST.replace(max_steps=4000)
-    factory = partial(Engine, sy, pr, chunk=500, certify=False, kernel="native")
-    jobs = [(0.2, r) for r in range(3)]
-    two, info2, _ = run_parallel(factory, jobs, SEED, 2)
-    one, info1, _ = run_parallel(factory, jobs, SEED, 1)
-    assert info2["workers"] == 2 and info2["threads"] == 2 and info1["threads"] == 1
-    for r in range(3):
-        for key in ("steps", "phi", "pressure", "ke", "contacts"):
-            assert two[r][key] == one[r][key], (r, key)

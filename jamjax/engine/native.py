@@ -43,7 +43,7 @@ import jax.numpy as jnp
 
 from .._cache import cache_dir
 
-__all__ = ["available", "build", "load", "set_threads", "contact_forces_native", "minimum_image", "NativeBuildError"]
+__all__ = ["available", "build", "load", "contact_forces_native", "minimum_image", "NativeBuildError"]
 
 _SRC = Path(__file__).with_name("csrc") / "hertz.cc"
 _TARGETS = {
@@ -74,11 +74,6 @@ def _arch_flags() -> list[str]:
     return ["-march=x86-64-v2"] if platform.machine() in ("x86_64", "AMD64") else []
 
 
-def _flags() -> list[str]:
-    """The compiler flags (part of the build's cache key); ``-pthread``: the pair loop's helper threads."""
-    return ["-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-Wno-attributes", "-Wno-return-type", *_arch_flags()]
-
-
 def _cache_dir() -> Path:
     return cache_dir("native")
 
@@ -90,7 +85,7 @@ def build(cache_dir: Path | None = None) -> Path:
     cxx = _compiler()
     src = _SRC.read_bytes()
     key = hashlib.sha256(
-        src + cxx.encode() + " ".join(_flags()).encode() + jaxlib.__version__.encode() + sys.platform.encode()
+        src + cxx.encode() + " ".join(_arch_flags()).encode() + jaxlib.__version__.encode() + sys.platform.encode()
     ).hexdigest()[:16]
     lib = (_cache_dir() if cache_dir is None else Path(cache_dir)) / key / "libjamjax_hertz.so"
     if lib.exists():
@@ -107,7 +102,13 @@ def build(cache_dir: Path | None = None) -> Path:
         out = Path(tmp) / lib.name
         cmd = [
             cxx,
-            *_flags(),
+            "-O3",
+            "-std=c++17",
+            "-shared",
+            "-fPIC",
+            "-Wno-attributes",
+            "-Wno-return-type",
+            *_arch_flags(),
             f"-I{jax.ffi.include_dir()}",
             str(_SRC),
             "-o",
@@ -131,7 +132,8 @@ def build(cache_dir: Path | None = None) -> Path:
 
 
 @lru_cache(maxsize=1)
-def _library() -> tuple[Path, ctypes.CDLL]:
+def load() -> Path:
+    """Build (once per machine, cached) and register the kernel with XLA; returns the library's path."""
     lib = build()
     try:
         so = ctypes.cdll.LoadLibrary(str(lib))
@@ -139,32 +141,7 @@ def _library() -> tuple[Path, ctypes.CDLL]:
         raise NativeBuildError(f"loading {lib} failed: {e}; delete it to rebuild, or use kernel='jax'") from e
     for name in _TARGETS.values():
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(so, name)), platform="cpu")
-    so.JamjaxSetThreads.argtypes = [ctypes.c_int, ctypes.POINTER(ctypes.c_int), ctypes.c_int]
-    so.JamjaxSetThreads.restype = ctypes.c_int
-    return lib, so
-
-
-def load() -> Path:
-    """Build (once per machine, cached) and register the kernel with XLA; returns the library's path."""
-    return _library()[0]
-
-
-def set_threads(n: int, cores=()) -> int:
-    """Run the pair loop of this process's kernel calls on ``n`` threads (1: the calling thread alone, the
-    default), the helper threads pinned to ``cores`` (any of them; empty: not pinned). Returns the
-    previous count.
-
-    The slots are split into ranges computed in parallel and the forces are then added up by one thread
-    in slot order, so the results are bitwise those of one thread, whatever ``n``. Helpers spin between
-    calls while ``n > 1``: ask for more threads only where cores are idle (the worker pool does so for
-    its last busy workers, :mod:`jamjax.engine.parallel`).
-    """
-    n = int(n)
-    if n < 1:
-        raise ValueError(f"threads must be >= 1, got {n}")
-    cores = [int(c) for c in cores]
-    arr = (ctypes.c_int * max(1, len(cores)))(*cores)
-    return int(_library()[1].JamjaxSetThreads(n, arr, len(cores)))
+    return lib
 
 
 @lru_cache(maxsize=1)

@@ -5,11 +5,9 @@ so :func:`run_parallel` starts ``workers`` processes (spawned, as JAX is not for
 its own core where the platform allows), each building its own engine from a picklable ``factory``
 and running the refill loop (:meth:`jamjax.engine.Engine.run_records`) on its lanes. The jobs sit in
 one shared queue: a worker's lane that finishes takes the next job anyone has not started, so the
-load balances itself. When the queue is empty and workers fall idle, the ones still running spread
-their native pair loop over the idle cores (:func:`jamjax.engine.native.set_threads`; bitwise the same
-results), so the last, longest jobs do not leave cores idle. A job's result does not depend on which
-worker ran it beyond rounding: a worker pinned to one core compiles loops XLA would split over several
-cores as one, so its sums can round differently from a run in the parent process.
+load balances itself. A job's result does not depend on which worker ran it beyond rounding: a
+worker pinned to one core compiles loops XLA would split over several cores as one, so its sums can
+round differently from a run in the parent process.
 
 :func:`default_workers` is the rule used when ``workers`` is not given: as many as cores (and jobs)
 on a CPU backend, one on an accelerator (its batch is the parallelism), and ``$JAMJAX_WORKERS``
@@ -68,29 +66,11 @@ def _pin(cores) -> None:
             pass
 
 
-def _worker(key: str, factory: Callable, jobs: Sequence, seed: int, lanes: int, todo, events, keep: bool,
-            busy=None, cores=None):  # fmt: skip
-    """One worker's share of a run: its pool's engine (built on first use), jobs from ``todo`` until empty.
-
-    ``busy`` (a shared count of the workers still running, and its lock) and ``cores`` (the pool's cores, one per
-    worker): once fellow workers have run out of jobs, this one spreads its native pair loop over their
-    idle cores (``len(cores) // busy`` threads), which leaves its results bitwise unchanged.
-    """
+def _worker(key: str, factory: Callable, jobs: Sequence, seed: int, lanes: int, todo, events, keep: bool):
+    """One worker's share of a run: its pool's engine (built on first use), jobs from ``todo`` until empty."""
     if key not in _ENGINES:
         _ENGINES[key] = factory()
     engine = _ENGINES[key]
-    try:
-        return _work(engine, jobs, seed, lanes, todo, events, keep, busy, cores)
-    finally:
-        if busy is not None:
-            count, lock = busy
-            with lock:
-                count.value -= 1
-
-
-def _work(engine, jobs, seed, lanes, todo, events, keep, busy, cores):
-    spread = busy is not None and cores and getattr(engine, "kernel", None) == "native"
-    threads = most = 1
 
     def next_job():
         try:
@@ -104,25 +84,11 @@ def _work(engine, jobs, seed, lanes, todo, events, keep, busy, cores):
     me = os.getpid()
 
     def report(j, means=None):  # a finished job, or after each chunk the mean phi and p/p* of the running lanes
-        nonlocal threads, most
         events.put(("done", j) if j is not None else ("means", me, means))
-        if spread and j is None:
-            want = max(1, len(cores) // max(1, busy[0].value))
-            if want != threads:
-                from .native import set_threads
 
-                set_threads(want, cores)
-                threads, most = want, max(most, want)
-
-    try:
-        records, info, _ = engine.run_records(list(jobs), first, next_job, seed, keep=keep, report=report)
-    finally:
-        if threads != 1:
-            from .native import set_threads
-
-            set_threads(1)
+    records, info, _ = engine.run_records(list(jobs), first, next_job, seed, keep=keep, report=report)
     events.put(("means", me, None))
-    return records, dict(info, threads=most)
+    return records, info
 
 
 class WorkerPool:
@@ -146,11 +112,8 @@ class WorkerPool:
         self._manager = ctx.Manager()
         cores = available_cores()
         pins = self._manager.Queue()
-        pinned = pin and len(cores) >= self.workers
         for w in range(self.workers):
-            pins.put(cores[w] if pinned else None)
-        # pinned workers lend their cores to the last busy ones; unpinned, the OS spreads the processes
-        self._cores = cores[: self.workers] if pinned and self.workers > 1 else None
+            pins.put(cores[w] if pin and len(cores) >= self.workers else None)
         self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_pin, initargs=(pins,))
 
     def run(
@@ -170,10 +133,8 @@ class WorkerPool:
         todo, events = self._manager.Queue(), self._manager.Queue()
         for j in range(len(jobs)):
             todo.put(j)
-        n_workers = min(self.workers, len(jobs))
-        busy = (self._manager.Value("i", n_workers), self._manager.Lock())
-        futures = [self._pool.submit(_worker, self._key, self.factory, list(jobs), seed, lanes, todo, events, keep,
-                                     busy, self._cores) for _ in range(n_workers)]  # fmt: skip
+        futures = [self._pool.submit(_worker, self._key, self.factory, list(jobs), seed, lanes, todo, events, keep)
+                   for _ in range(min(self.workers, len(jobs)))]  # fmt: skip
         n_done, latest = 0, {}  # latest: each worker's last (mean phi, mean p/p*)
         try:
             while True:
@@ -215,7 +176,6 @@ class WorkerPool:
             lanes=sum(i["lanes"] for i in infos), batch_steps=max(i["batch_steps"] for i in infos),
             rebuilds=sum(i["rebuilds"] for i in infos), reallocations=sum(i["reallocations"] for i in infos),
             workers=len(infos), compilations=sum(i["compilations"] for i in infos),
-            threads=max(i.get("threads", 1) for i in infos),
         )  # fmt: skip
         return records, info, time.perf_counter() - t0
 
