@@ -1,0 +1,96 @@
+"""scripts/accuracy_vs_time.py: the paired analysis (bias, its standard error, spread, Pareto front,
+recommendation) on synthetic records whose answers are known by construction."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def avt():
+    spec = importlib.util.spec_from_file_location("accuracy_vs_time", ROOT / "scripts" / "accuracy_vs_time.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    try:
+        spec.loader.exec_module(mod)
+        yield mod
+    finally:
+        sys.modules.pop(spec.name, None)
+
+
+def _rec(system, protocol, k, reals, phi, steps, converged=None, core_s=1.0):
+    return dict(key=f"{system}/{protocol}/{k}", realizations=list(reals), phi_J=list(phi), z=[5.0] * len(reals),
+                steps=list(steps), converged=list(converged or [True] * len(reals)), core_s_per_jam=core_s,
+                machine={"load_avg_1min": 1.0})  # fmt: skip
+
+
+SYSTEMS = {"s": ("spheres", 100, 0.2)}
+
+
+def _records(ref, fast, blocks=2):
+    """Two blocks of four realizations each for the reference and the default protocol."""
+    out = []
+    for k in range(blocks):
+        idx = range(4 * k, 4 * k + 4)
+        out.append(_rec("s", "reference", k, idx, ref[4 * k : 4 * k + 4], [1000] * 4, core_s=10.0))
+        out.append(_rec("s", "default", k, idx, fast[4 * k : 4 * k + 4], [100] * 4, core_s=1.0))
+    return out
+
+
+def test_paired_bias_and_its_standard_error(avt):
+    rng = np.random.default_rng(1)
+    ref = 0.58 + 0.005 * rng.standard_normal(8)  # spread across insertions ...
+    d = -0.003 + 0.0005 * rng.standard_normal(8)  # ... much larger than the scatter of the paired difference
+    rows = avt.summarize(_records(ref, ref + d), SYSTEMS)
+    row = next(r for r in rows if r["protocol"] == "default")
+    assert row["pairs"] == 8 and row["R"] == 8 and row["jammed"] == 8
+    assert row["bias"] == pytest.approx(d.mean())
+    assert row["bias_se"] == pytest.approx(d.std(ddof=1) / math.sqrt(8))
+    assert row["phi_std"] == pytest.approx((ref + d).std(ddof=1))
+    assert row["unpaired_se"] > 5 * row["bias_se"]  # pairing is what resolves the small bias
+    assert row["steps_mean"] == 100 and row["particle_steps"] == 100 * 100 and row["core_s"] == 1.0
+    reference = next(r for r in rows if r["protocol"] == "reference")
+    assert "bias" not in reference and reference["phi_mean"] == pytest.approx(ref.mean())
+
+
+def test_unjammed_realizations_are_left_out_of_the_pairs(avt):
+    ref = np.full(8, 0.58)
+    fast = np.full(8, 0.575)
+    recs = _records(ref, fast)
+    recs[1]["converged"][0] = False  # the default's realization 0 did not jam
+    recs[1]["phi_J"][0] = 0.3  # its box fraction must not enter the bias
+    row = next(r for r in avt.summarize(recs, SYSTEMS) if r["protocol"] == "default")
+    assert row["pairs"] == 7 and row["jammed"] == 7 and row["R"] == 8
+    assert row["bias"] == pytest.approx(-0.005)
+    # a protocol that lost a realization is never recommended
+    assert not any("jamjax default" in line for line in avt.recommend(avt.summarize(recs, SYSTEMS)))
+
+
+def test_recommend_takes_the_cheapest_protocol_within_the_target(avt):
+    rng = np.random.default_rng(2)
+    ref = 0.58 + 0.004 * rng.standard_normal(8)
+    rows = avt.summarize(_records(ref, ref - 0.001 + 1e-5 * rng.standard_normal(8)), SYSTEMS)
+    lines = avt.recommend(rows, targets=(0.0005, 0.002))
+    assert "paper's cap 1e-6" in lines[0]  # 0.001 off: only the reference is within 0.0005
+    assert "jamjax default" in lines[1] and "100 steps" in lines[1]
+
+
+def test_pareto_front(avt):
+    pts = [(1.0, 0.01), (2.0, 0.005), (3.0, 0.02), (4.0, 0.0), (2.5, 0.005)]
+    assert avt.pareto(pts) == [0, 1, 3]
+
+
+def test_blocks_extend_every_protocol_by_the_same_insertions(avt):
+    bl = avt.blocks(SYSTEMS, rounds=2, block=4)
+    sphere_protocols = [k for k, v in avt.PROTOCOLS.items() if "spheres" in v[2]]
+    assert [b["protocol"] for b in bl[: len(sphere_protocols)]] == sphere_protocols  # round 0 first
+    assert {tuple(b["realizations"]) for b in bl if b["round"] == 1} == {(4, 5, 6, 7)}
+    assert len({b["key"] for b in bl}) == len(bl)
