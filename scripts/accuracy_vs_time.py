@@ -25,8 +25,8 @@ core-seconds too), error bars of 2 standard errors, the Pareto front, the defaul
 ``--smoke``: tiny systems and three protocols, a few hundred steps, beside ``--out`` or in a temp
 folder. Results: docs/reports/accuracy.md.
 
-    .venv/bin/python scripts/accuracy_vs_time.py --rounds 2                # 16 realizations per protocol
-    .venv/bin/python scripts/accuracy_vs_time.py --rounds 3 --systems spheres_mu0.2  # 8 more
+    .venv/bin/python scripts/accuracy_vs_time.py                # 16 realizations, more until s.e. <= 0.001
+    .venv/bin/python scripts/accuracy_vs_time.py --systems spheres_mu0.2 --max-rounds 8
     .venv/bin/python scripts/accuracy_vs_time.py --plot-only
 """
 
@@ -100,14 +100,41 @@ def factory_of(system_key: str, systems: dict, protocol, R_max: int, smoke: bool
     return partial(grain_engine, lib, system, R_max, 0, protocol, certify=False)
 
 
+def _block(sk: str, pk: str, k: int, block: int) -> dict:
+    return dict(key=f"{sk}/{pk}/{k}", system=sk, protocol=pk, round=k,
+                realizations=list(range(k * block, (k + 1) * block)))  # fmt: skip
+
+
 def blocks(systems: dict, rounds: int, block: int) -> list[dict]:
+    """The first ``rounds`` blocks of every protocol, round by round, in priority order."""
     out = []
     for k in range(rounds):
         for sk, (family, _, _) in systems.items():
-            for pk, (_, _, fams) in PROTOCOLS.items():
-                if family in fams:
-                    out.append(dict(key=f"{sk}/{pk}/{k}", system=sk, protocol=pk, round=k,
-                                    realizations=list(range(k * block, (k + 1) * block))))  # fmt: skip
+            out += [_block(sk, pk, k, block) for pk, (_, _, fams) in PROTOCOLS.items() if family in fams]
+    return out
+
+
+def next_blocks(records: list[dict], systems: dict, rounds: int, block: int, target_se: float | None,
+                max_rounds: int, protocols: list[str] | None = None) -> list[dict]:  # fmt: skip
+    """What to run next: the first ``rounds`` blocks not yet stored; once they are, one more block for
+    every protocol whose paired bias has a standard error above ``target_se`` (at most ``max_rounds``
+    blocks each), preceded by the reference's block of the same insertions when it is missing."""
+    done = {r["key"] for r in records}
+    keep = lambda pk: protocols is None or pk in protocols or pk == "reference"  # noqa: E731
+    todo = [b for b in blocks(systems, rounds, block) if b["key"] not in done and keep(b["protocol"])]
+    if todo or target_se is None:
+        return todo
+    out: list[dict] = []
+    for row in summarize(records, systems):
+        if row["protocol"] == "reference" or not keep(row["protocol"]):
+            continue
+        k = sum(1 for key in done if key.startswith(f"{row['system']}/{row['protocol']}/"))
+        if k >= max_rounds or "bias_se" not in row or row["bias_se"] <= target_se:
+            continue
+        ref = _block(row["system"], "reference", k, block)
+        if ref["key"] not in done and ref["key"] not in {b["key"] for b in out}:
+            out.append(ref)
+        out.append(_block(row["system"], row["protocol"], k, block))
     return out
 
 
@@ -280,7 +307,14 @@ def plot(rows: list[dict], path: Path, machine: str) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--rounds", type=int, default=2, help="blocks per protocol (default 2)")
+    ap.add_argument("--rounds", type=int, default=2, help="blocks every protocol runs (default 2)")
+    ap.add_argument(
+        "--target-se",
+        type=float,
+        default=0.001,
+        help="then extend protocols whose paired bias has a larger s.e. (default 0.001; 0: never)",
+    )
+    ap.add_argument("--max-rounds", type=int, default=6, help="blocks per protocol at most (default 6)")
     ap.add_argument("--block", type=int, default=8, help="realizations per block (default 8)")
     ap.add_argument("--systems", nargs="+", default=None, help=f"subset of {list(SYSTEMS)}")
     ap.add_argument("--protocols", nargs="+", default=None, help=f"subset of {list(PROTOCOLS)}")
@@ -293,8 +327,9 @@ def main(argv=None) -> int:
     ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument("--smoke", action="store_true", help="tiny systems, a few hundred steps, temp folder")
     a = ap.parse_args(argv)
-    if a.rounds < 1 or a.block < 2 or a.max_steps < 1:
-        ap.error("--rounds must be >= 1, --block >= 2, --max-steps >= 1")
+    if a.rounds < 1 or a.block < 2 or a.max_steps < 1 or a.max_rounds < a.rounds or not a.target_se >= 0:
+        ap.error("--rounds must be >= 1, --block >= 2, --max-steps >= 1, --max-rounds >= --rounds, --target-se >= 0")
+    a.target_se = a.target_se or None
     systems = SMOKE_SYSTEMS if a.smoke else SYSTEMS
     if a.systems:
         unknown = set(a.systems) - set(systems)
@@ -308,27 +343,29 @@ def main(argv=None) -> int:
         a.out, a.figure = a.out or tmp / "accuracy_vs_time.json", tmp / "accuracy.png"
         a.max_steps = min(a.max_steps, 300)
         a.protocols = a.protocols or list(SMOKE_PROTOCOLS)
+        a.target_se = None
     a.out = a.out or ROOT / "docs" / "reports" / "data" / "accuracy_vs_time.json"
     R_max = 256  # grain selections are drawn for this many realizations (a one-grain library: all the same)
     spec = {"block": a.block, "max_steps": a.max_steps, "seed": 0, "smoke": a.smoke, "version": 1}
     results = bench.ResultsFile(a.out, spec)
-    todo = [b for b in blocks(systems, a.rounds, a.block) if b["key"] not in results]
-    if a.protocols:
-        todo = [b for b in todo if b["protocol"] in a.protocols]
     t0 = time.perf_counter()
-    if not a.plot_only:
-        print(f"{len(todo)} blocks to run (results: {a.out})", file=sys.stderr, flush=True)
-        for i, b in enumerate(todo):
-            if a.max_minutes is not None and time.perf_counter() - t0 > 60 * a.max_minutes:
-                print(f"--max-minutes reached; {len(todo) - i} blocks left (rerun to continue)", file=sys.stderr)
-                break
-            print(f"[{i + 1}/{len(todo)}] {b['key']} realizations {b['realizations'][0]}-{b['realizations'][-1]}",
-                  file=sys.stderr, flush=True)  # fmt: skip
-            rec = run_block(b, systems, a.max_steps, R_max, a.workers, a.smoke, a.progress)
-            results.add(b["key"], {**b, **rec})
-            done = f"{sum(rec['converged'])}/{len(rec['converged'])}"
-            print(f"    phi_J {np.mean(rec['phi_J']):.4f}  steps {np.mean(rec['steps']):,.0f}  "
-                  f"wall {rec['wall_s']:.0f} s  jammed {done}", file=sys.stderr, flush=True)  # fmt: skip
+    ran = 0
+    while not a.plot_only:
+        todo = next_blocks(results.records, systems, a.rounds, a.block, a.target_se, a.max_rounds, a.protocols)
+        if not todo:
+            break
+        if a.max_minutes is not None and time.perf_counter() - t0 > 60 * a.max_minutes:
+            print(f"--max-minutes reached; {len(todo)}+ blocks left (rerun to continue)", file=sys.stderr)
+            break
+        b = todo[0]
+        ran += 1
+        print(f"[{ran}, {len(todo) - 1}+ to go] {b['key']} realizations {b['realizations'][0]}-{b['realizations'][-1]}",
+              file=sys.stderr, flush=True)  # fmt: skip
+        rec = run_block(b, systems, a.max_steps, R_max, a.workers, a.smoke, a.progress)
+        results.add(b["key"], {**b, **rec})
+        done = f"{sum(rec['converged'])}/{len(rec['converged'])}"
+        print(f"    phi_J {np.mean(rec['phi_J']):.4f}  steps {np.mean(rec['steps']):,.0f}  "
+              f"wall {rec['wall_s']:.0f} s  jammed {done}", file=sys.stderr, flush=True)  # fmt: skip
     rows = summarize(results.records, systems)
     print(table(rows))
     print()

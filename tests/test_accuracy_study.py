@@ -94,3 +94,21 @@ def test_blocks_extend_every_protocol_by_the_same_insertions(avt):
     assert [b["protocol"] for b in bl[: len(sphere_protocols)]] == sphere_protocols  # round 0 first
     assert {tuple(b["realizations"]) for b in bl if b["round"] == 1} == {(4, 5, 6, 7)}
     assert len({b["key"] for b in bl}) == len(bl)
+
+
+def test_next_blocks_extends_only_what_is_not_resolved(avt):
+    rng = np.random.default_rng(3)
+    ref = 0.58 + 0.004 * rng.standard_normal(8)
+    only = {"s": SYSTEMS["s"]}
+    one_round = [r for r in _records(ref, ref + 0.01 * rng.standard_normal(8), blocks=1)]
+    protocols = ["reference", "default"]
+    # the first round of every protocol comes first, whatever the target
+    assert [b["key"] for b in avt.next_blocks([], only, 1, 4, 0.001, 3, protocols)] == ["s/reference/0", "s/default/0"]
+    # a scattered paired difference (s.e. ~0.005): one more block of it, and of the reference first
+    nxt = avt.next_blocks(one_round, only, 1, 4, 0.001, 3, protocols)
+    assert [b["key"] for b in nxt] == ["s/reference/1", "s/default/1"]
+    assert nxt[1]["realizations"] == [4, 5, 6, 7]
+    assert avt.next_blocks(one_round, only, 1, 4, 0.001, 1, protocols) == []  # --max-rounds reached
+    assert avt.next_blocks(one_round, only, 1, 4, None, 3, protocols) == []  # no target: the rounds only
+    tight = _records(ref, ref - 0.002 + 1e-5 * rng.standard_normal(8), blocks=1)
+    assert avt.next_blocks(tight, only, 1, 4, 0.001, 3, protocols) == []  # resolved
