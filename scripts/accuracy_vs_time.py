@@ -15,15 +15,19 @@ start (phi 0.1), the rest as jamjax's default for that family. Each protocol is 
 
 Systems: 1000 spheres at mu = 0.2 and mu = 0, and 50 regular rough grains (d_sp 0.2, mu = 0.2, the
 throughput report's library). Work runs in blocks of ``--block`` realizations of one protocol on all
-cores (lane refill over worker processes); blocks are ordered round by round (every protocol's first
-block, then the second ...), and the JSON (``--out``) is rewritten atomically after each block, so a
-killed run resumes where it stopped and a later run with more ``--rounds`` extends every protocol by
-the same insertions. ``--max-minutes`` starts no new block after that long. ``--plot-only`` writes the
-table (markdown, stdout), the recommended protocol per target accuracy, and the figure (``--figure``):
-one panel per system, |bias| against particle-steps per realization (each label gives the
-core-seconds too), error bars of 2 standard errors, the Pareto front, the default starred.
-``--smoke``: tiny systems and three protocols, a few hundred steps, beside ``--out`` or in a temp
-folder. Results: docs/reports/accuracy.md.
+cores (lane refill over worker processes), round by round (every protocol's first block, then the
+second ...); after ``--rounds`` blocks, a protocol whose paired bias still has a standard error above
+``--target-se`` gets more blocks, up to ``--max-rounds``, the reference's block of the same
+insertions first. The JSON (``--out``) is rewritten atomically after each block, so a killed run
+resumes where it stopped and a later run with larger limits extends it; ``--max-minutes`` starts no
+new block after that long.
+
+``--plot-only`` prints the table and the recommended protocol per target accuracy, and draws the
+figure (``--figure``): one panel per system, |bias| against particle-steps per realization (each
+label gives the signed bias and the core-seconds), error bars of 2 standard errors, the Pareto front,
+the default starred. ``--report FILE`` also rewrites the generated block of that report
+(docs/reports/accuracy.md). ``--smoke``: tiny systems and three protocols, a few hundred steps,
+beside ``--out`` or in a temp folder.
 
     .venv/bin/python scripts/accuracy_vs_time.py                # 16 realizations, more until s.e. <= 0.001
     .venv/bin/python scripts/accuracy_vs_time.py --systems spheres_mu0.2 --max-rounds 8
@@ -35,6 +39,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import sys
 import time
 from functools import partial
@@ -248,6 +253,81 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+BEGIN, END = "<!-- accuracy_vs_time.py: begin -->", "<!-- accuracy_vs_time.py: end -->"
+
+
+def needed_realizations(rows: list[dict], target_se: float) -> dict[str, int]:
+    """Per system: the paired realizations that would bring the largest s.e. of a bias to ``target_se``
+    (from the scatter of the paired differences measured so far)."""
+    out = {}
+    for sk in dict.fromkeys(r["system"] for r in rows):
+        sd = [r["diff_std"] for r in rows if r["system"] == sk and "diff_std" in r]
+        if sd:
+            out[sk] = math.ceil((max(sd) / target_se) ** 2)
+    return out
+
+
+def report_block(rows: list[dict], records: list[dict], command: str, figure: str, target_se: float) -> str:
+    """The generated part of docs/reports/accuracy.md: settings, machines, command, table, findings."""
+    machines = sorted({bench.machine_line(r["machine"]) for r in records})
+    dates = sorted({str(r["machine"].get("date", "?"))[:10] for r in records})
+    lines = [
+        BEGIN,
+        "",
+        f"Records: {len(records)} blocks of paired realizations, {dates[0]} to {dates[-1]}; machines "
+        f"(date, CPU, cores, 1-minute load, jax, engine commit): {'; '.join(machines)}.",
+        "",
+        "To regenerate (resumable; a rerun skips the stored blocks):",
+        "",
+        "```bash",
+        command,
+        ".venv/bin/python scripts/accuracy_vs_time.py --plot-only --report docs/reports/accuracy.md",
+        "```",
+        "",
+        table(rows),
+        "",
+        "Recommended protocol per target accuracy (the cheapest whose |bias| + 2 s.e. lies within the target; "
+        "all its realizations jammed):",
+        "",
+        *[f"* {line}" for line in recommend(rows)],
+        "",
+    ]
+    pair = [r for r in rows if "bias_se" in r]
+    if pair:
+        gain = np.median([r["unpaired_se"] / r["bias_se"] for r in pair if r["bias_se"] > 0])
+        worst = {}
+        for r in pair:
+            worst.setdefault(r["system"], []).append(r["bias_se"])
+        need = needed_realizations(rows, target_se)
+        lines += [
+            f"What pairing buys: the median ratio of the unpaired to the paired standard error is {gain:.1f}, "
+            f"i.e. {gain**2:.0f}x fewer realizations for the same resolution.",
+            "",
+            f"Resolution reached (largest s.e. of a bias) and paired realizations needed for s.e. <= {target_se:g} "
+            "(from the scatter of the paired differences): "
+            + "; ".join(f"{sk}: {max(v):.4f}, about {need.get(sk, '?')}" for sk, v in worst.items())
+            + ".",
+            "",
+        ]
+    lines += [f"![accuracy vs cost, paired]({figure})", "", END]
+    return "\n".join(lines)
+
+
+def write_report(path: Path, block: str) -> None:
+    """Replace the generated block of ``path`` (create the file with it when it does not exist)."""
+    text = (
+        path.read_text()
+        if path.is_file()
+        else f"# Report: accuracy vs time of the jamming protocol\n\n{BEGIN}\n{END}\n"
+    )
+    if BEGIN not in text or END not in text:
+        raise SystemExit(f"{path} has no generated block ({BEGIN} ... {END}) to replace")
+    head, rest = text.split(BEGIN, 1)
+    tail = rest.split(END, 1)[1]
+    bench.write_text(path, head + block + tail)
+    print(f"wrote {path}", file=sys.stderr)
+
+
 def pareto(points: list[tuple[float, float]]) -> list[int]:
     """Indices of the points no other point beats in both cost and error (cost ascending)."""
     order = sorted(range(len(points)), key=lambda i: (points[i][0], points[i][1]))
@@ -288,7 +368,8 @@ def plot(rows: list[dict], path: Path, machine: str) -> None:
         y_top = max(max(p[1] + e for p, e in zip(pts, bars)), 0.002) * 1.1
         for j, i in enumerate(order):
             r = rs[i]
-            text = f"{r['label']}{' (reference)' if r['protocol'] == 'reference' else ''}, {r['core_s']:.0f} core-s"
+            what = " (reference)" if r["protocol"] == "reference" else f": {r['bias']:+.4f}"
+            text = f"{r['label']}{what}, {r['core_s']:.0f} core-s"
             ax.annotate(text, pts[i], xytext=(x_lab, y_top * (j + 0.5) / len(order)), textcoords="data",
                         fontsize=7, va="center", arrowprops=dict(arrowstyle="-", color="0.6", lw=0.5))  # fmt: skip
         family, n, mu = SYSTEMS.get(sk) or SMOKE_SYSTEMS[sk]
@@ -324,6 +405,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="default docs/reports/data/accuracy_vs_time.json")
     ap.add_argument("--figure", type=Path, default=ROOT / "docs" / "figures" / "accuracy_vs_time.png")
     ap.add_argument("--plot-only", action="store_true")
+    ap.add_argument("--report", type=Path, default=None, help="rewrite the generated block of this markdown report")
     ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument("--smoke", action="store_true", help="tiny systems, a few hundred steps, temp folder")
     a = ap.parse_args(argv)
@@ -372,6 +454,10 @@ def main(argv=None) -> int:
     print("\n".join(f"* {line}" for line in recommend(rows)))
     if rows and results.records:
         plot(rows, a.figure, bench.machine_line(results.records[-1]["machine"]))
+        if a.report is not None:
+            cmd = ".venv/bin/python scripts/accuracy_vs_time.py" + (" --smoke" if a.smoke else "")
+            fig = os.path.relpath(a.figure, a.report.parent)
+            write_report(a.report, report_block(rows, results.records, cmd, fig, a.target_se or 0.001))
     return 0
 
 

@@ -112,3 +112,24 @@ def test_next_blocks_extends_only_what_is_not_resolved(avt):
     assert avt.next_blocks(one_round, only, 1, 4, None, 3, protocols) == []  # no target: the rounds only
     tight = _records(ref, ref - 0.002 + 1e-5 * rng.standard_normal(8), blocks=1)
     assert avt.next_blocks(tight, only, 1, 4, 0.001, 3, protocols) == []  # resolved
+
+
+def test_report_block_replaces_only_the_generated_part(avt, tmp_path):
+    rng = np.random.default_rng(4)
+    ref = 0.58 + 0.004 * rng.standard_normal(8)
+    recs = _records(ref, ref - 0.002 + 0.002 * rng.standard_normal(8))
+    for r in recs:
+        r["machine"] = {"date": "2026-01-02T00:00", "cpu_model": "cpu", "cores": 2, "load_avg_1min": 1.0}
+    rows = avt.summarize(recs, SYSTEMS)
+    path = tmp_path / "r.md"
+    path.write_text(f"# title\n\nhand-written before\n\n{avt.BEGIN}\nold\n{avt.END}\n\nhand-written after\n")
+    avt.write_report(path, avt.report_block(rows, recs, "cmd", "fig.png", 0.001))
+    text = path.read_text()
+    assert text.startswith("# title\n\nhand-written before\n\n") and text.endswith("\n\nhand-written after\n")
+    assert "old" not in text and "| s | jamjax default" in text and "2026-01-02" in text
+    need = avt.needed_realizations(rows, 0.001)["s"]
+    sd = next(r for r in rows if r["protocol"] == "default")["diff_std"]
+    assert need == math.ceil((sd / 0.001) ** 2) and f"about {need}" in text
+    path.write_text("no markers\n")
+    with pytest.raises(SystemExit, match="no generated block"):
+        avt.write_report(path, "x")
