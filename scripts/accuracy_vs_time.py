@@ -269,13 +269,16 @@ def needed_realizations(rows: list[dict], target_se: float) -> dict[str, int]:
 
 def report_block(rows: list[dict], records: list[dict], command: str, figure: str, target_se: float) -> str:
     """The generated part of docs/reports/accuracy.md: settings, machines, command, table, findings."""
-    machines = sorted({bench.machine_line(r["machine"]) for r in records})
-    dates = sorted({str(r["machine"].get("date", "?"))[:10] for r in records})
+    bare = lambda m: {k: v for k, v in m.items() if k not in ("load_avg_1min", "engine_commit")}  # noqa: E731
+    machines = sorted({bench.machine_line(bare(r["machine"])).rsplit(", engine", 1)[0] for r in records})
+    commits = sorted({str(r["machine"].get("engine_commit")) for r in records})
+    loads = [r["machine"]["load_avg_1min"] for r in records if isinstance(r["machine"].get("load_avg_1min"), float)]
+    load = f"; 1-minute load {min(loads):.1f}-{max(loads):.1f} at the blocks' ends" if loads else ""
     lines = [
         BEGIN,
         "",
-        f"Records: {len(records)} blocks of paired realizations, {dates[0]} to {dates[-1]}; machines "
-        f"(date, CPU, cores, 1-minute load, jax, engine commit): {'; '.join(machines)}.",
+        f"Records: {len(records)} blocks of paired realizations, measured on "
+        f"{'; '.join(machines)}{load}; jamjax commits {', '.join(commits)}.",
         "",
         "To regenerate (resumable; a rerun skips the stored blocks):",
         "",
@@ -294,14 +297,18 @@ def report_block(rows: list[dict], records: list[dict], command: str, figure: st
     ]
     pair = [r for r in rows if "bias_se" in r]
     if pair:
-        gain = np.median([r["unpaired_se"] / r["bias_se"] for r in pair if r["bias_se"] > 0])
+        gain = {}
+        for r in pair:
+            if r["bias_se"] > 0:
+                gain.setdefault(r["system"], []).append(r["unpaired_se"] / r["bias_se"])
         worst = {}
         for r in pair:
             worst.setdefault(r["system"], []).append(r["bias_se"])
         need = needed_realizations(rows, target_se)
         lines += [
-            f"What pairing buys: the median ratio of the unpaired to the paired standard error is {gain:.1f}, "
-            f"i.e. {gain**2:.0f}x fewer realizations for the same resolution.",
+            "What pairing buys (median over protocols of the unpaired over the paired standard error): "
+            + "; ".join(f"{sk}: {np.median(v):.2f}" for sk, v in gain.items())
+            + ".",
             "",
             f"Resolution reached (largest s.e. of a bias) and paired realizations needed for s.e. <= {target_se:g} "
             "(from the scatter of the paired differences): "
