@@ -66,6 +66,7 @@ CASES = [
     _case("throughput", "throughput.py", ["--out", "{dir}/r.json"], {"r.json": RESULTS}),
     _case("certificate_cost", "certificate_cost.py", ["--out", "{dir}/r.json"], {"r.json": RESULTS}),
     _case("float32_floor", "float32_floor.py", ["--out", "{dir}/r.json"], {"r.json": FLOOR}),
+    _case("paper_tables", "paper_tables.py", ["--data", "{dir}/data"], {"data/study.json": {"settings", "cases"}}),
     _case("profile_tests", "profile_tests.py", ["--out", "{dir}/p.json"], {"p.json": {"run", "machine", "summary"}}),
     _case(
         "morphology_choices", "morphology_choices.py", ["--no-progress", "--out", "{dir}"], {"results.json": RESULTS}
@@ -147,5 +148,8 @@ def test_smoke(name, script, args, outputs, smoke_runs):
             tests = doc["summary"]["tests"]
             assert len(tests) > 1 and all(t["outcome"] == "passed" for t in tests.values())
             assert max(t["compile_s"] for t in tests.values()) > 0 and doc["summary"]["functions"]
+        elif name == "paper_tables":  # a row per synthetic case, beside the paper's value for it
+            text = (folder / "paper-tables.md").read_text()
+            assert "| rough | 0.2 | 0 | 0.624" in text and "| smooth | 0.2 | 0.2 | 0.550" in text
         else:
             assert doc["rows"]

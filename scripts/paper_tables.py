@@ -1,0 +1,214 @@
+#!/usr/bin/env python
+"""The paper's Tables 3-4 row by row: jamjax's regular rough and smooth grains beside the published phi_J.
+
+Reads a ``jamjax study`` folder (its ``study.json`` and ``cases.jsonl``, the authoritative records),
+copies both into ``--data`` (committed, so the report regenerates without the study's libraries),
+and writes ``--report``: one row per case with the paper's phi_J ± std (Tables 3-4, as the calibration
+dataset carries them), jamjax's, their difference with its standard error, and both morphologies.
+
+One factor of the gap is measured here without a new jam: **phi_G**. By eqn (9), phi_J is the grains'
+solid volume over the box, and the solid volume of a grain is its subparticles' volume over phi_G; the
+dynamics do not involve phi_G (masses and contacts are the subparticles'). A rough grain's phi_G is
+the packing fraction of the subparticle packing it was carved from (eqn (3)); the alternative is the
+Monte Carlo estimate the paper uses for smooth grains (solid fraction of the carved subparticles within
+a sphere of radius D/2 - 1/2, 10^6 points). The column "phi_J, phi_G by MC" is jamjax's phi_J
+rescaled by phi_G(eqn 3) / phi_G(MC), computed from the study's library files when they are present
+(and stored in ``--data``).
+
+    .venv/bin/python scripts/paper_tables.py --study out/study_t34     # copy the records, write the report
+    .venv/bin/python scripts/paper_tables.py                           # the report from docs/reports/data
+    .venv/bin/python scripts/paper_tables.py --smoke                   # a synthetic study, temp folder
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+from jamjax.workflows import bench
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "docs" / "reports" / "data" / "paper_tables"
+REPORT = ROOT / "docs" / "reports" / "paper-tables.md"
+MC_POINTS = 1_000_000
+
+
+def paper_rows() -> dict[tuple[str, float, float], dict]:
+    """(grain type, d_sp, mu) -> the paper's row (Tables 3-4 via the calibration dataset)."""
+    from jamjax.calibration.dataset import load_dataset
+
+    df = load_dataset()
+    df = df[df["source"] == "this_work"]
+    return {(r.grain_type, round(float(r.d_sp), 3), round(float(r.mu), 2)): r._asdict() for r in df.itertuples()}
+
+
+def mc_phi_G(study: Path, cases: list[dict]) -> dict[str, dict]:
+    """Library key -> {eqn3, mc} for the rough libraries of ``study`` (smooth grains already use MC)."""
+    from jamjax.grains import GrainLibrary, monte_carlo_phi
+
+    out = {}
+    for c in cases:
+        key = f"{c['grain_type']}_d{c['d_sp']:g}"
+        path = study / "libraries" / f"{key}.npz"
+        if c["grain_type"] != "regular_rough" or key in out or not path.is_file():
+            continue
+        (g,) = list(GrainLibrary.load(path))
+        radius = 0.5 / g.d_sp - 0.5
+        out[key] = dict(eqn3=float(g.phi_G), mc=monte_carlo_phi(g.offsets, radius, n_points=MC_POINTS, seed=0),
+                        radius=radius, subparticles=int(g.n))  # fmt: skip
+    return out
+
+
+def copy_study(study: Path, data: Path) -> None:
+    from jamjax.workflows.study import read_records
+
+    records = read_records(study)
+    if not records:
+        raise SystemExit(f"{study} holds no finished case (cases.jsonl)")
+    data.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(study / "study.json", data / "study.json")
+    shutil.copyfile(study / "cases.jsonl", data / "cases.jsonl")
+    manifest = json.loads((study / "study.json").read_text())
+    phis = mc_phi_G(study, manifest["cases"])
+    old = json.loads((data / "phi_G.json").read_text()) if (data / "phi_G.json").is_file() else {}
+    bench.write_text(data / "phi_G.json", json.dumps({**old, **phis}, indent=1) + "\n")
+
+
+def _fmt(x, nd=3):
+    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
+
+
+def study_command(manifest: dict, out: str = "out/study_t34") -> str:
+    """The ``jamjax study`` command line that runs the manifest's cases with its protocol."""
+    cases, jam = manifest["cases"], manifest["settings"]["jam"]
+    types = ",".join(dict.fromkeys(c["grain_type"] for c in cases))
+    d_sp = " ".join(f"--d-sp {d:g}" for d in dict.fromkeys(c["d_sp"] for c in cases))
+    mus = " ".join(f"--mu {m:g}" for m in dict.fromkeys(c["mu"] for c in cases))
+    r = cases[0]["realizations"]
+    return (f"jamjax study --preset paper --types {types} {d_sp} {mus} -r {r} --rate {jam['rate']:g} "
+            f"--ke-stop {jam['ke_per_mass']:g} --max-steps {jam['max_steps']} --out {out}\n"
+            f".venv/bin/python scripts/paper_tables.py --study {out}")  # fmt: skip
+
+
+def report(data: Path) -> str:
+    from jamjax.workflows.study import read_records
+
+    manifest = json.loads((data / "study.json").read_text())
+    records = read_records(data)
+    phis = json.loads((data / "phi_G.json").read_text()) if (data / "phi_G.json").is_file() else {}
+    paper = paper_rows()
+    jam = manifest["settings"]["jam"]
+    finished = sorted(r["finished"][:10] for r in records.values())
+    lines = [
+        "# Report: the paper's Tables 3-4, row by row",
+        "",
+        "Generated by `scripts/paper_tables.py`; do not edit by hand. jamjax's regular rough and smooth grains "
+        "(one grain shape per library, `jamjax study`) beside the paper's phi_J for the same grain type, d_sp "
+        "and mu. How and why: [Validation](../validation.md#the-papers-tables-3-4).",
+        "",
+        f"Protocol: {manifest['settings']['n_grains']} grains per box, {manifest['cases'][0]['realizations']} "
+        f"realizations per case, phi_init {jam['phi_init']:g}, strain cap {jam['rate']:g} per increment, KE stop "
+        f"{jam['ke_per_mass']:g} (reduced), p/E {jam['p_target']:g}, dt {jam['dt_frac']:g} contact times, "
+        f"step budget {jam['max_steps']:,}. Cases finished {finished[0]} to {finished[-1]}; "
+        "their machine is not in the study's records (`jamjax study` keeps wall times only).",
+        "",
+        "To regenerate:",
+        "",
+        "```bash",
+        study_command(manifest),
+        "```",
+        "",
+        "| grain | d_sp | mu | paper phi_J ± std (n) | jamjax phi_J ± std (jammed) | jamjax − paper ± s.e. | "
+        "phi_J, phi_G by MC | chi_S jamjax / paper | chi_RD jamjax / paper | chi_RH jamjax / paper | "
+        "subparticles (exposed) | wall (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    diffs = []
+    for rec in sorted(records.values(), key=lambda r: (r["grain_type"], -r["d_sp"], r["mu"])):
+        p = paper.get((rec["grain_type"], round(rec["d_sp"], 3), round(rec["mu"], 2)))
+        ok = rec["status"] == "ok"
+        ours = f"{rec['phi_j']:.3f} ± {_fmt(rec['phi_j_std'])} ({rec['n_jammed']})" if ok else "**not jammed**"
+        theirs = f"{p['phi_j']:.3f} ± {p['phi_j_std']:.3f} ({int(p['n_realizations'])})" if p else "–"
+        diff = mc = "–"
+        if ok and p:
+            d = rec["phi_j"] - p["phi_j"]
+            se = math.hypot((rec["phi_j_std"] or 0) / math.sqrt(rec["n_jammed"]),
+                            p["phi_j_std"] / math.sqrt(p["n_realizations"]))  # fmt: skip
+            diff = f"{d:+.3f} ± {se:.3f}"
+            diffs.append((rec, d, se))
+        f = phis.get(f"{rec['grain_type']}_d{rec['d_sp']:g}")
+        if ok and f:
+            mc = f"{rec['phi_j'] * f['eqn3'] / f['mc']:.3f}"
+        m = rec["morphology"]
+        det = rec.get("details") or {}
+        sub = det.get("subparticles")
+        exp = det.get("exposed_subparticles")
+        n_sub = (sub[0] if isinstance(sub, list) else sub) if sub is not None else None
+        n_exp = (exp[0] if isinstance(exp, list) else exp) if exp is not None else None
+        G = manifest["settings"]["n_grains"]
+        per = f"{n_sub // G} ({n_exp // G})" if n_sub and n_exp else "–"
+        pm = {k: (_fmt(p[k]) if p else "–") for k in ("sphericity", "roundness", "roughness")}
+        lines.append(
+            f"| {rec['grain_type'].replace('regular_', '')} | {rec['d_sp']:g} | {rec['mu']:g} | {theirs} | {ours} | "
+            f"{diff} | {mc} | {_fmt(m['sphericity'])} / {pm['sphericity']} | {_fmt(m['roundness'])} / "
+            f"{pm['roundness']} | {_fmt(m['roughness'])} / {pm['roughness']} | {per} | {rec['wall_s']:.0f} |"
+        )
+    lines.append("")
+    if diffs:
+        mean = sum(d for _, d, _ in diffs) / len(diffs)
+        lines += [f"Mean of jamjax − paper over the {len(diffs)} rows: {mean:+.3f}.", ""]
+    if phis:
+        lines += ["phi_G of the rough grains (eqn (3), the packing fraction of the subparticle packing, against Monte "
+                  "Carlo within D/2 − 1/2), and the factor it would put on phi_J:", ""]  # fmt: skip
+        for key, f in sorted(phis.items()):
+            lines.append(f"* {key}: eqn (3) {f['eqn3']:.4f}, MC {f['mc']:.4f} ({f['subparticles']} subparticles, "
+                         f"radius {f['radius']:.2f}): phi_J x {f['eqn3'] / f['mc']:.4f}")  # fmt: skip
+        lines.append("")
+    return "\n".join(lines)
+
+
+def smoke_study(folder: Path) -> Path:
+    """A study folder with two synthetic records of the paper's rows (no engine run)."""
+    study = folder / "study"
+    study.mkdir(parents=True, exist_ok=True)
+    jam = dict(phi_init=0.1, rate=1e-5, ke_per_mass=1e-16, p_target=1e-5, dt_frac=0.02, max_steps=1000)
+    cases = [dict(grain_type="regular_rough", d_sp=0.2, mu=0.0, realizations=2),
+             dict(grain_type="regular_smooth", d_sp=0.2, mu=0.2, realizations=2)]  # fmt: skip
+    (study / "study.json").write_text(json.dumps(dict(name="smoke", settings=dict(n_grains=4, jam=jam), cases=cases)))
+    morph = dict(sphericity=0.9, roundness=0.8, roughness=0.04)
+    recs = [dict(key=f"{c['grain_type']}_{c['d_sp']}_{c['mu']}", **c, status="ok", phi_J=[0.6, 0.61],
+                 converged=[True, True], n_jammed=2, phi_j=0.605, phi_j_std=0.007, morphology=morph, details={},
+                 wall_s=1.0, finished="2026-01-01T00:00:00") for c in cases]  # fmt: skip
+    (study / "cases.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    return study
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--study", type=Path, default=None, help="a `jamjax study` folder to copy the records from")
+    ap.add_argument("--data", type=Path, default=None, help=f"records kept for the report (default {DATA})")
+    ap.add_argument("--report", type=Path, default=None, help=f"markdown report (default {REPORT})")
+    ap.add_argument("--smoke", action="store_true", help="a synthetic two-case study, temp folder")
+    a = ap.parse_args(argv)
+    if a.smoke:
+        tmp = Path(tempfile.mkdtemp(prefix="paper_tables_smoke_")) if a.data is None else a.data.parent
+        a.study, a.data, a.report = smoke_study(tmp), a.data or tmp / "data", a.report or tmp / "paper-tables.md"
+    a.data, a.report = a.data or DATA, a.report or REPORT
+    if a.study is not None:
+        if not (a.study / "study.json").is_file():
+            ap.error(f"--study {a.study} is not a study folder (no study.json)")
+        copy_study(a.study, a.data)
+    if not (a.data / "cases.jsonl").is_file():
+        ap.error(f"{a.data} holds no records: give --study FOLDER first")
+    bench.write_text(a.report, report(a.data))
+    print(f"wrote {a.report}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
