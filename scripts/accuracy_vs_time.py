@@ -93,14 +93,9 @@ def factory_of(system_key: str, systems: dict, protocol, R_max: int, smoke: bool
     system = System(n=n, mu=mu)
     if family == "spheres":
         return partial(Engine, system, protocol, certify=False)
-    from jamjax.grains import GrainLibrary, grain_engine
+    from jamjax.grains import grain_engine
 
-    if smoke:
-        lib = bench.smoke_library(0.2)
-    elif LIBRARY.is_file():
-        lib = GrainLibrary.load(LIBRARY)
-    else:
-        lib = bench.rough_library(LIBRARY, 0.2)
+    lib = bench.smoke_library(0.2) if smoke else bench.rough_library(LIBRARY, 0.2)  # loaded, or built once
     # R_max fixes the grain selection of realization r whatever the block (one-grain library: the same grain)
     return partial(grain_engine, lib, system, R_max, 0, protocol, certify=False)
 
@@ -145,12 +140,11 @@ def next_blocks(records: list[dict], systems: dict, rounds: int, block: int, tar
 
 def run_block(b: dict, systems: dict, max_steps: int, R_max: int, workers: int | None, smoke: bool, progress: bool):
     from jamjax.engine.engine import run_jobs_on
+    from jamjax.engine.parallel import default_workers
 
     family, n, mu = systems[b["system"]]
     protocol = protocol_of(family, b["protocol"], max_steps)
     factory = factory_of(b["system"], systems, protocol, R_max, smoke)
-    from jamjax.engine.parallel import default_workers
-
     jobs = [(None, r) for r in b["realizations"]]
     w = default_workers(len(jobs)) if workers is None else workers
     t0 = time.perf_counter()
@@ -195,9 +189,8 @@ def summarize(records: list[dict], systems: dict) -> list[dict]:
             row = dict(system=sk, family=family, n=n, mu=mu, protocol=pk, label=label, R=len(mine),
                        jammed=len(ok), default=pk == "default")  # fmt: skip
             if ok:
-                phi = np.array([mine[r]["phi"] for r in ok])
-                row.update(phi_mean=float(phi.mean()), phi_std=float(phi.std(ddof=1)) if len(ok) > 1 else 0.0,
-                           z_mean=float(np.mean([mine[r]["z"] for r in ok])))  # fmt: skip
+                row["phi_mean"], row["phi_std"] = bench.mean_std([mine[r]["phi"] for r in ok])
+                row["z_mean"] = float(np.mean([mine[r]["z"] for r in ok]))
             row["steps_mean"] = float(np.mean([v["steps"] for v in mine.values()]))
             row["particle_steps"] = row["steps_mean"] * n
             row["core_s"] = float(np.mean([v["core_s"] for v in mine.values()]))
