@@ -262,16 +262,11 @@ def needed_realizations(rows: list[dict], target_se: float) -> dict[str, int]:
 
 def report_block(rows: list[dict], records: list[dict], command: str, figure: str, target_se: float) -> str:
     """The generated part of docs/reports/accuracy.md: settings, machines, command, table, findings."""
-    bare = lambda m: {k: v for k, v in m.items() if k not in ("load_avg_1min", "engine_commit")}  # noqa: E731
-    machines = sorted({bench.machine_line(bare(r["machine"])).rsplit(", engine", 1)[0] for r in records})
-    commits = sorted({str(r["machine"].get("engine_commit")) for r in records})
-    loads = [r["machine"]["load_avg_1min"] for r in records if isinstance(r["machine"].get("load_avg_1min"), float)]
-    load = f"; 1-minute load {min(loads):.1f}-{max(loads):.1f} at the blocks' ends" if loads else ""
     lines = [
         BEGIN,
         "",
         f"Records: {len(records)} blocks of paired realizations, measured on "
-        f"{'; '.join(machines)}{load}; jamjax commits {', '.join(commits)}.",
+        f"{bench.machines_line([r['machine'] for r in records])}.",
         "",
         "To regenerate (resumable; a rerun skips the stored blocks):",
         "",

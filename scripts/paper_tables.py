@@ -47,13 +47,20 @@ def paper_rows() -> dict[tuple[str, float, float], dict]:
     return {(r.grain_type, round(float(r.d_sp), 3), round(float(r.mu), 2)): r._asdict() for r in df.itertuples()}
 
 
+def library_key(case: dict) -> str:
+    """The study's name of a case's library file (``libraries/<key>.npz``)."""
+    from jamjax.workflows.study import Case
+
+    return Case(case["grain_type"], case["d_sp"], case["mu"], case["realizations"]).library_key
+
+
 def mc_phi_G(study: Path, cases: list[dict]) -> dict[str, dict]:
     """Library key -> {eqn3, mc} for the rough libraries of ``study`` (smooth grains already use MC)."""
     from jamjax.grains import GrainLibrary, monte_carlo_phi
 
     out = {}
     for c in cases:
-        key = f"{c['grain_type']}_d{c['d_sp']:g}"
+        key = library_key(c)
         path = study / "libraries" / f"{key}.npz"
         if c["grain_type"] != "regular_rough" or key in out or not path.is_file():
             continue
@@ -104,6 +111,8 @@ def report(data: Path) -> str:
     paper = paper_rows()
     jam = manifest["settings"]["jam"]
     finished = sorted(r["finished"][:10] for r in records.values())
+    machines = bench.machines_line([r["machine"] for r in records.values() if "machine" in r])
+    machines = machines or "not in the records (made before `jamjax study` stamped them)"
     lines = [
         "# Report: the paper's Tables 3-4, row by row",
         "",
@@ -114,8 +123,7 @@ def report(data: Path) -> str:
         f"Protocol: {manifest['settings']['n_grains']} grains per box, {manifest['cases'][0]['realizations']} "
         f"realizations per case, phi_init {jam['phi_init']:g}, strain cap {jam['rate']:g} per increment, KE stop "
         f"{jam['ke_per_mass']:g} (reduced), p/E {jam['p_target']:g}, dt {jam['dt_frac']:g} contact times, "
-        f"step budget {jam['max_steps']:,}. Cases finished {finished[0]} to {finished[-1]}; "
-        "their machine is not in the study's records (`jamjax study` keeps wall times only).",
+        f"step budget {jam['max_steps']:,}. Cases finished {finished[0]} to {finished[-1]}; machines: {machines}.",
         "",
         "To regenerate:",
         "",
@@ -141,7 +149,7 @@ def report(data: Path) -> str:
                             p["phi_j_std"] / math.sqrt(p["n_realizations"]))  # fmt: skip
             diff = f"{d:+.3f} ± {se:.3f}"
             diffs.append((rec, d, se))
-        f = phis.get(f"{rec['grain_type']}_d{rec['d_sp']:g}")
+        f = phis.get(library_key(rec))
         if ok and f:
             mc = f"{rec['phi_j'] * f['eqn3'] / f['mc']:.3f}"
         m = rec["morphology"]

@@ -6,7 +6,7 @@ import multiprocessing as mp
 
 import pytest
 
-from jamjax.workflows.bench import ResultsFile
+from jamjax.workflows.bench import ResultsFile, machines_line
 
 PROTO = {"n": 10, "mu": [0.1, 0.2]}
 
@@ -80,3 +80,12 @@ def test_concurrent_processes_lose_nothing(tmp_path):
         p.join(60)
         assert p.exitcode == 0
     assert _keys(path) == sorted([f"a{i}" for i in range(20)] + [f"b{i}" for i in range(20)])
+
+
+def test_machines_line_names_each_machine_once_with_the_load_range_and_commits():
+    m = dict(date="2026-01-02T03:04:05", cpu_model="CPU X", cores=2, jax_version="0.1", jax_backend="cpu")
+    line = machines_line([dict(m, load_avg_1min=1.5, engine_commit="b"), dict(m, load_avg_1min=3.0, engine_commit="a"),
+                          dict(m, cpu_model="CPU Y", load_avg_1min=None, engine_commit="a")])  # fmt: skip
+    assert line.count("CPU X") == 1 and line.count("CPU Y") == 1
+    assert "load 1.5-3.0" in line and line.endswith("jamjax commits a, b")
+    assert machines_line([]) == ""

@@ -128,6 +128,9 @@ def test_results_round_trip_through_dataset_loader(tmp_path):
         assert row["n_realizations"] == 3
         assert (row["mu"], row["d_sp"]) == pytest.approx((case.mu, case.d_sp))
         assert (row["sphericity"], row["roundness"], row["roughness"]) == pytest.approx(tuple(MORPH.values()))
+    # every record says where its wall time was measured
+    for rec in study.read_records(tmp_path).values():
+        assert {"cpu_model", "cores", "date", "jax_version"} <= set(rec["machine"])
 
 
 def test_unjammed_realizations_and_failed_cases(tmp_path):

@@ -54,6 +54,7 @@ __all__ = [
     "mean_std",
     "certified",
     "machine_line",
+    "machines_line",
     "write_text",
     "smoke_folder",
     "rough_library",
@@ -467,6 +468,19 @@ def machine_line(m: dict) -> str:
         f"{f' (load {load:.1f})' if isinstance(load, (int, float)) else ''}, jax {m.get('jax_version', '?')} "
         f"({m.get('jax_backend', '?')}), engine {m.get('engine_commit', '?')}"
     )
+
+
+def machines_line(machines: Sequence[dict]) -> str:
+    """One line for the machines of many records: each distinct machine once (date, CPU, cores, jax),
+    the range of the 1-minute load at the records' ends and the engine commits; "" for none."""
+    if not machines:
+        return ""
+    bare = [{k: v for k, v in m.items() if k not in ("load_avg_1min", "engine_commit")} for m in machines]
+    where = sorted({machine_line(b).rsplit(", engine", 1)[0] for b in bare})
+    loads = [m["load_avg_1min"] for m in machines if isinstance(m.get("load_avg_1min"), (int, float))]
+    load = f"; 1-minute load {min(loads):.1f}-{max(loads):.1f} at the records' ends" if loads else ""
+    commits = sorted({str(m.get("engine_commit")) for m in machines})
+    return f"{'; '.join(where)}{load}; jamjax commits {', '.join(commits)}"
 
 
 def smoke_folder(out: str | os.PathLike | None, name: str) -> Path:

@@ -48,6 +48,7 @@ import numpy as np
 
 from jamjax._io import TEMP_GLOB, jsonable, read_jsonl, write_atomic
 from jamjax.engine.config import Protocol
+from jamjax.workflows.provenance import machine_info
 
 if TYPE_CHECKING:
     from jamjax.workflows.executors import Executor
@@ -500,6 +501,7 @@ def _record(case: Case, out: CaseOutcome, wall: float) -> dict:
         "details": out.details,
         "wall_s": wall,
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "machine": machine_info(),  # where the wall time was measured
     }
     return jsonable(rec)
 
