@@ -70,7 +70,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--mu", type=float, default=0.2)
     p.add_argument("--realizations", "-R", type=int, default=None, help="jams per jamjax row (default 8)")
     p.add_argument("--lanes", type=int, default=None, help="lanes of the one-core batch row (default 4)")
-    p.add_argument("--lammps-realizations", type=int, default=None, help="LAMMPS jams (default 2)")
+    p.add_argument(
+        "--lammps-realizations",
+        type=int,
+        default=None,
+        help="LAMMPS jams, the first of the jamjax rows' insertions (default 8: all of them)",
+    )
     p.add_argument("--max-steps", type=int, default=None, help="step budget per jam (default: the protocol's)")
     p.add_argument("--grains", type=int, default=None, help="grains per packing in the grain rows (default 50)")
     p.add_argument("--grain-realizations", type=int, default=None, help="jams per jamjax grain row (default 8)")
@@ -89,7 +94,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--fresh", action="store_true", help="ignore (and overwrite) records already in --out")
     p.add_argument("--smoke", action="store_true", help="a tiny run of the whole code path (temp folder)")
     a = p.parse_args(argv)
-    defaults = SMOKE if a.smoke else dict(n=1000, realizations=8, lanes=4, lammps_realizations=2, max_steps=None,
+    defaults = SMOKE if a.smoke else dict(n=1000, realizations=8, lanes=4, lammps_realizations=8, max_steps=None,
                                           grains=50, grain_realizations=8, grain_max_steps=None)  # fmt: skip
     for key, val in defaults.items():
         if getattr(a, key) is None:
