@@ -86,11 +86,11 @@ def small_spec(mus=(0.0, 0.2, 0.4), dsps=(0.2, 0.1), R=2) -> StudySpec:
 
 
 def _comparable(folder: Path) -> tuple[list[dict], pd.DataFrame]:
-    """cases.jsonl records without the timings (sorted by key) and results.csv rows sorted by case."""
+    """cases.jsonl records without the timings and the machine (sorted by key) and results.csv rows sorted by case."""
     lines = (folder / "cases.jsonl").read_text().splitlines()
     recs = [json.loads(line) for line in lines]
     for r in recs:
-        del r["wall_s"], r["finished"]
+        del r["wall_s"], r["finished"], r["machine"]  # where and when, not what
     df = pd.read_csv(folder / "results.csv").sort_values(["grain_type", "d_sp", "mu"]).reset_index(drop=True)
     return sorted(recs, key=lambda r: r["key"]), df
 
