@@ -40,10 +40,9 @@ MC_POINTS = 1_000_000
 
 def paper_rows() -> dict[tuple[str, float, float], dict]:
     """(grain type, d_sp, mu) -> the paper's row (Tables 3-4 via the calibration dataset)."""
-    from jamjax.calibration.dataset import load_dataset
+    from jamjax.workflows.study import paper_rows as rows
 
-    df = load_dataset()
-    df = df[df["source"] == "this_work"]
+    df = rows()
     return {(r.grain_type, round(float(r.d_sp), 3), round(float(r.mu), 2)): r._asdict() for r in df.itertuples()}
 
 
@@ -153,13 +152,9 @@ def report(data: Path) -> str:
         if ok and f:
             mc = f"{rec['phi_j'] * f['eqn3'] / f['mc']:.3f}"
         m = rec["morphology"]
-        det = rec.get("details") or {}
-        sub = det.get("subparticles")
-        exp = det.get("exposed_subparticles")
-        n_sub = (sub[0] if isinstance(sub, list) else sub) if sub is not None else None
-        n_exp = (exp[0] if isinstance(exp, list) else exp) if exp is not None else None
-        G = manifest["settings"]["n_grains"]
-        per = f"{n_sub // G} ({n_exp // G})" if n_sub and n_exp else "–"
+        det, G = rec.get("details") or {}, manifest["settings"]["n_grains"]
+        sub, exp = det.get("subparticles"), det.get("exposed_subparticles")  # per realization: one box's
+        per = f"{sub[0] // G} ({exp[0] // G})" if sub and exp else "–"
         pm = {k: (_fmt(p[k]) if p else "–") for k in ("sphericity", "roundness", "roughness")}
         lines.append(
             f"| {rec['grain_type'].replace('regular_', '')} | {rec['d_sp']:g} | {rec['mu']:g} | {theirs} | {ours} | "

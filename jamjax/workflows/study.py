@@ -65,6 +65,7 @@ __all__ = [
     "run_study",
     "read_records",
     "results_frame",
+    "paper_rows",
     "default_case_fn",
     "DefaultCaseFn",
     "run_case",
@@ -642,7 +643,8 @@ _STYLE = {
 _LABEL = {"regular_rough": "regular (rough)", "regular_smooth": "regular (smooth)", "irregular": "irregular"}
 
 
-def _paper_rows():
+def paper_rows():
+    """The paper's own rows of the calibration dataset (Tables 3-5, ``source == "this_work"``)."""
     from jamjax.calibration.dataset import load_dataset
 
     df = load_dataset()
@@ -678,7 +680,7 @@ def plot_study(
     df = validate_rows(df) if len(df) else df
     out = Path(out_dir) if out_dir is not None else results.parent / "figures"
     out.mkdir(parents=True, exist_ok=True)
-    ref = _paper_rows() if paper else df.iloc[:0]
+    ref = paper_rows() if paper else df.iloc[:0]
     written: dict[str, str] = {}
 
     def save(fig, name):
