@@ -96,7 +96,8 @@ def factory_of(system_key: str, systems: dict, protocol, R_max: int, smoke: bool
     from jamjax.grains import grain_engine
 
     lib = bench.smoke_library(0.2) if smoke else bench.rough_library(LIBRARY, 0.2)  # loaded, or built once
-    # R_max fixes the grain selection of realization r whatever the block (one-grain library: the same grain)
+    # the engine draws selections for R_max realizations in order, so realization r gets the same grains
+    # whatever R_max (and a one-grain library repeats its grain)
     return partial(grain_engine, lib, system, R_max, 0, protocol, certify=False)
 
 
@@ -422,7 +423,7 @@ def main(argv=None) -> int:
         a.protocols = a.protocols or list(SMOKE_PROTOCOLS)
         a.target_se = None
     a.out = a.out or ROOT / "docs" / "reports" / "data" / "accuracy_vs_time.json"
-    R_max = 256  # grain selections are drawn for this many realizations (a one-grain library: all the same)
+    R_max = a.max_rounds * a.block  # every realization a block of this run can ask for
     spec = {"block": a.block, "max_steps": a.max_steps, "seed": 0, "smoke": a.smoke, "version": 1}
     results = bench.ResultsFile(a.out, spec)
     t0 = time.perf_counter()
