@@ -84,6 +84,7 @@ SMOKE = dict(
     grains=8,
     realizations=1,
     max_steps=300,
+    repeats=1,
 )
 
 
@@ -109,6 +110,13 @@ def parse_args(argv=None):
         choices=("auto", "on", "off"),
         default=None,
         help="run the LAMMPS half: auto = when importable (default; off with --smoke)",
+    )
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=None,
+        help="rounds of the step timing, each code once per round in turn; the ratio to LAMMPS is the median "
+        "of the rounds' ratios (default 5; 1 with --smoke)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None, help="step-timing results (default out/bench_vs_lammps.json)")
@@ -155,6 +163,7 @@ def parse_args(argv=None):
         grains=50,
         realizations=2,
         max_steps=None,
+        repeats=5,
     )
     for key, val in (SMOKE if a.smoke else full).items():
         if getattr(a, key) is None:
@@ -168,8 +177,8 @@ def parse_args(argv=None):
         p.error("--like-rate must be in (0, 1e-2]")
     if a.jam and (a.grains < 2 or (a.switch_grains is not None and a.switch_grains < 2) or a.realizations < 1):
         p.error("--grains and --switch-grains must be >= 2 and --realizations >= 1")
-    if a.n < 2 or a.steps < 1 or a.warmup < 1 or any(b < 1 for b in a.batches):
-        p.error("--n >= 2, --steps >= 1, --warmup >= 1 and --batches >= 1 are required")
+    if a.n < 2 or a.steps < 1 or a.warmup < 1 or a.repeats < 1 or any(b < 1 for b in a.batches):
+        p.error("--n >= 2, --steps >= 1, --warmup >= 1, --repeats >= 1 and --batches >= 1 are required")
     if a.max_steps is not None and a.max_steps < 1:
         p.error("--max-steps must be >= 1")
     if not (math.isfinite(a.mu) and a.mu >= 0):
@@ -293,6 +302,41 @@ def main(argv=None) -> int:
     return main_jam(a) if a.smoke else 0  # a smoke run covers both halves
 
 
+def summarize(rows: list[dict]) -> list[dict]:
+    """One row per (state, code, kernel, dtype, B) over the rounds: the median cost per particle-step and,
+    for jamjax, the median, least and largest of the rounds' ratios to LAMMPS's time in the same round
+    (pairing by round cancels the load that a shared machine puts on one round)."""
+    import numpy as np
+
+    def key(r):
+        return (r["state"], r["code"], r.get("kernel"), r["dtype"], r["B"])
+
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault(key(r), []).append(r)
+    lammps = {(r["state"], r.get("round", 0)): r["us_per_particle_step"] for r in rows if r["code"] == "lammps"}
+    out = []
+    for rs in groups.values():
+        first = rs[0]
+        ratios = [
+            r["us_per_particle_step"] / lammps[(r["state"], r.get("round", 0))]
+            for r in rs
+            if (r["state"], r.get("round", 0)) in lammps
+        ]
+        row = {
+            **{f: first.get(f) for f in ("state", "code", "kernel", "dtype", "B", "version")},
+            "rounds": len(rs),
+            "us_per_particle_step": float(np.median([r["us_per_particle_step"] for r in rs])),
+            "us_per_particle_step_rounds": [r["us_per_particle_step"] for r in rs],
+            "rebuilds": first.get("rebuilds", "—"),
+            "ratio_to_lammps": float(np.median(ratios)) if ratios else None,
+            "ratio_min": float(min(ratios)) if ratios else None,
+            "ratio_max": float(max(ratios)) if ratios else None,
+        }
+        out.append(row)
+    return out
+
+
 def main_steps(a) -> None:
     """The step timing: both codes from the same starting states."""
     import numpy as np
@@ -308,29 +352,29 @@ def main_steps(a) -> None:
         )
     rows = []
     states = make_states(a)
-    for which in a.states:
-        if lmp_mod is not None:
-            r = time_lammps(lmp_mod, a, states, which)
-            rows.append(r)
-            print(
-                f"[{which}] LAMMPS {r['version']}: {r['us_per_particle_step']:.3f} us/particle-step "
-                f"(p/E start {np.mean(r['p_over_E_start']):.3e})",
-                flush=True,
-            )
-        for kernel in a.kernels if "jamjax" in a.codes else []:
-            for dtype in a.dtypes:
-                for B in a.batches:
-                    r = time_jamjax(a, states, which, dtype, B, kernel)
-                    rows.append(r)
-                    print(
-                        f"[{which}] jamjax {kernel} {dtype} B={B}: {r['us_per_particle_step']:.3f} us/particle-step "
-                        f"(warm-up+compile {r['warmup_incl_compile_s']:.1f} s, {r['rebuilds']} rebuilds, "
-                        f"p/E start {np.mean(r['p_over_E_start']):.3e})",
-                        flush=True,
-                    )
-    ref = {r["state"]: r["us_per_particle_step"] for r in rows if r["code"] == "lammps"}
-    for r in rows:
-        r["ratio_to_lammps"] = r["us_per_particle_step"] / ref[r["state"]] if r["state"] in ref else None
+    for rnd in range(a.repeats):  # rounds: the load of a shared machine falls on every code alike
+        for which in a.states:
+            if lmp_mod is not None:
+                r = dict(time_lammps(lmp_mod, a, states, which), round=rnd)
+                rows.append(r)
+                print(
+                    f"[{which}] round {rnd + 1}/{a.repeats} LAMMPS {r['version']}: {r['us_per_particle_step']:.3f} "
+                    f"us/particle-step (p/E start {np.mean(r['p_over_E_start']):.3e})",
+                    flush=True,
+                )
+            for kernel in a.kernels if "jamjax" in a.codes else []:
+                for dtype in a.dtypes:
+                    for B in a.batches:
+                        r = dict(time_jamjax(a, states, which, dtype, B, kernel), round=rnd)
+                        rows.append(r)
+                        print(
+                            f"[{which}] round {rnd + 1}/{a.repeats} jamjax {kernel} {dtype} B={B}: "
+                            f"{r['us_per_particle_step']:.3f} us/particle-step (warm-up+compile "
+                            f"{r['warmup_incl_compile_s']:.1f} s, {r['rebuilds']} rebuilds, "
+                            f"p/E start {np.mean(r['p_over_E_start']):.3e})",
+                            flush=True,
+                        )
+    summary = summarize(rows)
     doc = {
         "machine": machine_info(),
         "n": a.n,
@@ -338,25 +382,29 @@ def main_steps(a) -> None:
         "rate": RATE,
         "steps": a.steps,
         "warmup": a.warmup,
+        "repeats": a.repeats,
         "dense_phi": a.dense_phi,
         "states": {k: v["info"] for k, v in states.items()},
         "lammps_error": why,
         "rows": rows,
+        "summary": summary,
     }
     save_results(a.out, doc)
     print(
         f"\n{bench.machine_line(doc['machine'])}; n={a.n}, mu={a.mu}, {a.steps} timed increments at {RATE:g} "
-        "strain/increment\n"
+        f"strain/increment, {a.repeats} round(s), the codes in turn within each\n"
     )
-    print("| state | code | dtype | B | µs/particle-step (per realization) | × LAMMPS | rebuilds |")
-    print("|---|---|---|---|---|---|---|")
-    for r in rows:
+    print("| state | code | dtype | B | µs/particle-step (per realization, median) | × LAMMPS (median of rounds) "
+          "| × LAMMPS, range | rebuilds |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|")
+    for r in summary:
         ratio = f"{r['ratio_to_lammps']:.2f}" if r["ratio_to_lammps"] is not None else "—"
+        spread = f"{r['ratio_min']:.2f}-{r['ratio_max']:.2f}" if r["ratio_to_lammps"] is not None else "—"
         code = f"LAMMPS {r['version']}" if r["code"] == "lammps" else f"jamjax ({r['kernel']} kernel)"
         phi = states[r["state"]]["info"]["phi"][0]
         print(
             f"| {r['state']} (φ={phi:.3f}) | {code} | {r['dtype']} | {r['B']} | "
-            f"{r['us_per_particle_step']:.3f} | {ratio} | {r.get('rebuilds', '—')} |"
+            f"{r['us_per_particle_step']:.3f} | {ratio} | {spread} | {r.get('rebuilds', '—')} |"
         )
     print(f"\nwrote {a.out}")
 
