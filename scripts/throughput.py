@@ -369,6 +369,7 @@ def batch_table(
                 else "")  # fmt: skip
         aim = f" (the goal: at most {goal:g}x on two cores; {'met' if x <= goal else 'not met'})" if goal else ""
         lines += ["", f"All cores took {x:.2f}x the one-core wall for the same {one['packings']} packings{aim}.{work}"]
+        lines += queue_bound(allc, one)
     if one and lammps_key in rec:
         lam = rec[lammps_key]
         x = lam["packings_per_hour"] / one["packings_per_hour"]
@@ -377,6 +378,26 @@ def batch_table(
                   f"process start to exit; jamjax's include compilation{extra})."]  # fmt: skip
     lines.append("")
     return lines
+
+
+def queue_bound(allc: dict, one: dict) -> list[str]:
+    """What the shared queue alone allows the all-cores row: its jobs' increments, in queue order, on its
+    workers, each worker taking the next job as its last one ends, at the one-core row's cost per increment
+    and nothing else (no start-up, no compilation, no load)."""
+    steps = allc.get("steps")
+    if not isinstance(steps, list) or not steps or not isinstance(one.get("steps"), list):
+        return []
+    workers = min(int(allc["machine"].get("cores") or 1), len(steps))
+    if workers < 2:
+        return []
+    bound = bench.queue_makespan(steps, workers) / sum(one["steps"])
+    even = sum(steps) / workers / sum(one["steps"])
+    x = allc["wall_s"] / one["wall_s"]
+    return ["", f"The queue alone sets a floor: these {len(steps)} jobs' increments (from {min(steps):,} to "
+            f"{max(steps):,}), taken in queue order by {workers} workers that each start the next job when their "
+            f"last one ends, end at {bound:.2f}x the one-core run's increments ({even:.2f}x if they evened out): "
+            f"the last job runs alone. The rest, {x - bound:+.2f}x, is the workers' start-up and compilation, "
+            "and the load."]  # fmt: skip
 
 
 def report(doc: dict, path: Path) -> str:

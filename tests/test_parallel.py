@@ -8,6 +8,7 @@ from scenes import FAST, SEED
 
 from jamjax.engine import System, jam
 from jamjax.engine.parallel import available_cores, default_workers
+from jamjax.workflows.bench import queue_makespan
 
 
 def test_default_workers_rule(monkeypatch):
@@ -20,6 +21,16 @@ def test_default_workers_rule(monkeypatch):
         monkeypatch.setenv("JAMJAX_WORKERS", bad)
         with pytest.raises(ValueError, match="JAMJAX_WORKERS"):
             default_workers(4)
+
+
+def test_queue_makespan():
+    """The shared queue's end time: each worker takes the next job when its last one ends."""
+    assert queue_makespan([3, 1, 1, 1], 2) == 3  # the long job first: the others run beside it
+    assert queue_makespan([1, 1, 1, 3], 2) == 4  # the long job last: it runs alone at the end
+    assert queue_makespan([2, 2, 2, 2], 2) == 4 and queue_makespan([5], 3) == 5
+    assert queue_makespan([1, 2, 3], 1) == 6 and queue_makespan([], 2) == 0
+    with pytest.raises(ValueError, match="workers"):
+        queue_makespan([1], 0)
 
 
 @pytest.mark.slow

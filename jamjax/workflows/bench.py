@@ -460,6 +460,23 @@ def mean_std(values: Sequence[float]) -> tuple[float, float]:
     return float(np.mean(v)), float(np.std(v, ddof=1)) if v.size > 1 else 0.0
 
 
+def queue_makespan(durations: Sequence[float], workers: int) -> float:
+    """When the last of ``durations`` (jobs in queue order) ends on ``workers`` workers that each take the
+    next job as their last one ends (the shared queue of :func:`jamjax.engine.parallel.run_parallel`),
+    with no other cost. ``sum(durations) / workers`` is reached only when the jobs happen to even out."""
+    import heapq
+
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    free = [0.0] * int(workers)
+    end = 0.0
+    for d in durations:
+        t = heapq.heappop(free) + float(d)
+        end = max(end, t)
+        heapq.heappush(free, t)
+    return end
+
+
 def machine_line(m: dict) -> str:
     """One line naming where a record was measured: date, CPU, cores, 1-min load, jax and its backend."""
     load = m.get("load_avg_1min")
