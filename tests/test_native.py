@@ -234,3 +234,55 @@ def test_unwritable_cache_falls_back_to_the_jax_law(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.split() == ["jax", "True", "refused", "NativeBuildError"]
+
+
+@pytest.mark.parametrize("friction", [True, False])
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_helper_thread_changes_nothing_but_the_wall(friction, dtype):
+    """The kernel sums each call in two fixed halves: with the helper thread running the second half on
+    another core (or wherever it may run), every output is bitwise what the calling thread alone gives,
+    for one state and for a vmapped batch (padding slots in the middle of a list included)."""
+    args = dense_pairs(n=120, dtype=dtype)
+    n = args["s"].shape[0]
+    assert int(np.sum(np.asarray(args["idx"][0]) < n)) >= 2 * n  # dense enough that the kernel splits the list
+    holes = dict(args, idx=args["idx"].at[:, 5:9].set(n))  # padding before the end: the split is uneven, still right
+
+    def call(a):
+        return jax.jit(lambda: native.contact_forces_native(
+            None, a["s"], a["vel"], a["omega"], a["box"], a["idx"], a["hist"] if friction else None, a["radius"],
+            a["body_mass"], LAW, 0.01, friction))()  # fmt: skip
+
+    def batch():
+        st = [dense_pairs(n=120, seed=k, dtype=dtype) for k in (0, 1, 2)]
+        m = min(x["idx"].shape[1] for x in st)
+        st = [dict(x, idx=x["idx"][:, :m], hist=x["hist"][:m]) for x in st]
+        stack = {k: jnp.stack([x[k] for x in st]) for k in st[0]}
+        one = lambda s, v, w, box, idx, hist, r, bm: native.contact_forces_native(  # noqa: E731
+            None, s, v, w, box, idx, hist if friction else None, r, bm, LAW, 0.01, friction
+        )
+        return jax.jit(jax.vmap(one))(*(stack[k] for k in ("s", "vel", "omega", "box", "idx", "hist", "radius",
+                                                             "body_mass")))  # fmt: skip
+
+    def outputs():
+        return [np.asarray(x) for r in (call(args), call(holes), batch()) for x in r if x is not None]
+
+    alone = outputs()
+    assert int(alone[4 if friction else 2]) > 50
+    cores = sorted(__import__("os").sched_getaffinity(0)) if hasattr(__import__("os"), "sched_getaffinity") else []
+    for core in ([cores[-1]] if cores else []) + [-1]:
+        native.set_helper(core)
+        try:
+            for _ in range(3):  # switched on, used, and used again
+                helped = outputs()
+                assert len(helped) == len(alone)
+                for a, b in zip(alone, helped):
+                    np.testing.assert_array_equal(a, b)
+        finally:
+            native.set_helper(None)
+    assert all(np.array_equal(a, b) for a, b in zip(alone, outputs()))  # and off again
+
+
+def test_helper_refuses_a_core_that_does_not_exist():
+    with pytest.raises(OSError, match="helper"):
+        native.set_helper(100_000)
+    native.set_helper(None)

@@ -4,7 +4,7 @@ gives what it gives in one process; the workers rule and its override."""
 from __future__ import annotations
 
 import pytest
-from scenes import FAST, SEED
+from scenes import FAST, SEED, SMALL
 
 from jamjax.engine import System, jam
 from jamjax.engine.parallel import available_cores, default_workers
@@ -87,3 +87,24 @@ def test_workers_report_their_running_lanes_to_the_progress():
     reported = [m for _, m in calls if m is not None]
     assert reported, calls
     assert all(0.05 < phi < 0.75 and 0.0 <= p < 1e3 for phi, p in reported)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(len(available_cores()) < 2, reason="needs two cores")
+def test_an_idle_worker_lends_its_core_to_the_kernel_of_a_running_one():
+    """One job on two workers: the worker without a job frees its core at once, the other runs half of
+    each force call there (the native kernel's helper thread) and still gives, bit for bit, what the same
+    job gives alone in one worker."""
+    from functools import partial
+
+    from jamjax.engine import Engine
+    from jamjax.engine.parallel import run_parallel
+
+    factory = partial(Engine, SMALL, FAST.replace(max_steps=6000), chunk=200, certify=False)
+    if factory().kernel != "native":
+        pytest.skip("the helper belongs to the native kernel")
+    helped, info, _ = run_parallel(factory, [(0.2, 0)], SEED, 2)
+    alone, info1, _ = run_parallel(factory, [(0.2, 0)], SEED, 1)
+    assert info["helped_chunks"] > 0 and info1["helped_chunks"] == 0
+    assert helped[0]["steps"] == alone[0]["steps"] == 6000
+    assert helped[0]["phi"] == alone[0]["phi"] and helped[0]["pressure"] == alone[0]["pressure"]

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 
 from .._cache import cache_dir
 
-__all__ = ["available", "build", "load", "contact_forces_native", "minimum_image", "NativeBuildError"]
+__all__ = ["available", "build", "load", "contact_forces_native", "minimum_image", "set_helper", "NativeBuildError"]
 
 _SRC = Path(__file__).with_name("csrc") / "hertz.cc"
 _TARGETS = {
@@ -131,6 +131,9 @@ def build(cache_dir: Path | None = None) -> Path:
     return lib
 
 
+_LOADED: dict = {}  #: the loaded library (ctypes), once :func:`load` has run
+
+
 @lru_cache(maxsize=1)
 def load() -> Path:
     """Build (once per machine, cached) and register the kernel with XLA; returns the library's path."""
@@ -141,7 +144,27 @@ def load() -> Path:
         raise NativeBuildError(f"loading {lib} failed: {e}; delete it to rebuild, or use kernel='jax'") from e
     for name in _TARGETS.values():
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(so, name)), platform="cpu")
+    so.JamjaxSetHelper.argtypes = [ctypes.c_int, ctypes.c_int]
+    so.JamjaxSetHelper.restype = ctypes.c_int
+    _LOADED["so"] = so
     return lib
+
+
+def set_helper(core: int | None) -> None:
+    """Let a second thread of this process run half of every kernel call (``core``: the core it runs on;
+    ``-1``: wherever the calling thread may run), or stop it (``None``, the default state).
+
+    The kernel always sums each call in the same two halves, so the results are the same, bit for bit,
+    with or without the helper; only the wall time changes. While on, the helper spins between calls
+    (a wake-up would cost more than a half): switch it on only where a core is otherwise idle, as the
+    worker processes of :mod:`jamjax.engine.parallel` do when another worker's queue has run dry.
+    Raises ``OSError`` when the helper cannot be pinned to ``core`` (it stays off).
+    """
+    load()
+    on = core is not None
+    err = _LOADED["so"].JamjaxSetHelper(int(on), -1 if core is None else int(core))
+    if err:
+        raise OSError(err, f"cannot run the kernel's helper thread on core {core}: {os.strerror(err)}")
 
 
 @lru_cache(maxsize=1)

@@ -9,6 +9,11 @@ load balances itself. A job's result does not depend on which worker ran it beyo
 worker pinned to one core compiles loops XLA would split over several cores as one, so its sums can
 round differently from a run in the parent process.
 
+The last jobs of a run leave cores idle: a worker whose queue has run dry hands its core to the run's
+pool of freed cores, and a worker still running takes one for the native kernel's helper thread
+(:func:`jamjax.engine.native.set_helper`), which computes half of each force call there. The kernel
+sums the same two halves with or without it, so this changes the wall time, not the results.
+
 :func:`default_workers` is the rule used when ``workers`` is not given: as many as cores (and jobs)
 on a CPU backend, one on an accelerator (its batch is the parallelism), and ``$JAMJAX_WORKERS``
 overrides both.
@@ -51,6 +56,7 @@ def default_workers(n_jobs: int) -> int:
 
 
 _ENGINES: dict = {}  #: a worker process's engines, by pool: built once, reused by every run of its pool
+_CORE: list = [None]  #: the core this worker process is pinned to (None: not pinned)
 
 
 def _pin(cores) -> None:
@@ -62,15 +68,65 @@ def _pin(cores) -> None:
     if core is not None and hasattr(os, "sched_setaffinity"):
         try:
             os.sched_setaffinity(0, {core})
+            _CORE[0] = core
         except OSError:  # a core taken away since: run unpinned rather than fail
             pass
 
 
-def _worker(key: str, factory: Callable, jobs: Sequence, seed: int, lanes: int, todo, events, keep: bool):
-    """One worker's share of a run: its pool's engine (built on first use), jobs from ``todo`` until empty."""
+class _Helper:
+    """A worker's use of freed cores: after each chunk, take one for the kernel's helper thread if none is
+    held; at the end of the worker's share, give back its own core and the one it held."""
+
+    def __init__(self, engine, freed):
+        self.freed = freed
+        self.core = None
+        self.chunks = 0  #: chunks run with the helper on
+        self.usable = freed is not None and _CORE[0] is not None and getattr(engine, "kernel", None) == "native"
+
+    def poll(self) -> None:
+        if not self.usable:
+            return
+        if self.core is not None:
+            self.chunks += 1
+            return
+        try:
+            core = self.freed.get_nowait()
+        except queue.Empty:
+            return
+        from .native import set_helper
+
+        try:
+            set_helper(core)
+            self.core = core
+        except OSError:  # that core is gone: pass it over, go on alone
+            pass
+
+    def release(self) -> None:
+        if self.core is not None:
+            from .native import set_helper
+
+            set_helper(None)
+            self.freed.put(self.core)
+            self.core = None
+        if self.freed is not None and _CORE[0] is not None:
+            self.freed.put(_CORE[0])
+
+
+def _worker(key: str, factory: Callable, jobs: Sequence, seed: int, lanes: int, todo, events, keep: bool,
+            freed=None):  # fmt: skip
+    """One worker's share of a run: its pool's engine (built on first use), jobs from ``todo`` until empty;
+    ``freed``: the run's queue of idle cores (see :class:`_Helper`)."""
     if key not in _ENGINES:
         _ENGINES[key] = factory()
     engine = _ENGINES[key]
+    helper = _Helper(engine, freed)
+    try:
+        return _share(engine, jobs, seed, lanes, todo, events, keep, helper)
+    finally:
+        helper.release()
+
+
+def _share(engine, jobs, seed, lanes, todo, events, keep, helper):
 
     def next_job():
         try:
@@ -85,10 +141,12 @@ def _worker(key: str, factory: Callable, jobs: Sequence, seed: int, lanes: int, 
 
     def report(j, means=None):  # a finished job, or after each chunk the mean phi and p/p* of the running lanes
         events.put(("done", j) if j is not None else ("means", me, means))
+        if j is None:
+            helper.poll()
 
     records, info, _ = engine.run_records(list(jobs), first, next_job, seed, keep=keep, report=report)
     events.put(("means", me, None))
-    return records, info
+    return records, dict(info, helped_chunks=helper.chunks)
 
 
 class WorkerPool:
@@ -130,11 +188,13 @@ class WorkerPool:
         if lanes < 1:
             raise ValueError(f"lanes must be >= 1, got {lanes}")
         t0 = time.perf_counter()
-        todo, events = self._manager.Queue(), self._manager.Queue()
+        todo, events, freed = self._manager.Queue(), self._manager.Queue(), self._manager.Queue()
         for j in range(len(jobs)):
             todo.put(j)
-        futures = [self._pool.submit(_worker, self._key, self.factory, list(jobs), seed, lanes, todo, events, keep)
-                   for _ in range(min(self.workers, len(jobs)))]  # fmt: skip
+        # one task per worker even when jobs are fewer: a worker without a job frees its core at once
+        futures = [self._pool.submit(_worker, self._key, self.factory, list(jobs), seed, lanes, todo, events, keep,
+                                     freed)
+                   for _ in range(self.workers)]  # fmt: skip
         n_done, latest = 0, {}  # latest: each worker's last (mean phi, mean p/p*)
         try:
             while True:
@@ -176,6 +236,7 @@ class WorkerPool:
             lanes=sum(i["lanes"] for i in infos), batch_steps=max(i["batch_steps"] for i in infos),
             rebuilds=sum(i["rebuilds"] for i in infos), reallocations=sum(i["reallocations"] for i in infos),
             workers=len(infos), compilations=sum(i["compilations"] for i in infos),
+            helped_chunks=sum(i.get("helped_chunks", 0) for i in infos),
         )  # fmt: skip
         return records, info, time.perf_counter() - t0
 
