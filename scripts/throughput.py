@@ -381,9 +381,9 @@ def batch_table(
 
 
 def queue_bound(allc: dict, one: dict) -> list[str]:
-    """What the shared queue alone allows the all-cores row: its jobs' increments, in queue order, on its
-    workers, each worker taking the next job as its last one ends, at the one-core row's cost per increment
-    and nothing else (no start-up, no compilation, no load)."""
+    """What the shared queue alone allows the all-cores row with one core per job: its jobs' increments, in
+    queue order, on its workers, each worker taking the next job as its last one ends, at the one-core row's
+    cost per increment and nothing else (no start-up, no compilation, no load, no helper thread)."""
     steps = allc.get("steps")
     if not isinstance(steps, list) or not steps or not isinstance(one.get("steps"), list):
         return []
@@ -393,11 +393,12 @@ def queue_bound(allc: dict, one: dict) -> list[str]:
     bound = bench.queue_makespan(steps, workers) / sum(one["steps"])
     even = sum(steps) / workers / sum(one["steps"])
     x = allc["wall_s"] / one["wall_s"]
-    return ["", f"The queue alone sets a floor: these {len(steps)} jobs' increments (from {min(steps):,} to "
-            f"{max(steps):,}), taken in queue order by {workers} workers that each start the next job when their "
-            f"last one ends, end at {bound:.2f}x the one-core run's increments ({even:.2f}x if they evened out): "
-            f"the last job runs alone. The rest, {x - bound:+.2f}x, is the workers' start-up and compilation, "
-            "and the load."]  # fmt: skip
+    return ["", f"The queue alone sets a floor for one core per job: these {len(steps)} jobs' increments (from "
+            f"{min(steps):,} to {max(steps):,}), taken in queue order by {workers} workers that each start the next "
+            f"job when their last one ends, end at {bound:.2f}x the one-core run's increments ({even:.2f}x if they "
+            f"evened out). Measured {x:.2f}x ({x - bound:+.2f}x): below the floor is what the last jobs gain from the "
+            "kernel's helper thread on the cores that finished workers free, above it the workers' start-up, "
+            "compilation and the load."]  # fmt: skip
 
 
 def report(doc: dict, path: Path) -> str:
