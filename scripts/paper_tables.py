@@ -15,7 +15,14 @@ a sphere of radius D/2 - 1/2, 10^6 points). The column "phi_J, phi_G by MC" is j
 rescaled by phi_G(eqn 3) / phi_G(MC), computed from the study's library files when they are present
 (and stored in ``--data``).
 
+Factors of the gap measured with new jams go in with ``--factor FACTOR/LEVEL=STUDY``: the records of a
+study run with one factor changed (e.g. ``seed/3=out/study_seed3``: the grain carved from the packing of
+seed 3) are copied into ``--data/factors/FACTOR/LEVEL`` and the report gets one table per factor: each
+level's grain (morphology, subparticles) and phi_J per mu against the paper, the spread over the levels,
+and how phi_J follows each morphology descriptor over them.
+
     .venv/bin/python scripts/paper_tables.py --study out/study_t34     # copy the records, write the report
+    .venv/bin/python scripts/paper_tables.py --factor seed/1=out/study_seed1 --factor seed/2=out/study_seed2
     .venv/bin/python scripts/paper_tables.py                           # the report from docs/reports/data
     .venv/bin/python scripts/paper_tables.py --smoke                   # a synthetic study, temp folder
 """
@@ -85,6 +92,103 @@ def copy_study(study: Path, data: Path) -> None:
     bench.write_text(data / "phi_G.json", json.dumps({**old, **phis}, indent=1) + "\n")
 
 
+def copy_factor(spec: str, data: Path) -> None:
+    """``FACTOR/LEVEL=STUDY``: the study's records into ``data/factors/FACTOR/LEVEL``."""
+    from jamjax.workflows.study import read_records
+
+    name, _, folder = spec.partition("=")
+    factor, _, level = name.partition("/")
+    if not (factor and level and folder):
+        raise SystemExit(f"--factor wants FACTOR/LEVEL=STUDY, got {spec!r}")
+    study = Path(folder)
+    if not read_records(study):
+        raise SystemExit(f"{study} holds no finished case (cases.jsonl)")
+    dest = data / "factors" / factor / level
+    dest.mkdir(parents=True, exist_ok=True)
+    for f in ("study.json", "cases.jsonl"):
+        shutil.copyfile(study / f, dest / f)
+
+
+def factor_sections(data: Path, paper: dict) -> list[str]:
+    """One table per factor in ``data/factors``: its levels' grains and phi_J against the paper."""
+    import numpy as np
+
+    from jamjax.workflows.study import read_records
+
+    root = data / "factors"
+    if not root.is_dir():
+        return []
+    lines = []
+    for fdir in sorted(p for p in root.iterdir() if p.is_dir()):
+        levels = sorted((p for p in fdir.iterdir() if (p / "cases.jsonl").is_file()),
+                        key=lambda p: (not p.name.lstrip("-").isdigit(), int(p.name) if p.name.lstrip("-").isdigit()
+                                       else 0, p.name))  # fmt: skip
+        recs = {lv.name: [r for r in read_records(lv).values() if r["status"] == "ok"] for lv in levels}
+        cases = sorted({(r["grain_type"], r["d_sp"], r["mu"]) for rs in recs.values() for r in rs},
+                       key=lambda c: (c[0], -c[1], c[2]))  # fmt: skip
+        if not cases:
+            continue
+        mus = sorted({c[2] for c in cases})
+        commands = []
+        for lv in levels:
+            out = f"out/study_{fdir.name}{lv.name}"
+            commands += [study_command(json.loads((lv / "study.json").read_text()), out)]
+        spec = " ".join(f"--factor {fdir.name}/{lv.name}=out/study_{fdir.name}{lv.name}" for lv in levels)
+        machines = bench.machines_line([r["machine"] for rs in recs.values() for r in rs if "machine" in r])
+        lines += [f"Levels of `{fdir.name}` (each a study; then the report), measured on {machines or 'unknown'}:", "",
+                  "```bash", *commands, f".venv/bin/python scripts/paper_tables.py {spec}", "```", ""]  # fmt: skip
+        per_grain: dict = {}
+        for lv, rs in recs.items():
+            for r in rs:
+                per_grain.setdefault((r["grain_type"], r["d_sp"]), set()).add(lv)
+        # a grain run at one level only says nothing about the factor
+        grains = sorted((g for g, lvs in per_grain.items() if len(lvs) >= 2), key=lambda g: (g[0], -g[1]))
+        for gt, d in grains:
+            lines += [f"### Factor: {fdir.name} ({gt.replace('regular_', '')} grain, d_sp {d:g})", "",
+                      "| " + fdir.name + " | chi_S | chi_RD | chi_RH | subparticles | "
+                      + " | ".join(f"phi_J mu {m:g} (− paper)" for m in mus) + " |",
+                      "|---" * (5 + len(mus)) + "|"]  # fmt: skip
+            table = {}  # level -> (morphology, {mu: phi_J})
+            for lv, rs in recs.items():
+                mine = {r["mu"]: r for r in rs if (r["grain_type"], r["d_sp"]) == (gt, d)}
+                if not mine:
+                    continue
+                any_r = next(iter(mine.values()))
+                m, det = any_r["morphology"], any_r.get("details") or {}
+                n_g = json.loads((root / fdir.name / lv / "study.json").read_text())["settings"]["n_grains"]
+                sub = det.get("subparticles")
+                cells = []
+                for mu in mus:
+                    r, p = mine.get(mu), paper.get((gt, round(d, 3), round(mu, 2)))
+                    cells.append("–" if r is None else f"{r['phi_j']:.3f} ± {_fmt(r['phi_j_std'])}"
+                                 + (f" ({r['phi_j'] - p['phi_j']:+.3f})" if p else ""))  # fmt: skip
+                lines.append(f"| {lv} | {_fmt(m['sphericity'])} | {_fmt(m['roundness'])} | {_fmt(m['roughness'])} | "
+                             f"{sub[0] // n_g if sub else '–'} | " + " | ".join(cells) + " |")  # fmt: skip
+                table[lv] = (m, {mu: r["phi_j"] for mu, r in mine.items()})
+            lines.append("")
+            for mu in mus:
+                p = paper.get((gt, round(d, 3), round(mu, 2)))
+                phis = [t[1][mu] for t in table.values() if mu in t[1]]
+                if len(phis) < 2:
+                    continue
+                mean, std = float(np.mean(phis)), float(np.std(phis, ddof=1))
+                vs = f"; the paper {p['phi_j']:.3f}, {mean - p['phi_j']:+.3f} from the mean" if p else ""
+                corr = []
+                for k, name in (("sphericity", "chi_S"), ("roundness", "chi_RD"), ("roughness", "chi_RH")):
+                    xs = [t[0][k] for t in table.values() if mu in t[1]]
+                    if np.std(xs) > 0:
+                        corr.append(f"{name} {np.corrcoef(xs, phis)[0, 1]:+.2f}")
+                lines.append(f"* mu {mu:g}: over {len(phis)} levels phi_J {mean:.3f} ± {std:.3f} (std), "
+                             f"{min(phis):.3f} to {max(phis):.3f}{vs}; correlation with "
+                             + ", ".join(corr) + ".")  # fmt: skip
+            theirs = next((q for q in (paper.get((gt, round(d, 3), round(mu, 2))) for mu in mus) if q), None)
+            if theirs:
+                lines.append(f"* the paper's grain: chi_S {theirs['sphericity']:.3f}, chi_RD "
+                             f"{theirs['roundness']:.3f}, chi_RH {theirs['roughness']:.3f}.")  # fmt: skip
+            lines.append("")
+    return (["## Factors measured with new jams", ""] + lines) if lines else []
+
+
 def _fmt(x, nd=3):
     return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
 
@@ -96,9 +200,10 @@ def study_command(manifest: dict, out: str = "out/study_t34") -> str:
     d_sp = " ".join(f"--d-sp {d:g}" for d in dict.fromkeys(c["d_sp"] for c in cases))
     mus = " ".join(f"--mu {m:g}" for m in dict.fromkeys(c["mu"] for c in cases))
     r = cases[0]["realizations"]
+    seed = manifest["settings"].get("seed", 0)
     return (f"jamjax study --preset paper --types {types} {d_sp} {mus} -r {r} --rate {jam['rate']:g} "
-            f"--ke-stop {jam['ke_per_mass']:g} --max-steps {jam['max_steps']} --out {out}\n"
-            f".venv/bin/python scripts/paper_tables.py --study {out}")  # fmt: skip
+            f"--ke-stop {jam['ke_per_mass']:g} --max-steps {jam['max_steps']}{f' --seed {seed}' if seed else ''} "
+            f"--out {out}")  # fmt: skip
 
 
 def report(data: Path) -> str:
@@ -128,6 +233,7 @@ def report(data: Path) -> str:
         "",
         "```bash",
         study_command(manifest),
+        ".venv/bin/python scripts/paper_tables.py --study out/study_t34",
         "```",
         "",
         "| grain | d_sp | mu | paper phi_J ± std (n) | jamjax phi_J ± std (jammed) | jamjax − paper ± s.e. | "
@@ -172,6 +278,7 @@ def report(data: Path) -> str:
             lines.append(f"* {key}: eqn (3) {f['eqn3']:.4f}, MC {f['mc']:.4f} ({f['subparticles']} subparticles, "
                          f"radius {f['radius']:.2f}): phi_J x {f['eqn3'] / f['mc']:.4f}")  # fmt: skip
         lines.append("")
+    lines += factor_sections(data, paper)
     return "\n".join(lines)
 
 
@@ -197,6 +304,8 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=Path, default=None, help=f"records kept for the report (default {DATA})")
     ap.add_argument("--report", type=Path, default=None, help=f"markdown report (default {REPORT})")
     ap.add_argument("--smoke", action="store_true", help="a synthetic two-case study, temp folder")
+    ap.add_argument("--factor", action="append", default=[], metavar="FACTOR/LEVEL=STUDY",
+                    help="a study run with one factor changed, e.g. seed/3=out/study_seed3 (repeat)")  # fmt: skip
     a = ap.parse_args(argv)
     if a.smoke:
         tmp = Path(tempfile.mkdtemp(prefix="paper_tables_smoke_")) if a.data is None else a.data.parent
@@ -206,6 +315,11 @@ def main(argv=None) -> int:
         if not (a.study / "study.json").is_file():
             ap.error(f"--study {a.study} is not a study folder (no study.json)")
         copy_study(a.study, a.data)
+    for spec in a.factor:
+        copy_factor(spec, a.data)
+    if a.smoke and not a.factor:  # the factor tables' code path: the smoke study as two levels
+        for lv in ("1", "2"):
+            copy_factor(f"seed/{lv}={a.study}", a.data)
     if not (a.data / "cases.jsonl").is_file():
         ap.error(f"{a.data} holds no records: give --study FOLDER first")
     bench.write_text(a.report, report(a.data))
