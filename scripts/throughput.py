@@ -52,7 +52,9 @@ from jamjax.workflows.provenance import load_results, machine_info, save_results
 ROOT = Path(__file__).resolve().parents[1]
 PARTS = ("startup", "spheres", "lammps", "grains", "lammps-grains")
 SMOKE = dict(n=64, realizations=2, lanes=2, lammps_realizations=1, max_steps=60000, grains=4, grain_realizations=2,
-             grain_max_steps=300)  # fmt: skip
+             grain_max_steps=300, rounds=1)  # fmt: skip
+#: the rows run in rounds (the others once): what the all-cores ratios are taken between
+ROUNDS = ("one-core", "all-cores", "all-cores-no-helper")
 #: how the default library is built (the grain of the paper's Table 3 at d_sp 0.2)
 LIBRARY_BUILD = ["grains", "build", "--envelope", "sphere", "--d-sp", "0.2", "--surface", "rough", "--n-grains", "1",
                  "--seed", "0"]  # fmt: skip
@@ -91,11 +93,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--no-certify", action="store_true", help="jam without the stability certificate")
     p.add_argument("--out", type=Path, default=None, help="results (default out/throughput.json)")
     p.add_argument("--report", type=Path, default=None, help="markdown table (default docs/reports/throughput.md)")
+    p.add_argument(
+        "--rounds",
+        type=int,
+        default=None,
+        help="rounds of the one-core and all-cores rows, in turn within each round (default 3; 1 with --smoke): "
+        "the speed of a shared machine drifts between minutes, so their ratios are taken round by round",
+    )
     p.add_argument("--fresh", action="store_true", help="ignore (and overwrite) records already in --out")
     p.add_argument("--smoke", action="store_true", help="a tiny run of the whole code path (temp folder)")
     a = p.parse_args(argv)
     defaults = SMOKE if a.smoke else dict(n=1000, realizations=8, lanes=4, lammps_realizations=8, max_steps=None,
-                                          grains=50, grain_realizations=8, grain_max_steps=None)  # fmt: skip
+                                          grains=50, grain_realizations=8, grain_max_steps=None, rounds=3)  # fmt: skip
     for key, val in defaults.items():
         if getattr(a, key) is None:
             setattr(a, key, val)
@@ -104,7 +113,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         a.out, a.report = a.out or tmp / "throughput.json", a.report or tmp / "throughput.md"
     a.out = a.out or ROOT / "out" / "throughput.json"
     a.report = a.report or ROOT / "docs" / "reports" / "throughput.md"
-    for key in ("n", "realizations", "lanes", "lammps_realizations", "grains", "grain_realizations"):
+    for key in ("n", "realizations", "lanes", "lammps_realizations", "grains", "grain_realizations", "rounds"):
         if getattr(a, key) < 1:
             p.error(f"--{key.replace('_', '-')} must be >= 1")
     for key in ("max_steps", "grain_max_steps"):
@@ -157,10 +166,10 @@ def startup_rows(a) -> dict:
     return rows
 
 
-def jam_row(a, what: str, cmd: list[str], ok=(0,)) -> dict:
+def jam_row(a, what: str, cmd: list[str], ok=(0,), env: dict | None = None) -> dict:
     with tempfile.TemporaryDirectory(prefix="throughput_") as tmp:
         out = Path(tmp) / "jam.json"
-        wall, _ = timed([*cmd, "--out", str(out)], ok=ok)
+        wall, _ = timed([*cmd, "--out", str(out)], env=env, ok=ok)
         d = json.loads(out.read_text())
     phis = d["phi_J"] if isinstance(d["phi_J"], list) else [d["phi_J"]]
     return {
@@ -171,7 +180,7 @@ def jam_row(a, what: str, cmd: list[str], ok=(0,)) -> dict:
         "phi_J": phis,
         "steps": d.get("steps"),
         "stable": d.get("stable"),
-        "command": " ".join(cmd),
+        "command": " ".join([*(f"{k}={v}" for k, v in (env or {}).items()), *cmd]),
     }
 
 
@@ -200,9 +209,12 @@ def batch_rows(a, part: str, base: list[str], ok=(0,)) -> dict:
             a, f"one core, {a.lanes} lanes with refill", _pinned([*base, *one_worker, str(a.lanes)]), ok
         ),
         f"{part}/all-cores": lambda: jam_row(a, f"all cores ({cores} workers, the default)", base, ok),
+        f"{part}/all-cores-no-helper": lambda: jam_row(
+            a, f"all cores ({cores} workers), no helper thread (JAMJAX_HELPER=0)", base, ok, env={"JAMJAX_HELPER": "0"}
+        ),
     }
-    if a.smoke:  # lanes with refill run the one-lane row's code path (the engine tests cover refill)
-        del rows[f"{part}/one-core-lanes"]
+    if a.smoke:  # lanes with refill and JAMJAX_HELPER=0 run the other rows' code paths (the engine tests cover them)
+        del rows[f"{part}/one-core-lanes"], rows[f"{part}/all-cores-no-helper"]
     return rows
 
 
@@ -310,10 +322,20 @@ def run(a) -> dict:
     if "startup" in a.parts and not {"startup/help", "startup/cold"} <= done:
         for key, rec in startup_rows(a).items():
             store(key, rec)
+
+    def rows_in_rounds(rows: dict, extra: dict | None = None):
+        """The rows once each (round 0), then the rows of ROUNDS again in rounds 1.. (key ``KEY@ROUND``)."""
+        for rnd in range(a.rounds):
+            for key, row in rows.items():
+                if rnd and key.split("/", 1)[1] not in ROUNDS:
+                    continue
+                k = key if rnd == 0 else f"{key}@{rnd}"
+                if k not in done and not (a.no_lanes and key.endswith("/one-core-lanes")):
+                    rec = row()
+                    store(k, None if rec is None else {**rec, "round": rnd, **(extra or {})})
+
     if "spheres" in a.parts:
-        for key, row in sphere_rows(a).items():
-            if key not in done and not (a.no_lanes and key == "spheres/one-core-lanes"):
-                store(key, row())
+        rows_in_rounds(sphere_rows(a))
     if "lammps" in a.parts and "lammps/one-core" not in done:
         store("lammps/one-core", lammps_row(a))
     if {"grains", "lammps-grains"} & set(a.parts):
@@ -326,10 +348,7 @@ def run(a) -> dict:
             rows["grains/lammps-one-core"] = lambda: lammps_row(a, grains=True)
         if a.smoke:  # the grains' batch rows run the spheres' code: one row of each kind is enough here
             rows.pop("grains/all-cores", None)
-        for key, row in rows.items():
-            if key not in done and not (a.no_lanes and key == "grains/one-core-lanes"):
-                rec = row()
-                store(key, None if rec is None else {**rec, "settings": settings})
+        rows_in_rounds(rows, {"settings": settings})
     return doc
 
 
@@ -337,7 +356,9 @@ def batch_table(
     rec: dict, part: str, lammps_key: str, certify: bool, title: str, note: str = "", goal: float | None = None
 ) -> list[str]:
     """The markdown table of one part's rows (one core, lanes, all cores, LAMMPS) and what it shows."""
-    keys = [f"{part}/one-core", f"{part}/one-core-lanes", f"{part}/all-cores", lammps_key]
+    keys = [f"{part}/one-core", f"{part}/one-core-lanes", f"{part}/all-cores", f"{part}/all-cores-no-helper",
+            lammps_key]  # fmt: skip
+    rec = merge_rounds(rec)
     rows = [k for k in keys if k in rec]
     if not rows:
         return []
@@ -351,7 +372,7 @@ def batch_table(
     ]
     for k in rows:
         r = rec[k]
-        ratio = f"{one['wall_s'] / r['wall_s'] * r['packings'] / one['packings']:.2f}x" if one else "–"
+        ratio = f"{1 / vs_one(one, r):.2f}x" if one else "–"
         mean, _ = bench.mean_std(r["phi_J"])
         lines.append(
             f"| {r['what']} | {r['packings']} | {r['wall_s']:.0f} | {r['packings_per_hour']:.0f} | {ratio} | "
@@ -362,14 +383,22 @@ def batch_table(
                   "certificate adds, per size and solver: [certificate cost](certificate_cost.md)."]  # fmt: skip
     if one and f"{part}/all-cores" in rec:
         allc = rec[f"{part}/all-cores"]
-        x = allc["wall_s"] / one["wall_s"]
+        x = vs_one(one, allc)
         steps = [sum(r["steps"]) if isinstance(r.get("steps"), list) else None for r in (one, allc)]
         work = (f" The all-cores run stepped {steps[1] / steps[0]:.2f}x the increments of the one-core run (the "
                 "same realizations, jammed along other paths)." if None not in steps and steps[0] != steps[1]
                 else "")  # fmt: skip
         aim = f" (the goal: at most {goal:g}x on two cores; {'met' if x <= goal else 'not met'})" if goal else ""
-        lines += ["", f"All cores took {x:.2f}x the one-core wall for the same {one['packings']} packings{aim}.{work}"]
+        lines += ["", f"All cores took {x:.2f}x the one-core wall{spread(one, allc)} for the same {one['packings']} "
+                  f"packings{aim}.{work}"]  # fmt: skip
         lines += queue_bound(allc, one)
+        alone = rec.get(f"{part}/all-cores-no-helper")
+        if alone:
+            same = "the same" if alone.get("steps") == allc.get("steps") else "other"
+            y = vs_one(one, alone)
+            lines += ["", f"Without the helper thread (`JAMJAX_HELPER=0`) all cores took {y:.2f}x the one-core "
+                      f"wall{spread(one, alone)} (median {alone['wall_s']:.0f} s against {allc['wall_s']:.0f} s with "
+                      f"it; {same} increments per job)."]  # fmt: skip
     if one and lammps_key in rec:
         lam = rec[lammps_key]
         x = lam["packings_per_hour"] / one["packings_per_hour"]
@@ -378,6 +407,52 @@ def batch_table(
                   f"process start to exit; jamjax's include compilation{extra})."]  # fmt: skip
     lines.append("")
     return lines
+
+
+def merge_rounds(rec: dict) -> dict:
+    """Records by key with the rounds of a row (``KEY``, ``KEY@1``, ...) merged: ``wall_s`` the median over
+    the rounds, ``walls_by_round`` {round: wall}; other fields from round 0."""
+    import numpy as np
+
+    out: dict = {}
+    for k, r in rec.items():
+        base, _, rnd = k.partition("@")
+        out.setdefault(base, {"rounds": {}})["rounds"][int(rnd or 0)] = r
+    merged = {}
+    for base, d in out.items():
+        rounds = d["rounds"]
+        if 0 not in rounds:
+            continue
+        first = dict(rounds[0])
+        walls = {n: r["wall_s"] for n, r in sorted(rounds.items())}
+        first["walls_by_round"] = walls
+        first["wall_s"] = float(np.median(list(walls.values())))
+        if "packings" in first:
+            first["packings_per_hour"] = 3600.0 * first["packings"] / first["wall_s"]
+        merged[base] = first
+    return merged
+
+
+def vs_one(one: dict, r: dict) -> float:
+    """``r``'s wall over the one-core row's, per packing: the median over the rounds both ran in (each round's
+    ratio from walls minutes apart), else the ratio of their medians."""
+    import numpy as np
+
+    a, b = one.get("walls_by_round", {}), r.get("walls_by_round", {})
+    both = sorted(set(a) & set(b))
+    scale = one["packings"] / r["packings"]
+    if both:
+        return float(np.median([b[n] / a[n] for n in both])) * scale
+    return r["wall_s"] / one["wall_s"] * scale
+
+
+def spread(one: dict, r: dict) -> str:
+    """`` (rounds: x, y, z)`` when ``r`` and the one-core row ran in more than one round together."""
+    a, b = one.get("walls_by_round", {}), r.get("walls_by_round", {})
+    both = sorted(set(a) & set(b))
+    if len(both) < 2:
+        return ""
+    return " (median of " + str(len(both)) + " rounds: " + ", ".join(f"{b[n] / a[n]:.2f}x" for n in both) + ")"
 
 
 def queue_bound(allc: dict, one: dict) -> list[str]:
@@ -392,7 +467,7 @@ def queue_bound(allc: dict, one: dict) -> list[str]:
         return []
     bound = bench.queue_makespan(steps, workers) / sum(one["steps"])
     even = sum(steps) / workers / sum(one["steps"])
-    x = allc["wall_s"] / one["wall_s"]
+    x = vs_one(one, allc)
     return ["", f"The queue alone sets a floor for one core per job: these {len(steps)} jobs' increments (from "
             f"{min(steps):,} to {max(steps):,}), taken in queue order by {workers} workers that each start the next "
             f"job when their last one ends, end at {bound:.2f}x the one-core run's increments ({even:.2f}x if they "

@@ -7,7 +7,7 @@ import pytest
 from scenes import FAST, SEED, SMALL
 
 from jamjax.engine import System, jam
-from jamjax.engine.parallel import available_cores, default_workers
+from jamjax.engine.parallel import available_cores, default_workers, helper_enabled
 from jamjax.workflows.bench import queue_makespan
 
 
@@ -21,6 +21,18 @@ def test_default_workers_rule(monkeypatch):
         monkeypatch.setenv("JAMJAX_WORKERS", bad)
         with pytest.raises(ValueError, match="JAMJAX_WORKERS"):
             default_workers(4)
+
+
+def test_helper_switch(monkeypatch):
+    monkeypatch.delenv("JAMJAX_HELPER", raising=False)
+    assert helper_enabled()
+    for on, values in ((True, ("1", "on", "TRUE", " yes ")), (False, ("0", "off", "false", "No"))):
+        for v in values:
+            monkeypatch.setenv("JAMJAX_HELPER", v)
+            assert helper_enabled() is on, v
+    monkeypatch.setenv("JAMJAX_HELPER", "sometimes")
+    with pytest.raises(ValueError, match="JAMJAX_HELPER"):
+        helper_enabled()
 
 
 def test_queue_makespan():
@@ -91,7 +103,7 @@ def test_workers_report_their_running_lanes_to_the_progress():
 
 @pytest.mark.slow
 @pytest.mark.skipif(len(available_cores()) < 2, reason="needs two cores")
-def test_an_idle_worker_lends_its_core_to_the_kernel_of_a_running_one():
+def test_an_idle_worker_lends_its_core_to_the_kernel_of_a_running_one(monkeypatch):
     """One job on two workers: the worker without a job frees its core at once, the other runs half of
     each force call there (the native kernel's helper thread) and still gives, bit for bit, what the same
     job gives alone in one worker."""
@@ -106,5 +118,8 @@ def test_an_idle_worker_lends_its_core_to_the_kernel_of_a_running_one():
     helped, info, _ = run_parallel(factory, [(0.2, 0)], SEED, 2)
     alone, info1, _ = run_parallel(factory, [(0.2, 0)], SEED, 1)
     assert info["helped_chunks"] > 0 and info1["helped_chunks"] == 0
+    monkeypatch.setenv("JAMJAX_HELPER", "0")  # the workers inherit it: no core is lent
+    _, info0, _ = run_parallel(factory, [(0.2, 0)], SEED, 2)
+    assert info0["helped_chunks"] == 0
     assert helped[0]["steps"] == alone[0]["steps"] == 6000
     assert helped[0]["phi"] == alone[0]["phi"] and helped[0]["pressure"] == alone[0]["pressure"]

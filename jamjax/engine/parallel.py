@@ -13,6 +13,7 @@ The last jobs of a run leave cores idle: a worker whose queue has run dry hands 
 pool of freed cores, and a worker still running takes one for the native kernel's helper thread
 (:func:`jamjax.engine.native.set_helper`), which computes half of each force call there. The kernel
 sums the same two halves with or without it, so this changes the wall time, not the results.
+``$JAMJAX_HELPER=0`` turns this off.
 
 :func:`default_workers` is the rule used when ``workers`` is not given: as many as cores (and jobs)
 on a CPU backend, one on an accelerator (its batch is the parallelism), and ``$JAMJAX_WORKERS``
@@ -26,7 +27,7 @@ import queue
 import time
 from collections.abc import Callable, Sequence
 
-__all__ = ["default_workers", "available_cores", "WorkerPool", "run_parallel"]
+__all__ = ["default_workers", "available_cores", "helper_enabled", "WorkerPool", "run_parallel"]
 
 
 def available_cores() -> list[int]:
@@ -55,6 +56,17 @@ def default_workers(n_jobs: int) -> int:
     return max(1, min(len(available_cores()), n_jobs))
 
 
+def helper_enabled() -> bool:
+    """Whether workers lend freed cores to the kernel's helper thread: yes unless ``$JAMJAX_HELPER`` is
+    ``0`` (e.g. on a node shared with other jobs, where a spinning thread on an idle core is unwelcome)."""
+    env = os.environ.get("JAMJAX_HELPER", "").strip().lower()
+    if env in ("", "1", "on", "true", "yes"):
+        return True
+    if env in ("0", "off", "false", "no"):
+        return False
+    raise ValueError(f"JAMJAX_HELPER must be 0 or 1 (or on/off), got {env!r}")
+
+
 _ENGINES: dict = {}  #: a worker process's engines, by pool: built once, reused by every run of its pool
 _CORE: list = [None]  #: the core this worker process is pinned to (None: not pinned)
 
@@ -81,7 +93,8 @@ class _Helper:
         self.freed = freed
         self.core = None
         self.chunks = 0  #: chunks run with the helper on
-        self.usable = freed is not None and _CORE[0] is not None and getattr(engine, "kernel", None) == "native"
+        self.usable = (freed is not None and _CORE[0] is not None and getattr(engine, "kernel", None) == "native"
+                       and helper_enabled())  # fmt: skip
 
     def poll(self) -> None:
         if not self.usable:
@@ -164,6 +177,7 @@ class WorkerPool:
 
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
+        helper_enabled()  # a bad $JAMJAX_HELPER is refused here, not in every worker
         self.factory, self.workers = factory, int(workers)
         self._key = uuid.uuid4().hex
         ctx = mp.get_context("spawn")
