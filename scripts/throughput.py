@@ -53,8 +53,8 @@ ROOT = Path(__file__).resolve().parents[1]
 PARTS = ("startup", "spheres", "lammps", "grains", "lammps-grains")
 SMOKE = dict(n=64, realizations=2, lanes=2, lammps_realizations=1, max_steps=60000, grains=4, grain_realizations=2,
              grain_max_steps=300, rounds=1)  # fmt: skip
-#: the rows run in rounds (the others once): what the all-cores ratios are taken between
-ROUNDS = ("one-core", "all-cores", "all-cores-no-helper")
+#: the rows run in rounds (the others once): what the all-cores and LAMMPS ratios are taken between
+ROUNDS = ("one-core", "all-cores", "all-cores-no-helper")  # lammps/one-core included
 #: how the default library is built (the grain of the paper's Table 3 at d_sp 0.2)
 LIBRARY_BUILD = ["grains", "build", "--envelope", "sphere", "--d-sp", "0.2", "--surface", "rough", "--n-grains", "1",
                  "--seed", "0"]  # fmt: skip
@@ -334,10 +334,11 @@ def run(a) -> dict:
                     rec = row()
                     store(k, None if rec is None else {**rec, "round": rnd, **(extra or {})})
 
-    if "spheres" in a.parts:
-        rows_in_rounds(sphere_rows(a))
-    if "lammps" in a.parts and "lammps/one-core" not in done:
-        store("lammps/one-core", lammps_row(a))
+    if {"spheres", "lammps"} & set(a.parts):  # LAMMPS's sphere row runs in the rounds too (its grain row once)
+        rows = sphere_rows(a) if "spheres" in a.parts else {}
+        if "lammps" in a.parts:
+            rows["lammps/one-core"] = lambda: lammps_row(a)
+        rows_in_rounds(rows)
     if {"grains", "lammps-grains"} & set(a.parts):
         settings = grain_settings(a)
         stale = {r["key"] for r in doc["records"] if r["key"].startswith("grains/") and r.get("settings") != settings}
@@ -401,10 +402,11 @@ def batch_table(
                       f"it; {same} increments per job)."]  # fmt: skip
     if one and lammps_key in rec:
         lam = rec[lammps_key]
-        x = lam["packings_per_hour"] / one["packings_per_hour"]
+        x = 1 / vs_one(one, lam)
         extra = " and the certificate" if certify else ""
-        lines += ["", f"On one core LAMMPS jams {x:.2f}x as many packings per hour as jamjax (both walls from "
-                  f"process start to exit; jamjax's include compilation{extra})."]  # fmt: skip
+        by_round = spread(one, lam, invert=True)
+        lines += ["", f"On one core LAMMPS jams {x:.2f}x as many packings per hour as jamjax{by_round} (both walls "
+                  f"from process start to exit; jamjax's include compilation{extra})."]  # fmt: skip
     lines.append("")
     return lines
 
@@ -446,13 +448,16 @@ def vs_one(one: dict, r: dict) -> float:
     return r["wall_s"] / one["wall_s"] * scale
 
 
-def spread(one: dict, r: dict) -> str:
-    """`` (rounds: x, y, z)`` when ``r`` and the one-core row ran in more than one round together."""
+def spread(one: dict, r: dict, invert: bool = False) -> str:
+    """`` (median of n rounds: x, y, z)``, each round's :func:`vs_one` (or its inverse: packings per hour
+    against the one-core row's), when ``r`` and the one-core row ran in more than one round together."""
     a, b = one.get("walls_by_round", {}), r.get("walls_by_round", {})
     both = sorted(set(a) & set(b))
     if len(both) < 2:
         return ""
-    return " (median of " + str(len(both)) + " rounds: " + ", ".join(f"{b[n] / a[n]:.2f}x" for n in both) + ")"
+    scale = one["packings"] / r["packings"]
+    xs = [b[n] / a[n] * scale for n in both]
+    return f" (median of {len(both)} rounds: " + ", ".join(f"{1 / x if invert else x:.2f}x" for x in xs) + ")"
 
 
 def queue_bound(allc: dict, one: dict) -> list[str]:

@@ -106,6 +106,7 @@ def build(cache_dir: Path | None = None) -> Path:
             "-std=c++17",
             "-shared",
             "-fPIC",
+            "-pthread",  # the helper thread (older glibc keeps pthreads in a library of its own)
             "-Wno-attributes",
             "-Wno-return-type",
             *_arch_flags(),
