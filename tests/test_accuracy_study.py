@@ -3,27 +3,17 @@ recommendation) on synthetic records whose answers are known by construction."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from scenes import script_module
 
 
 @pytest.fixture(scope="module")
 def avt():
-    spec = importlib.util.spec_from_file_location("accuracy_vs_time", ROOT / "scripts" / "accuracy_vs_time.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    try:
-        spec.loader.exec_module(mod)
+    with script_module("accuracy_vs_time") as mod:
         yield mod
-    finally:
-        sys.modules.pop(spec.name, None)
 
 
 def _rec(system, protocol, k, reals, phi, steps, converged=None, core_s=1.0):

@@ -3,25 +3,14 @@ known by construction (the timings themselves are benchmarks, never asserted).""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from scenes import script_module
 
 
 @pytest.fixture(scope="module")
 def bvl():
-    spec = importlib.util.spec_from_file_location("bench_vs_lammps", ROOT / "scripts" / "bench_vs_lammps.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    try:
-        spec.loader.exec_module(mod)
+    with script_module("bench_vs_lammps") as mod:
         yield mod
-    finally:
-        sys.modules.pop(spec.name, None)
 
 
 def _row(code, rnd, us, state="dense"):

@@ -3,26 +3,17 @@ study records whose answers are known by construction."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from scenes import script_module
 
 
 @pytest.fixture(scope="module")
 def pt():
-    spec = importlib.util.spec_from_file_location("paper_tables", ROOT / "scripts" / "paper_tables.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    try:
-        spec.loader.exec_module(mod)
+    with script_module("paper_tables") as mod:
         yield mod
-    finally:
-        sys.modules.pop(spec.name, None)
 
 
 def _level(root: Path, level: str, rows: list[tuple[str, float, float, float, float]]) -> None:
