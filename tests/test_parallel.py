@@ -103,23 +103,39 @@ def test_workers_report_their_running_lanes_to_the_progress():
 
 @pytest.mark.slow
 @pytest.mark.skipif(len(available_cores()) < 2, reason="needs two cores")
-def test_an_idle_worker_lends_its_core_to_the_kernel_of_a_running_one(monkeypatch):
-    """One job on two workers: the worker without a job frees its core at once, the other runs half of
-    each force call there (the native kernel's helper thread) and still gives, bit for bit, what the same
-    job gives alone in one worker."""
+def test_a_worker_lends_its_core_and_another_borrows_it(monkeypatch):
+    """The two halves of lending, each in this process so that no race decides the outcome: a worker that
+    finds the queue empty puts its core into the run's pool of freed cores; a worker with a job that finds
+    a freed core runs half of each force call there (the native kernel's helper thread), counts the chunks
+    it helped, gives both cores back when done, and gives bit for bit what the same job gives alone."""
+    import queue
     from functools import partial
 
     from jamjax.engine import Engine
-    from jamjax.engine.parallel import run_parallel
+    from jamjax.engine import parallel as par
 
-    factory = partial(Engine, SMALL, FAST.replace(max_steps=6000), chunk=200, certify=False)
+    factory = partial(Engine, SMALL, FAST.replace(max_steps=3000), chunk=200, certify=False)
     if factory().kernel != "native":
         pytest.skip("the helper belongs to the native kernel")
-    helped, info, _ = run_parallel(factory, [(0.2, 0)], SEED, 2)
-    alone, info1, _ = run_parallel(factory, [(0.2, 0)], SEED, 1)
-    assert info["helped_chunks"] > 0 and info1["helped_chunks"] == 0
-    monkeypatch.setenv("JAMJAX_HELPER", "0")  # the workers inherit it: no core is lent
-    _, info0, _ = run_parallel(factory, [(0.2, 0)], SEED, 2)
-    assert info0["helped_chunks"] == 0
-    assert helped[0]["steps"] == alone[0]["steps"] == 6000
+    mine, spare = available_cores()[:2]
+    monkeypatch.setattr(par, "_CORE", [mine])
+
+    def share(jobs_left, freed):
+        todo, events = queue.Queue(), queue.Queue()
+        for j in jobs_left:
+            todo.put(j)
+        return par._worker("t", factory, [(0.2, 0)], SEED, 1, todo, events, False, freed)
+
+    freed = queue.Queue()
+    assert share([], freed) == ({}, None) and freed.get_nowait() == mine  # no job: its core is freed
+    alone, info0 = share([0], None)  # no pool of freed cores: nothing to borrow
+    freed.put(spare)
+    helped, info = share([0], freed)
+    assert info0["helped_chunks"] == 0 and info["helped_chunks"] > 0
+    assert sorted([freed.get_nowait(), freed.get_nowait()]) == sorted([mine, spare])  # both given back
+    assert helped[0]["steps"] == alone[0]["steps"] == 3000
     assert helped[0]["phi"] == alone[0]["phi"] and helped[0]["pressure"] == alone[0]["pressure"]
+    monkeypatch.setenv("JAMJAX_HELPER", "0")
+    freed.put(spare)
+    _, off = share([0], freed)
+    assert off["helped_chunks"] == 0
