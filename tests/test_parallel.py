@@ -88,7 +88,9 @@ def test_workers_report_their_running_lanes_to_the_progress():
     from jamjax.engine import Engine
     from jamjax.engine.parallel import run_parallel
 
-    sy, pr = System(n=64, mu=0.2), FAST.replace(max_steps=5000)
+    # jobs long enough that the parent, which reads the workers' reports every half second, hears some
+    # while lanes run (on a fast machine 5000 increments of 64 spheres end within one read)
+    sy, pr = System(n=64, mu=0.2), FAST.replace(max_steps=40000)
     calls = []
     records, info, _ = run_parallel(
         partial(Engine, sy, pr, chunk=500, certify=False), [(0.2, r) for r in range(3)], SEED, 2,
