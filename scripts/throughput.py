@@ -53,8 +53,9 @@ ROOT = Path(__file__).resolve().parents[1]
 PARTS = ("startup", "spheres", "lammps", "grains", "lammps-grains")
 SMOKE = dict(n=64, realizations=2, lanes=2, lammps_realizations=1, max_steps=60000, grains=4, grain_realizations=2,
              grain_max_steps=300, rounds=1)  # fmt: skip
-#: the rows run in rounds (the others once): what the all-cores and LAMMPS ratios are taken between
-ROUNDS = ("one-core", "all-cores", "all-cores-no-helper")  # lammps/one-core included
+#: the rows (by the name after the part, so LAMMPS's sphere row "lammps/one-core" too) that run in every round;
+#: the others run once: the all-cores and LAMMPS ratios are taken round by round between them
+ROUNDS = ("one-core", "all-cores", "all-cores-no-helper")
 #: how the default library is built (the grain of the paper's Table 3 at d_sp 0.2)
 LIBRARY_BUILD = ["grains", "build", "--envelope", "sphere", "--d-sp", "0.2", "--surface", "rough", "--n-grains", "1",
                  "--seed", "0"]  # fmt: skip
@@ -416,48 +417,45 @@ def merge_rounds(rec: dict) -> dict:
     the rounds, ``walls_by_round`` {round: wall}; other fields from round 0."""
     import numpy as np
 
-    out: dict = {}
+    rounds: dict = {}
     for k, r in rec.items():
         base, _, rnd = k.partition("@")
-        out.setdefault(base, {"rounds": {}})["rounds"][int(rnd or 0)] = r
+        rounds.setdefault(base, {})[int(rnd or 0)] = r
     merged = {}
-    for base, d in out.items():
-        rounds = d["rounds"]
-        if 0 not in rounds:
+    for base, by_round in rounds.items():
+        if 0 not in by_round:
             continue
-        first = dict(rounds[0])
-        walls = {n: r["wall_s"] for n, r in sorted(rounds.items())}
-        first["walls_by_round"] = walls
-        first["wall_s"] = float(np.median(list(walls.values())))
+        first = dict(by_round[0])
+        first["walls_by_round"] = {n: r["wall_s"] for n, r in sorted(by_round.items())}
+        first["wall_s"] = float(np.median(list(first["walls_by_round"].values())))
         if "packings" in first:
             first["packings_per_hour"] = 3600.0 * first["packings"] / first["wall_s"]
         merged[base] = first
     return merged
 
 
+def round_ratios(one: dict, r: dict) -> list[float]:
+    """``r``'s wall over the one-core row's, per packing, in each round both ran in (walls minutes apart)."""
+    a, b = one.get("walls_by_round", {}), r.get("walls_by_round", {})
+    scale = one["packings"] / r["packings"]
+    return [b[n] / a[n] * scale for n in sorted(set(a) & set(b))]
+
+
 def vs_one(one: dict, r: dict) -> float:
-    """``r``'s wall over the one-core row's, per packing: the median over the rounds both ran in (each round's
-    ratio from walls minutes apart), else the ratio of their medians."""
+    """The median of :func:`round_ratios`, else (no common round) the ratio of the rows' medians."""
     import numpy as np
 
-    a, b = one.get("walls_by_round", {}), r.get("walls_by_round", {})
-    both = sorted(set(a) & set(b))
-    scale = one["packings"] / r["packings"]
-    if both:
-        return float(np.median([b[n] / a[n] for n in both])) * scale
-    return r["wall_s"] / one["wall_s"] * scale
+    xs = round_ratios(one, r)
+    return float(np.median(xs)) if xs else r["wall_s"] / one["wall_s"] * one["packings"] / r["packings"]
 
 
 def spread(one: dict, r: dict, invert: bool = False) -> str:
-    """`` (median of n rounds: x, y, z)``, each round's :func:`vs_one` (or its inverse: packings per hour
+    """`` (median of n rounds: x, y, z)``, each of :func:`round_ratios` (or its inverse: packings per hour
     against the one-core row's), when ``r`` and the one-core row ran in more than one round together."""
-    a, b = one.get("walls_by_round", {}), r.get("walls_by_round", {})
-    both = sorted(set(a) & set(b))
-    if len(both) < 2:
+    xs = round_ratios(one, r)
+    if len(xs) < 2:
         return ""
-    scale = one["packings"] / r["packings"]
-    xs = [b[n] / a[n] * scale for n in both]
-    return f" (median of {len(both)} rounds: " + ", ".join(f"{1 / x if invert else x:.2f}x" for x in xs) + ")"
+    return f" (median of {len(xs)} rounds: " + ", ".join(f"{1 / x if invert else x:.2f}x" for x in xs) + ")"
 
 
 def queue_bound(allc: dict, one: dict) -> list[str]:
