@@ -53,6 +53,11 @@ def paper_rows() -> dict[tuple[str, float, float], dict]:
     return {(r.grain_type, round(float(r.d_sp), 3), round(float(r.mu), 2)): r._asdict() for r in df.itertuples()}
 
 
+def paper_row(paper: dict, grain_type: str, d_sp: float, mu: float) -> dict | None:
+    """The paper's row of :func:`paper_rows` for a case, or None where the paper has none."""
+    return paper.get((grain_type, round(d_sp, 3), round(mu, 2)))
+
+
 def library_key(case: dict) -> str:
     """The study's name of a case's library file (``libraries/<key>.npz``)."""
     from jamjax.workflows.study import Case
@@ -120,19 +125,17 @@ def factor_sections(data: Path, paper: dict) -> list[str]:
         return []
     lines = []
     for fdir in sorted(p for p in root.iterdir() if p.is_dir()):
+        # numeric levels in numeric order, then the others by name
         levels = sorted((p for p in fdir.iterdir() if (p / "cases.jsonl").is_file()),
-                        key=lambda p: (not p.name.lstrip("-").isdigit(), int(p.name) if p.name.lstrip("-").isdigit()
-                                       else 0, p.name))  # fmt: skip
+                        key=lambda p: (0, int(p.name), "") if p.name.isdigit() else (1, 0, p.name))  # fmt: skip
         recs = {lv.name: [r for r in read_records(lv).values() if r["status"] == "ok"] for lv in levels}
+        manifests = {lv.name: json.loads((lv / "study.json").read_text()) for lv in levels}
         cases = sorted({(r["grain_type"], r["d_sp"], r["mu"]) for rs in recs.values() for r in rs},
                        key=lambda c: (c[0], -c[1], c[2]))  # fmt: skip
         if not cases:
             continue
         mus = sorted({c[2] for c in cases})
-        commands = []
-        for lv in levels:
-            out = f"out/study_{fdir.name}{lv.name}"
-            commands += [study_command(json.loads((lv / "study.json").read_text()), out)]
+        commands = [study_command(manifests[lv.name], f"out/study_{fdir.name}{lv.name}") for lv in levels]
         spec = " ".join(f"--factor {fdir.name}/{lv.name}=out/study_{fdir.name}{lv.name}" for lv in levels)
         machines = bench.machines_line([r["machine"] for rs in recs.values() for r in rs if "machine" in r])
         lines += [f"Levels of `{fdir.name}` (each a study; then the report), measured on {machines or 'unknown'}:", "",
@@ -155,11 +158,11 @@ def factor_sections(data: Path, paper: dict) -> list[str]:
                     continue
                 any_r = next(iter(mine.values()))
                 m, det = any_r["morphology"], any_r.get("details") or {}
-                n_g = json.loads((root / fdir.name / lv / "study.json").read_text())["settings"]["n_grains"]
+                n_g = manifests[lv]["settings"]["n_grains"]
                 sub = det.get("subparticles")
                 cells = []
                 for mu in mus:
-                    r, p = mine.get(mu), paper.get((gt, round(d, 3), round(mu, 2)))
+                    r, p = mine.get(mu), paper_row(paper, gt, d, mu)
                     cells.append("–" if r is None else f"{r['phi_j']:.3f} ± {_fmt(r['phi_j_std'])}"
                                  + (f" ({r['phi_j'] - p['phi_j']:+.3f})" if p else ""))  # fmt: skip
                 lines.append(f"| {lv} | {_fmt(m['sphericity'])} | {_fmt(m['roundness'])} | {_fmt(m['roughness'])} | "
@@ -167,7 +170,7 @@ def factor_sections(data: Path, paper: dict) -> list[str]:
                 table[lv] = (m, {mu: r["phi_j"] for mu, r in mine.items()})
             lines.append("")
             for mu in mus:
-                p = paper.get((gt, round(d, 3), round(mu, 2)))
+                p = paper_row(paper, gt, d, mu)
                 phis = [t[1][mu] for t in table.values() if mu in t[1]]
                 if len(phis) < 2:
                     continue
@@ -181,7 +184,7 @@ def factor_sections(data: Path, paper: dict) -> list[str]:
                 lines.append(f"* mu {mu:g}: over {len(phis)} levels phi_J {mean:.3f} ± {std:.3f} (std), "
                              f"{min(phis):.3f} to {max(phis):.3f}{vs}; correlation with "
                              + ", ".join(corr) + ".")  # fmt: skip
-            theirs = next((q for q in (paper.get((gt, round(d, 3), round(mu, 2))) for mu in mus) if q), None)
+            theirs = next((q for q in (paper_row(paper, gt, d, mu) for mu in mus) if q), None)
             if theirs:
                 lines.append(f"* the paper's grain: chi_S {theirs['sphericity']:.3f}, chi_RD "
                              f"{theirs['roundness']:.3f}, chi_RH {theirs['roughness']:.3f}.")  # fmt: skip
@@ -243,7 +246,7 @@ def report(data: Path) -> str:
     ]
     diffs = []
     for rec in sorted(records.values(), key=lambda r: (r["grain_type"], -r["d_sp"], r["mu"])):
-        p = paper.get((rec["grain_type"], round(rec["d_sp"], 3), round(rec["mu"], 2)))
+        p = paper_row(paper, rec["grain_type"], rec["d_sp"], rec["mu"])
         ok = rec["status"] == "ok"
         ours = f"{rec['phi_j']:.3f} ± {_fmt(rec['phi_j_std'])} ({rec['n_jammed']})" if ok else "**not jammed**"
         theirs = f"{p['phi_j']:.3f} ± {p['phi_j_std']:.3f} ({int(p['n_realizations'])})" if p else "–"
