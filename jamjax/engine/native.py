@@ -21,7 +21,8 @@ fractional positions.
 
 Build: the first use compiles the C++ source with the system C++ compiler (``$CXX`` or ``g++``)
 against the FFI headers shipped with jaxlib, into ``$JAMJAX_CACHE`` (default ``~/.cache/jamjax``),
-keyed by a hash of the source, the compiler and jaxlib's version, once per machine. ``make install``
+keyed by a hash of the source, the compiler, its flags, the CPU's features (the build targets the
+machine it runs on: ``-march=native``) and jaxlib's version, once per machine. ``make install``
 does it ahead of time (``python -m jamjax.engine.native``).
 """
 
@@ -70,8 +71,24 @@ def _compiler() -> str:
 
 
 def _arch_flags() -> list[str]:
-    """x86-64-v2 (SSE4.1: ``floor`` is one instruction, not a libm call) where the CPU is x86-64."""
-    return ["-march=x86-64-v2"] if platform.machine() in ("x86_64", "AMD64") else []
+    """The flags that decide the generated code: the build machine's own vector width on x86-64 (the
+    law's loop runs 8 doubles at a time where AVX-512 is there), no fused multiply-add contraction and
+    no ``errno`` from ``sqrt``, so that the vector loop rounds exactly as the scalar law does."""
+    native = ["-march=native"] if platform.machine() in ("x86_64", "AMD64") else []
+    return [*native, "-ffp-contract=off", "-fno-math-errno"]
+
+
+def _cpu_id() -> str:
+    """What ``-march=native`` sees: the CPU's feature flags (Linux), else the processor's name; part of
+    the build's cache key, so a cache folder shared by machines of different CPUs holds one build each."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.split(":")[0].strip() in ("flags", "Features"):
+                    return line.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def _cache_dir() -> Path:
@@ -84,9 +101,8 @@ def build(cache_dir: Path | None = None) -> Path:
 
     cxx = _compiler()
     src = _SRC.read_bytes()
-    key = hashlib.sha256(
-        src + cxx.encode() + " ".join(_arch_flags()).encode() + jaxlib.__version__.encode() + sys.platform.encode()
-    ).hexdigest()[:16]
+    parts = (cxx, " ".join(_arch_flags()), _cpu_id(), jaxlib.__version__, sys.platform)
+    key = hashlib.sha256(src + "\0".join(parts).encode()).hexdigest()[:16]
     lib = (_cache_dir() if cache_dir is None else Path(cache_dir)) / key / "libjamjax_hertz.so"
     if lib.exists():
         return lib

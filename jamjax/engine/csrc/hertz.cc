@@ -15,6 +15,11 @@
 //   sum over contacts of force on idx[0] times the body-to-body branch vector), contacts (...) int32.
 // [...]: optional; a 1-element placeholder (per batch member) stands for an absent array.
 //
+// Blocks: each range of slots is screened 128 at a time for overlapping spheres; the candidates' data are
+// gathered into contiguous arrays, the law runs over them as one branch-free loop (vectorised where the
+// build's target has wide vectors: `-march=native`), and the forces are summed in slot order. The
+// arithmetic and the order of the sums are those of computing the slots one at a time.
+//
 // Two halves: where a batch member's list holds at least two valid slots per sphere, its valid slots are
 // split at the middle, each half sums its own forces, torques and virial, and the halves are added in a
 // fixed order (sparser lists run in one pass). A helper thread (JamjaxSetHelper, off
@@ -88,6 +93,85 @@ void HelperLoop() {
   }
 }
 
+// A block of touching candidates, gathered into contiguous arrays (structure of arrays) so that the law's
+// arithmetic runs as one branch-free loop the compiler vectorises; the force sums stay a scalar loop in
+// slot order, so the result is bit for bit that of computing the slots one at a time.
+constexpr int kBlock = 128;
+
+template <typename T>
+struct Block {
+  alignas(64) T dx[kBlock], dy[kBlock], dz[kBlock], r2[kBlock];
+  alignas(64) T ri[kBlock], rj[kBlock], mi[kBlock], mj[kBlock];
+  alignas(64) T vx[kBlock], vy[kBlock], vz[kBlock];     // relative velocity v_i - v_j
+  alignas(64) T wx[kBlock], wy[kBlock], wz[kBlock];     // r_i w_i + r_j w_j
+  alignas(64) T hx[kBlock], hy[kBlock], hz[kBlock];     // spring in, then spring out
+  alignas(64) T fx[kBlock], fy[kBlock], fz[kBlock];     // force on i
+  alignas(64) T tx[kBlock], ty[kBlock], tz[kBlock];     // n x f_t
+  alignas(64) int32_t slot[kBlock];
+  alignas(64) T ok[kBlock];                             // overlap > 0: 1, else 0
+};
+
+// The law on the block's n contacts: eqns (1)-(2), the same operations in the same order as the pure-JAX
+// law (jamjax.engine.pairs), with selects where that law selects. Vector sqrt and division are IEEE
+// correctly rounded like the scalar ones, so the vector width does not change a bit of the result.
+template <typename T, bool kFriction>
+__attribute__((noinline)) void BlockLaw(int n, const T* __restrict__ lb, Block<T>* __restrict__ b) {
+  const T kn = lb[0], kt = lb[1], gn = lb[2], gt = lb[3], mu = lb[4], dt = lb[5];
+  const T inv_kt = T(1) / kt;
+  for (int q = 0; q < n; ++q) {
+    const T r2 = b->r2[q];
+    const bool pos = r2 > T(0);
+    const T dist = pos ? std::sqrt(r2) : T(0);  // coincident centres: a fixed normal keeps the force finite
+    const T inv = T(1) / (pos ? dist : T(1));
+    const T nx = pos ? b->dx[q] * inv : T(1), ny = pos ? b->dy[q] * inv : T(0), nz = pos ? b->dz[q] * inv : T(0);
+    const T ri = b->ri[q], rj = b->rj[q], rsum = ri + rj;
+    const T delta = rsum - dist;
+    b->ok[q] = delta > T(0) ? T(1) : T(0);
+    const T reff = ri * rj / rsum;
+    const T poly = std::sqrt(delta > T(0) ? delta * reff : T(0));
+    const T mi = b->mi[q], mj = b->mj[q];
+    const T meff = mi * mj / (mi + mj);
+    const T vrx = b->vx[q], vry = b->vy[q], vrz = b->vz[q];
+    const T vn = vrx * nx + vry * ny + vrz * nz;
+    const T fn = poly * (kn * delta - meff * gn * vn);
+    T fx = fn * nx, fy = fn * ny, fz = fn * nz;
+    if (kFriction) {
+      const T wsx = b->wx[q], wsy = b->wy[q], wsz = b->wz[q];
+      const T wxnx = wsy * nz - wsz * ny, wxny = wsz * nx - wsx * nz, wxnz = wsx * ny - wsy * nx;
+      const T vtx = vrx - vn * nx - wxnx, vty = vry - vn * ny - wxny, vtz = vrz - vn * nz - wxnz;
+      T shx = b->hx[q] + vtx * dt, shy = b->hy[q] + vty * dt, shz = b->hz[q] + vtz * dt;
+      const T shn = shx * nx + shy * ny + shz * nz;
+      shx = shx - shn * nx;
+      shy = shy - shn * ny;
+      shz = shz - shn * nz;
+      const T dmx = meff * gt * vtx, dmy = meff * gt * vty, dmz = meff * gt * vtz;
+      T fsx = -poly * (kt * shx + dmx), fsy = -poly * (kt * shy + dmy), fsz = -poly * (kt * shz + dmz);
+      const T fs2 = fsx * fsx + fsy * fsy + fsz * fsz;
+      const T cap = mu * std::fabs(fn);
+      const bool slide = fs2 > cap * cap;  // Coulomb cap: scale the force, reset the spring to match it
+      const T scale = cap / std::sqrt(slide ? fs2 : T(1));
+      shx = slide ? scale * (shx + dmx * inv_kt) - dmx * inv_kt : shx;
+      shy = slide ? scale * (shy + dmy * inv_kt) - dmy * inv_kt : shy;
+      shz = slide ? scale * (shz + dmz * inv_kt) - dmz * inv_kt : shz;
+      fsx = slide ? fsx * scale : fsx;
+      fsy = slide ? fsy * scale : fsy;
+      fsz = slide ? fsz * scale : fsz;
+      b->tx[q] = ny * fsz - nz * fsy;
+      b->ty[q] = nz * fsx - nx * fsz;
+      b->tz[q] = nx * fsy - ny * fsx;
+      b->hx[q] = shx;
+      b->hy[q] = shy;
+      b->hz[q] = shz;
+      fx += fsx;
+      fy += fsy;
+      fz += fsz;
+    }
+    b->fx[q] = fx;
+    b->fy[q] = fy;
+    b->fz[q] = fz;
+  }
+}
+
 // Kept out of line: inlined into its caller, GCC drops the __restrict__ of these parameters and reloads
 // the inputs after every store into force, torque and hist_out.
 // The slots [k0, k1) of one batch member; force and torque must be zero on entry, hist_out zero on the
@@ -99,90 +183,84 @@ __attribute__((noinline)) void PairRange(int64_t N, int64_t k0, int64_t k1, cons
            const T* __restrict__ rb, const T* __restrict__ mb, const bool* __restrict__ ab,
            const T* __restrict__ ob, const T* __restrict__ lb, T* __restrict__ fb, T* __restrict__ tb,
            T* __restrict__ hb, double* __restrict__ vir, int32_t* __restrict__ count_out) {
-  const T kn = lb[0], kt = lb[1], gn = lb[2], gt = lb[3], mu = lb[4], dt = lb[5];
-  const T inv_kt = T(1) / kt;
+  thread_local Block<T> blk;
+  Block<T>* __restrict__ b = &blk;
   double v0 = 0.0, v1 = 0.0, v2 = 0.0;
   int32_t count = 0;
-  for (int64_t k = k0; k < k1; ++k) {
-    const int64_t i = ib[k], j = jb[k];
-    if (i >= N || j >= N || i < 0 || j < 0) continue;  // padding slot
-    // minimum image in fractional coordinates (jax-md periodic_general: mod(d + 1/2, 1) - 1/2)
-    T d[3];
-    for (int a = 0; a < 3; ++a) {
-      T x = sb[3 * i + a] - sb[3 * j + a] + T(0.5);
-      x = x - std::floor(x) - T(0.5);
-      d[a] = x * Lb[a];
-    }
-    if (!(ab[i] && ab[j])) continue;
-    const T ri = rb[i], rj = rb[j], rsum = ri + rj;
-    const T r2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
-    if (!(r2 < rsum * rsum)) continue;  // not touching: no square root needed
-    T n[3] = {T(1), T(0), T(0)};  // coincident centres: a fixed normal keeps the force finite
-    T dist = T(0);
-    if (r2 > T(0)) {
-      dist = std::sqrt(r2);
-      const T inv = T(1) / dist;
-      n[0] = d[0] * inv;
-      n[1] = d[1] * inv;
-      n[2] = d[2] * inv;
-    }
-    const T delta = rsum - dist;
-    if (!(delta > T(0))) continue;
-    ++count;
-    const T reff = ri * rj / rsum;
-    const T poly = std::sqrt(delta * reff);
-    const T mi = mb[i], mj = mb[j];
-    const T meff = mi * mj / (mi + mj);
-    const T vr[3] = {vb[3 * i] - vb[3 * j], vb[3 * i + 1] - vb[3 * j + 1], vb[3 * i + 2] - vb[3 * j + 2]};
-    const T vn = vr[0] * n[0] + vr[1] * n[1] + vr[2] * n[2];
-    const T fn = poly * (kn * delta - meff * gn * vn);
-    T f[3] = {fn * n[0], fn * n[1], fn * n[2]};
-    if (kFriction) {
-      const T ws[3] = {ri * wb[3 * i] + rj * wb[3 * j], ri * wb[3 * i + 1] + rj * wb[3 * j + 1],
-                       ri * wb[3 * i + 2] + rj * wb[3 * j + 2]};
-      const T wxn[3] = {ws[1] * n[2] - ws[2] * n[1], ws[2] * n[0] - ws[0] * n[2], ws[0] * n[1] - ws[1] * n[0]};
-      T vt[3], sh[3], damp[3], fs[3];
-      const T* h0 = h0b + 3 * k;
-      for (int a = 0; a < 3; ++a) {
-        vt[a] = vr[a] - vn * n[a] - wxn[a];
-        sh[a] = h0[a] + vt[a] * dt;
+  for (int64_t kb0 = k0; kb0 < k1; kb0 += kBlock) {
+    const int64_t kend = k1 < kb0 + kBlock ? k1 : kb0 + kBlock;
+    // screen: the slots whose spheres overlap, listed without a branch per slot
+    int n = 0;
+    for (int64_t k = kb0; k < kend; ++k) {
+      const int64_t i0 = ib[k], j0 = jb[k];
+      if (i0 >= N || j0 >= N || i0 < 0 || j0 < 0) continue;  // padding slot (they come in runs: predictable)
+      const int64_t i = i0, j = j0;
+      T d[3];
+      for (int a = 0; a < 3; ++a) {  // minimum image (jax-md periodic_general: mod(d + 1/2, 1) - 1/2)
+        T x = sb[3 * i + a] - sb[3 * j + a] + T(0.5);
+        x = x - std::floor(x) - T(0.5);
+        d[a] = x * Lb[a];
       }
-      const T shn = sh[0] * n[0] + sh[1] * n[1] + sh[2] * n[2];
-      for (int a = 0; a < 3; ++a) {
-        sh[a] = sh[a] - shn * n[a];
-        damp[a] = meff * gt * vt[a];
-        fs[a] = -poly * (kt * sh[a] + damp[a]);
+      const T rsum = rb[i] + rb[j];
+      const T r2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+      b->dx[n] = d[0];
+      b->dy[n] = d[1];
+      b->dz[n] = d[2];
+      b->r2[n] = r2;
+      b->slot[n] = static_cast<int32_t>(k);
+      n += ab[i] & ab[j] & (r2 < rsum * rsum);
+    }
+    // gather what the law needs of each candidate's two spheres
+    for (int q = 0; q < n; ++q) {
+      const int64_t k = b->slot[q], i = ib[k], j = jb[k];
+      const T ri = rb[i], rj = rb[j];
+      b->ri[q] = ri;
+      b->rj[q] = rj;
+      b->mi[q] = mb[i];
+      b->mj[q] = mb[j];
+      b->vx[q] = vb[3 * i] - vb[3 * j];
+      b->vy[q] = vb[3 * i + 1] - vb[3 * j + 1];
+      b->vz[q] = vb[3 * i + 2] - vb[3 * j + 2];
+      if (kFriction) {
+        b->wx[q] = ri * wb[3 * i] + rj * wb[3 * j];
+        b->wy[q] = ri * wb[3 * i + 1] + rj * wb[3 * j + 1];
+        b->wz[q] = ri * wb[3 * i + 2] + rj * wb[3 * j + 2];
+        b->hx[q] = h0b[3 * k];
+        b->hy[q] = h0b[3 * k + 1];
+        b->hz[q] = h0b[3 * k + 2];
       }
-      const T fs2 = fs[0] * fs[0] + fs[1] * fs[1] + fs[2] * fs[2];
-      const T cap = mu * std::fabs(fn);
-      if (fs2 > cap * cap) {  // Coulomb cap: scale the force, reset the spring to match it
-        const T scale = cap / std::sqrt(fs2);
+    }
+    BlockLaw<T, kFriction>(n, lb, b);
+    // sum in slot order
+    for (int q = 0; q < n; ++q) {
+      if (!(b->ok[q] > T(0))) continue;
+      ++count;
+      const int64_t k = b->slot[q], i = ib[k], j = jb[k];
+      const T f[3] = {b->fx[q], b->fy[q], b->fz[q]};
+      if (kFriction) {
+        const T ri = b->ri[q], rj = b->rj[q];
+        const T t[3] = {b->tx[q], b->ty[q], b->tz[q]};
+        hb[3 * k] = b->hx[q];
+        hb[3 * k + 1] = b->hy[q];
+        hb[3 * k + 2] = b->hz[q];
         for (int a = 0; a < 3; ++a) {
-          sh[a] = scale * (sh[a] + damp[a] * inv_kt) - damp[a] * inv_kt;
-          fs[a] = fs[a] * scale;
+          tb[3 * i + a] -= ri * t[a];
+          tb[3 * j + a] -= rj * t[a];
         }
       }
-      const T t[3] = {n[1] * fs[2] - n[2] * fs[1], n[2] * fs[0] - n[0] * fs[2], n[0] * fs[1] - n[1] * fs[0]};
-      T* hk = hb + 3 * k;
-      for (int a = 0; a < 3; ++a) {
-        f[a] += fs[a];
-        hk[a] = sh[a];
-        tb[3 * i + a] -= ri * t[a];
-        tb[3 * j + a] -= rj * t[a];
+      // contact virial per axis: force on i times the branch vector (centre-to-centre of the bodies)
+      T branch[3] = {b->dx[q], b->dy[q], b->dz[q]};
+      if (ob) {
+        for (int a = 0; a < 3; ++a) branch[a] = branch[a] - (ob[3 * i + a] - ob[3 * j + a]);
       }
+      for (int a = 0; a < 3; ++a) {
+        fb[3 * i + a] += f[a];
+        fb[3 * j + a] -= f[a];
+      }
+      v0 += f[0] * branch[0];
+      v1 += f[1] * branch[1];
+      v2 += f[2] * branch[2];
     }
-    // contact virial per axis: force on i times the branch vector (centre-to-centre of the bodies)
-    T branch[3] = {d[0], d[1], d[2]};
-    if (ob) {
-      for (int a = 0; a < 3; ++a) branch[a] = d[a] - (ob[3 * i + a] - ob[3 * j + a]);
-    }
-    for (int a = 0; a < 3; ++a) {
-      fb[3 * i + a] += f[a];
-      fb[3 * j + a] -= f[a];
-    }
-    v0 += f[0] * branch[0];
-    v1 += f[1] * branch[1];
-    v2 += f[2] * branch[2];
   }
   vir[0] = v0;
   vir[1] = v1;
