@@ -82,19 +82,45 @@ def mc_phi_G(study: Path, cases: list[dict]) -> dict[str, dict]:
     return out
 
 
-def copy_study(study: Path, data: Path) -> None:
+def copy_study(study: Path, data: Path, more: bool = False) -> None:
+    """A study's records into ``data`` (the main study: its protocol heads the report) or, with ``more``,
+    into ``data/more/<folder name>`` (more rows at the main study's protocol, e.g. another d_sp)."""
     from jamjax.workflows.study import read_records
 
     records = read_records(study)
     if not records:
         raise SystemExit(f"{study} holds no finished case (cases.jsonl)")
-    data.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(study / "study.json", data / "study.json")
-    shutil.copyfile(study / "cases.jsonl", data / "cases.jsonl")
     manifest = json.loads((study / "study.json").read_text())
+    dest = data / "more" / study.name if more else data
+    if more:
+        main = json.loads((data / "study.json").read_text())
+        if _protocol(manifest) != _protocol(main):
+            raise SystemExit(f"{study} ran another protocol than the main study ({_protocol(manifest)} against "
+                             f"{_protocol(main)}): give it as a --factor instead")  # fmt: skip
+    dest.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(study / "study.json", dest / "study.json")
+    shutil.copyfile(study / "cases.jsonl", dest / "cases.jsonl")
     phis = mc_phi_G(study, manifest["cases"])
     old = json.loads((data / "phi_G.json").read_text()) if (data / "phi_G.json").is_file() else {}
     bench.write_text(data / "phi_G.json", json.dumps({**old, **phis}, indent=1) + "\n")
+
+
+def _protocol(manifest: dict) -> tuple:
+    """What a study's rows share with the main study's for one table: the jam protocol, grains per box and
+    realizations per case."""
+    st = manifest["settings"]
+    return (json.dumps(st["jam"], sort_keys=True), st["n_grains"], manifest["cases"][0]["realizations"])
+
+
+def all_records(data: Path) -> tuple[dict, list[dict]]:
+    """The main study's and the extra studies' records (by case key) and their manifests, main first."""
+    from jamjax.workflows.study import read_records
+
+    folders = [data] + sorted(p for p in (data / "more").glob("*") if (p / "cases.jsonl").is_file())
+    records: dict = {}
+    for f in folders:
+        records.update(read_records(f))
+    return records, [json.loads((f / "study.json").read_text()) for f in folders]
 
 
 def copy_factor(spec: str, data: Path) -> None:
@@ -114,6 +140,50 @@ def copy_factor(spec: str, data: Path) -> None:
         shutil.copyfile(study / f, dest / f)
 
 
+def _level_key(name: str) -> tuple:
+    """Integer levels in order, then numbers by value, then names."""
+    if name.isdigit():
+        return (0, int(name), "")
+    try:
+        return (1, float(name), "")
+    except ValueError:
+        return (2, 0.0, name)
+
+
+def _same_run(manifest: dict, main: dict) -> bool:
+    """Whether a study ran the main study's protocol, grains per box and seed."""
+    a, b = manifest["settings"], main["settings"]
+    return _protocol(manifest) == _protocol(main) and a.get("seed", 0) == b.get("seed", 0)
+
+
+def paired_lines(factor: str, ref: str | None, recs: dict, manifests: dict, gt: str, d: float, mus) -> list[str]:
+    """Each level's phi_J minus the reference level's, realization by realization (the same insertions), for
+    the levels with the reference's seed: ``* mu M, LEVEL − REF: mean ± s.e. (n pairs)``."""
+    import numpy as np
+
+    if ref is None:
+        return []
+    seed = manifests[ref]["settings"].get("seed", 0)
+    out = []
+    for mu in mus:
+        base = next((r for r in recs[ref] if (r["grain_type"], r["d_sp"], r["mu"]) == (gt, d, mu)), None)
+        if base is None:
+            continue
+        for lv, rs in recs.items():
+            r = next((x for x in rs if (x["grain_type"], x["d_sp"], x["mu"]) == (gt, d, mu)), None)
+            if lv == ref or r is None or manifests[lv]["settings"].get("seed", 0) != seed:
+                continue
+            pairs = [(a, b) for a, b, ca, cb in zip(r["phi_J"], base["phi_J"], r["converged"], base["converged"])
+                     if ca and cb]  # fmt: skip
+            if len(pairs) < 2:
+                continue
+            diff = np.array([a - b for a, b in pairs])
+            se = float(np.std(diff, ddof=1) / math.sqrt(len(diff)))
+            out.append(f"* mu {mu:g}, {factor} {lv} − {ref} (paired by realization): {diff.mean():+.4f} ± "
+                       f"{se:.4f} (s.e., {len(diff)} pairs).")  # fmt: skip
+    return out
+
+
 def factor_sections(data: Path, paper: dict) -> list[str]:
     """One table per factor in ``data/factors``: its levels' grains and phi_J against the paper."""
     import numpy as np
@@ -123,13 +193,15 @@ def factor_sections(data: Path, paper: dict) -> list[str]:
     root = data / "factors"
     if not root.is_dir():
         return []
+    main = json.loads((data / "study.json").read_text()) if (data / "study.json").is_file() else None
     lines = []
     for fdir in sorted(p for p in root.iterdir() if p.is_dir()):
-        # numeric levels in numeric order, then the others by name
-        levels = sorted((p for p in fdir.iterdir() if (p / "cases.jsonl").is_file()),
-                        key=lambda p: (0, int(p.name), "") if p.name.isdigit() else (1, 0, p.name))  # fmt: skip
+        levels = sorted((p for p in fdir.iterdir() if (p / "cases.jsonl").is_file()), key=lambda p: _level_key(p.name))
         recs = {lv.name: [r for r in read_records(lv).values() if r["status"] == "ok"] for lv in levels}
         manifests = {lv.name: json.loads((lv / "study.json").read_text()) for lv in levels}
+        # the level run as the main study (its protocol and seed): the others' differences are paired to it
+        # where they jam the same grain from the same insertions (the same seed)
+        ref = next((lv for lv, m in manifests.items() if main is not None and _same_run(m, main)), None)
         cases = sorted({(r["grain_type"], r["d_sp"], r["mu"]) for rs in recs.values() for r in rs},
                        key=lambda c: (c[0], -c[1], c[2]))  # fmt: skip
         if not cases:
@@ -179,11 +251,12 @@ def factor_sections(data: Path, paper: dict) -> list[str]:
                 corr = []
                 for k, name in (("sphericity", "chi_S"), ("roundness", "chi_RD"), ("roughness", "chi_RH")):
                     xs = [t[0][k] for t in table.values() if mu in t[1]]
-                    if np.std(xs) > 0:
+                    if np.ptp(xs) > 0:  # max - min: exact, where a std of equal values may round above 0
                         corr.append(f"{name} {np.corrcoef(xs, phis)[0, 1]:+.2f}")
                 lines.append(f"* mu {mu:g}: over {len(phis)} levels phi_J {mean:.3f} ± {std:.3f} (std), "
-                             f"{min(phis):.3f} to {max(phis):.3f}{vs}; correlation with "
-                             + ", ".join(corr) + ".")  # fmt: skip
+                             f"{min(phis):.3f} to {max(phis):.3f}{vs}"
+                             + (f"; correlation with {', '.join(corr)}." if corr else "."))  # fmt: skip
+            lines += paired_lines(fdir.name, ref, recs, manifests, gt, d, mus)
             theirs = next((q for q in (paper_row(paper, gt, d, mu) for mu in mus) if q), None)
             if theirs:
                 lines.append(f"* the paper's grain: chi_S {theirs['sphericity']:.3f}, chi_RD "
@@ -210,16 +283,16 @@ def study_command(manifest: dict, out: str = "out/study_t34") -> str:
 
 
 def report(data: Path) -> str:
-    from jamjax.workflows.study import read_records
-
-    manifest = json.loads((data / "study.json").read_text())
-    records = read_records(data)
+    records, manifests = all_records(data)
+    manifest = manifests[0]
     phis = json.loads((data / "phi_G.json").read_text()) if (data / "phi_G.json").is_file() else {}
     paper = paper_rows()
     jam = manifest["settings"]["jam"]
     finished = sorted(r["finished"][:10] for r in records.values())
     machines = bench.machines_line([r["machine"] for r in records.values() if "machine" in r])
     machines = machines or "not in the records (made before `jamjax study` stamped them)"
+    outs = ["out/study_t34"] + [f"out/{p.name}" for p in sorted((data / "more").glob("*"))
+                                  if (p / "cases.jsonl").is_file()]  # fmt: skip
     lines = [
         "# Report: the paper's Tables 3-4, row by row",
         "",
@@ -235,8 +308,8 @@ def report(data: Path) -> str:
         "To regenerate:",
         "",
         "```bash",
-        study_command(manifest),
-        ".venv/bin/python scripts/paper_tables.py --study out/study_t34",
+        *(study_command(m, out) for m, out in zip(manifests, outs)),
+        ".venv/bin/python scripts/paper_tables.py " + " ".join(f"--study {out}" for out in outs),
         "```",
         "",
         "| grain | d_sp | mu | paper phi_J ± std (n) | jamjax phi_J ± std (jammed) | jamjax − paper ± s.e. | "
@@ -303,7 +376,9 @@ def smoke_study(folder: Path) -> Path:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--study", type=Path, default=None, help="a `jamjax study` folder to copy the records from")
+    ap.add_argument("--study", type=Path, action="append", default=[],
+                    help="a `jamjax study` folder to copy the records from; repeat for more rows at the first's "
+                         "protocol (e.g. another d_sp)")  # fmt: skip
     ap.add_argument("--data", type=Path, default=None, help=f"records kept for the report (default {DATA})")
     ap.add_argument("--report", type=Path, default=None, help=f"markdown report (default {REPORT})")
     ap.add_argument("--smoke", action="store_true", help="a synthetic two-case study, temp folder")
@@ -312,17 +387,17 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.smoke:
         tmp = Path(tempfile.mkdtemp(prefix="paper_tables_smoke_")) if a.data is None else a.data.parent
-        a.study, a.data, a.report = smoke_study(tmp), a.data or tmp / "data", a.report or tmp / "paper-tables.md"
+        a.study, a.data, a.report = [smoke_study(tmp)], a.data or tmp / "data", a.report or tmp / "paper-tables.md"
     a.data, a.report = a.data or DATA, a.report or REPORT
-    if a.study is not None:
-        if not (a.study / "study.json").is_file():
-            ap.error(f"--study {a.study} is not a study folder (no study.json)")
-        copy_study(a.study, a.data)
+    for k, study in enumerate(a.study):
+        if not (study / "study.json").is_file():
+            ap.error(f"--study {study} is not a study folder (no study.json)")
+        copy_study(study, a.data, more=k > 0)
     for spec in a.factor:
         copy_factor(spec, a.data)
     if a.smoke and not a.factor:  # the factor tables' code path: the smoke study as two levels
         for lv in ("1", "2"):
-            copy_factor(f"seed/{lv}={a.study}", a.data)
+            copy_factor(f"seed/{lv}={a.study[0]}", a.data)
     if not (a.data / "cases.jsonl").is_file():
         ap.error(f"{a.data} holds no records: give --study FOLDER first")
     bench.write_text(a.report, report(a.data))

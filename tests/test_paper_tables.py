@@ -48,3 +48,52 @@ def test_factor_table_spread_and_correlation(pt, tmp_path):
 
 def test_no_factors_no_section(pt, tmp_path):
     assert pt.factor_sections(tmp_path, {}) == []
+
+
+def _study(d: Path, rows, seed: int = 0, ke: float = 1e-16, realizations: int = 3) -> Path:
+    """A study folder: rows of (grain type, d_sp, mu, per-realization phi_J)."""
+    d.mkdir(parents=True)
+    jam = dict(phi_init=0.1, rate=1e-5, ke_per_mass=ke, p_target=1e-5, dt_frac=0.02, max_steps=1000)
+    cases = [dict(grain_type=g, d_sp=ds, mu=mu, realizations=realizations) for g, ds, mu, _ in rows]
+    (d / "study.json").write_text(json.dumps(dict(name="t", settings=dict(n_grains=4, jam=jam, seed=seed),
+                                                  cases=cases)))  # fmt: skip
+    recs = [dict(key=f"{g}/{ds}/{mu}", grain_type=g, d_sp=ds, mu=mu, realizations=realizations, status="ok",
+                 phi_J=list(phis), converged=[True] * len(phis), n_jammed=len(phis),
+                 phi_j=sum(phis) / len(phis), phi_j_std=0.01,
+                 morphology=dict(sphericity=0.8, roundness=0.6, roughness=0.04), details={}, wall_s=1.0,
+                 finished="2026-01-01T00:00:00")
+            for g, ds, mu, phis in rows]  # fmt: skip
+    (d / "cases.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    return d
+
+
+def test_factor_levels_paired_to_the_main_studys_run(pt, tmp_path):
+    """A factor run on the main study's grain and insertions (its seed) is compared realization by
+    realization with the level that is the main study; a level of another seed is not."""
+    data = tmp_path / "data"
+    main = _study(tmp_path / "main", [("regular_rough", 0.2, 0.0, (0.60, 0.62, 0.61))])
+    pt.copy_study(main, data)
+    pt.copy_factor(f"ke/1e-16={main}", data)
+    low = _study(tmp_path / "low", [("regular_rough", 0.2, 0.0, (0.61, 0.64, 0.62))], ke=1e-20)
+    pt.copy_factor(f"ke/1e-20={low}", data)
+    other = _study(tmp_path / "other", [("regular_rough", 0.2, 0.0, (0.70, 0.70, 0.70))], seed=3, ke=1e-24)
+    pt.copy_factor(f"ke/1e-24={other}", data)
+    text = "\n".join(pt.factor_sections(data, {}))
+    # differences 0.01, 0.02, 0.01: mean 0.0133, s.e. std(ddof 1) / sqrt(3) = 0.00577 / 1.732
+    assert "* mu 0, ke 1e-20 − 1e-16 (paired by realization): +0.0133 ± 0.0033 (s.e., 3 pairs)." in text
+    assert "1e-24 − 1e-16" not in text  # another seed: other insertions, nothing to pair
+    rows = [ln for ln in text.splitlines() if ln.startswith("| 1e-")]
+    assert [r.split(" | ")[0] for r in rows] == ["| 1e-24", "| 1e-20", "| 1e-16"]  # levels by value
+    assert "correlation with" not in text  # one grain shape: no spread of descriptors to correlate with
+
+
+def test_more_studies_add_rows_at_the_main_protocol(pt, tmp_path):
+    data = tmp_path / "data"
+    pt.copy_study(_study(tmp_path / "study_t34", [("regular_rough", 0.2, 0.0, (0.60, 0.62, 0.61))]), data)
+    pt.copy_study(_study(tmp_path / "study_d0.1", [("regular_rough", 0.1, 0.0, (0.58, 0.59, 0.60))]), data, more=True)
+    records, manifests = pt.all_records(data)
+    assert {(r["d_sp"], r["mu"]) for r in records.values()} == {(0.2, 0.0), (0.1, 0.0)}
+    assert len(manifests) == 2
+    with pytest.raises(SystemExit, match="another protocol"):
+        pt.copy_study(_study(tmp_path / "fast", [("regular_rough", 0.1, 0.2, (0.5, 0.5, 0.5))], ke=1e-12), data,
+                      more=True)  # fmt: skip
