@@ -286,3 +286,33 @@ def test_helper_refuses_a_core_that_does_not_exist():
     with pytest.raises(OSError, match="helper"):
         native.set_helper(100_000)
     native.set_helper(None)
+
+
+@pytest.mark.skipif(__import__("platform").machine() not in ("x86_64", "AMD64"), reason="x86-64 build flags")
+def test_vector_width_changes_no_bit(tmp_path, monkeypatch):
+    """The law's loop is vectorised for the build machine (``-march=native``); built for plain x86-64 instead
+    (two doubles per instruction at most), every output is bitwise the same: no contraction into fused
+    multiply-adds, and vector square roots and divisions round as scalar ones."""
+    import ctypes
+
+    monkeypatch.setattr(native, "_arch_flags", lambda: ["-march=x86-64", "-ffp-contract=off", "-fno-math-errno"])
+    so = ctypes.cdll.LoadLibrary(str(native.build(tmp_path)))
+    plain = {k: f"{v}_plain_x86_64" for k, v in native._TARGETS.items()}
+    for k, name in plain.items():
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(so, native._TARGETS[k])), platform="cpu")
+    for dtype in (jnp.float64, jnp.float32):
+        args = dense_pairs(n=120, dtype=dtype)
+        for friction in (True, False):
+            def run():
+                return [np.asarray(x) for x in native.contact_forces_native(
+                    None, args["s"], args["vel"], args["omega"], args["box"], args["idx"],
+                    args["hist"] if friction else None, args["radius"], args["body_mass"], LAW, 0.01, friction)
+                    if x is not None]  # fmt: skip
+
+            wide = run()
+            with monkeypatch.context() as m:
+                m.setattr(native, "_TARGETS", plain)
+                narrow = run()
+            assert int(wide[-1]) > 50  # many contacts
+            for a, b in zip(wide, narrow):
+                np.testing.assert_array_equal(a, b)
