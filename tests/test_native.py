@@ -300,19 +300,19 @@ def test_vector_width_changes_no_bit(tmp_path, monkeypatch):
     plain = {k: f"{v}_plain_x86_64" for k, v in native._TARGETS.items()}
     for k, name in plain.items():
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(so, native._TARGETS[k])), platform="cpu")
+
+    def run(a, friction):
+        return [np.asarray(x) for x in native.contact_forces_native(
+            None, a["s"], a["vel"], a["omega"], a["box"], a["idx"], a["hist"] if friction else None, a["radius"],
+            a["body_mass"], LAW, 0.01, friction) if x is not None]  # fmt: skip
+
     for dtype in (jnp.float64, jnp.float32):
         args = dense_pairs(n=120, dtype=dtype)
         for friction in (True, False):
-            def run():
-                return [np.asarray(x) for x in native.contact_forces_native(
-                    None, args["s"], args["vel"], args["omega"], args["box"], args["idx"],
-                    args["hist"] if friction else None, args["radius"], args["body_mass"], LAW, 0.01, friction)
-                    if x is not None]  # fmt: skip
-
-            wide = run()
+            wide = run(args, friction)
             with monkeypatch.context() as m:
                 m.setattr(native, "_TARGETS", plain)
-                narrow = run()
+                narrow = run(args, friction)
             assert int(wide[-1]) > 50  # many contacts
             for a, b in zip(wide, narrow):
                 np.testing.assert_array_equal(a, b)
