@@ -3,8 +3,8 @@
 Why: on CPU, XLA compiles :func:`jamjax.engine.pairs.contact_forces` (the pure ``jax.numpy`` law)
 into a dozen non-vectorised fusions over ``(M, 3)`` pair arrays that each recompute parts of the
 geometry, plus four scatters, most of a step (docs/reports/benchmarks.md). The kernel in
-``csrc/hertz.cc`` does the same arithmetic in one pass over the pair slots, in the same order, so the
-two agree to rounding (``tests/test_native.py``).
+``csrc/hertz.cc`` does the same arithmetic over the pair slots in blocks (the law vectorised for the
+build machine's CPU), so the two agree to rounding (``tests/test_native.py``).
 
 What stays in JAX: everything else: ``jax_md.space`` and ``jax_md.partition`` build and rebuild the
 neighbour list, the history remap, integration, the controller, ``vmap`` over realizations (the call

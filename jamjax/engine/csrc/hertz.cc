@@ -1,7 +1,7 @@
 // Native pair kernel for jamjax: eqns (1)-(2) over a jax-md OrderedSparse neighbour list, as an XLA FFI
 // custom call (CPU). It computes exactly what jamjax.engine.pairs.contact_forces computes (the
-// reference, pure jax.numpy) in one pass over the pair slots, where XLA:CPU needs several
-// non-vectorised fusions and scatters. See jamjax/engine/native.py for the build, the Python binding and the
+// reference, pure jax.numpy) in blocks of pair slots, where XLA:CPU needs several non-vectorised
+// fusions and scatters. See jamjax/engine/native.py for the build, the Python binding and the
 // contract; tests/test_native.py checks the two paths against each other.
 //
 // Inputs (leading batch dims allowed on every array, the same on all: vmap_method="broadcast_all"):
