@@ -152,6 +152,8 @@ def test_no_choice_or_path_option_is_a_plain_string():
         ["study", "--out", "{tmp}/s", "--types", "regular_rough,bogus"],
         ["study", "--out", "{tmp}/s", "--max-cases", "0"],
         ["study", "--out", "{tmp}/s", "--rate", "-1"],
+        ["study", "--out", "{tmp}/s", "--damping-time", "0"],
+        ["jam", "--n", "8", "--damping-time", "-1"],
         ["study", "--out", "{tmp}/s", "--grains", "1"],
         ["study", "--out", "{tmp}/s", "--d-sp", "1.5"],
         ["study", "--out", "{tmp}/s", "--preset", "paper"],  # irregular cases without --envelopes
@@ -256,6 +258,20 @@ def test_study_with_cases_remaining_exits_3_with_json_on_stdout_and_logs_on_stde
     r = _invoke(["study", "--out", tmp_path, "--no-plot"])
     assert r.exit_code == 0, r.output
     assert r.stdout.startswith("2/2 cases done") and "to run" not in r.stdout and "to run" in r.stderr
+
+
+def test_study_damping_time_reaches_the_protocol_and_the_manifest(tmp_path, monkeypatch):
+    seen = []
+
+    def case_fn(case, settings, folder):
+        seen.append(settings)
+        return _fake_case(case, settings, folder)
+
+    monkeypatch.setattr(study, "default_case_fn", lambda envelopes=None: case_fn)
+    r = _invoke(["study", "--out", tmp_path, "--max-cases", "1", "--damping-time", "250", "--no-plot", "--no-progress"])
+    assert r.exit_code == 3, r.output
+    assert [st.jam.damping_time for st in seen] == [250.0]
+    assert json.loads((tmp_path / "study.json").read_text())["settings"]["jam"]["damping_time"] == 250.0
 
 
 # --------------------------------------------------------------------------------------- --figure

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from jamjax.cli._app import app, fail, report_json
+from jamjax.cli._app import app, fail, positive, report_json
 from jamjax.engine.config import Protocol, System
 
 _S, _P, _G = System(), Protocol.default(), Protocol.default_grains()
@@ -77,6 +77,13 @@ def jam_cmd(
     ),
     dtype: Dtype = typer.Option(Dtype.float64, "--dtype", help="Precision of positions, velocities and forces."),
     dt_frac: float = typer.Option(_P.dt_frac, "--dt-frac", help="Time step / Hertz contact time at p*."),
+    damping_time: float | None = typer.Option(
+        None,
+        "--damping-time",
+        callback=positive,
+        help="Background drag time constant, in Hertz contact times (rattlers come to rest).",
+        show_default=f"{_P.damping_time:g}",
+    ),
     gain: float | None = typer.Option(
         None,
         "--gain",
@@ -137,8 +144,8 @@ def jam_cmd(
         raise typer.BadParameter(f"--save-state must name a .npz file, got {save_state}")
     try:
         base = Protocol.paper() if paper else (_G if library is not None else _P)
-        changes = {k: v for k, v in (("rate", rate), ("phi_init", phi_init), ("ke_per_mass", ke_stop), ("gain", gain))
-                   if v is not None}  # fmt: skip
+        changes = {k: v for k, v in (("rate", rate), ("phi_init", phi_init), ("ke_per_mass", ke_stop), ("gain", gain),
+                                     ("damping_time", damping_time)) if v is not None}  # fmt: skip
         protocol = base.replace(p_target=p_target, dt_frac=dt_frac, max_steps=max_steps, **changes)
         if library is not None:
             from jamjax.grains import GrainLibrary, default_realizations, grain_engine

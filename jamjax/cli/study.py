@@ -107,6 +107,7 @@ def _defaults() -> dict[str, str]:
         "rate": both(lambda s: s.settings.jam.rate),
         "ke_stop": both(lambda s: s.settings.jam.ke_per_mass, ".3g"),
         "phi_init": both(lambda s: s.settings.jam.phi_init),
+        "damping_time": both(lambda s: s.settings.jam.damping_time),
         "max_steps": both(lambda s: s.settings.jam.max_steps, ","),
     }
 
@@ -175,6 +176,14 @@ def study_cmd(
     phi_init: float | None = typer.Option(
         None, "--phi-init", help="Packing fraction of the dilute start.", show_default=_D["phi_init"]
     ),
+    damping_time: float | None = typer.Option(
+        None,
+        "--damping-time",
+        callback=positive,
+        help="Background drag time constant, in Hertz contact times (the paper has none; some is needed for "
+        "rattlers to come to rest).",
+        show_default=_D["damping_time"],
+    ),
     max_steps: int | None = typer.Option(
         None, "--max-steps", min=1, help="Step budget per case.", show_default=_D["max_steps"]
     ),
@@ -220,7 +229,8 @@ def study_cmd(
     from jamjax.workflows import study as _study
 
     tl = [t.value for t in types] if types else None
-    overrides = dict(n_grains=grains, rate=rate, ke_per_mass=ke_stop, phi_init=phi_init, max_steps=max_steps, seed=seed)
+    overrides = dict(n_grains=grains, rate=rate, ke_per_mass=ke_stop, phi_init=phi_init, damping_time=damping_time,
+                     max_steps=max_steps, seed=seed)  # fmt: skip
     try:
         spec = _study.preset(preset.value, grain_types=tl, d_sps=d_sp or None, mus=mu or None,
                              realizations=realizations, **overrides)  # fmt: skip
