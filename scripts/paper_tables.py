@@ -123,8 +123,11 @@ def all_records(data: Path) -> tuple[dict, list[dict]]:
     return records, [json.loads((f / "study.json").read_text()) for f in folders]
 
 
-def copy_factor(spec: str, data: Path) -> None:
-    """``FACTOR/LEVEL=STUDY``: the study's records into ``data/factors/FACTOR/LEVEL``."""
+def copy_factor(spec: str, data: Path, merged: set | None = None) -> None:
+    """``FACTOR/LEVEL=STUDY``: the study's records into ``data/factors/FACTOR/LEVEL``. A level given twice in
+    one call (``merged`` holds the levels copied so far) gets both studies' records, when they ran the same
+    settings."""
+    merged = set() if merged is None else merged
     from jamjax.workflows.study import read_records
 
     name, _, folder = spec.partition("=")
@@ -136,8 +139,19 @@ def copy_factor(spec: str, data: Path) -> None:
         raise SystemExit(f"{study} holds no finished case (cases.jsonl)")
     dest = data / "factors" / factor / level
     dest.mkdir(parents=True, exist_ok=True)
-    for f in ("study.json", "cases.jsonl"):
-        shutil.copyfile(study / f, dest / f)
+    if name in merged:  # a second study at this level in this call (e.g. the other grain type): merge them
+        have, new = json.loads((dest / "study.json").read_text()), json.loads((study / "study.json").read_text())
+        if not _same_run(new, have):
+            raise SystemExit(f"{study} ran other settings than the level's other study: not one level of {factor}")
+        keys = {json.dumps(c, sort_keys=True) for c in have["cases"]}
+        have["cases"] += [c for c in new["cases"] if json.dumps(c, sort_keys=True) not in keys]
+        (dest / "study.json").write_text(json.dumps(have, indent=1) + "\n")
+        with open(dest / "cases.jsonl", "a") as fh:
+            fh.write((study / "cases.jsonl").read_text())
+    else:
+        for f in ("study.json", "cases.jsonl"):
+            shutil.copyfile(study / f, dest / f)
+        merged.add(name)
 
 
 def _level_key(name: str) -> tuple:
@@ -396,8 +410,9 @@ def main(argv=None) -> int:
         if not (study / "study.json").is_file():
             ap.error(f"--study {study} is not a study folder (no study.json)")
         copy_study(study, a.data, more=k > 0)
+    merged: set = set()
     for spec in a.factor:
-        copy_factor(spec, a.data)
+        copy_factor(spec, a.data, merged)
     if a.smoke and not a.factor:  # the factor tables' code path: the smoke study as two levels
         for lv in ("1", "2"):
             copy_factor(f"seed/{lv}={a.study[0]}", a.data)

@@ -97,3 +97,20 @@ def test_more_studies_add_rows_at_the_main_protocol(pt, tmp_path):
     with pytest.raises(SystemExit, match="another protocol"):
         pt.copy_study(_study(tmp_path / "fast", [("regular_rough", 0.1, 0.2, (0.5, 0.5, 0.5))], ke=1e-12), data,
                       more=True)  # fmt: skip
+
+
+def test_a_level_given_twice_merges_its_studies(pt, tmp_path):
+    """Two studies at one level (the rough and the smooth grain run apart) make one level; a study of other
+    settings at that level is refused."""
+    data, merged = tmp_path / "data", set()
+    rough = _study(tmp_path / "rough", [("regular_rough", 0.2, 0.0, (0.60, 0.61, 0.62))], ke=1e-20)
+    smooth = _study(tmp_path / "smooth", [("regular_smooth", 0.2, 0.0, (0.63, 0.64, 0.65))], ke=1e-20)
+    pt.copy_factor(f"ke/1e-20={rough}", data, merged)
+    pt.copy_factor(f"ke/1e-20={smooth}", data, merged)
+    records, _ = pt.all_records(data / "factors" / "ke" / "1e-20")
+    assert {r["grain_type"] for r in records.values()} == {"regular_rough", "regular_smooth"}
+    manifest = json.loads((data / "factors" / "ke" / "1e-20" / "study.json").read_text())
+    assert {c["grain_type"] for c in manifest["cases"]} == {"regular_rough", "regular_smooth"}
+    other = _study(tmp_path / "other", [("regular_smooth", 0.1, 0.0, (0.6, 0.6, 0.6))], ke=1e-24)
+    with pytest.raises(SystemExit, match="other settings"):
+        pt.copy_factor(f"ke/1e-20={other}", data, merged)
