@@ -141,3 +141,51 @@ def test_a_worker_lends_its_core_and_another_borrows_it(monkeypatch):
     freed.put(spare)
     _, off = share([0], freed)
     assert off["helped_chunks"] == 0
+
+
+_ORPHAN_PARENT = """
+import os, sys
+from functools import partial
+from jamjax.engine.parallel import WorkerPool
+
+if __name__ == "__main__":
+    pool = WorkerPool(partial(int), 1, pin=False)  # the factory is never called: no engine is built
+    print(pool._pool.submit(os.getpid).result(), pool._manager._process.pid, flush=True)
+    os.kill(os.getpid(), 9)  # the parent dies without closing its pool
+"""
+
+
+def _running(pid: int) -> bool:
+    import os
+
+    try:
+        os.kill(pid, 0)
+        with open(f"/proc/{pid}/stat") as fh:  # a zombie has exited (its reaper has not read it yet)
+            return fh.read().split()[2] != "Z"
+    except (ProcessLookupError, FileNotFoundError):
+        return False
+
+
+@pytest.mark.skipif(not __import__("os").path.isdir("/proc"), reason="reads /proc")
+def test_workers_exit_when_the_parent_is_killed(tmp_path):
+    """A pool's worker and its queue manager, whose parent is gone (killed, not closed), exit by themselves
+    instead of running on for nobody."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    script, out = tmp_path / "parent.py", tmp_path / "out.txt"
+    script.write_text(_ORPHAN_PARENT)
+    err = tmp_path / "err.txt"
+    with open(out, "w") as fo, open(err, "w") as fe:  # files, not pipes: a child left running would hold a pipe
+        r = subprocess.run([sys.executable, str(script)], stdout=fo, stderr=fe, timeout=120)
+    assert r.returncode == -9, err.read_text()[-2000:]
+    pids = [int(x) for x in out.read_text().split()]
+    deadline = time.monotonic() + 15
+    while any(_running(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = [p for p in pids if _running(p)]
+    for p in left:
+        os.kill(p, 9)
+    assert not left, f"processes {left} still running 15 s after their parent was killed"

@@ -71,8 +71,24 @@ _ENGINES: dict = {}  #: a worker process's engines, by pool: built once, reused 
 _CORE: list = [None]  #: the core this worker process is pinned to (None: not pinned)
 
 
-def _pin(cores) -> None:
-    """Worker initializer: take the next core from the shared list (one core per worker)."""
+def _orphan_watch(parent: int) -> None:
+    """Worker initializer's watchdog: exit when the process that started the pool is gone (killed, say),
+    so that no worker goes on computing, and holding its core, for nobody."""
+    import threading
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="jamjax-orphan-watch", daemon=True).start()
+
+
+def _pin(cores, parent: int | None = None) -> None:
+    """Worker initializer: watch for the parent's end, take the next core from the shared list (one core per
+    worker)."""
+    if parent is not None:
+        _orphan_watch(parent)
     try:
         core = cores.get_nowait()
     except queue.Empty:
@@ -181,12 +197,16 @@ class WorkerPool:
         self.factory, self.workers = factory, int(workers)
         self._key = uuid.uuid4().hex
         ctx = mp.get_context("spawn")
-        self._manager = ctx.Manager()
+        from multiprocessing.managers import SyncManager
+
+        self._manager = SyncManager(ctx=ctx)
+        self._manager.start(_orphan_watch, (os.getpid(),))  # its server process, too, ends with this one
         cores = available_cores()
         pins = self._manager.Queue()
         for w in range(self.workers):
             pins.put(cores[w] if pin and len(cores) >= self.workers else None)
-        self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_pin, initargs=(pins,))
+        self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_pin,
+                                         initargs=(pins, os.getpid()))  # fmt: skip
 
     def run(
         self, jobs: Sequence[tuple[float, int]], seed: int = 0, lanes: int = 1, progress: Callable | None = None,
