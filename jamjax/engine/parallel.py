@@ -13,7 +13,8 @@ The last jobs of a run leave cores idle: a worker whose queue has run dry hands 
 pool of freed cores, and a worker still running takes one for the native kernel's helper thread
 (:func:`jamjax.engine.native.set_helper`), which computes half of each force call there. The kernel
 sums the same two halves with or without it, so this changes the wall time, not the results.
-``$JAMJAX_HELPER=0`` turns this off.
+``$JAMJAX_HELPER=0`` turns this off. A worker (and the pool's queue manager) exits by itself when the
+process that started the pool is gone, so a killed run leaves nothing computing behind it.
 
 :func:`default_workers` is the rule used when ``workers`` is not given: as many as cores (and jobs)
 on a CPU backend, one on an accelerator (its batch is the parallelism), and ``$JAMJAX_WORKERS``
