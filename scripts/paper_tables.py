@@ -249,8 +249,10 @@ def factor_sections(data: Path, paper: dict) -> list[str]:
                 cells = []
                 for mu in mus:
                     r, p = mine.get(mu), paper_row(paper, gt, d, mu)
+                    short = r is not None and r["n_jammed"] < r["realizations"]  # the others hit the step budget
                     cells.append("–" if r is None else f"{r['phi_j']:.3f} ± {_fmt(r['phi_j_std'])}"
-                                 + (f" ({r['phi_j'] - p['phi_j']:+.3f})" if p else ""))  # fmt: skip
+                                 + (f" ({r['phi_j'] - p['phi_j']:+.3f})" if p else "")
+                                 + (f", {r['n_jammed']} of {r['realizations']} jammed" if short else ""))  # fmt: skip
                 lines.append(f"| {lv} | {_fmt(m['sphericity'])} | {_fmt(m['roundness'])} | {_fmt(m['roughness'])} | "
                              f"{sub[0] // n_g if sub else '–'} | " + " | ".join(cells) + " |")  # fmt: skip
                 table[lv] = (m, {mu: r["phi_j"] for mu, r in mine.items()})
