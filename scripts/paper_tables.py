@@ -295,7 +295,8 @@ def study_command(manifest: dict, out: str = "out/study_t34") -> str:
     seed = manifest["settings"].get("seed", 0)
     from jamjax.engine import Protocol
 
-    drag, default = jam.get("damping_time", Protocol().damping_time), Protocol().damping_time
+    default = Protocol().damping_time
+    drag = jam.get("damping_time", default)
     extra = (f" --damping-time {drag:g}" if drag != default else "") + (f" --seed {seed}" if seed else "")
     return (f"jamjax study --preset paper --types {types} {d_sp} {mus} -r {r} --rate {jam['rate']:g} "
             f"--ke-stop {jam['ke_per_mass']:g} --max-steps {jam['max_steps']}{extra} --out {out}")  # fmt: skip

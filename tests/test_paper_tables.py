@@ -16,19 +16,27 @@ def pt():
         yield mod
 
 
-def _level(root: Path, level: str, rows: list[tuple[str, float, float, float, float]]) -> None:
-    """A factor level's study folder: rows of (grain type, d_sp, mu, phi_J, sphericity)."""
-    d = root / "factors" / "seed" / level
+def _study(d: Path, rows, seed: int = 0, ke: float = 1e-16, realizations: int = 3) -> Path:
+    """A study folder: rows of (grain type, d_sp, mu, per-realization phi_J[, sphericity])."""
     d.mkdir(parents=True)
-    jam = dict(phi_init=0.1, rate=1e-5, ke_per_mass=1e-16, p_target=1e-5, dt_frac=0.02, max_steps=1000)
-    cases = [dict(grain_type=g, d_sp=ds, mu=mu, realizations=2) for g, ds, mu, _, _ in rows]
-    (d / "study.json").write_text(json.dumps(dict(name="t", settings=dict(n_grains=4, jam=jam, seed=int(level)),
+    jam = dict(phi_init=0.1, rate=1e-5, ke_per_mass=ke, p_target=1e-5, dt_frac=0.02, max_steps=1000)
+    cases = [dict(grain_type=g, d_sp=ds, mu=mu, realizations=realizations) for g, ds, mu, *_ in rows]
+    (d / "study.json").write_text(json.dumps(dict(name="t", settings=dict(n_grains=4, jam=jam, seed=seed),
                                                   cases=cases)))  # fmt: skip
-    recs = [dict(key=f"{g}/{ds}/{mu}", grain_type=g, d_sp=ds, mu=mu, realizations=2, status="ok", n_jammed=2,
-                 phi_j=phi, phi_j_std=0.01, morphology=dict(sphericity=s, roundness=0.6, roughness=0.04),
-                 details=dict(subparticles=[4 * 70, 4 * 70]), wall_s=1.0, finished="2026-01-01T00:00:00")
-            for g, ds, mu, phi, s in rows]  # fmt: skip
+    recs = [dict(key=f"{g}/{ds}/{mu}", grain_type=g, d_sp=ds, mu=mu, realizations=realizations, status="ok",
+                 phi_J=list(phis), converged=[True] * len(phis), n_jammed=len(phis),
+                 phi_j=sum(phis) / len(phis), phi_j_std=0.01,
+                 morphology=dict(sphericity=(rest or [0.8])[0], roundness=0.6, roughness=0.04),
+                 details=dict(subparticles=[4 * 70] * len(phis)), wall_s=1.0, finished="2026-01-01T00:00:00")
+            for g, ds, mu, phis, *rest in rows]  # fmt: skip
     (d / "cases.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    return d
+
+
+def _level(root: Path, level: str, rows: list[tuple[str, float, float, float, float]]) -> None:
+    """A level of the seed factor: rows of (grain type, d_sp, mu, phi_J, sphericity), two realizations each."""
+    _study(root / "factors" / "seed" / level, [(g, ds, mu, (phi, phi), sph) for g, ds, mu, phi, sph in rows],
+           seed=int(level), realizations=2)  # fmt: skip
 
 
 def test_factor_table_spread_and_correlation(pt, tmp_path):
@@ -48,23 +56,6 @@ def test_factor_table_spread_and_correlation(pt, tmp_path):
 
 def test_no_factors_no_section(pt, tmp_path):
     assert pt.factor_sections(tmp_path, {}) == []
-
-
-def _study(d: Path, rows, seed: int = 0, ke: float = 1e-16, realizations: int = 3) -> Path:
-    """A study folder: rows of (grain type, d_sp, mu, per-realization phi_J)."""
-    d.mkdir(parents=True)
-    jam = dict(phi_init=0.1, rate=1e-5, ke_per_mass=ke, p_target=1e-5, dt_frac=0.02, max_steps=1000)
-    cases = [dict(grain_type=g, d_sp=ds, mu=mu, realizations=realizations) for g, ds, mu, _ in rows]
-    (d / "study.json").write_text(json.dumps(dict(name="t", settings=dict(n_grains=4, jam=jam, seed=seed),
-                                                  cases=cases)))  # fmt: skip
-    recs = [dict(key=f"{g}/{ds}/{mu}", grain_type=g, d_sp=ds, mu=mu, realizations=realizations, status="ok",
-                 phi_J=list(phis), converged=[True] * len(phis), n_jammed=len(phis),
-                 phi_j=sum(phis) / len(phis), phi_j_std=0.01,
-                 morphology=dict(sphericity=0.8, roundness=0.6, roughness=0.04), details={}, wall_s=1.0,
-                 finished="2026-01-01T00:00:00")
-            for g, ds, mu, phis in rows]  # fmt: skip
-    (d / "cases.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
-    return d
 
 
 def test_factor_levels_paired_to_the_main_studys_run(pt, tmp_path):

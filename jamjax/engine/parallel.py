@@ -85,11 +85,10 @@ def _orphan_watch(parent: int) -> None:
     threading.Thread(target=watch, name="jamjax-orphan-watch", daemon=True).start()
 
 
-def _pin(cores, parent: int | None = None) -> None:
+def _pin(cores, parent: int) -> None:
     """Worker initializer: watch for the parent's end, take the next core from the shared list (one core per
     worker)."""
-    if parent is not None:
-        _orphan_watch(parent)
+    _orphan_watch(parent)
     try:
         core = cores.get_nowait()
     except queue.Empty:
