@@ -112,11 +112,16 @@ def _protocol(manifest: dict) -> tuple:
     return (json.dumps(st["jam"], sort_keys=True), st["n_grains"], manifest["cases"][0]["realizations"])
 
 
+def study_folders(data: Path) -> list[Path]:
+    """The main study's records folder, then the extra studies' (``data/more/<name>``) by name."""
+    return [data] + sorted(p for p in (data / "more").glob("*") if (p / "cases.jsonl").is_file())
+
+
 def all_records(data: Path) -> tuple[dict, list[dict]]:
     """The main study's and the extra studies' records (by case key) and their manifests, main first."""
     from jamjax.workflows.study import read_records
 
-    folders = [data] + sorted(p for p in (data / "more").glob("*") if (p / "cases.jsonl").is_file())
+    folders = study_folders(data)
     records: dict = {}
     for f in folders:
         records.update(read_records(f))
@@ -311,8 +316,7 @@ def report(data: Path) -> str:
     finished = sorted(r["finished"][:10] for r in records.values())
     machines = bench.machines_line([r["machine"] for r in records.values() if "machine" in r])
     machines = machines or "not in the records (made before `jamjax study` stamped them)"
-    outs = ["out/study_t34"] + [f"out/{p.name}" for p in sorted((data / "more").glob("*"))
-                                  if (p / "cases.jsonl").is_file()]  # fmt: skip
+    outs = ["out/study_t34"] + [f"out/{p.name}" for p in study_folders(data)[1:]]
     lines = [
         "# Report: the paper's Tables 3-4, row by row",
         "",
