@@ -153,6 +153,9 @@ def test_no_choice_or_path_option_is_a_plain_string():
         ["study", "--out", "{tmp}/s", "--max-cases", "0"],
         ["study", "--out", "{tmp}/s", "--rate", "-1"],
         ["study", "--out", "{tmp}/s", "--damping-time", "0"],
+        ["study", "--out", "{tmp}/s", "--nu", "0.5"],
+        ["study", "--out", "{tmp}/s", "--packing-n", "1"],
+        ["study", "--out", "{tmp}/s", "--packing-p", "0"],
         ["jam", "--n", "8", "--damping-time", "-1"],
         ["study", "--out", "{tmp}/s", "--grains", "1"],
         ["study", "--out", "{tmp}/s", "--d-sp", "1.5"],
@@ -272,6 +275,24 @@ def test_study_damping_time_reaches_the_protocol_and_the_manifest(tmp_path, monk
     assert r.exit_code == 3, r.output
     assert [st.jam.damping_time for st in seen] == [250.0]
     assert json.loads((tmp_path / "study.json").read_text())["settings"]["jam"]["damping_time"] == 250.0
+
+
+def test_study_contact_law_and_packing_options_reach_the_settings(tmp_path, monkeypatch):
+    seen = []
+
+    def case_fn(case, settings, folder):
+        seen.append(settings)
+        return _fake_case(case, settings, folder)
+
+    monkeypatch.setattr(study, "default_case_fn", lambda envelopes=None: case_fn)
+    args = ["--nu", "0.1", "--packing-n", "900", "--packing-p", "1e-4", "--max-cases", "1"]
+    r = _invoke(["study", "--out", tmp_path, *args, "--no-plot", "--no-progress"])
+    assert r.exit_code == 3, r.output
+    assert [(st.nu, st.packing_n, st.packing_p) for st in seen] == [(0.1, 900, 1e-4)]
+    got = json.loads((tmp_path / "study.json").read_text())["settings"]
+    assert (got["nu"], got["packing_n"], got["packing_p"]) == (0.1, 900, 1e-4)
+    r = _invoke(["study", "--out", tmp_path, "--nu", "0.2", "--no-plot", "--no-progress"])
+    assert r.exit_code == 2 and "other settings" in r.output  # a resumed folder keeps its settings
 
 
 # --------------------------------------------------------------------------------------- --figure

@@ -97,6 +97,9 @@ def test_quick_preset():
         lambda: study.preset("nope"),
         lambda: study.preset("paper", d_sps=[0.3]),
         lambda: StudySpec("dup", [Case("regular_rough", 0.1, 0.0, 2)] * 2, StudySettings()),
+        lambda: StudySettings(nu=0.5),
+        lambda: StudySettings(packing_n=1),
+        lambda: StudySettings(packing_p=0.0),
     ],
 )
 def test_bad_input_raises_valueerror(make):
@@ -195,6 +198,40 @@ def test_protocol_change_is_refused(tmp_path):
     rec = Recorder()
     study.run_study(small_spec(n_dsp=1, mus=(0.0, 0.2)), tmp_path, rec, progress=False)
     assert rec.calls == ["regular_rough/d_sp=0.200/mu=0.200"]
+
+
+def test_a_manifest_older_than_a_setting_resumes_at_its_default(tmp_path):
+    spec = small_spec(n_dsp=1, mus=(0.0,))
+    study.run_study(spec, tmp_path, Recorder(), progress=False)
+    manifest = json.loads((tmp_path / "study.json").read_text())
+    for k in ("nu", "packing_n", "packing_p"):  # written before these settings existed
+        del manifest["settings"][k]
+    (tmp_path / "study.json").write_text(json.dumps(manifest))
+    rec = Recorder()
+    study.run_study(small_spec(n_dsp=1, mus=(0.0, 0.2)), tmp_path, rec, progress=False)
+    assert rec.calls == ["regular_rough/d_sp=0.200/mu=0.200"]
+    other = small_spec(n_dsp=1, mus=(0.0,), protocol=StudySettings(n_grains=4, jam=Protocol(rate=1e-4), nu=0.1))
+    with pytest.raises(ValueError, match="other settings"):  # not the default it ran
+        study.run_study(other, tmp_path, Recorder(), progress=False)
+
+
+def test_the_grain_packings_settings_reach_the_packing(tmp_path, monkeypatch):
+    import jamjax.grains as grains
+
+    made = []
+
+    def packing(n, seed=0, protocol=None, progress=False):
+        made.append((n, seed, protocol.p_target))
+        return grains.lattice_packing(6, "fcc", jitter=0.05, seed=seed)
+
+    monkeypatch.setattr(grains, "subparticle_packing", packing)
+    case = Case("regular_rough", 0.25, 0.0, 1)
+    lib = study.build_case_library(case, StudySettings(packing_n=900, packing_p=1e-4, seed=3), tmp_path / "a")
+    assert made == [(900, 3, 1e-4)] and len(lib) == 1
+    study.build_case_library(case, StudySettings(packing_p=1e-6), tmp_path / "b")
+    assert made[-1] == (grains.default_packing_size(0.25), 0, 1e-6)  # the default size at another pressure
+    with pytest.raises(ValueError, match="regular grains"):
+        study.build_case_library(Case("irregular", 0.25, 0.0, 1), StudySettings(packing_n=900), tmp_path / "c", "x")
 
 
 def test_results_csv_regenerated_from_records(tmp_path):

@@ -109,6 +109,7 @@ def _defaults() -> dict[str, str]:
         "phi_init": both(lambda s: s.settings.jam.phi_init),
         "damping_time": both(lambda s: s.settings.jam.damping_time),
         "max_steps": both(lambda s: s.settings.jam.max_steps, ","),
+        "nu": both(lambda s: s.settings.nu),
     }
 
 
@@ -124,9 +125,11 @@ def _check_folder(folder: Path, spec) -> None:
         old = json.loads(manifest.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         fail(f"{manifest} is not a readable study manifest: {exc}")
+    from jamjax.workflows.study import recorded_settings
+
     new = json.loads(json.dumps(spec.settings.to_dict()))
-    if not isinstance(old, dict) or old.get("settings") != new:
-        theirs = old.get("settings", {}) if isinstance(old, dict) else {}
+    theirs = recorded_settings(old) if isinstance(old, dict) else {}
+    if theirs != new:
         diff = {k: (theirs.get(k), v) for k, v in new.items() if theirs.get(k) != v}
         raise typer.BadParameter(
             f"{folder} holds a study run with other settings (old, new: {diff}); use another folder or the same "
@@ -187,6 +190,29 @@ def study_cmd(
     max_steps: int | None = typer.Option(
         None, "--max-steps", min=1, help="Step budget per case.", show_default=_D["max_steps"]
     ),
+    nu: float | None = typer.Option(
+        None,
+        "--nu",
+        min=-0.99,
+        max=0.49,
+        help="Poisson's ratio of the contact law; sets the tangential stiffness, k_t/k_n = 3(1-nu)/(2-nu) "
+        "(the paper does not state it).",
+        show_default=_D["nu"],
+    ),
+    packing_n: int | None = typer.Option(
+        None,
+        "--packing-n",
+        min=2,
+        help="Subparticles of the packing each regular grain is carved from.",
+        show_default="the smallest box one grain wide (jamjax.grains.default_packing_size)",
+    ),
+    packing_p: float | None = typer.Option(
+        None,
+        "--packing-p",
+        callback=positive,
+        help="p/E that packing is jammed to.",
+        show_default="the paper's 1e-5",
+    ),
     seed: int = typer.Option(0, "--seed", help="Insertion and grain-building seed."),
     envelopes: Path | None = typer.Option(
         None,
@@ -230,7 +256,7 @@ def study_cmd(
 
     tl = [t.value for t in types] if types else None
     overrides = dict(n_grains=grains, rate=rate, ke_per_mass=ke_stop, phi_init=phi_init, damping_time=damping_time,
-                     max_steps=max_steps, seed=seed)  # fmt: skip
+                     max_steps=max_steps, seed=seed, nu=nu, packing_n=packing_n, packing_p=packing_p)  # fmt: skip
     try:
         spec = _study.preset(preset.value, grain_types=tl, d_sps=d_sp or None, mus=mu or None,
                              realizations=realizations, **overrides)  # fmt: skip

@@ -48,6 +48,7 @@ import numpy as np
 
 from jamjax._io import TEMP_GLOB, jsonable, read_jsonl, write_atomic
 from jamjax.engine.config import Protocol
+from jamjax.engine.units import PAPER
 from jamjax.workflows.provenance import machine_info
 
 if TYPE_CHECKING:
@@ -145,6 +146,10 @@ class StudySettings:
     seed: int = 0  #: insertion seed; also the grain-building seed
     dtype: str = "float64"
     px_per_grain: float = 900.0  #: morphology resolution (paper: ~900 px per grain diameter)
+    nu: float = PAPER.nu  #: Poisson's ratio of the contact law: sets k_t / k_n (the paper does not state it)
+    #: subparticles of the packing a regular grain is carved from (None: ``default_packing_size(d_sp)``)
+    packing_n: int | None = None
+    packing_p: float | None = None  #: p/E that packing is jammed to (None: the packing protocol's, the paper's)
 
     def __post_init__(self) -> None:
         _check(
@@ -154,6 +159,15 @@ class StudySettings:
         _check(isinstance(self.jam, Protocol), f"jam must be a jamjax Protocol, got {type(self.jam).__name__}")
         _check(self.dtype in ("float64", "float32"), f"dtype must be float64 or float32, got {self.dtype!r}")
         _check(self.px_per_grain > 0, f"px_per_grain must be > 0, got {self.px_per_grain!r}")
+        _check(isinstance(self.nu, (int, float)) and -1.0 < self.nu < 0.5, f"nu must lie in (-1, 0.5), got {self.nu!r}")
+        _check(
+            self.packing_n is None or (isinstance(self.packing_n, (int, np.integer)) and self.packing_n >= 2),
+            f"packing_n must be an integer >= 2, got {self.packing_n!r}",
+        )
+        _check(
+            self.packing_p is None or (isinstance(self.packing_p, (int, float)) and 0 < self.packing_p < 1),
+            f"packing_p (p/E) must lie in (0, 1), got {self.packing_p!r}",
+        )
         self.jam.check_dtype(self.dtype)
 
     def with_overrides(self, **kw: Any) -> StudySettings:
@@ -357,12 +371,20 @@ def build_case_library(
     progress: bool = False,
 ):
     """The grain library of ``case`` (cached in ``folder/libraries``): one regular grain (rough or
-    smooth sphere envelope), or every CT envelope of ``envelopes`` carved at ``d_sp`` (irregular)."""
-    from jamjax.grains import GrainLibrary, build_library
+    smooth sphere envelope, carved from the packing ``settings.packing_n`` and ``packing_p`` say), or every
+    CT envelope of ``envelopes`` carved at ``d_sp`` (irregular)."""
+    from jamjax.grains import GrainLibrary, build_library, default_packing_size, packing_protocol, subparticle_packing
 
     path = _library_path(folder, case)
     if path.is_file():
         return GrainLibrary.load(path)
+    packing = None
+    if settings.packing_n is not None or settings.packing_p is not None:
+        if case.grain_type == "irregular":
+            raise ValueError("packing_n and packing_p apply to regular grains (CT envelopes size their own packing)")
+        n = settings.packing_n if settings.packing_n is not None else default_packing_size(case.d_sp)
+        pr = packing_protocol(**({} if settings.packing_p is None else {"p_target": settings.packing_p}))
+        packing = subparticle_packing(n, seed=settings.seed, protocol=pr, progress=progress)
     if case.grain_type == "irregular":
         if envelopes is None:
             raise ValueError(
@@ -374,7 +396,9 @@ def build_case_library(
         lib = bpm_library(load_envelopes(envelopes), case.d_sp, seed=settings.seed, progress=progress)
     else:
         surface = "rough" if case.grain_type == "regular_rough" else "smooth"
-        lib = build_library(1, "sphere", d_sp=case.d_sp, surface=surface, seed=settings.seed, progress=progress)
+        lib = build_library(
+            1, "sphere", d_sp=case.d_sp, surface=surface, seed=settings.seed, packing=packing, progress=progress
+        )
     lib.save(path)  # GrainLibrary.save writes a temp file + os.replace
     return lib
 
@@ -445,7 +469,7 @@ class DefaultCaseFn:
                 self._jam_fns.clear()  # keep one library's engine alive at a time
                 self._jam_fns[key] = library_jam_function(
                     lib, n_grains=settings.n_grains, realizations=case.realizations, seed=settings.seed,
-                    protocol=settings.jam, dtype=settings.dtype,
+                    protocol=settings.jam, dtype=settings.dtype, nu=settings.nu,
                 )  # fmt: skip
             res = self._jam_fns[key](case.mu)
         d = res.to_dict()
@@ -510,10 +534,17 @@ def _record(case: Case, out: CaseOutcome, wall: float) -> dict:
 # ----------------------------------------------------------------------------------------------
 # runner
 # ----------------------------------------------------------------------------------------------
+def recorded_settings(manifest: Mapping) -> dict:
+    """A study manifest's settings, with the settings added since it was written at their defaults (which
+    is what it ran)."""
+    return {**json.loads(json.dumps(jsonable(StudySettings().to_dict()))), **manifest.get("settings", {})}
+
+
 def _check_manifest(folder: Path, spec: StudySpec) -> None:
     path = folder / "study.json"
     if path.is_file():
         old = json.loads(path.read_text())
+        old["settings"] = recorded_settings(old)
         if old.get("settings") != spec.settings.to_dict():
             diff = {
                 k: (old.get("settings", {}).get(k), v)
