@@ -25,6 +25,13 @@ and how phi_J follows each morphology descriptor over them.
     .venv/bin/python scripts/paper_tables.py --factor seed/1=out/study_seed1 --factor seed/2=out/study_seed2
     .venv/bin/python scripts/paper_tables.py                           # the report from docs/reports/data
     .venv/bin/python scripts/paper_tables.py --smoke                   # a synthetic study, temp folder
+
+LAMMPS beside jamjax (``--lammps STUDY``, the ``lammps`` extra): every case of the study jammed again by
+``fix rigid/small`` (:func:`jamjax.lammps.run.jam_grains`) on the study's own grain, insertions and protocol,
+one record per realization appended to ``--data/lammps_rigid.jsonl`` as it finishes (a killed run resumes
+where it stopped); ``--only GRAIN/D_SP`` limits the cases, ``--lammps-realizations`` the realizations.
+
+    LD_LIBRARY_PATH=$PWD/.venv/lib .venv/bin/python scripts/paper_tables.py --lammps out/study_t34 --only rough/0.2
 """
 
 from __future__ import annotations
@@ -169,10 +176,16 @@ def _level_key(name: str) -> tuple:
         return (2, 0.0, name)
 
 
+#: the settings besides the protocol that change a study's grains or contacts
+GRAIN_SETTINGS = ("seed", "nu", "packing_n", "packing_p")
+
+
 def _same_run(manifest: dict, main: dict) -> bool:
-    """Whether a study ran the main study's protocol, grains per box and seed."""
-    a, b = manifest["settings"], main["settings"]
-    return _protocol(manifest) == _protocol(main) and a.get("seed", 0) == b.get("seed", 0)
+    """Whether a study ran the main study's protocol, grains per box, seed, contact law and grain packing."""
+    from jamjax.workflows.study import recorded_settings
+
+    a, b = recorded_settings(manifest), recorded_settings(main)
+    return _protocol(manifest) == _protocol(main) and all(a[k] == b[k] for k in GRAIN_SETTINGS)
 
 
 def paired_lines(factor: str, ref: str | None, recs: dict, manifests: dict, gt: str, d: float, mus) -> list[str]:
@@ -201,6 +214,134 @@ def paired_lines(factor: str, ref: str | None, recs: dict, manifests: dict, gt: 
             out.append(f"* mu {mu:g}, {factor} {lv} − {ref} (paired by realization): {diff.mean():+.4f} ± "
                        f"{se:.4f} (s.e., {len(diff)} pairs).")  # fmt: skip
     return out
+
+
+def lammps_path(data: Path) -> Path:
+    """The LAMMPS ``rigid/small`` records of ``data``: one JSON line per (case, realization)."""
+    return data / "lammps_rigid.jsonl"
+
+
+def lammps_records(data: Path) -> dict[tuple[str, int], dict]:
+    """(case key, realization) -> the LAMMPS record (the last one, should a realization be run twice)."""
+    path = lammps_path(data)
+    if not path.is_file():
+        return {}
+    out = {}
+    for line in path.read_text().splitlines():
+        if line.strip():
+            r = json.loads(line)
+            out[(r["key"], r["realization"])] = r
+    return out
+
+
+def _only(spec: str) -> tuple[str, float]:
+    """``rough/0.2`` (or ``regular_rough/0.2``) -> ("regular_rough", 0.2)."""
+    gt, _, d = spec.partition("/")
+    try:
+        d_sp = float(d)
+    except ValueError:
+        raise SystemExit(f"--only wants GRAIN/D_SP (e.g. rough/0.2), got {spec!r}") from None
+    gt = gt if gt.startswith("regular_") else f"regular_{gt}"
+    if gt not in ("regular_rough", "regular_smooth"):
+        raise SystemExit(f"--only: the grain is rough or smooth, got {spec!r}")
+    return gt, round(d_sp, 3)
+
+
+def run_lammps(study: Path, data: Path, only=(), realizations: int | None = None, progress: bool = True) -> int:
+    """Jam the cases of ``study`` (those of ``only``, (grain type, d_sp) pairs; all when empty) in LAMMPS
+    ``fix rigid/small``, on the study's grain, insertions and protocol; returns the jams run.
+
+    Each realization's record is appended to :func:`lammps_path` as it ends, so a killed run loses at most
+    the jam in progress, and a rerun skips what is there."""
+    import dataclasses
+
+    from jamjax.engine import Protocol, System
+    from jamjax.grains import GrainLibrary
+    from jamjax.lammps.run import jam_grains, lammps_available
+    from jamjax.workflows.provenance import machine_info
+    from jamjax.workflows.study import Case, recorded_settings
+
+    _, why = lammps_available()
+    if why:
+        raise SystemExit(f"--lammps needs LAMMPS: {why}")
+    manifest = json.loads((study / "study.json").read_text())
+    st = recorded_settings(manifest)
+    protocol = Protocol(**st["jam"])
+    cases = [Case(**c) for c in manifest["cases"]]
+    if only:
+        cases = [c for c in cases if (c.grain_type, round(c.d_sp, 3)) in set(only)]
+        if not cases:
+            raise SystemExit(f"{study} has no case of {sorted(only)}")
+    cases.sort(key=lambda c: (-c.d_sp, c.grain_type, c.mu))  # the cheapest grains first
+    done = lammps_records(data)
+    todo = [(c, r) for c in cases for r in range(min(c.realizations, realizations or c.realizations))
+            if (c.key, r) not in done]  # fmt: skip
+    data.mkdir(parents=True, exist_ok=True)
+    print(f"LAMMPS rigid/small: {len(todo)} jams to run ({len(done)} in {lammps_path(data)})", file=sys.stderr)
+    libs: dict = {}
+    for k, (case, r) in enumerate(todo):
+        path = study / "libraries" / f"{case.library_key}.npz"
+        if not path.is_file():
+            raise SystemExit(f"{path} is missing: --lammps needs the study's library files")
+        lib = libs.setdefault(path, GrainLibrary.load(path))
+        system = System(n=st["n_grains"], mu=case.mu, dtype=st["dtype"], nu=st["nu"])
+        res = jam_grains(lib, system, protocol, r, seed=st["seed"], progress=progress)
+        rec = dict(key=case.key, grain_type=case.grain_type, d_sp=case.d_sp, mu=case.mu, realization=r,
+                   study=study.name, **{f: getattr(res, f) for f in ("phi_J", "converged", "reason", "steps", "wall_s",
+                                                                      "n_atoms", "lammps_version")},
+                   protocol=dataclasses.asdict(protocol), machine=machine_info())  # fmt: skip
+        with open(lammps_path(data), "a") as fh:
+            fh.write(json.dumps(rec) + "\n")
+        print(f"[{k + 1}/{len(todo)}] {case.key} r{r}: phi_J {res.phi_J:.4f} ({res.reason}, {res.steps:,} steps, "
+              f"{res.wall_s:.0f} s)", file=sys.stderr)  # fmt: skip
+    return len(todo)
+
+
+def lammps_section(data: Path, records: dict) -> list[str]:
+    """jamjax's phi_J beside LAMMPS ``rigid/small``'s on the same grain and insertions, paired by realization."""
+    import numpy as np
+
+    lam = lammps_records(data)
+    if not lam:
+        return []
+    lines = ["## LAMMPS on the same grains", "",
+             "Each case jammed again by LAMMPS `fix rigid/small` (`jamjax.lammps.run.jam_grains`: the same grain, "
+             "insertions, law, drag, controller and stop as jamjax's jam of that realization); the difference is "
+             "paired by realization over the realizations both jammed.", "",
+             "| grain | d_sp | mu | jamjax phi_J (jammed) | LAMMPS phi_J (jammed) | "
+             "LAMMPS − jamjax, paired ± s.e. (pairs) | LAMMPS steps (median) | LAMMPS wall per jam (s) |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    diffs = []
+    for rec in sorted(records.values(), key=lambda r: (r["grain_type"], -r["d_sp"], r["mu"])):
+        mine = sorted((v for (key, _), v in lam.items() if key == rec["key"]), key=lambda v: v["realization"])
+        if not mine or rec["status"] != "ok":
+            continue
+        ok = [v for v in mine if v["converged"]]
+        lp = f"{np.mean([v['phi_J'] for v in ok]):.4f} ({len(ok)} of {len(mine)})" if ok else f"none of {len(mine)}"
+        pairs = [(v["phi_J"], rec["phi_J"][v["realization"]]) for v in ok if rec["converged"][v["realization"]]]
+        d = np.array([a - b for a, b in pairs])
+        if len(d) >= 2:
+            cell = f"{d.mean():+.4f} ± {np.std(d, ddof=1) / math.sqrt(len(d)):.4f} ({len(d)})"
+            diffs.append(d)
+        else:
+            cell = f"{d[0]:+.4f} (1)" if len(d) else "–"
+        ours = np.mean([p for p, c in zip(rec["phi_J"], rec["converged"]) if c])
+        lines.append(f"| {rec['grain_type'].replace('regular_', '')} | {rec['d_sp']:g} | {rec['mu']:g} | "
+                     f"{ours:.4f} ({rec['n_jammed']}) | {lp} | {cell} | {int(np.median([v['steps'] for v in mine])):,} "
+                     f"| {np.mean([v['wall_s'] for v in mine]):.0f} |")  # fmt: skip
+    lines.append("")
+    if diffs:
+        d = np.concatenate(diffs)
+        lines += [f"Over the {len(d)} pairs: LAMMPS − jamjax {d.mean():+.4f} (largest |difference| "
+                  f"{np.max(np.abs(d)):.4f}).", ""]  # fmt: skip
+    machines = bench.machines_line([v["machine"] for v in lam.values() if "machine" in v])
+    studies = sorted({v["study"] for v in lam.values()})
+    version = ", ".join(str(v) for v in sorted({v["lammps_version"] for v in lam.values()}))
+    lines += [f"Measured on {machines or 'unknown'}, LAMMPS version {version}, one MPI rank."
+              " To rerun (appends what is missing):", "", "```bash",
+              *(f"LD_LIBRARY_PATH=$PWD/.venv/lib .venv/bin/python scripts/paper_tables.py --lammps out/{s}"
+                for s in studies), "```", ""]  # fmt: skip
+    return lines
 
 
 def factor_sections(data: Path, paper: dict) -> list[str]:
@@ -297,12 +438,15 @@ def study_command(manifest: dict, out: str = "out/study_t34") -> str:
     d_sp = " ".join(f"--d-sp {d:g}" for d in dict.fromkeys(c["d_sp"] for c in cases))
     mus = " ".join(f"--mu {m:g}" for m in dict.fromkeys(c["mu"] for c in cases))
     r = cases[0]["realizations"]
-    seed = manifest["settings"].get("seed", 0)
     from jamjax.engine import Protocol
+    from jamjax.workflows.study import StudySettings, recorded_settings
 
     default = Protocol().damping_time
     drag = jam.get("damping_time", default)
-    extra = (f" --damping-time {drag:g}" if drag != default else "") + (f" --seed {seed}" if seed else "")
+    st, st0 = recorded_settings(manifest), StudySettings()
+    extra = (f" --damping-time {drag:g}" if drag != default else "") + "".join(
+        f" --{k.replace('_', '-')} {st[k]:g}" for k in GRAIN_SETTINGS if st[k] != getattr(st0, k)
+    )
     return (f"jamjax study --preset paper --types {types} {d_sp} {mus} -r {r} --rate {jam['rate']:g} "
             f"--ke-stop {jam['ke_per_mass']:g} --max-steps {jam['max_steps']}{extra} --out {out}")  # fmt: skip
 
@@ -378,6 +522,7 @@ def report(data: Path) -> str:
             lines.append(f"* {key}: eqn (3) {f['eqn3']:.4f}, MC {f['mc']:.4f} ({f['subparticles']} subparticles, "
                          f"radius {f['radius']:.2f}): phi_J x {f['eqn3'] / f['mc']:.4f}")  # fmt: skip
         lines.append("")
+    lines += lammps_section(data, records)
     lines += factor_sections(data, paper)
     return "\n".join(lines)
 
@@ -408,7 +553,33 @@ def main(argv=None) -> int:
     ap.add_argument("--smoke", action="store_true", help="a synthetic two-case study, temp folder")
     ap.add_argument("--factor", action="append", default=[], metavar="FACTOR/LEVEL=STUDY",
                     help="a study run with one factor changed, e.g. seed/3=out/study_seed3 (repeat)")  # fmt: skip
+    ap.add_argument(
+        "--lammps",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="STUDY",
+        help="jam the study's cases in LAMMPS fix rigid/small too (its libraries/ needed; resumable)",
+    )
+    ap.add_argument(
+        "--only",
+        action="append",
+        default=[],
+        metavar="GRAIN/D_SP",
+        help="with --lammps: only these cases, e.g. rough/0.2 (repeat)",
+    )
+    ap.add_argument(
+        "--lammps-realizations",
+        type=int,
+        default=None,
+        metavar="R",
+        help="with --lammps: the first R realizations of each case (default: all)",
+    )
     a = ap.parse_args(argv)
+    if a.lammps_realizations is not None and a.lammps_realizations < 1:
+        ap.error(f"--lammps-realizations must be >= 1, got {a.lammps_realizations}")
+    if (a.only or a.lammps_realizations) and not a.lammps:
+        ap.error("--only and --lammps-realizations go with --lammps")
     if a.smoke:
         tmp = Path(tempfile.mkdtemp(prefix="paper_tables_smoke_")) if a.data is None else a.data.parent
         a.study, a.data, a.report = [smoke_study(tmp)], a.data or tmp / "data", a.report or tmp / "paper-tables.md"
@@ -425,6 +596,11 @@ def main(argv=None) -> int:
             copy_factor(f"seed/{lv}={a.study[0]}", a.data)
     if not (a.data / "cases.jsonl").is_file():
         ap.error(f"{a.data} holds no records: give --study FOLDER first")
+    only = [_only(s) for s in a.only]
+    for study in a.lammps:
+        if not (study / "study.json").is_file():
+            ap.error(f"--lammps {study} is not a study folder (no study.json)")
+        run_lammps(study, a.data, only, a.lammps_realizations)
     bench.write_text(a.report, report(a.data))
     print(f"wrote {a.report}", file=sys.stderr)
     return 0

@@ -16,12 +16,12 @@ def pt():
         yield mod
 
 
-def _study(d: Path, rows, seed: int = 0, ke: float = 1e-16, realizations: int = 3) -> Path:
+def _study(d: Path, rows, seed: int = 0, ke: float = 1e-16, realizations: int = 3, **settings) -> Path:
     """A study folder: rows of (grain type, d_sp, mu, per-realization phi_J[, sphericity])."""
     d.mkdir(parents=True)
     jam = dict(phi_init=0.1, rate=1e-5, ke_per_mass=ke, p_target=1e-5, dt_frac=0.02, max_steps=1000)
     cases = [dict(grain_type=g, d_sp=ds, mu=mu, realizations=realizations) for g, ds, mu, *_ in rows]
-    (d / "study.json").write_text(json.dumps(dict(name="t", settings=dict(n_grains=4, jam=jam, seed=seed),
+    (d / "study.json").write_text(json.dumps(dict(name="t", settings=dict(n_grains=4, jam=jam, seed=seed, **settings),
                                                   cases=cases)))  # fmt: skip
     recs = [dict(key=f"{g}/{ds}/{mu}", grain_type=g, d_sp=ds, mu=mu, realizations=realizations, status="ok",
                  phi_J=list(phis), converged=[True] * len(phis), n_jammed=len(phis),
@@ -105,3 +105,85 @@ def test_a_level_given_twice_merges_its_studies(pt, tmp_path):
     other = _study(tmp_path / "other", [("regular_smooth", 0.1, 0.0, (0.6, 0.6, 0.6))], ke=1e-24)
     with pytest.raises(SystemExit, match="other settings"):
         pt.copy_factor(f"ke/1e-20={other}", data, merged)
+
+
+def test_a_level_of_another_contact_law_or_packing_is_not_the_reference(pt, tmp_path):
+    """Levels of nu (the tangential stiffness) or of the grain's packing run the main study's protocol and seed,
+    so they pair with the main study's level; they are not that level themselves."""
+    data = tmp_path / "data"
+    main = _study(tmp_path / "main", [("regular_rough", 0.2, 0.0, (0.60, 0.62, 0.61))])
+    pt.copy_study(main, data)
+    soft = _study(tmp_path / "nu0", [("regular_rough", 0.2, 0.0, (0.61, 0.63, 0.62))], nu=0.0)
+    pt.copy_factor(f"nu/0={soft}", data)  # given first: it must not become the reference
+    pt.copy_factor(f"nu/0.3={main}", data)
+    text = "\n".join(pt.factor_sections(data, {}))
+    assert "* mu 0, nu 0 − 0.3 (paired by realization): +0.0100 ± 0.0000 (s.e., 3 pairs)." in text
+    assert "--nu 0 --out out/study_nu0" in text and "--packing" not in text
+    big = json.loads((_study(tmp_path / "pk", [("regular_rough", 0.2, 0.0, (0.6,) * 3)], packing_n=2000)
+                      / "study.json").read_text())  # fmt: skip
+    assert not pt._same_run(big, json.loads((main / "study.json").read_text()))
+    assert "--packing-n 2000" in pt.study_command(big)
+
+
+def _lammps(data: Path, key: str, rows) -> None:
+    """LAMMPS records of (realization, phi_J, converged) for a case key."""
+    with open(pt_lammps_path(data), "a") as fh:
+        for r, phi, ok in rows:
+            fh.write(json.dumps(dict(key=key, realization=r, phi_J=phi, converged=ok, steps=1000 + r, wall_s=2.0,
+                                     study="main", lammps_version=20240829)) + "\n")  # fmt: skip
+
+
+def pt_lammps_path(data: Path) -> Path:
+    return data / "lammps_rigid.jsonl"
+
+
+def test_lammps_beside_jamjax_paired_by_realization(pt, tmp_path):
+    data = tmp_path / "data"
+    pt.copy_study(_study(tmp_path / "main", [("regular_rough", 0.2, 0.0, (0.60, 0.62, 0.61))]), data)
+    assert pt.lammps_path(data) == pt_lammps_path(data)
+    records, _ = pt.all_records(data)
+    (key,) = records
+    assert pt.lammps_section(data, records) == []  # no LAMMPS records: no section
+    # realization 2 did not jam in LAMMPS; realization 0 was run twice (the last record counts)
+    _lammps(data, key, [(0, 0.50, True), (0, 0.61, True), (1, 0.64, True), (2, 0.55, False)])
+    text = "\n".join(pt.lammps_section(data, records))
+    # pairs: 0.61 - 0.60, 0.64 - 0.62: mean +0.015, s.e. std(0.01, 0.02) / sqrt 2 = 0.005
+    assert "| rough | 0.2 | 0 | 0.6100 (3) | 0.6250 (2 of 3) | +0.0150 ± 0.0050 (2) | 1,001 | 2 |" in text
+    assert "Over the 2 pairs: LAMMPS − jamjax +0.0150 (largest |difference| 0.0200)." in text
+    assert "--lammps out/main" in text
+
+
+def test_lammps_rows_run_resume_and_refuse(pt, tmp_path):
+    """--lammps jams the study's cases on its own library and insertions, one record per realization, and a
+    rerun runs only what is missing."""
+    import importlib.util
+
+    from jamjax.lammps.run import lammps_available
+
+    if importlib.util.find_spec("lammps") is None or lammps_available()[0] is None:
+        pytest.skip("LAMMPS python module not installed (optional extra: pip install lammps mpich)")
+    from jamjax.grains import GrainLibrary, SphereEnvelope, build_grain, lattice_packing
+    from jamjax.workflows.study import Case
+
+    main = _study(tmp_path / "main", [("regular_rough", 0.2, 0.2, (0.3, 0.3))], realizations=2)
+    manifest = json.loads((main / "study.json").read_text())
+    manifest["settings"]["jam"] = dict(phi_init=0.1, rate=5e-4, ke_per_mass=1e-14, max_steps=600)
+    (main / "study.json").write_text(json.dumps(manifest))
+    g = build_grain(SphereEnvelope(), 0.2, packing=lattice_packing(5, "fcc", jitter=0.05, seed=1))
+    (main / "libraries").mkdir()
+    GrainLibrary([g]).save(main / "libraries" / f"{Case('regular_rough', 0.2, 0.2, 2).library_key}.npz")
+    data = tmp_path / "data"
+    pt.copy_study(main, data)
+    assert pt.run_lammps(main, data, progress=False, realizations=1) == 1
+    assert pt.run_lammps(main, data, progress=False) == 1  # only realization 1 was missing
+    recs = pt.lammps_records(data)
+    assert sorted(recs) == [("regular_rough/d_sp=0.200/mu=0.200", 0), ("regular_rough/d_sp=0.200/mu=0.200", 1)]
+    for r in recs.values():  # 600 increments at <= 5e-4 from phi 0.1: compressed, not jammed, finite
+        assert 0.1 < r["phi_J"] < 0.74 and not r["converged"] and r["steps"] == 600
+    assert pt.run_lammps(main, data, progress=False) == 0
+    with pytest.raises(SystemExit, match="no case"):
+        pt.run_lammps(main, data, only=[("regular_smooth", 0.2)], progress=False)
+    (main / "libraries" / f"{Case('regular_rough', 0.2, 0.2, 2).library_key}.npz").unlink()
+    (data / "lammps_rigid.jsonl").unlink()
+    with pytest.raises(SystemExit, match="library files"):
+        pt.run_lammps(main, data, progress=False)
