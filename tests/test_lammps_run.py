@@ -157,6 +157,28 @@ def test_lammps_grain_jam_keeps_grains_rigid():
 
 
 @pytest.mark.lammps
+def test_lammps_bonded_grains_compress_whole_and_need_their_substeps():
+    """The paper's bonded grains: the same start compressed, finite, every atom kept; at the engine's own time
+    step (one LAMMPS step per increment) the stiff bonds blow up, which LAMMPS reports as an error."""
+    _need_lammps()
+    from jamjax.grains import GrainLibrary, SphereEnvelope, build_grain, lattice_packing
+    from jamjax.lammps.run import jam_grains
+
+    g = build_grain(SphereEnvelope(), 0.2, packing=lattice_packing(5, "fcc", jitter=0.05, seed=1))
+    lib = GrainLibrary([g])
+    sc = Protocol(phi_init=0.1, rate=5e-4, ke_per_mass=1e-14, max_steps=1500)
+    res = jam_grains(lib, System(n=4, mu=0.2), sc, 0, bonded=True)
+    assert res.n_bodies == 4 and res.n_atoms == 4 * g.n and res.steps == 1500
+    assert res.phi_J > 0.1 * 1.5  # compressed like the rigid grains (1,500 increments at <= 5e-4)
+    assert np.all(np.isfinite(res.pressure_over_E)) and math.isfinite(res.ke_per_mass)
+    with pytest.raises(Exception, match="[Bb]ond atoms|[Ll]ost atoms|[Oo]ut of range"):
+        jam_grains(lib, System(n=4, mu=0.2), sc, 0, bonded=True, substeps=1)
+    for bad in (dict(substeps=0), dict(substeps=2.5), dict(return_positions=True)):
+        with pytest.raises(ValueError):
+            jam_grains(lib, System(n=4, mu=0.2), sc, 0, bonded=True, **bad)
+
+
+@pytest.mark.lammps
 def test_lammps_grain_drag_is_jamjax_drag():
     """Free grains with initial v and L lose both as exp(-t / tau_drag), as jamjax's body drag does."""
     _need_lammps()

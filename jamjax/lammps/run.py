@@ -87,12 +87,18 @@ __all__ = [
     "grain_start",
     "sphere_commands",
     "grain_commands",
+    "bonded_grain_stable",
+    "BOND_SUBSTEPS",
     "write_sphere_data",
     "write_grain_data",
     "CONTROLLERS",
 ]
 
 CONTROLLERS = ("jamjax", "paper")
+#: LAMMPS steps per increment for bonded grains: velocity Verlet at the engine's time step (set by the soft
+#: contacts at p*) is unstable for the beam bonds' fastest modes (:func:`bonded_grain_stable` finds the
+#: fewest substeps that hold; the paper-tables report records it), and this leaves a margin above that
+BOND_SUBSTEPS = 8
 _CMDARGS = ["-log", "none", "-screen", "none", "-nocite"]
 _LAMMPS: Any = None
 
@@ -340,8 +346,10 @@ def write_grain_data(
     box: np.ndarray,
     vcm: np.ndarray | None = None,
     angmom: np.ndarray | None = None,
+    bonds: bool = False,
 ) -> tuple[Path, Path, np.ndarray]:
-    """``<stem>.data`` (atom_style bpm/sphere, molecule = grain, every subparticle an atom of mass 1)
+    """``<stem>.data`` (atom_style bpm/sphere, molecule = grain, every subparticle an atom of mass 1; with
+    ``bonds``, a ``Bonds`` section of each grain's :func:`jamjax.grains.bpm_bonds`, bond type 1)
     and ``<stem>.rigid`` (fix rigid/small infile: each body's mass, COM and space-frame inertia tensor
     from the library grain; the same values LAMMPS would compute from the atoms).
 
@@ -393,7 +401,18 @@ def write_grain_data(
         "Atoms # bpm/sphere",
         "",
     ]
-    data.write_text("\n".join(hdr + atoms) + "\n")
+    text = hdr + atoms
+    if bonds:
+        from ..grains import bpm_bonds
+
+        start, pairs = 0, []
+        for g in grains:
+            pairs.append(bpm_bonds(g) + start)
+            start += g.n
+        b = np.concatenate(pairs)
+        text[3:3] = [f"{len(b)} bonds", "1 bond types"]
+        text += ["", "Bonds", ""] + [f"{k + 1} 1 {i + 1} {j + 1}" for k, (i, j) in enumerate(b)]
+    data.write_text("\n".join(text) + "\n")
     infile.write_text(
         "# jamjax grains: ID mass xcm ycm zcm ixx iyy izz ixy ixz iyz vxcm vycm vzcm lx ly lz "
         "ixcm iycm izcm\n" + f"{len(bodies)}\n" + "\n".join(bodies) + "\n"
@@ -446,8 +465,11 @@ def _run_jam(
     total_mass: float,
     progress: bool,
     label: str,
+    substeps: int = 1,
 ) -> dict:
-    """The compression loop: chunks of ``read_every`` increments, controller between chunks."""
+    """The compression loop: chunks of ``read_every`` increments, controller between chunks. With
+    ``substeps`` k > 1 each increment is k LAMMPS steps of dt/k, the box strained by ``1 - (1 - e)^(1/k)``
+    per step (so by ``e`` per increment, at the engine's rate in time); steps are counted in increments."""
     from lammps import LMP_STYLE_GLOBAL, LMP_TYPE_SCALAR, LMP_TYPE_VECTOR
 
     def read():
@@ -488,13 +510,13 @@ def _run_jam(
             # jamjax reads after increments 0, 5, 10, ...: a first chunk of one increment, then read_every
             n = 1 if step == 0 else min(read_every, max_steps - step)
             if strain != applied:  # box(step) = L_c (1 - e)^(step - k_c) from the current box on
-                setvar("kc", float(step))
+                setvar("kc", float(step * substeps))
                 for k, a in enumerate("xyz"):
                     setvar(f"Lc{a}", box[k])
-                    setvar(f"e{a}", strain[k])
+                    setvar(f"e{a}", strain[k] if substeps == 1 else 1.0 - (1.0 - strain[k]) ** (1.0 / substeps))
                 applied = list(strain)
                 lc, kc = list(box), step
-            lmp.command(f"run {n} pre no post no")
+            lmp.command(f"run {n * substeps} pre no post no")
             step += n
             box = [lc[k] * (1.0 - strain[k]) ** (step - kc) for k in range(3)]
             p, ke = read()
@@ -647,28 +669,45 @@ def sphere_commands(data: Path, engine, mu: float | None = None) -> list[str]:
     return cmds
 
 
-def grain_commands(data: Path, infile: Path, grains: Sequence, engine) -> list[str]:
+def grain_commands(data: Path, infile: Path, grains: Sequence, engine, substeps: int | None = None) -> list[str]:
     """LAMMPS set-up of a rigid-grain packing (no box driving, no output): data file, contact law,
-    neighbour list without intra-grain pairs, ``fix rigid/small`` and jamjax's drag."""
+    neighbour list without intra-grain pairs, ``fix rigid/small`` and jamjax's drag. With ``substeps``,
+    the grains are bonded instead (a data file with bonds): ``bond_style bpm/rotational`` with the
+    unbreakable beam bonds of :func:`jamjax.lammps.export.bond_coefficients` (E, nu of the system),
+    ``fix nve/bpm/sphere`` and a time step of the engine's over ``substeps``."""
     sc = engine.protocol
     # rigid/small needs a body's owning atom among the ghosts of every atom of the body, and those
     # ghosts' neighbours: two grain extents plus the neighbour cutoff
     extent = max(float(np.max(np.linalg.norm(g.offsets, axis=1))) + 0.5 for g in grains)
     ghost = 2.0 * extent + 1.0 + sc.skin + 0.1
+    bonded = substeps is not None
+    if bonded:
+        from .export import bond_coefficients
+
+        bc = bond_coefficients(E=1.0, nu=engine.system.nu, length=1.0, radius=0.5)
+        integrate = [
+            "special_bonds lj 0 1 1 coul 1 1 1",
+            "bond_style bpm/rotational break no smooth no",
+            f"bond_coeff 1 {bc.line()}",
+            "fix integ all nve/bpm/sphere",
+        ]
+    else:
+        integrate = [f"fix integ all rigid/small molecule infile {infile}"]
     return [
         "units lj",
         "atom_style bpm/sphere",
         "atom_modify map array",
         "dimension 3",
         "boundary p p p",
-        "newton on",
+        "newton on off" if bonded else "newton on",
         f"comm_modify vel yes cutoff {ghost!r}",
-        f"read_data {data}",
+        f"read_data {data}" + (" extra/special/per/atom 64" if bonded else ""),
         _law_line(engine.system.contact_params()),
         "pair_coeff * *",
         f"neighbor {sc.skin!r} bin",
+        # bonded too: a grain's unbonded neighbours do not touch, as within a rigid grain
         "neigh_modify delay 0 every 1 check yes exclude molecule/intra all",
-        f"fix integ all rigid/small molecule infile {infile}",
+        *integrate,
         # jamjax's drag on each body, F -= M v / tau and T -= I w / tau, as per-atom drag on the
         # unit-mass subparticles: sum_i -(v + w x r_i)/tau = -M v/tau (COM = centroid) and
         # sum_i -r_i x (w x r_i)/tau - 0.1 w/tau = -I w/tau (I has 0.1 m d^2 per sphere).
@@ -676,8 +715,36 @@ def grain_commands(data: Path, infile: Path, grains: Sequence, engine) -> list[s
         # virial in the LAMMPS release tested; docs/benchmarks.md has the measurement.)
         f"fix drag all viscous {1.0 / engine.tau_drag!r}",
         f"fix dragw all viscous/sphere {0.1 / engine.tau_drag!r}",
-        f"timestep {engine.dt!r}",
+        f"timestep {engine.dt / (substeps or 1)!r}",
     ]
+
+
+def bonded_grain_stable(grain, engine, substeps: int, increments: int = 200, speed: float = 1e-3) -> bool:
+    """Whether one bonded ``grain`` (alone, no contacts, no drag) stays whole for ``increments`` of the
+    ``engine``'s time step run as ``substeps`` LAMMPS steps each, its subparticles started at random
+    velocities of rms ``speed`` (d per unit time): the time-step check behind :data:`BOND_SUBSTEPS`."""
+    if not (isinstance(substeps, (int, np.integer)) and substeps >= 1):
+        raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+    lammps = load_lammps()
+    side = 2.0 * float(np.max(np.linalg.norm(grain.offsets, axis=1))) + 4.0
+    st = {"grains": [grain], "com": np.full((1, 3), side / 2), "quat": np.array([[1.0, 0, 0, 0]]),
+          "box": np.full(3, side)}  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        data, infile, _ = write_grain_data(Path(tmp) / "g", st["grains"], st["com"], st["quat"], st["box"], bonds=True)
+        lmp = lammps.lammps(cmdargs=list(_CMDARGS))
+        try:
+            cmds = [c for c in grain_commands(data, infile, st["grains"], engine, substeps) if "viscous" not in c]
+            for c in cmds + [f"velocity all create {speed**2 / 3.0!r} 1 loop geom", "thermo 1000000000"]:
+                lmp.command(c)
+            lmp.command(f"run {increments * substeps}")
+            ke = lmp.get_thermo("ke")
+            return bool(math.isfinite(ke) and lmp.get_natoms() == grain.n and ke < 100 * speed**2)
+        except Exception as exc:  # LAMMPS stops with "Bond atoms missing" when the bonds blow apart
+            if "atoms" in str(exc).lower() or "out of range" in str(exc).lower():
+                return False
+            raise
+        finally:
+            lmp.close()
 
 
 def jam_grains(
@@ -691,6 +758,8 @@ def jam_grains(
     progress: bool = False,
     workdir: Path | None = None,
     return_positions: bool = False,
+    bonded: bool = False,
+    substeps: int = BOND_SUBSTEPS,
 ):
     """Jam realization ``realization`` of ``system.n`` rigid grains from ``library`` in LAMMPS.
 
@@ -698,6 +767,12 @@ def jam_grains(
     the same system, protocol and seed would start realization ``realization`` from. ``return_positions`` also returns a
     dict with the final atom positions (unwrapped, id order), molecule IDs and the atoms' body-frame
     offsets, for rigidity checks.
+
+    ``bonded`` jams the paper's model instead (Section 3.4): each grain's subparticles held together by
+    ``bpm/rotational`` bonds (mean coordination 12) rather than ``fix rigid/small``. The bonds are far
+    stiffer than the contacts at p*, so each increment runs as ``substeps`` LAMMPS steps of the engine's
+    time step over ``substeps``; the protocol (strain per increment, reads, stop, step budget) is counted in
+    increments as for rigid grains. KE is then every subparticle's (translation and spin), the paper's.
     """
     if protocol is None:
         protocol = Protocol.default_grains()
@@ -706,6 +781,10 @@ def jam_grains(
         raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
     if not (isinstance(realization, (int, np.integer)) and realization >= 0):
         raise ValueError(f"realization must be an integer >= 0, got {realization!r}")
+    if not (isinstance(substeps, (int, np.integer)) and substeps >= 1):
+        raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+    if return_positions and bonded:
+        raise ValueError("return_positions reads the rigid bodies; bonded grains have none")
     lammps = load_lammps()
     from ..grains.jam import library_engine
 
@@ -716,18 +795,18 @@ def jam_grains(
     t0 = time.perf_counter()
     extra = None
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
-        data, infile, offs = write_grain_data(Path(tmp) / "start", st["grains"], st["com"], st["quat"], st["box"])
+        data, infile, offs = write_grain_data(
+            Path(tmp) / "start", st["grains"], st["com"], st["quat"], st["box"], bonds=bonded
+        )
+        ke = ["compute ket all ke", "compute ker all erotate/sphere"] if bonded else [
+            "compute ket all ke/rigid integ", "compute ker all erotate/rigid integ"]  # fmt: skip
         lmp = lammps.lammps(cmdargs=list(_CMDARGS))
         try:
             _setup(
                 lmp,
-                grain_commands(data, infile, st["grains"], eng)
+                grain_commands(data, infile, st["grains"], eng, substeps if bonded else None)
                 + _box_commands(st["box"])
-                + [
-                    "compute pv all pressure NULL virial",
-                    "compute ket all ke/rigid integ",
-                    "compute ker all erotate/rigid integ",
-                ],
+                + ["compute pv all pressure NULL virial", *ke],
             )
             setup = time.perf_counter() - t0
             out = _run_jam(
@@ -739,7 +818,8 @@ def jam_grains(
                 model.solid_volume(realization),
                 total_mass,
                 progress,
-                f"grains r{realization}",
+                f"{'bonded' if bonded else 'rigid'} grains r{realization}",
+                substeps if bonded else 1,
             )
             ver = lmp.version()
             natoms = lmp.get_natoms()
