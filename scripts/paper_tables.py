@@ -216,14 +216,18 @@ def paired_lines(factor: str, ref: str | None, recs: dict, manifests: dict, gt: 
     return out
 
 
-def lammps_path(data: Path) -> Path:
-    """The LAMMPS ``rigid/small`` records of ``data``: one JSON line per (case, realization)."""
-    return data / "lammps_rigid.jsonl"
+#: LAMMPS's grain models: rigid bodies (``fix rigid/small``, jamjax's model) and bonded BPM grains (the paper's)
+LAMMPS_MODELS = {"rigid": "`fix rigid/small`", "bonded": "bonded `bpm/rotational`"}
 
 
-def lammps_records(data: Path) -> dict[tuple[str, int], dict]:
+def lammps_path(data: Path, model: str = "rigid") -> Path:
+    """The LAMMPS records of ``data`` for one grain model: one JSON line per (case, realization)."""
+    return data / f"lammps_{model}.jsonl"
+
+
+def lammps_records(data: Path, model: str = "rigid") -> dict[tuple[str, int], dict]:
     """(case key, realization) -> the LAMMPS record (the last one, should a realization be run twice)."""
-    path = lammps_path(data)
+    path = lammps_path(data, model)
     if not path.is_file():
         return {}
     out = {}
@@ -247,9 +251,12 @@ def _only(spec: str) -> tuple[str, float]:
     return gt, round(d_sp, 3)
 
 
-def run_lammps(study: Path, data: Path, only=(), realizations: int | None = None, progress: bool = True) -> int:
+def run_lammps(
+    study: Path, data: Path, only=(), realizations: int | None = None, progress: bool = True, bonded: bool = False
+) -> int:
     """Jam the cases of ``study`` (those of ``only``, (grain type, d_sp) pairs; all when empty) in LAMMPS
-    ``fix rigid/small``, on the study's grain, insertions and protocol; returns the jams run.
+    ``fix rigid/small`` (or, ``bonded``, as bonded BPM grains), on the study's grain, insertions and protocol;
+    returns the jams run.
 
     Each realization's record is appended to :func:`lammps_path` as it ends, so a killed run loses at most
     the jam in progress, and a rerun skips what is there."""
@@ -273,11 +280,12 @@ def run_lammps(study: Path, data: Path, only=(), realizations: int | None = None
         if not cases:
             raise SystemExit(f"{study} has no case of {sorted(only)}")
     cases.sort(key=lambda c: (-c.d_sp, c.grain_type, c.mu))  # the cheapest grains first
-    done = lammps_records(data)
+    model = "bonded" if bonded else "rigid"
+    done = lammps_records(data, model)
     todo = [(c, r) for c in cases for r in range(min(c.realizations, realizations or c.realizations))
             if (c.key, r) not in done]  # fmt: skip
     data.mkdir(parents=True, exist_ok=True)
-    print(f"LAMMPS rigid/small: {len(todo)} jams to run ({len(done)} in {lammps_path(data)})", file=sys.stderr)
+    print(f"LAMMPS {model}: {len(todo)} jams to run ({len(done)} in {lammps_path(data, model)})", file=sys.stderr)
     libs: dict = {}
     for k, (case, r) in enumerate(todo):
         path = study / "libraries" / f"{case.library_key}.npz"
@@ -285,63 +293,104 @@ def run_lammps(study: Path, data: Path, only=(), realizations: int | None = None
             raise SystemExit(f"{path} is missing: --lammps needs the study's library files")
         lib = libs.setdefault(path, GrainLibrary.load(path))
         system = System(n=st["n_grains"], mu=case.mu, dtype=st["dtype"], nu=st["nu"])
-        res = jam_grains(lib, system, protocol, r, seed=st["seed"], progress=progress)
+        if bonded:
+            check_substeps(data, case.library_key, lib, system, protocol)
+        res = jam_grains(lib, system, protocol, r, seed=st["seed"], progress=progress, bonded=bonded)
         rec = dict(key=case.key, grain_type=case.grain_type, d_sp=case.d_sp, mu=case.mu, realization=r,
                    study=study.name, **{f: getattr(res, f) for f in ("phi_J", "converged", "reason", "steps", "wall_s",
                                                                       "n_atoms", "lammps_version")},
                    protocol=dataclasses.asdict(protocol), machine=machine_info())  # fmt: skip
-        with open(lammps_path(data), "a") as fh:
+        with open(lammps_path(data, model), "a") as fh:
             fh.write(json.dumps(rec) + "\n")
         print(f"[{k + 1}/{len(todo)}] {case.key} r{r}: phi_J {res.phi_J:.4f} ({res.reason}, {res.steps:,} steps, "
               f"{res.wall_s:.0f} s)", file=sys.stderr)  # fmt: skip
     return len(todo)
 
 
+def check_substeps(data: Path, key: str, library, system, protocol) -> None:
+    """The fewest LAMMPS steps per increment at which library ``key``'s bonded grain holds together, kept in
+    ``data/bond_substeps.json`` (once per library)."""
+    from jamjax.grains import library_engine
+    from jamjax.lammps.run import BOND_SUBSTEPS, bonded_grain_stable
+    from jamjax.workflows.provenance import machine_info
+
+    path = data / "bond_substeps.json"
+    have = json.loads(path.read_text()) if path.is_file() else {}
+    if key in have:
+        return
+    _, eng = library_engine(library, system, 1, 0, protocol, kernel="jax")
+    ks = list(range(1, BOND_SUBSTEPS + 1))
+    stable = {k: bonded_grain_stable(library[0], eng, k) for k in ks}
+    fewest = next((k for k in ks if all(stable[j] for j in ks if j >= k)), None)
+    if fewest is None:
+        raise SystemExit(f"the bonded grain of {key} blows apart even at {BOND_SUBSTEPS} substeps per increment")
+    have[key] = dict(stable={str(k): v for k, v in stable.items()}, fewest_stable=fewest, used=BOND_SUBSTEPS,
+                     dt=eng.dt, machine=machine_info())  # fmt: skip
+    bench.write_text(path, json.dumps(have, indent=1) + "\n")
+
+
 def lammps_section(data: Path, records: dict) -> list[str]:
-    """jamjax's phi_J beside LAMMPS ``rigid/small``'s on the same grain and insertions, paired by realization."""
+    """jamjax's phi_J beside LAMMPS's on the same grain and insertions, paired by realization: one table per
+    grain model that has records (rigid bodies, bonded grains)."""
     import numpy as np
 
-    lam = lammps_records(data)
-    if not lam:
-        return []
-    lines = ["## LAMMPS on the same grains", "",
-             "Each case jammed again by LAMMPS `fix rigid/small` (`jamjax.lammps.run.jam_grains`: the same grain, "
-             "insertions, law, drag, controller and stop as jamjax's jam of that realization); the difference is "
-             "paired by realization over the realizations both jammed.", "",
-             "| grain | d_sp | mu | jamjax phi_J (jammed) | LAMMPS phi_J (jammed) | "
-             "LAMMPS − jamjax, paired ± s.e. (pairs) | LAMMPS steps (median) | LAMMPS wall per jam (s) |",
-             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    diffs = []
-    for rec in sorted(records.values(), key=lambda r: (r["grain_type"], -r["d_sp"], r["mu"])):
-        mine = sorted((v for (key, _), v in lam.items() if key == rec["key"]), key=lambda v: v["realization"])
-        if not mine or rec["status"] != "ok":
+    lines = []
+    for model, what in LAMMPS_MODELS.items():
+        lam = lammps_records(data, model)
+        if not lam:
             continue
-        ok = [v for v in mine if v["converged"]]
-        lp = f"{np.mean([v['phi_J'] for v in ok]):.4f} ({len(ok)} of {len(mine)})" if ok else f"none of {len(mine)}"
-        pairs = [(v["phi_J"], rec["phi_J"][v["realization"]]) for v in ok if rec["converged"][v["realization"]]]
-        d = np.array([a - b for a, b in pairs])
-        if len(d) >= 2:
-            cell = f"{d.mean():+.4f} ± {np.std(d, ddof=1) / math.sqrt(len(d)):.4f} ({len(d)})"
-            diffs.append(d)
-        else:
-            cell = f"{d[0]:+.4f} (1)" if len(d) else "–"
-        ours = np.mean([p for p, c in zip(rec["phi_J"], rec["converged"]) if c])
-        lines.append(f"| {rec['grain_type'].replace('regular_', '')} | {rec['d_sp']:g} | {rec['mu']:g} | "
-                     f"{ours:.4f} ({rec['n_jammed']}) | {lp} | {cell} | {int(np.median([v['steps'] for v in mine])):,} "
-                     f"| {np.mean([v['wall_s'] for v in mine]):.0f} |")  # fmt: skip
-    lines.append("")
-    if diffs:
-        d = np.concatenate(diffs)
-        lines += [f"Over the {len(d)} pairs: LAMMPS − jamjax {d.mean():+.4f} (largest |difference| "
-                  f"{np.max(np.abs(d)):.4f}).", ""]  # fmt: skip
-    machines = bench.machines_line([v["machine"] for v in lam.values() if "machine" in v])
-    studies = sorted({v["study"] for v in lam.values()})
-    version = ", ".join(str(v) for v in sorted({v["lammps_version"] for v in lam.values()}))
-    lines += [f"Measured on {machines or 'unknown'}, LAMMPS version {version}, one MPI rank."
-              " To rerun (appends what is missing):", "", "```bash",
-              *(f"LD_LIBRARY_PATH=$PWD/.venv/lib .venv/bin/python scripts/paper_tables.py --lammps out/{s}"
-                for s in studies), "```", ""]  # fmt: skip
-    return lines
+        lines += [f"### LAMMPS {what}", "",
+                  "| grain | d_sp | mu | jamjax phi_J (jammed) | LAMMPS phi_J (jammed) | "
+                  "LAMMPS − jamjax, paired ± s.e. (pairs) | LAMMPS increments (median) | LAMMPS wall per jam (s) |",
+                  "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        diffs = []
+        for rec in sorted(records.values(), key=lambda r: (r["grain_type"], -r["d_sp"], r["mu"])):
+            mine = sorted((v for (key, _), v in lam.items() if key == rec["key"]), key=lambda v: v["realization"])
+            if not mine or rec["status"] != "ok":
+                continue
+            ok = [v for v in mine if v["converged"]]
+            lp = f"{np.mean([v['phi_J'] for v in ok]):.4f} ({len(ok)} of {len(mine)})" if ok else f"none of {len(mine)}"
+            pairs = [(v["phi_J"], rec["phi_J"][v["realization"]]) for v in ok if rec["converged"][v["realization"]]]
+            d = np.array([a - b for a, b in pairs])
+            if len(d) >= 2:
+                cell = f"{d.mean():+.4f} ± {np.std(d, ddof=1) / math.sqrt(len(d)):.4f} ({len(d)})"
+                diffs.append(d)
+            else:
+                cell = f"{d[0]:+.4f} (1)" if len(d) else "–"
+            ours = np.mean([p for p, c in zip(rec["phi_J"], rec["converged"]) if c])
+            lines.append(f"| {rec['grain_type'].replace('regular_', '')} | {rec['d_sp']:g} | {rec['mu']:g} | "
+                         f"{ours:.4f} ({rec['n_jammed']}) | {lp} | {cell} | "
+                         f"{int(np.median([v['steps'] for v in mine])):,} | "
+                         f"{np.mean([v['wall_s'] for v in mine]):.0f} |")  # fmt: skip
+        lines.append("")
+        if diffs:
+            d = np.concatenate(diffs)
+            lines += [f"Over the {len(d)} pairs: LAMMPS − jamjax {d.mean():+.4f} (largest |difference| "
+                      f"{np.max(np.abs(d)):.4f}).", ""]  # fmt: skip
+        machines = bench.machines_line([v["machine"] for v in lam.values() if "machine" in v])
+        studies = sorted({v["study"] for v in lam.values()})
+        version = ", ".join(str(v) for v in sorted({v["lammps_version"] for v in lam.values()}))
+        flag = " --bonded" if model == "bonded" else ""
+        sub = data / "bond_substeps.json"
+        if model == "bonded" and sub.is_file():
+            for key, v in sorted(json.loads(sub.read_text()).items()):
+                lines += [f"The bonded {key} grain holds together from {v['fewest_stable']} LAMMPS steps per "
+                          f"increment of dt {v['dt']:.3g} (one grain, 200 increments from random velocities, "
+                          f"`jamjax.lammps.run.bonded_grain_stable`); the jams run {v['used']}.", ""]  # fmt: skip
+        lines += [f"Measured on {machines or 'unknown'}, LAMMPS version {version}, one MPI rank."
+                  " To rerun (appends what is missing):", "", "```bash",
+                  *(f"LD_LIBRARY_PATH=$PWD/.venv/lib .venv/bin/python scripts/paper_tables.py --lammps out/{s}{flag}"
+                    for s in studies), "```", ""]  # fmt: skip
+    if not lines:
+        return []
+    return ["## LAMMPS on the same grains", "",
+            "Each case jammed again in LAMMPS (`jamjax.lammps.run.jam_grains`: the same grain, insertions, law, drag, "
+            "controller and stop as jamjax's jam of that realization), as rigid bodies (jamjax's model) and, where "
+            "run, as the paper's bonded grains (`bpm/rotational`, mean coordination 12, unbreakable beam bonds, "
+            "several LAMMPS steps per increment, below; [validation](../validation.md#the-papers-tables-3-4)). "
+            "Differences are "
+            "paired by realization over the realizations both jammed; a frictionless jam is chaotic, so two codes "
+            "part ways from the same start and the pairs there differ by about the spread.", "", *lines]  # fmt: skip
 
 
 def factor_sections(data: Path, paper: dict) -> list[str]:
@@ -569,6 +618,11 @@ def main(argv=None) -> int:
         help="with --lammps: only these cases, e.g. rough/0.2 (repeat)",
     )
     ap.add_argument(
+        "--bonded",
+        action="store_true",
+        help="with --lammps: the paper's bonded BPM grains (bpm/rotational) instead of rigid bodies",
+    )
+    ap.add_argument(
         "--lammps-realizations",
         type=int,
         default=None,
@@ -578,8 +632,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.lammps_realizations is not None and a.lammps_realizations < 1:
         ap.error(f"--lammps-realizations must be >= 1, got {a.lammps_realizations}")
-    if (a.only or a.lammps_realizations) and not a.lammps:
-        ap.error("--only and --lammps-realizations go with --lammps")
+    if (a.only or a.lammps_realizations or a.bonded) and not a.lammps:
+        ap.error("--only, --bonded and --lammps-realizations go with --lammps")
     if a.smoke:
         tmp = Path(tempfile.mkdtemp(prefix="paper_tables_smoke_")) if a.data is None else a.data.parent
         a.study, a.data, a.report = [smoke_study(tmp)], a.data or tmp / "data", a.report or tmp / "paper-tables.md"
@@ -600,7 +654,7 @@ def main(argv=None) -> int:
     for study in a.lammps:
         if not (study / "study.json").is_file():
             ap.error(f"--lammps {study} is not a study folder (no study.json)")
-        run_lammps(study, a.data, only, a.lammps_realizations)
+        run_lammps(study, a.data, only, a.lammps_realizations, bonded=a.bonded)
     bench.write_text(a.report, report(a.data))
     print(f"wrote {a.report}", file=sys.stderr)
     return 0

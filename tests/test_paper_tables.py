@@ -125,9 +125,9 @@ def test_a_level_of_another_contact_law_or_packing_is_not_the_reference(pt, tmp_
     assert "--packing-n 2000" in pt.study_command(big)
 
 
-def _lammps(data: Path, key: str, rows) -> None:
+def _lammps(data: Path, key: str, rows, model: str = "rigid") -> None:
     """LAMMPS records of (realization, phi_J, converged) for a case key."""
-    with open(pt_lammps_path(data), "a") as fh:
+    with open(data / f"lammps_{model}.jsonl", "a") as fh:
         for r, phi, ok in rows:
             fh.write(json.dumps(dict(key=key, realization=r, phi_J=phi, converged=ok, steps=1000 + r, wall_s=2.0,
                                      study="main", lammps_version=20240829)) + "\n")  # fmt: skip
@@ -150,7 +150,12 @@ def test_lammps_beside_jamjax_paired_by_realization(pt, tmp_path):
     # pairs: 0.61 - 0.60, 0.64 - 0.62: mean +0.015, s.e. std(0.01, 0.02) / sqrt 2 = 0.005
     assert "| rough | 0.2 | 0 | 0.6100 (3) | 0.6250 (2 of 3) | +0.0150 ± 0.0050 (2) | 1,001 | 2 |" in text
     assert "Over the 2 pairs: LAMMPS − jamjax +0.0150 (largest |difference| 0.0200)." in text
-    assert "--lammps out/main" in text
+    assert "--lammps out/main\n" in text and "### LAMMPS `fix rigid/small`" in text and "bonded `bpm" not in text
+    _lammps(data, key, [(0, 0.59, True), (1, 0.60, True), (2, 0.63, True)], model="bonded")
+    text = "\n".join(pt.lammps_section(data, records))
+    # bonded pairs: -0.01, -0.02, +0.02: mean -0.0033
+    assert "### LAMMPS bonded `bpm/rotational`" in text and "| 0.6067 (3 of 3) | -0.0033 ± 0.0120 (3) |" in text
+    assert "--lammps out/main --bonded" in text
 
 
 def test_lammps_rows_run_resume_and_refuse(pt, tmp_path):
@@ -181,6 +186,12 @@ def test_lammps_rows_run_resume_and_refuse(pt, tmp_path):
     for r in recs.values():  # 600 increments at <= 5e-4 from phi 0.1: compressed, not jammed, finite
         assert 0.1 < r["phi_J"] < 0.74 and not r["converged"] and r["steps"] == 600
     assert pt.run_lammps(main, data, progress=False) == 0
+    assert pt.run_lammps(main, data, progress=False, realizations=1, bonded=True) == 1  # the paper's bonded grains
+    (rec,) = pt.lammps_records(data, "bonded").values()
+    assert 0.1 < rec["phi_J"] < 0.74 and rec["steps"] == 600 and rec["n_atoms"] == 4 * g.n
+    sub = json.loads((data / "bond_substeps.json").read_text())
+    (v,) = sub.values()
+    assert v["stable"]["1"] is False and 1 < v["fewest_stable"] <= v["used"]  # the engine's own step blows up
     with pytest.raises(SystemExit, match="no case"):
         pt.run_lammps(main, data, only=[("regular_smooth", 0.2)], progress=False)
     (main / "libraries" / f"{Case('regular_rough', 0.2, 0.2, 2).library_key}.npz").unlink()
