@@ -29,7 +29,7 @@ and how phi_J follows each morphology descriptor over them.
 LAMMPS beside jamjax (``--lammps STUDY``, the ``lammps`` extra): every case of the study jammed again by
 ``fix rigid/small`` (:func:`jamjax.lammps.run.jam_grains`) on the study's own grain, insertions and protocol,
 one record per realization appended to ``--data/lammps_rigid.jsonl`` as it finishes (a killed run resumes
-where it stopped); ``--only GRAIN/D_SP`` limits the cases, ``--lammps-realizations`` the realizations.
+where it stopped); ``--only GRAIN/D_SP[/MU]`` limits and orders the cases, ``--lammps-realizations`` the realizations.
 
     LD_LIBRARY_PATH=$PWD/.venv/lib .venv/bin/python scripts/paper_tables.py --lammps out/study_t34 --only rough/0.2
 """
@@ -238,17 +238,19 @@ def lammps_records(data: Path, model: str = "rigid") -> dict[tuple[str, int], di
     return out
 
 
-def _only(spec: str) -> tuple[str, float]:
-    """``rough/0.2`` (or ``regular_rough/0.2``) -> ("regular_rough", 0.2)."""
-    gt, _, d = spec.partition("/")
+def _only(spec: str) -> tuple:
+    """``rough/0.2`` (or ``regular_rough/0.2``) -> ("regular_rough", 0.2); ``rough/0.2/0.4`` adds mu 0.4."""
+    gt, *nums = spec.split("/")
     try:
-        d_sp = float(d)
+        vals = tuple(round(float(x), 3) for x in nums)
     except ValueError:
-        raise SystemExit(f"--only wants GRAIN/D_SP (e.g. rough/0.2), got {spec!r}") from None
+        vals = ()
+    if len(vals) not in (1, 2) or len(vals) != len(nums):
+        raise SystemExit(f"--only wants GRAIN/D_SP[/MU] (e.g. rough/0.2 or rough/0.2/0.4), got {spec!r}")
     gt = gt if gt.startswith("regular_") else f"regular_{gt}"
     if gt not in ("regular_rough", "regular_smooth"):
         raise SystemExit(f"--only: the grain is rough or smooth, got {spec!r}")
-    return gt, round(d_sp, 3)
+    return (gt, *vals)
 
 
 def run_lammps(
@@ -275,11 +277,17 @@ def run_lammps(
     st = recorded_settings(manifest)
     protocol = Protocol(**st["jam"])
     cases = [Case(**c) for c in manifest["cases"]]
-    if only:
-        cases = [c for c in cases if (c.grain_type, round(c.d_sp, 3)) in set(only)]
+    if only:  # (grain type, d_sp) or (grain type, d_sp, mu), in the order given
+
+        def rank(c):
+            keys = [(c.grain_type, round(c.d_sp, 3)) + ((round(c.mu, 3),) if len(o) == 3 else ()) for o in only]
+            return next((k for k, o in enumerate(only) if tuple(o) == keys[k]), None)
+
+        cases = sorted((c for c in cases if rank(c) is not None), key=lambda c: (rank(c), -c.d_sp, c.grain_type, c.mu))
         if not cases:
             raise SystemExit(f"{study} has no case of {sorted(only)}")
-    cases.sort(key=lambda c: (-c.d_sp, c.grain_type, c.mu))  # the cheapest grains first
+    else:
+        cases.sort(key=lambda c: (-c.d_sp, c.grain_type, c.mu))  # the cheapest grains first
     model = "bonded" if bonded else "rigid"
     done = lammps_records(data, model)
     todo = [(c, r) for c in cases for r in range(min(c.realizations, realizations or c.realizations))
@@ -614,8 +622,8 @@ def main(argv=None) -> int:
         "--only",
         action="append",
         default=[],
-        metavar="GRAIN/D_SP",
-        help="with --lammps: only these cases, e.g. rough/0.2 (repeat)",
+        metavar="GRAIN/D_SP[/MU]",
+        help="with --lammps: only these cases, in this order, e.g. rough/0.2 or rough/0.2/0.4 (repeat)",
     )
     ap.add_argument(
         "--bonded",

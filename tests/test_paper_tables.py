@@ -186,7 +186,8 @@ def test_lammps_rows_run_resume_and_refuse(pt, tmp_path):
     for r in recs.values():  # 600 increments at <= 5e-4 from phi 0.1: compressed, not jammed, finite
         assert 0.1 < r["phi_J"] < 0.74 and not r["converged"] and r["steps"] == 600
     assert pt.run_lammps(main, data, progress=False) == 0
-    assert pt.run_lammps(main, data, progress=False, realizations=1, bonded=True) == 1  # the paper's bonded grains
+    only = [("regular_rough", 0.2, 0.2)]
+    assert pt.run_lammps(main, data, only, realizations=1, progress=False, bonded=True) == 1  # the paper's grains
     (rec,) = pt.lammps_records(data, "bonded").values()
     assert 0.1 < rec["phi_J"] < 0.74 and rec["steps"] == 600 and rec["n_atoms"] == 4 * g.n
     sub = json.loads((data / "bond_substeps.json").read_text())
@@ -198,3 +199,11 @@ def test_lammps_rows_run_resume_and_refuse(pt, tmp_path):
     (data / "lammps_rigid.jsonl").unlink()
     with pytest.raises(SystemExit, match="library files"):
         pt.run_lammps(main, data, progress=False)
+
+
+def test_only_names_a_grain_a_d_sp_and_perhaps_a_mu(pt):
+    assert pt._only("rough/0.2") == ("regular_rough", 0.2)
+    assert pt._only("regular_smooth/0.143/0.4") == ("regular_smooth", 0.143, 0.4)
+    for bad in ("rough", "rough/x", "rough/0.2/0.4/1", "irregular/0.1"):
+        with pytest.raises(SystemExit):
+            pt._only(bad)
