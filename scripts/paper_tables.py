@@ -28,8 +28,10 @@ and how phi_J follows each morphology descriptor over them.
 
 LAMMPS beside jamjax (``--lammps STUDY``, the ``lammps`` extra): every case of the study jammed again by
 ``fix rigid/small`` (:func:`jamjax.lammps.run.jam_grains`) on the study's own grain, insertions and protocol,
-one record per realization appended to ``--data/lammps_rigid.jsonl`` as it finishes (a killed run resumes
-where it stopped); ``--only GRAIN/D_SP[/MU]`` limits and orders the cases, ``--lammps-realizations`` the realizations.
+one record per realization appended to ``--data/lammps_rigid.jsonl`` (``lammps_bonded.jsonl`` with
+``--bonded``: the paper's bonded grains) as it finishes (a killed run resumes where it stopped);
+``--lammps STUDY=FACTOR/LEVEL`` keeps them with a factor level's records instead; ``--only GRAIN/D_SP[/MU]``
+limits and orders the cases, ``--lammps-realizations`` the realizations.
 
     LD_LIBRARY_PATH=$PWD/.venv/lib .venv/bin/python scripts/paper_tables.py --lammps out/study_t34 --only rough/0.2
 """
@@ -337,9 +339,10 @@ def check_substeps(data: Path, key: str, library, system, protocol) -> None:
     bench.write_text(path, json.dumps(have, indent=1) + "\n")
 
 
-def lammps_section(data: Path, records: dict) -> list[str]:
+def lammps_section(data: Path, records: dict, level: str | None = None) -> list[str]:
     """jamjax's phi_J beside LAMMPS's on the same grain and insertions, paired by realization: one table per
-    grain model that has records (rigid bodies, bonded grains)."""
+    grain model that has records (rigid bodies, bonded grains). ``level`` (``FACTOR/LEVEL``): the records
+    are a factor level's, and the tables are headed as such."""
     import numpy as np
 
     lines = []
@@ -347,7 +350,7 @@ def lammps_section(data: Path, records: dict) -> list[str]:
         lam = lammps_records(data, model)
         if not lam:
             continue
-        lines += [f"### LAMMPS {what}", "",
+        lines += [f"### LAMMPS {what}" + (f" at {level.replace('/', ' ')}" if level else ""), "",
                   "| grain | d_sp | mu | jamjax phi_J (jammed) | LAMMPS phi_J (jammed) | "
                   "LAMMPS − jamjax, paired ± s.e. (pairs) | LAMMPS increments (median) | LAMMPS wall per jam (s) |",
                   "|---|---|---|---|---|---|---|---|"]  # fmt: skip
@@ -387,10 +390,10 @@ def lammps_section(data: Path, records: dict) -> list[str]:
                           f"`jamjax.lammps.run.bonded_grain_stable`); the jams run {v['used']}.", ""]  # fmt: skip
         lines += [f"Measured on {machines or 'unknown'}, LAMMPS version {version}, one MPI rank."
                   " To rerun (appends what is missing):", "", "```bash",
-                  *(f"LD_LIBRARY_PATH=$PWD/.venv/lib .venv/bin/python scripts/paper_tables.py --lammps out/{s}{flag}"
-                    for s in studies), "```", ""]  # fmt: skip
-    if not lines:
-        return []
+                  *(f"LD_LIBRARY_PATH=$PWD/.venv/lib .venv/bin/python scripts/paper_tables.py --lammps out/{s}"
+                    + (f"={level}" if level else "") + flag for s in studies), "```", ""]  # fmt: skip
+    if not lines or level:
+        return lines
     return ["## LAMMPS on the same grains", "",
             "Each case jammed again in LAMMPS (`jamjax.lammps.run.jam_grains`: the same grain, insertions, law, drag, "
             "controller and stop as jamjax's jam of that realization), as rigid bodies (jamjax's model) and, where "
@@ -481,6 +484,8 @@ def factor_sections(data: Path, paper: dict) -> list[str]:
                 lines.append(f"* the paper's grain: chi_S {theirs['sphericity']:.3f}, chi_RD "
                              f"{theirs['roundness']:.3f}, chi_RH {theirs['roughness']:.3f}.")  # fmt: skip
             lines.append("")
+        for lv in levels:  # LAMMPS run on a level's own study (`--lammps STUDY=FACTOR/LEVEL`)
+            lines += lammps_section(lv, read_records(lv), f"{fdir.name}/{lv.name}")
     return (["## Factors measured with new jams", ""] + lines) if lines else []
 
 
@@ -612,11 +617,12 @@ def main(argv=None) -> int:
                     help="a study run with one factor changed, e.g. seed/3=out/study_seed3 (repeat)")  # fmt: skip
     ap.add_argument(
         "--lammps",
-        type=Path,
+        type=str,
         action="append",
         default=[],
-        metavar="STUDY",
-        help="jam the study's cases in LAMMPS fix rigid/small too (its libraries/ needed; resumable)",
+        metavar="STUDY[=FACTOR/LEVEL]",
+        help="jam the study's cases in LAMMPS fix rigid/small too (its libraries/ needed; resumable); "
+        "=FACTOR/LEVEL keeps the records with that factor level's (given with --factor)",
     )
     ap.add_argument(
         "--only",
@@ -659,10 +665,14 @@ def main(argv=None) -> int:
     if not (a.data / "cases.jsonl").is_file():
         ap.error(f"{a.data} holds no records: give --study FOLDER first")
     only = [_only(s) for s in a.only]
-    for study in a.lammps:
+    for spec in a.lammps:
+        folder, _, level = str(spec).partition("=")
+        study, dest = Path(folder), a.data / "factors" / level if level else a.data
         if not (study / "study.json").is_file():
             ap.error(f"--lammps {study} is not a study folder (no study.json)")
-        run_lammps(study, a.data, only, a.lammps_realizations, bonded=a.bonded)
+        if level and not (dest / "cases.jsonl").is_file():
+            ap.error(f"--lammps {spec}: give the level first (--factor {level}={study})")
+        run_lammps(study, dest, only, a.lammps_realizations, bonded=a.bonded)
     bench.write_text(a.report, report(a.data))
     print(f"wrote {a.report}", file=sys.stderr)
     return 0

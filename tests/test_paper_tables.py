@@ -207,3 +207,21 @@ def test_only_names_a_grain_a_d_sp_and_perhaps_a_mu(pt):
     for bad in ("rough", "rough/x", "rough/0.2/0.4/1", "irregular/0.1"):
         with pytest.raises(SystemExit):
             pt._only(bad)
+
+
+def test_lammps_records_of_a_factor_level_get_their_own_tables(pt, tmp_path):
+    data = tmp_path / "data"
+    main = _study(tmp_path / "main", [("regular_rough", 0.2, 0.2, (0.50, 0.52, 0.51))])
+    fast = _study(tmp_path / "fast", [("regular_rough", 0.2, 0.2, (0.48, 0.50, 0.49))])
+    pt.copy_study(main, data)
+    pt.copy_factor(f"rate/1e-5={main}", data)
+    pt.copy_factor(f"rate/1e-4={fast}", data)
+    level = data / "factors" / "rate" / "1e-4"
+    (key,) = pt.all_records(level)[0]
+    _lammps(level, key, [(0, 0.49, True), (1, 0.50, True)], model="bonded")
+    text = "\n".join(pt.factor_sections(data, {}))
+    assert "### LAMMPS bonded `bpm/rotational` at rate 1e-4" in text
+    assert "| rough | 0.2 | 0.2 | 0.4900 (3) | 0.4950 (2 of 2) | +0.0050 ± 0.0050 (2) |" in text
+    assert "--lammps out/main=rate/1e-4 --bonded" in text
+    with pytest.raises(SystemExit):  # a level not given with --factor first
+        pt.main(["--data", str(data), "--report", str(tmp_path / "r.md"), "--lammps", f"{fast}=seed/9"])
