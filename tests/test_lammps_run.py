@@ -171,6 +171,12 @@ def test_lammps_bonded_grains_compress_whole_and_need_their_substeps():
     assert res.n_bodies == 4 and res.n_atoms == 4 * g.n and res.steps == 1500
     assert res.phi_J > 0.1 * 1.5  # compressed like the rigid grains (1,500 increments at <= 5e-4)
     assert np.all(np.isfinite(res.pressure_over_E)) and math.isfinite(res.ke_per_mass)
+    # before the grains touch, the box carries them rigidly: the same box as rigid grains, and no ringing
+    # (remapped atom by atom, the bonds would ring at KE/mass ~1e-6 here)
+    dilute = Protocol(phi_init=0.1, rate=5e-4, ke_per_mass=1e-14, max_steps=300)
+    b, r = (jam_grains(lib, System(n=4, mu=0.2), dilute, 0, bonded=k) for k in (True, False))
+    assert max(map(abs, r.pressure_over_E)) == 0.0 and r.ke_per_mass == 0.0  # no contact yet
+    assert abs(b.phi_J - r.phi_J) < 1e-12 and b.ke_per_mass < 1e-12
     with pytest.raises(Exception, match="[Bb]ond atoms|[Ll]ost atoms|[Oo]ut of range"):
         jam_grains(lib, System(n=4, mu=0.2), sc, 0, bonded=True, substeps=1)
     for bad in (dict(substeps=0), dict(substeps=2.5), dict(return_positions=True)):

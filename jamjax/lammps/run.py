@@ -65,6 +65,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -436,23 +437,57 @@ _BOX_VARS = [
 ]
 
 
-def _box_commands(box) -> list[str]:
+def _box_commands(box, remap: str = "x") -> list[str]:
     cmds = ["variable kc internal 0"]
     for a in "xyz":
         cmds += [c.format(a=a) for c in _BOX_VARS]
-    cmds.append("fix comp all deform 1 " + " ".join(f"{a} variable v_dL{a} v_r{a}" for a in "xyz") + " remap x")
+    cmds.append("fix comp all deform 1 " + " ".join(f"{a} variable v_dL{a} v_r{a}" for a in "xyz") + f" remap {remap}")
     return cmds
 
 
-def _setup(lmp, cmds: list[str]) -> None:
+def _grain_remap(lmp, drive: dict, fix_id: str = "comremap") -> None:
+    """Carry each grain's atoms with the grain's centre as the box deforms (``fix deform ... remap none``):
+    a ``fix external`` callback that, in each step, translates every molecule by the affine displacement of
+    its centre of mass from this step's box to the box ``fix deform`` sets at the step's end
+    (``drive``: the ``lc``, ``e``, ``kc`` the driver gave the box variables), so forces always see atoms
+    and box that agree. This is what ``fix rigid/small`` gets from ``remap x``; bonded grains remapped atom
+    by atom would instead be strained themselves by every box increment, and their stiff bonds would ring."""
+
+    def remap(_caller, step, nlocal, _tag, x, f):
+        f[:] = 0.0
+        if "lc" not in drive:
+            return
+        lo, hi = (np.asarray(v, float) for v in lmp.extract_box()[:2])
+        L0, L = hi - lo, drive["lc"] * (1.0 - drive["e"]) ** (step - drive["kc"])
+        if np.array_equal(L, L0):
+            return
+        mol = np.asarray(lmp.numpy.extract_atom("molecule")[:nlocal]).ravel().astype(np.int64)
+        img = np.asarray(lmp.numpy.extract_atom("image")[:nlocal]).ravel().astype(np.int64)
+        # LAMMPS packs image flags as 10-bit fields (x low, then y, then z), offset 512
+        im = np.stack([(img & 1023) - 512, ((img >> 10) & 1023) - 512, (img >> 20) - 512], axis=1)
+        xu = x + im * L0  # unit masses: a molecule's centre is the mean of its atoms
+        count = np.bincount(mol)
+        com = np.stack([np.bincount(mol, xu[:, k]) for k in range(3)], axis=1)[mol] / count[mol, None]
+        # each grain's centre moves affinely about the box centre (fix deform keeps it), and an atom
+        # wrapped across a face (image n) also follows that face: its wrapped position moves by n (L0 - L)
+        x += (com - 0.5 * (lo + hi)) * (L / L0 - 1.0) + im * (L0 - L)
+
+    lmp.command(f"fix {fix_id} all external pf/callback 1 1")
+    lmp.set_fix_external_callback(fix_id, remap)
+
+
+def _setup(lmp, cmds: list[str], before_run=None) -> None:
     """Issue the set-up ``cmds`` (which define computes ``pv``, ``ket``, ``ker``), the thermo output
-    that :func:`_run_jam` reads, and a ``run 0`` so that the computes are current."""
+    that :func:`_run_jam` reads, and a ``run 0`` so that the computes are current (``before_run(lmp)``
+    first, when given)."""
     for c in cmds + [
         "thermo_style custom step c_pv[1] c_pv[2] c_pv[3] c_ket c_ker",
         "thermo 1000000000",
-        "run 0 post no",
     ]:
         lmp.command(c)
+    if before_run is not None:
+        before_run(lmp)
+    lmp.command("run 0 post no")
 
 
 def _run_jam(
@@ -466,6 +501,7 @@ def _run_jam(
     progress: bool,
     label: str,
     substeps: int = 1,
+    drive: dict | None = None,
 ) -> dict:
     """The compression loop: chunks of ``read_every`` increments, controller between chunks. With
     ``substeps`` k > 1 each increment is k LAMMPS steps of dt/k, the box strained by ``1 - (1 - e)^(1/k)``
@@ -516,6 +552,9 @@ def _run_jam(
                     setvar(f"e{a}", strain[k] if substeps == 1 else 1.0 - (1.0 - strain[k]) ** (1.0 / substeps))
                 applied = list(strain)
                 lc, kc = list(box), step
+                if drive is not None:  # what the box variables now say, for _grain_remap
+                    drive.update(lc=np.asarray(lc), kc=float(step * substeps),
+                                 e=np.array([lmp.extract_variable(f"e{a}") for a in "xyz"], float))  # fmt: skip
             lmp.command(f"run {n * substeps} pre no post no")
             step += n
             box = [lc[k] * (1.0 - strain[k]) ** (step - kc) for k in range(3)]
@@ -798,6 +837,7 @@ def jam_grains(
         data, infile, offs = write_grain_data(
             Path(tmp) / "start", st["grains"], st["com"], st["quat"], st["box"], bonds=bonded
         )
+        drive: dict = {}  # the box variables' values, which the bonded grains' remap follows
         ke = ["compute ket all ke", "compute ker all erotate/sphere"] if bonded else [
             "compute ket all ke/rigid integ", "compute ker all erotate/rigid integ"]  # fmt: skip
         lmp = lammps.lammps(cmdargs=list(_CMDARGS))
@@ -805,8 +845,9 @@ def jam_grains(
             _setup(
                 lmp,
                 grain_commands(data, infile, st["grains"], eng, substeps if bonded else None)
-                + _box_commands(st["box"])
+                + _box_commands(st["box"], remap="none" if bonded else "x")
                 + ["compute pv all pressure NULL virial", *ke],
+                partial(_grain_remap, drive=drive) if bonded else None,
             )
             setup = time.perf_counter() - t0
             out = _run_jam(
@@ -820,6 +861,7 @@ def jam_grains(
                 progress,
                 f"{'bonded' if bonded else 'rigid'} grains r{realization}",
                 substeps if bonded else 1,
+                drive,
             )
             ver = lmp.version()
             natoms = lmp.get_natoms()
