@@ -256,11 +256,13 @@ def _only(spec: str) -> tuple:
 
 
 def run_lammps(
-    study: Path, data: Path, only=(), realizations: int | None = None, progress: bool = True, bonded: bool = False
-) -> int:
+    study: Path, data: Path, only=(), realizations: int | None = None, progress: bool = True, bonded: bool = False,
+    first: int = 0,
+) -> int:  # fmt: skip
     """Jam the cases of ``study`` (those of ``only``, (grain type, d_sp) pairs; all when empty) in LAMMPS
     ``fix rigid/small`` (or, ``bonded``, as bonded BPM grains), on the study's grain, insertions and protocol;
-    returns the jams run.
+    returns the jams run. ``first`` and ``realizations``: realizations ``first`` to ``first + realizations - 1``
+    of each case (two processes can share a case's realizations).
 
     Each realization's record is appended to :func:`lammps_path` as it ends, so a killed run loses at most
     the jam in progress, and a rerun skips what is there."""
@@ -292,7 +294,7 @@ def run_lammps(
         cases.sort(key=lambda c: (-c.d_sp, c.grain_type, c.mu))  # the cheapest grains first
     model = "bonded" if bonded else "rigid"
     done = lammps_records(data, model)
-    todo = [(c, r) for c in cases for r in range(min(c.realizations, realizations or c.realizations))
+    todo = [(c, r) for c in cases for r in range(first, min(c.realizations, first + (realizations or c.realizations)))
             if (c.key, r) not in done]  # fmt: skip
     data.mkdir(parents=True, exist_ok=True)
     print(f"LAMMPS {model}: {len(todo)} jams to run ({len(done)} in {lammps_path(data, model)})", file=sys.stderr)
@@ -643,11 +645,20 @@ def main(argv=None) -> int:
         metavar="R",
         help="with --lammps: the first R realizations of each case (default: all)",
     )
+    ap.add_argument(
+        "--lammps-from",
+        type=int,
+        default=0,
+        metavar="K",
+        help="with --lammps: start at realization K (default 0)",
+    )
     a = ap.parse_args(argv)
     if a.lammps_realizations is not None and a.lammps_realizations < 1:
         ap.error(f"--lammps-realizations must be >= 1, got {a.lammps_realizations}")
-    if (a.only or a.lammps_realizations or a.bonded) and not a.lammps:
-        ap.error("--only, --bonded and --lammps-realizations go with --lammps")
+    if a.lammps_from < 0:
+        ap.error(f"--lammps-from must be >= 0, got {a.lammps_from}")
+    if (a.only or a.lammps_realizations or a.bonded or a.lammps_from) and not a.lammps:
+        ap.error("--only, --bonded, --lammps-realizations and --lammps-from go with --lammps")
     if a.smoke:
         tmp = Path(tempfile.mkdtemp(prefix="paper_tables_smoke_")) if a.data is None else a.data.parent
         a.study, a.data, a.report = [smoke_study(tmp)], a.data or tmp / "data", a.report or tmp / "paper-tables.md"
@@ -672,7 +683,7 @@ def main(argv=None) -> int:
             ap.error(f"--lammps {study} is not a study folder (no study.json)")
         if level and not (dest / "cases.jsonl").is_file():
             ap.error(f"--lammps {spec}: give the level first (--factor {level}={study})")
-        run_lammps(study, dest, only, a.lammps_realizations, bonded=a.bonded)
+        run_lammps(study, dest, only, a.lammps_realizations, bonded=a.bonded, first=a.lammps_from)
     bench.write_text(a.report, report(a.data))
     print(f"wrote {a.report}", file=sys.stderr)
     return 0

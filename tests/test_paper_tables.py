@@ -180,7 +180,8 @@ def test_lammps_rows_run_resume_and_refuse(pt, tmp_path):
     data = tmp_path / "data"
     pt.copy_study(main, data)
     assert pt.run_lammps(main, data, progress=False, realizations=1) == 1
-    assert pt.run_lammps(main, data, progress=False) == 1  # only realization 1 was missing
+    assert pt.run_lammps(main, data, progress=False, first=1, realizations=5) == 1  # realization 1 alone
+    assert pt.run_lammps(main, data, progress=False) == 0  # none missing
     recs = pt.lammps_records(data)
     assert sorted(recs) == [("regular_rough/d_sp=0.200/mu=0.200", 0), ("regular_rough/d_sp=0.200/mu=0.200", 1)]
     for r in recs.values():  # 600 increments at <= 5e-4 from phi 0.1: compressed, not jammed, finite
