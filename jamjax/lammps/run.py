@@ -18,7 +18,12 @@ engine's, not the set-up's:
   never touch anything, so both codes compute the same forces, but LAMMPS carries the interior atoms
   (their share is in ``docs/benchmarks.md``) through its neighbour lists and rigid-body bookkeeping.
   Exposed-only atoms would need per-atom masses whose sum, centroid and second moments match the
-  grain, or the rigid fix's constraint virial (which the pressure needs) comes out wrong.
+  grain, or the rigid fix's constraint virial (which the pressure needs) comes out wrong;
+* **bonded grains** (``jam_grains(..., bonded=True)``, the paper's model, Section 3.4): the same atoms
+  held by ``bond_style bpm/rotational`` bonds (:func:`jamjax.grains.bpm_bonds`) and integrated by
+  ``fix nve/bpm/sphere``, each increment as :data:`BOND_SUBSTEPS` steps of a shorter time step, the
+  kinetic energy every atom's. The box moves them by their centres (``remap none`` and a ``fix external``
+  callback) rather than atom by atom.
 
 Both use ``units lj`` with jamjax's reduced units (length = subparticle diameter, stress = E, mass =
 subparticle mass, density 6/pi), the engine's time step, neighbour skin and KE stop.
