@@ -192,12 +192,12 @@ def _same_run(manifest: dict, main: dict) -> bool:
 
 def paired_lines(factor: str, ref: str | None, recs: dict, manifests: dict, gt: str, d: float, mus) -> list[str]:
     """Each level's phi_J minus the reference level's, realization by realization (the same insertions), for
-    the levels with the reference's seed: ``* mu M, LEVEL − REF: mean ± s.e. (n pairs)``."""
+    the levels with the reference's seed and box: ``* mu M, LEVEL − REF: mean ± s.e. (n pairs)``."""
     import numpy as np
 
     if ref is None:
         return []
-    seed = manifests[ref]["settings"].get("seed", 0)
+    seed, n = manifests[ref]["settings"].get("seed", 0), manifests[ref]["settings"]["n_grains"]
     out = []
     for mu in mus:
         base = next((r for r in recs[ref] if (r["grain_type"], r["d_sp"], r["mu"]) == (gt, d, mu)), None)
@@ -205,7 +205,8 @@ def paired_lines(factor: str, ref: str | None, recs: dict, manifests: dict, gt: 
             continue
         for lv, rs in recs.items():
             r = next((x for x in rs if (x["grain_type"], x["d_sp"], x["mu"]) == (gt, d, mu)), None)
-            if lv == ref or r is None or manifests[lv]["settings"].get("seed", 0) != seed:
+            st = manifests[lv]["settings"]
+            if lv == ref or r is None or st.get("seed", 0) != seed or st["n_grains"] != n:  # other insertions
                 continue
             pairs = [(a, b) for a, b, ca, cb in zip(r["phi_J"], base["phi_J"], r["converged"], base["converged"])
                      if ca and cb]  # fmt: skip

@@ -73,6 +73,13 @@ def test_factor_levels_paired_to_the_main_studys_run(pt, tmp_path):
     # differences 0.01, 0.02, 0.01: mean 0.0133, s.e. std(ddof 1) / sqrt(3) = 0.00577 / 1.732
     assert "* mu 0, ke 1e-20 − 1e-16 (paired by realization): +0.0133 ± 0.0033 (s.e., 3 pairs)." in text
     assert "1e-24 − 1e-16" not in text  # another seed: other insertions, nothing to pair
+    box = json.loads((main / "study.json").read_text())
+    box["settings"]["n_grains"] = 12  # another box: other insertions too
+    (tmp_path / "box").mkdir()
+    (tmp_path / "box" / "study.json").write_text(json.dumps(box))
+    (tmp_path / "box" / "cases.jsonl").write_text((low / "cases.jsonl").read_text())
+    pt.copy_factor(f"ke/1e-12={tmp_path / 'box'}", data)
+    assert "1e-12 − 1e-16" not in "\n".join(pt.factor_sections(data, {}))
     rows = [ln for ln in text.splitlines() if ln.startswith("| 1e-")]
     assert [r.split(" | ")[0] for r in rows] == ["| 1e-24", "| 1e-20", "| 1e-16"]  # levels by value
     assert "correlation with" not in text  # one grain shape: no spread of descriptors to correlate with
