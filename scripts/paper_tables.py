@@ -385,16 +385,17 @@ def lammps_section(data: Path, records: dict, level: str | None = None) -> list[
         studies = sorted({v["study"] for v in lam.values()})
         version = ", ".join(str(v) for v in sorted({v["lammps_version"] for v in lam.values()}))
         flag = " --bonded" if model == "bonded" else ""
-        sub = data / "bond_substeps.json"
-        if model == "bonded" and sub.is_file():
-            for key, v in sorted(json.loads(sub.read_text()).items()):
-                lines += [f"The bonded {key} grain holds together from {v['fewest_stable']} LAMMPS steps per "
-                          f"increment of dt {v['dt']:.3g} (one grain, 200 increments from random velocities, "
-                          f"`jamjax.lammps.run.bonded_grain_stable`); the jams run {v['used']}.", ""]  # fmt: skip
         lines += [f"Measured on {machines or 'unknown'}, LAMMPS version {version}, one MPI rank."
                   " To rerun (appends what is missing):", "", "```bash",
                   *(f"LD_LIBRARY_PATH=$PWD/.venv/lib .venv/bin/python scripts/paper_tables.py --lammps out/{s}"
                     + (f"={level}" if level else "") + flag for s in studies), "```", ""]  # fmt: skip
+    sub = data / "bond_substeps.json"  # checked before the first bonded jam, kept if that jam never ended
+    for key, v in sorted(json.loads(sub.read_text()).items()) if sub.is_file() else []:
+        fails = ", ".join(k for k, ok in v["stable"].items() if not ok)
+        lines += [f"The bonded {key} grain holds together from {v['fewest_stable']} LAMMPS steps per increment "
+                  f"of dt {v['dt']:.3g} (one grain, 200 increments from random velocities, "
+                  f"`jamjax.lammps.run.bonded_grain_stable`; at {fails} it blows apart); the bonded jams run "
+                  f"{v['used']}.", ""]  # fmt: skip
     if not lines or level:
         return lines
     return ["## LAMMPS on the same grains", "",
