@@ -263,7 +263,8 @@ def test_study_with_cases_remaining_exits_3_with_json_on_stdout_and_logs_on_stde
     assert r.stdout.startswith("2/2 cases done") and "to run" not in r.stdout and "to run" in r.stderr
 
 
-def test_study_damping_time_reaches_the_protocol_and_the_manifest(tmp_path, monkeypatch):
+def _settings_seen(monkeypatch) -> list:
+    """The StudySettings each case of a `jamjax study` run gets (the cases faked)."""
     seen = []
 
     def case_fn(case, settings, folder):
@@ -271,6 +272,11 @@ def test_study_damping_time_reaches_the_protocol_and_the_manifest(tmp_path, monk
         return _fake_case(case, settings, folder)
 
     monkeypatch.setattr(study, "default_case_fn", lambda envelopes=None: case_fn)
+    return seen
+
+
+def test_study_damping_time_reaches_the_protocol_and_the_manifest(tmp_path, monkeypatch):
+    seen = _settings_seen(monkeypatch)
     r = _invoke(["study", "--out", tmp_path, "--max-cases", "1", "--damping-time", "250", "--no-plot", "--no-progress"])
     assert r.exit_code == 3, r.output
     assert [st.jam.damping_time for st in seen] == [250.0]
@@ -278,13 +284,7 @@ def test_study_damping_time_reaches_the_protocol_and_the_manifest(tmp_path, monk
 
 
 def test_study_contact_law_and_packing_options_reach_the_settings(tmp_path, monkeypatch):
-    seen = []
-
-    def case_fn(case, settings, folder):
-        seen.append(settings)
-        return _fake_case(case, settings, folder)
-
-    monkeypatch.setattr(study, "default_case_fn", lambda envelopes=None: case_fn)
+    seen = _settings_seen(monkeypatch)
     args = ["--nu", "0.1", "--packing-n", "900", "--packing-p", "1e-4", "--max-cases", "1"]
     r = _invoke(["study", "--out", tmp_path, *args, "--no-plot", "--no-progress"])
     assert r.exit_code == 3, r.output
