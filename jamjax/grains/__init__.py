@@ -24,7 +24,7 @@ diameter ``D = 1 / d_sp`` subparticle diameters. ``docs/grains.md`` documents ev
 from __future__ import annotations
 
 from jamjax._lazy import lazy_exports
-from jamjax.grains.bonds import bpm_bonds
+from jamjax.grains.bonds import bpm_bonds, packing_bonds
 from jamjax.grains.carve import (
     Envelope,
     SDFEnvelope,
@@ -74,5 +74,6 @@ __all__ = [
     "build_library",
     "LIBRARY_FORMAT",
     "bpm_bonds",
+    "packing_bonds",
     *_JAM,
 ]

@@ -14,7 +14,7 @@ import numpy as np
 if TYPE_CHECKING:
     from jamjax.grains.library import Grain
 
-__all__ = ["bpm_bonds"]
+__all__ = ["bpm_bonds", "packing_bonds"]
 
 
 def bpm_bonds(offsets: np.ndarray | Grain, coordination: float = 12.0) -> np.ndarray:
@@ -44,3 +44,13 @@ def bpm_bonds(offsets: np.ndarray | Grain, coordination: float = 12.0) -> np.nda
     d = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
     order = np.lexsort((pairs[:, 1], pairs[:, 0], d))[:n_bonds]
     return pairs[order]
+
+
+def packing_bonds(grains, coordination: float = 12.0) -> np.ndarray:
+    """The :func:`bpm_bonds` of every grain of a packing, as pairs of atom indices ``(n_bonds, 2)`` into the
+    grains' subparticles laid end to end (grain 0's first, then grain 1's, ...)."""
+    out, start = [], 0
+    for g in grains:
+        out.append(bpm_bonds(g, coordination) + start)
+        start += g.n
+    return np.concatenate(out) if out else np.zeros((0, 2), int)

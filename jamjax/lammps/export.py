@@ -32,7 +32,7 @@ from typing import NamedTuple
 import numpy as np
 
 from jamjax.engine.units import PAPER, ReducedUnits
-from jamjax.grains import Grain, bpm_bonds
+from jamjax.grains import Grain, bpm_bonds, packing_bonds
 
 __all__ = [
     "BondCoefficients",
@@ -315,13 +315,7 @@ def write_packing(
     pos = atoms.x * L
     n = pos.shape[0]
     rho = u.rho_kg_m3
-    bonds = []
-    if mode == "bpm":
-        start = 0
-        for g in grains:
-            bonds.append(bpm_bonds(g, coordination) + start)
-            start += g.n
-    bonds_arr = np.concatenate(bonds) if bonds else np.zeros((0, 2), int)
+    bonds_arr = packing_bonds(grains, coordination) if mode == "bpm" else np.zeros((0, 2), int)
 
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)

@@ -355,7 +355,7 @@ def write_grain_data(
     bonds: bool = False,
 ) -> tuple[Path, Path, np.ndarray]:
     """``<stem>.data`` (atom_style bpm/sphere, molecule = grain, every subparticle an atom of mass 1; with
-    ``bonds``, a ``Bonds`` section of each grain's :func:`jamjax.grains.bpm_bonds`, bond type 1)
+    ``bonds``, a ``Bonds`` section of :func:`jamjax.grains.packing_bonds`, bond type 1)
     and ``<stem>.rigid`` (fix rigid/small infile: each body's mass, COM and space-frame inertia tensor
     from the library grain; the same values LAMMPS would compute from the atoms).
 
@@ -409,13 +409,9 @@ def write_grain_data(
     ]
     text = hdr + atoms
     if bonds:
-        from ..grains import bpm_bonds
+        from ..grains import packing_bonds
 
-        start, pairs = 0, []
-        for g in grains:
-            pairs.append(bpm_bonds(g) + start)
-            start += g.n
-        b = np.concatenate(pairs)
+        b = packing_bonds(grains)
         text[3:3] = [f"{len(b)} bonds", "1 bond types"]
         text += ["", "Bonds", ""] + [f"{k + 1} 1 {i + 1} {j + 1}" for k, (i, j) in enumerate(b)]
     data.write_text("\n".join(text) + "\n")
