@@ -285,8 +285,8 @@ def run_lammps(
     if only:  # (grain type, d_sp) or (grain type, d_sp, mu), in the order given
 
         def rank(c):
-            keys = [(c.grain_type, round(c.d_sp, 3)) + ((round(c.mu, 3),) if len(o) == 3 else ()) for o in only]
-            return next((k for k, o in enumerate(only) if tuple(o) == keys[k]), None)
+            full = (c.grain_type, round(c.d_sp, 3), round(c.mu, 3))
+            return next((k for k, o in enumerate(only) if tuple(o) == full[: len(o)]), None)
 
         cases = sorted((c for c in cases if rank(c) is not None), key=lambda c: (rank(c), -c.d_sp, c.grain_type, c.mu))
         if not cases:
