@@ -7,6 +7,7 @@ mpich``) is missing or cannot load its library.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import math
 
@@ -128,6 +129,22 @@ def test_lammps_sphere_jam_matches_jamjax():
     # A wrong unit, drag or controller in either code shifts it by more (frictionless contacts would).
     assert abs(lm.phi_J - jj.phi_J[0]) < 0.01, (lm.phi_J, jj.phi_J[0])
     assert 0.55 < lm.phi_J < 0.66
+
+
+@pytest.mark.lammps
+def test_lammps_jam_prints_progress_lines_to_a_log(monkeypatch, capsys):
+    _need_lammps()
+    from jamjax.lammps import run
+
+    # pytest's captured stderr is not a terminal, as a log file: plain lines, not a live bar
+    monkeypatch.setattr(run, "LOG_EVERY_S", 0.0)
+    res = run.jam_spheres(System(n=64, mu=0.2), dataclasses.replace(_FAST, max_steps=200), 0, seed=1, progress=True)
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("LAMMPS spheres r0: step ")]
+    assert len(lines) >= 10, lines
+    steps = [int(ln.split("step ")[1].split(",")[0].replace(",", "")) for ln in lines]
+    phis = [float(ln.split("phi ")[1].split(",")[0]) for ln in lines]
+    assert steps == sorted(steps) and steps[-1] <= res.steps == 200
+    assert phis == sorted(phis) and phis[-1] > 0.3  # compressing from phi_init 0.3, nothing jammed yet
 
 
 @pytest.mark.lammps

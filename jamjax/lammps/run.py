@@ -105,6 +105,8 @@ CONTROLLERS = ("jamjax", "paper")
 #: contacts at p*) is unstable for the beam bonds' fastest modes (:func:`bonded_grain_stable` finds the
 #: fewest substeps that hold; the paper-tables report records it), and this leaves a margin above that
 BOND_SUBSTEPS = 8
+#: seconds between the progress lines a jam prints when stderr is not a terminal
+LOG_EVERY_S = 300.0
 _CMDARGS = ["-log", "none", "-screen", "none", "-nocite"]
 _LAMMPS: Any = None
 
@@ -527,7 +529,10 @@ def _run_jam(
     releases = 0  # hold -> moving transitions (an axis left the band after the box was held)
     p, ke = [0.0, 0.0, 0.0], 0.0
     bar = None
-    if progress:
+    # a live bar on a terminal; elsewhere (a log file) rich would print only once the jam ends, so a
+    # plain line every LOG_EVERY_S seconds instead
+    plain = progress and not sys.stderr.isatty()
+    if progress and not plain:
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
         bar = Progress(
@@ -571,14 +576,20 @@ def _run_jam(
                 if controller.jammed(p, ke):
                     done = True
                     break
-            if bar is not None and time.perf_counter() - t_bar > 0.5:
-                t_bar = time.perf_counter()
+            now = time.perf_counter()
+            if bar is not None and now - t_bar > 0.5:
+                t_bar = now
                 bar.update(
                     task,
                     completed=step,
                     phi=solid_volume / (box[0] * box[1] * box[2]),
                     pr=sum(p) / 3.0 / controller.p_target,
                 )
+            elif plain and now - t_bar > LOG_EVERY_S:
+                t_bar = now
+                print(f"LAMMPS {label}: step {step:,}, phi {solid_volume / (box[0] * box[1] * box[2]):.4f}, "
+                      f"p/p* {sum(p) / 3.0 / controller.p_target:.3f}, KE/mass {ke / total_mass:.2e}, "
+                      f"{now - t0:.0f} s", file=sys.stderr, flush=True)  # fmt: skip
     finally:
         if bar is not None:
             bar.__exit__(None, None, None)
@@ -716,14 +727,15 @@ def grain_commands(data: Path, infile: Path, grains: Sequence, engine, substeps:
     unbreakable beam bonds of :func:`jamjax.lammps.export.bond_coefficients` (E, nu of the system),
     ``fix nve/bpm/sphere`` and a time step of the engine's over ``substeps``."""
     sc = engine.protocol
-    # rigid/small needs a body's owning atom among the ghosts of every atom of the body, and those
-    # ghosts' neighbours: two grain extents plus the neighbour cutoff
-    extent = max(float(np.max(np.linalg.norm(g.offsets, axis=1))) + 0.5 for g in grains)
-    ghost = 2.0 * extent + 1.0 + sc.skin + 0.1
     bonded = substeps is not None
     if bonded:
+        from ..grains import bpm_bonds
         from .export import bond_coefficients
 
+        # bonded atoms need ghosts only as far as their bond partners and contacts, a far smaller halo
+        # than a rigid body's, and fewer ghosts to exchange each step
+        reach = max(float(np.max(np.linalg.norm(np.diff(g.offsets[bpm_bonds(g)], axis=1), axis=-1))) for g in grains)
+        ghost = max(reach, 1.0) + sc.skin + 0.1
         bc = bond_coefficients(E=1.0, nu=engine.system.nu, length=1.0, radius=0.5)
         integrate = [
             "special_bonds lj 0 1 1 coul 1 1 1",
@@ -732,6 +744,10 @@ def grain_commands(data: Path, infile: Path, grains: Sequence, engine, substeps:
             "fix integ all nve/bpm/sphere",
         ]
     else:
+        # rigid/small needs a body's owning atom among the ghosts of every atom of the body, and those
+        # ghosts' neighbours: two grain extents plus the neighbour cutoff
+        extent = max(float(np.max(np.linalg.norm(g.offsets, axis=1))) + 0.5 for g in grains)
+        ghost = 2.0 * extent + 1.0 + sc.skin + 0.1
         integrate = [f"fix integ all rigid/small molecule infile {infile}"]
     return [
         "units lj",
