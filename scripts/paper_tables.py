@@ -321,24 +321,28 @@ def run_lammps(
 
 
 def check_substeps(data: Path, key: str, library, system, protocol) -> None:
-    """The fewest LAMMPS steps per increment at which library ``key``'s bonded grain holds together, kept in
+    """The fewest LAMMPS steps per increment at which library ``key``'s bonded grain holds together, and the
+    kinetic energy it keeps alone under the drag (its atoms', its rigid-body motion's), kept in
     ``data/bond_substeps.json`` (once per library)."""
     from jamjax.grains import library_engine
-    from jamjax.lammps.run import BOND_SUBSTEPS, bonded_grain_stable
+    from jamjax.lammps.run import BOND_SUBSTEPS, bonded_grain_stable, bonded_ke_floor
     from jamjax.workflows.provenance import machine_info
 
     path = data / "bond_substeps.json"
     have = json.loads(path.read_text()) if path.is_file() else {}
-    if key in have:
+    if "ke_floor" in have.get(key, {}):
         return
     _, eng = library_engine(library, system, 1, 0, protocol, kernel="jax")
-    ks = list(range(1, BOND_SUBSTEPS + 1))
-    stable = {k: bonded_grain_stable(library[0], eng, k) for k in ks}
-    fewest = next((k for k in ks if all(stable[j] for j in ks if j >= k)), None)
-    if fewest is None:
-        raise SystemExit(f"the bonded grain of {key} blows apart even at {BOND_SUBSTEPS} substeps per increment")
-    have[key] = dict(stable={str(k): v for k, v in stable.items()}, fewest_stable=fewest, used=BOND_SUBSTEPS,
-                     dt=eng.dt, machine=machine_info())  # fmt: skip
+    if key not in have:
+        ks = list(range(1, BOND_SUBSTEPS + 1))
+        stable = {k: bonded_grain_stable(library[0], eng, k) for k in ks}
+        fewest = next((k for k in ks if all(stable[j] for j in ks if j >= k)), None)
+        if fewest is None:
+            raise SystemExit(f"the bonded grain of {key} blows apart even at {BOND_SUBSTEPS} substeps per increment")
+        have[key] = dict(stable={str(k): v for k, v in stable.items()}, fewest_stable=fewest, used=BOND_SUBSTEPS,
+                         dt=eng.dt, machine=machine_info())  # fmt: skip
+    have[key].update(ke_floor=bonded_ke_floor(library[0], eng, have[key]["used"]), ke_stop=protocol.ke_per_mass,
+                     ke_floor_machine=machine_info())  # fmt: skip
     bench.write_text(path, json.dumps(have, indent=1) + "\n")
 
 
@@ -396,6 +400,14 @@ def lammps_section(data: Path, records: dict, level: str | None = None) -> list[
                   f"of dt {v['dt']:.3g} (one grain, 200 increments from random velocities, "
                   f"`jamjax.lammps.run.bonded_grain_stable`; at {fails} it blows apart); the bonded jams run "
                   f"{v['used']}.", ""]  # fmt: skip
+        if "ke_floor" in v:
+            f = v["ke_floor"]
+            lines += [f"Alone under the drag for {f['tau']:g} drag times from KE/mass {f['start']:.1e} "
+                      f"(`jamjax.lammps.run.bonded_ke_floor`), that grain keeps KE/mass {f['atoms']:.1e} in its atoms "
+                      f"(the bonds' vibrations, {f['atoms'] / v['ke_stop']:.0f}x the KE stop {v['ke_stop']:.0e}) and "
+                      f"{f['grain']:.1e} in its rigid-body motion: a bonded jam stopped on every atom's KE would never "
+                      "end, so the bonded jams stop on the grains' rigid-body KE, the quantity the rigid jams' stop "
+                      "tests.", ""]  # fmt: skip
     if not lines or level:
         return lines
     return ["## LAMMPS on the same grains", "",

@@ -95,6 +95,63 @@ def test_starting_state_is_jamjax_insertion():
         sphere_start(System(n=20, dtype="float32"), Protocol(ke_per_mass=1e-10), 0)
 
 
+class _FakeAtoms:
+    """What :func:`jamjax.lammps.run._grain_kinetic` reads from a LAMMPS instance, from numpy arrays."""
+
+    def __init__(self, box, **atoms):
+        self.box, self.atoms = box, atoms
+        self.numpy = self
+
+    def extract_setting(self, name):
+        assert name == "nlocal"
+        return len(self.atoms["x"])
+
+    def extract_box(self):
+        return [0.0, 0.0, 0.0], list(self.box)
+
+    def extract_atom(self, name):
+        return self.atoms[name]
+
+
+def test_grain_kinetic_is_the_rigid_body_part_of_the_atoms_motion():
+    from jamjax.lammps.run import _grain_kinetic
+
+    rng = np.random.default_rng(3)
+    box = np.array([6.0, 7.0, 8.0])
+    grains = [rng.normal(size=(9, 3)), rng.normal(size=(14, 3))]
+    com = np.array([[0.2, 3.0, 4.0], [5.9, 6.8, 0.1]])  # both straddle faces of the periodic box
+    V, W = rng.normal(size=(2, 3)), rng.normal(size=(2, 3))
+    x, v, w, mol = [], [], [], []
+    expect = 0.0
+    for k, r in enumerate(grains):
+        r = r - r.mean(axis=0)
+        x.append(com[k] + r)
+        v.append(V[k] + np.cross(W[k], r))
+        w.append(np.tile(W[k], (len(r), 1)))  # the atoms spin with their grain
+        mol += [10 * k + 7] * len(r)  # any molecule IDs
+        inertia = (np.sum(r * r) + 0.1 * len(r)) * np.eye(3) - r.T @ r
+        expect += 0.5 * len(r) * V[k] @ V[k] + 0.5 * W[k] @ inertia @ W[k]
+    x, v, w = np.concatenate(x), np.concatenate(v), np.concatenate(w)
+    im = np.floor(x / box).astype(np.int64)  # wrapped into the box, with their image flags
+    packed = (im[:, 0] + 512) | ((im[:, 1] + 512) << 10) | ((im[:, 2] + 512) << 20)
+
+    def ke(v, w):
+        return _grain_kinetic(_FakeAtoms(box, x=x - im * box, v=v, omega=w, molecule=np.array(mol), image=packed))
+
+    assert ke(v, w) == pytest.approx(expect, rel=1e-12)
+    # a vibration about the grain (no momentum, no angular momentum) is no rigid-body motion: it adds nothing
+    dv = rng.normal(size=v.shape)
+    for k in range(2):
+        sel = np.array(mol) == 10 * k + 7
+        r = x[sel] - x[sel].mean(axis=0)
+        d = dv[sel] - dv[sel].mean(axis=0)
+        inertia = np.sum(r * r) * np.eye(3) - r.T @ r
+        d -= np.cross(np.linalg.solve(inertia, np.sum(np.cross(r, d), axis=0)), r)  # remove its rotation
+        dv[sel] = d
+    assert ke(v + dv, w) == pytest.approx(expect, rel=1e-9)
+    assert ke(v + dv, w) < 0.5 * np.sum((v + dv) ** 2) + 0.05 * np.sum(w * w)  # the atoms' KE holds more
+
+
 # --- LAMMPS (optional) ------------------------------------------------------------------------------------
 def _need_lammps():
     if importlib.util.find_spec("lammps") is None:
@@ -193,12 +250,29 @@ def test_lammps_bonded_grains_compress_whole_and_need_their_substeps():
     dilute = Protocol(phi_init=0.1, rate=5e-4, ke_per_mass=1e-14, max_steps=300)
     b, r = (jam_grains(lib, System(n=4, mu=0.2), dilute, 0, bonded=k) for k in (True, False))
     assert max(map(abs, r.pressure_over_E)) == 0.0 and r.ke_per_mass == 0.0  # no contact yet
-    assert abs(b.phi_J - r.phi_J) < 1e-12 and b.ke_per_mass < 1e-12
+    assert abs(b.phi_J - r.phi_J) < 1e-12 and b.ke_atoms_per_mass < 1e-12
+    assert 0.0 <= b.ke_per_mass <= b.ke_atoms_per_mass and r.ke_atoms_per_mass is None
     with pytest.raises(Exception, match="[Bb]ond atoms|[Ll]ost atoms|[Oo]ut of range"):
         jam_grains(lib, System(n=4, mu=0.2), sc, 0, bonded=True, substeps=1)
     for bad in (dict(substeps=0), dict(substeps=2.5), dict(return_positions=True)):
         with pytest.raises(ValueError):
             jam_grains(lib, System(n=4, mu=0.2), sc, 0, bonded=True, **bad)
+
+
+@pytest.mark.lammps
+def test_lammps_bonded_ke_floor_splits_the_grains_motion_from_the_bonds():
+    _need_lammps()
+    from jamjax.engine.engine import Engine
+    from jamjax.grains import SphereEnvelope, build_grain, lattice_packing
+    from jamjax.lammps.run import bonded_ke_floor
+
+    g = build_grain(SphereEnvelope(), 0.2, packing=lattice_packing(5, "fcc", jitter=0.05, seed=1))
+    eng = Engine(System(n=4, mu=0.2), Protocol(phi_init=0.1), kernel="jax")
+    f = bonded_ke_floor(g, eng, 8, tau=8.0)
+    # the drag takes both down from the start; the grain's rigid-body motion is a part of the atoms'
+    assert 0.0 < f["grain"] <= f["atoms"] < 1e-2 * f["start"]
+    with pytest.raises(ValueError):
+        bonded_ke_floor(g, eng, 8, tau=0.0)
 
 
 @pytest.mark.lammps

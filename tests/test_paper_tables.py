@@ -201,6 +201,10 @@ def test_lammps_rows_run_resume_and_refuse(pt, tmp_path):
     sub = json.loads((data / "bond_substeps.json").read_text())
     (v,) = sub.values()
     assert v["stable"]["1"] is False and 1 < v["fewest_stable"] <= v["used"]  # the engine's own step blows up
+    f = v["ke_floor"]  # the lone grain's KE under the drag, its rigid-body part and all its atoms'
+    assert v["ke_stop"] == 1e-14 and 0.0 <= f["grain"] <= f["atoms"] < f["start"]
+    text = "\n".join(pt.lammps_section(data, pt.all_records(data)[0]))
+    assert "in its rigid-body motion" in text and f"keeps KE/mass {f['atoms']:.1e} in its atoms" in text
     with pytest.raises(SystemExit, match="no case"):
         pt.run_lammps(main, data, only=[("regular_smooth", 0.2)], progress=False)
     (main / "libraries" / f"{Case('regular_rough', 0.2, 0.2, 2).library_key}.npz").unlink()

@@ -21,9 +21,10 @@ engine's, not the set-up's:
   grain, or the rigid fix's constraint virial (which the pressure needs) comes out wrong;
 * **bonded grains** (``jam_grains(..., bonded=True)``, the paper's model, Section 3.4): the same atoms
   held by ``bond_style bpm/rotational`` bonds (:func:`jamjax.grains.bpm_bonds`) and integrated by
-  ``fix nve/bpm/sphere``, each increment as :data:`BOND_SUBSTEPS` steps of a shorter time step, the
-  kinetic energy every atom's. The box moves them by their centres (``remap none`` and a ``fix external``
-  callback) rather than atom by atom.
+  ``fix nve/bpm/sphere``, each increment as :data:`BOND_SUBSTEPS` steps of a shorter time step. The
+  KE stop tests the grains' rigid-body motions (as for rigid grains), not the bonds' vibrations, which
+  settle at a floor above the stop. The box moves them by their centres (``remap none`` and a ``fix
+  external`` callback) rather than atom by atom.
 
 Both use ``units lj`` with jamjax's reduced units (length = subparticle diameter, stress = E, mass =
 subparticle mass, density 6/pi), the engine's time step, neighbour skin and KE stop.
@@ -64,6 +65,7 @@ an ``ImportError`` that says how to install it (``pip install lammps mpich``, th
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import sys
@@ -94,6 +96,7 @@ __all__ = [
     "sphere_commands",
     "grain_commands",
     "bonded_grain_stable",
+    "bonded_ke_floor",
     "BOND_SUBSTEPS",
     "write_sphere_data",
     "write_grain_data",
@@ -248,7 +251,7 @@ class LammpsJamResult:
     wall_s: float  #: wall time of the compression loop (set-up excluded; it is listed in setup_s)
     setup_s: float
     pressure_over_E: list  #: per-axis p/E at the stop
-    ke_per_mass: float  #: kinetic energy / total mass at the stop
+    ke_per_mass: float  #: kinetic energy / total mass at the stop (bonded grains: of their rigid-body motions)
     converged: bool
     reason: str
     controller: str
@@ -263,6 +266,7 @@ class LammpsJamResult:
     first_hold_step: int | None = None  #: first read at which every axis was left still (p* reached)
     phi_at_first_hold: float | None = None
     hold_releases: int = 0  #: times an axis left the band after the box was held (jamjax rule)
+    ke_atoms_per_mass: float | None = None  #: bonded grains: every atom's KE / total mass at the stop
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -448,6 +452,41 @@ def _box_commands(box, remap: str = "x") -> list[str]:
     return cmds
 
 
+def _images(lmp, n: int) -> np.ndarray:
+    """The periodic image flags ``(n, 3)`` of the first ``n`` atoms."""
+    img = np.asarray(lmp.numpy.extract_atom("image")[:n]).ravel().astype(np.int64)
+    # LAMMPS packs image flags as 10-bit fields (x low, then y, then z), offset 512
+    return np.stack([(img & 1023) - 512, ((img >> 10) & 1023) - 512, (img >> 20) - 512], axis=1)
+
+
+def _grain_kinetic(lmp) -> float:
+    """Kinetic energy of the bonded grains' rigid-body motions: per molecule, ``M V^2 / 2`` of its centre
+    plus ``w . L / 2`` of its rotation (``L`` its angular momentum about the centre, atoms' spins
+    included; ``w = I^-1 L``), for unit-mass atoms of diameter 1. This is the quantity ``ke/rigid`` +
+    ``erotate/rigid`` give for rigid grains; what it leaves out is the atoms' motion relative to their
+    grain, the bonds' vibrations, which never decay below a floor (``docs/validation.md``)."""
+    n = lmp.extract_setting("nlocal")
+    lo, hi = (np.asarray(b, float) for b in lmp.extract_box()[:2])
+    x = np.asarray(lmp.numpy.extract_atom("x")[:n], float) + _images(lmp, n) * (hi - lo)
+    v = np.asarray(lmp.numpy.extract_atom("v")[:n], float)
+    w = np.asarray(lmp.numpy.extract_atom("omega")[:n], float)
+    _, mol = np.unique(np.asarray(lmp.numpy.extract_atom("molecule")[:n]).ravel(), return_inverse=True)
+    count = np.bincount(mol).astype(float)
+
+    def per_grain(a):  # sums over each grain's atoms of a (n, ...) array
+        out = np.zeros((count.size,) + a.shape[1:])
+        np.add.at(out, mol, a)
+        return out
+
+    V = per_grain(v) / count[:, None]
+    r = x - (per_grain(x) / count[:, None])[mol]
+    L = per_grain(np.cross(r, v) + 0.1 * w)  # a unit sphere of diameter 1 has I = m d^2 / 10
+    inertia = per_grain(np.einsum("ni,ni->n", r, r)[:, None, None] * np.eye(3) - r[:, :, None] * r[:, None, :])
+    inertia += 0.1 * count[:, None, None] * np.eye(3)
+    omega = np.linalg.solve(inertia, L[:, :, None])[:, :, 0]
+    return float(0.5 * np.sum(count * np.sum(V * V, axis=1)) + 0.5 * np.sum(omega * L))
+
+
 def _grain_remap(lmp, drive: dict, fix_id: str = "comremap") -> None:
     """Carry each grain's atoms with the grain's centre as the box deforms (``fix deform ... remap none``):
     a ``fix external`` callback that, in each step, translates every molecule by the affine displacement of
@@ -465,9 +504,7 @@ def _grain_remap(lmp, drive: dict, fix_id: str = "comremap") -> None:
         if np.array_equal(L, L0):
             return
         mol = np.asarray(lmp.numpy.extract_atom("molecule")[:nlocal]).ravel().astype(np.int64)
-        img = np.asarray(lmp.numpy.extract_atom("image")[:nlocal]).ravel().astype(np.int64)
-        # LAMMPS packs image flags as 10-bit fields (x low, then y, then z), offset 512
-        im = np.stack([(img & 1023) - 512, ((img >> 10) & 1023) - 512, (img >> 20) - 512], axis=1)
+        im = _images(lmp, nlocal)
         xu = x + im * L0  # unit masses: a molecule's centre is the mean of its atoms
         count = np.bincount(mol)
         com = np.stack([np.bincount(mol, xu[:, k]) for k in range(3)], axis=1)[mol] / count[mol, None]
@@ -505,10 +542,12 @@ def _run_jam(
     label: str,
     substeps: int = 1,
     drive: dict | None = None,
+    kinetic=None,
 ) -> dict:
     """The compression loop: chunks of ``read_every`` increments, controller between chunks. With
     ``substeps`` k > 1 each increment is k LAMMPS steps of dt/k, the box strained by ``1 - (1 - e)^(1/k)``
-    per step (so by ``e`` per increment, at the engine's rate in time); steps are counted in increments."""
+    per step (so by ``e`` per increment, at the engine's rate in time); steps are counted in increments.
+    The stop tests ``kinetic(lmp)`` when given, else the computes ``ket`` + ``ker``."""
     from lammps import LMP_STYLE_GLOBAL, LMP_TYPE_SCALAR, LMP_TYPE_VECTOR
 
     def read():
@@ -516,7 +555,7 @@ def _run_jam(
         ke = lmp.extract_compute("ket", LMP_STYLE_GLOBAL, LMP_TYPE_SCALAR) + lmp.extract_compute(
             "ker", LMP_STYLE_GLOBAL, LMP_TYPE_SCALAR
         )
-        return [pv[0], pv[1], pv[2]], ke
+        return [pv[0], pv[1], pv[2]], (ke if kinetic is None else kinetic(lmp)), ke
 
     setvar = lmp.set_internal_variable
     for k, a in enumerate("xyz"):
@@ -527,7 +566,7 @@ def _run_jam(
     step, done, reason = 0, False, ""
     first_hold = None
     releases = 0  # hold -> moving transitions (an axis left the band after the box was held)
-    p, ke = [0.0, 0.0, 0.0], 0.0
+    p, ke, ke_atoms = [0.0, 0.0, 0.0], 0.0, 0.0
     bar = None
     # a live bar on a terminal; elsewhere (a log file) rich would print only once the jam ends, so a
     # plain line every LOG_EVERY_S seconds instead
@@ -564,8 +603,8 @@ def _run_jam(
             lmp.command(f"run {n * substeps} pre no post no")
             step += n
             box = [lc[k] * (1.0 - strain[k]) ** (step - kc) for k in range(3)]
-            p, ke = read()
-            if not (all(math.isfinite(x) for x in p) and math.isfinite(ke)):
+            p, ke, ke_atoms = read()
+            if not (all(math.isfinite(x) for x in p) and math.isfinite(ke) and math.isfinite(ke_atoms)):
                 raise RuntimeError(f"LAMMPS {label}: non-finite pressure or kinetic energy at step {step}")
             if (step - 1) % read_every == 0:
                 was_held = controller.hold
@@ -615,6 +654,7 @@ def _run_jam(
         wall_s=wall,
         pressure_over_E=p.tolist(),
         ke_per_mass=ke / total_mass,
+        ke_atoms_per_mass=None if kinetic is None else ke_atoms / total_mass,
         converged=done,
         reason=reason,
         box=box_lmp.tolist(),
@@ -775,10 +815,10 @@ def grain_commands(data: Path, infile: Path, grains: Sequence, engine, substeps:
     ]
 
 
-def bonded_grain_stable(grain, engine, substeps: int, increments: int = 200, speed: float = 1e-3) -> bool:
-    """Whether one bonded ``grain`` (alone, no contacts, no drag) stays whole for ``increments`` of the
-    ``engine``'s time step run as ``substeps`` LAMMPS steps each, its subparticles started at random
-    velocities of rms ``speed`` (d per unit time): the time-step check behind :data:`BOND_SUBSTEPS`."""
+@contextlib.contextmanager
+def _lone_bonded_grain(grain, engine, substeps: int, speed: float, drag: bool):
+    """A LAMMPS instance holding one bonded ``grain`` alone in a periodic box, its subparticles at random
+    velocities of rms ``speed``, with the engine's drag or none."""
     if not (isinstance(substeps, (int, np.integer)) and substeps >= 1):
         raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
     lammps = load_lammps()
@@ -789,18 +829,51 @@ def bonded_grain_stable(grain, engine, substeps: int, increments: int = 200, spe
         data, infile, _ = write_grain_data(Path(tmp) / "g", st["grains"], st["com"], st["quat"], st["box"], bonds=True)
         lmp = lammps.lammps(cmdargs=list(_CMDARGS))
         try:
-            cmds = [c for c in grain_commands(data, infile, st["grains"], engine, substeps) if "viscous" not in c]
+            cmds = grain_commands(data, infile, st["grains"], engine, substeps)
+            cmds = [c for c in cmds if drag or "viscous" not in c]
             for c in cmds + [f"velocity all create {speed**2 / 3.0!r} 1 loop geom", "thermo 1000000000"]:
                 lmp.command(c)
+            yield lmp
+        finally:
+            lmp.close()
+
+
+def bonded_grain_stable(grain, engine, substeps: int, increments: int = 200, speed: float = 1e-3) -> bool:
+    """Whether one bonded ``grain`` (alone, no contacts, no drag) stays whole for ``increments`` of the
+    ``engine``'s time step run as ``substeps`` LAMMPS steps each, its subparticles started at random
+    velocities of rms ``speed`` (d per unit time): the time-step check behind :data:`BOND_SUBSTEPS`."""
+    with _lone_bonded_grain(grain, engine, substeps, speed, drag=False) as lmp:
+        try:
             lmp.command(f"run {increments * substeps}")
-            ke = lmp.get_thermo("ke")
-            return bool(math.isfinite(ke) and lmp.get_natoms() == grain.n and ke < 100 * speed**2)
         except Exception as exc:  # LAMMPS stops with "Bond atoms missing" when the bonds blow apart
             if "atoms" in str(exc).lower() or "out of range" in str(exc).lower():
                 return False
             raise
-        finally:
-            lmp.close()
+        ke = lmp.get_thermo("ke")
+        return bool(math.isfinite(ke) and lmp.get_natoms() == grain.n and ke < 100 * speed**2)
+
+
+def bonded_ke_floor(grain, engine, substeps: int, tau: float = 50.0, speed: float = 1e-3) -> dict:
+    """The kinetic energy per unit mass one bonded ``grain`` keeps under the ``engine``'s drag, alone, from
+    random velocities of rms ``speed``, after ``tau`` drag times (the drag alone takes a vibration's energy
+    down by ``e^-tau``): ``atoms`` (every atom's, the bonds' vibrations included) and ``grain`` (its
+    rigid-body motion, :func:`_grain_kinetic`), each the mean over the last quarter of the run."""
+    from lammps import LMP_STYLE_GLOBAL, LMP_TYPE_SCALAR
+
+    if not (math.isfinite(tau) and tau > 0):
+        raise ValueError(f"tau must be positive, got {tau!r}")
+    chunk = max(1, int(round(tau * engine.tau_drag / engine.dt / 20)))
+    with _lone_bonded_grain(grain, engine, substeps, speed, drag=True) as lmp:
+        for c in ("compute ket all ke", "compute ker all erotate/sphere"):
+            lmp.command(c)
+        atoms, rigid = [], []
+        for k in range(20):
+            lmp.command(f"run {chunk * substeps}" + (" pre no post no" if k else ""))
+            ke = sum(lmp.extract_compute(c, LMP_STYLE_GLOBAL, LMP_TYPE_SCALAR) for c in ("ket", "ker"))
+            atoms.append(ke / grain.n)
+            rigid.append(_grain_kinetic(lmp) / grain.n)
+    return {"atoms": float(np.mean(atoms[15:])), "grain": float(np.mean(rigid[15:])), "tau": tau,
+            "start": 0.5 * speed**2}  # fmt: skip
 
 
 def jam_grains(
@@ -828,7 +901,10 @@ def jam_grains(
     ``bpm/rotational`` bonds (mean coordination 12) rather than ``fix rigid/small``. The bonds are far
     stiffer than the contacts at p*, so each increment runs as ``substeps`` LAMMPS steps of the engine's
     time step over ``substeps``; the protocol (strain per increment, reads, stop, step budget) is counted in
-    increments as for rigid grains. KE is then every subparticle's (translation and spin), the paper's.
+    increments as for rigid grains. The KE stop tests the grains' rigid-body kinetic energy
+    (:func:`_grain_kinetic`, what the stop tests for rigid grains): the bonds' own vibrations (every atom's
+    KE, in ``ke_atoms_per_mass``) settle at a floor that a lone bonded grain under the drag also keeps,
+    above the stop (:func:`bonded_ke_floor`).
     """
     if protocol is None:
         protocol = Protocol.default_grains()
@@ -879,6 +955,7 @@ def jam_grains(
                 f"{'bonded' if bonded else 'rigid'} grains r{realization}",
                 substeps if bonded else 1,
                 drive,
+                _grain_kinetic if bonded else None,
             )
             ver = lmp.version()
             natoms = lmp.get_natoms()
@@ -896,9 +973,7 @@ def jam_grains(
                 ids = np.array(lmp.numpy.extract_atom("id")).ravel()[:nloc]
                 order = np.argsort(ids)
                 x = np.array(lmp.numpy.extract_atom("x"))[:nloc][order]
-                img = np.array(lmp.numpy.extract_atom("image")).ravel()[:nloc][order].astype(np.int64)
-                # LAMMPS packs image flags as 10-bit fields (x low, then y, then z), offset 512
-                im = np.stack([(img & 1023) - 512, ((img >> 10) & 1023) - 512, (img >> 20) - 512], axis=1)
+                im = _images(lmp, nloc)[order]
                 mol = np.array(lmp.numpy.extract_atom("molecule")).ravel()[:nloc][order]
                 extra = {
                     "x": x + im * np.asarray(out["box"]),
