@@ -385,6 +385,14 @@ def lammps_section(data: Path, records: dict, level: str | None = None) -> list[
             d = np.concatenate(diffs)
             lines += [f"Over the {len(d)} pairs: LAMMPS − jamjax {d.mean():+.4f} (largest |difference| "
                       f"{np.max(np.abs(d)):.4f}).", ""]  # fmt: skip
+        rigid = lammps_records(data, "rigid") if model == "bonded" else {}
+        both = sorted((k, v["phi_J"] - rigid[k]["phi_J"]) for k, v in lam.items()
+                      if k in rigid and v["converged"] and rigid[k]["converged"])  # fmt: skip
+        for key in sorted({k for (k, _), _ in both}):  # the grain model alone: both jams LAMMPS's
+            d = np.array([x for (k, _), x in both if k == key])
+            se = f" ± {np.std(d, ddof=1) / math.sqrt(len(d)):.4f}" if len(d) >= 2 else ""
+            lines += [f"{key}: bonded − rigid, both in LAMMPS, paired by realization: {d.mean():+.4f}{se} "
+                      f"({len(d)} pairs; largest |difference| {np.max(np.abs(d)):.4f}).", ""]  # fmt: skip
         machines = bench.machines_line([v["machine"] for v in lam.values() if "machine" in v])
         studies = sorted({v["study"] for v in lam.values()})
         version = ", ".join(str(v) for v in sorted({v["lammps_version"] for v in lam.values()}))

@@ -162,6 +162,9 @@ def test_lammps_beside_jamjax_paired_by_realization(pt, tmp_path):
     text = "\n".join(pt.lammps_section(data, records))
     # bonded pairs: -0.01, -0.02, +0.02: mean -0.0033
     assert "### LAMMPS bonded `bpm/rotational`" in text and "| 0.6067 (3 of 3) | -0.0033 ± 0.0120 (3) |" in text
+    # bonded - rigid, both LAMMPS: 0.59 - 0.61 and 0.60 - 0.64 (realization 2 did not jam as rigid)
+    assert f"{key}: bonded − rigid, both in LAMMPS, paired by realization: -0.0300 ± 0.0100 (2 pairs; " in text
+    assert "largest |difference| 0.0400)" in text
     assert "--lammps out/main --bonded" in text
 
 
