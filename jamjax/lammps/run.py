@@ -452,6 +452,13 @@ def _box_commands(box, remap: str = "x") -> list[str]:
     return cmds
 
 
+def _sum_by(group: np.ndarray, a: np.ndarray, size: int) -> np.ndarray:
+    """Sums of the rows of ``a`` ``(n, ...)`` over each of ``size`` groups (``group`` ``(n,)``: each row's)."""
+    flat = a.reshape(len(a), -1)
+    sums = [np.bincount(group, flat[:, k], minlength=size) for k in range(flat.shape[1])]
+    return np.stack(sums, axis=1).reshape((size,) + a.shape[1:])
+
+
 def _images(lmp, n: int) -> np.ndarray:
     """The periodic image flags ``(n, 3)`` of the first ``n`` atoms."""
     img = np.asarray(lmp.numpy.extract_atom("image")[:n]).ravel().astype(np.int64)
@@ -472,16 +479,11 @@ def _grain_kinetic(lmp) -> float:
     w = np.asarray(lmp.numpy.extract_atom("omega")[:n], float)
     _, mol = np.unique(np.asarray(lmp.numpy.extract_atom("molecule")[:n]).ravel(), return_inverse=True)
     count = np.bincount(mol).astype(float)
-
-    def per_grain(a):  # sums over each grain's atoms of a (n, ...) array
-        out = np.zeros((count.size,) + a.shape[1:])
-        np.add.at(out, mol, a)
-        return out
-
-    V = per_grain(v) / count[:, None]
-    r = x - (per_grain(x) / count[:, None])[mol]
-    L = per_grain(np.cross(r, v) + 0.1 * w)  # a unit sphere of diameter 1 has I = m d^2 / 10
-    inertia = per_grain(np.einsum("ni,ni->n", r, r)[:, None, None] * np.eye(3) - r[:, :, None] * r[:, None, :])
+    m = count.size
+    V = _sum_by(mol, v, m) / count[:, None]
+    r = x - (_sum_by(mol, x, m) / count[:, None])[mol]
+    L = _sum_by(mol, np.cross(r, v) + 0.1 * w, m)  # a unit sphere of diameter 1 has I = m d^2 / 10
+    inertia = _sum_by(mol, np.einsum("ni,ni->n", r, r)[:, None, None] * np.eye(3) - r[:, :, None] * r[:, None, :], m)
     inertia += 0.1 * count[:, None, None] * np.eye(3)
     omega = np.linalg.solve(inertia, L[:, :, None])[:, :, 0]
     return float(0.5 * np.sum(count * np.sum(V * V, axis=1)) + 0.5 * np.sum(omega * L))
@@ -507,7 +509,7 @@ def _grain_remap(lmp, drive: dict, fix_id: str = "comremap") -> None:
         im = _images(lmp, nlocal)
         xu = x + im * L0  # unit masses: a molecule's centre is the mean of its atoms
         count = np.bincount(mol)
-        com = np.stack([np.bincount(mol, xu[:, k]) for k in range(3)], axis=1)[mol] / count[mol, None]
+        com = _sum_by(mol, xu, count.size)[mol] / count[mol, None]
         # each grain's centre moves affinely about the box centre (fix deform keeps it), and an atom
         # wrapped across a face (image n) also follows that face: its wrapped position moves by n (L0 - L)
         x += (com - 0.5 * (lo + hi)) * (L / L0 - 1.0) + im * (L0 - L)
@@ -570,8 +572,7 @@ def _run_jam(
     bar = None
     # a live bar on a terminal; elsewhere (a log file) rich would print only once the jam ends, so a
     # plain line every LOG_EVERY_S seconds instead
-    plain = progress and not sys.stderr.isatty()
-    if progress and not plain:
+    if progress and sys.stderr.isatty():
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
         bar = Progress(
@@ -616,19 +617,14 @@ def _run_jam(
                     done = True
                     break
             now = time.perf_counter()
-            if bar is not None and now - t_bar > 0.5:
+            if progress and now - t_bar > (0.5 if bar is not None else LOG_EVERY_S):
                 t_bar = now
-                bar.update(
-                    task,
-                    completed=step,
-                    phi=solid_volume / (box[0] * box[1] * box[2]),
-                    pr=sum(p) / 3.0 / controller.p_target,
-                )
-            elif plain and now - t_bar > LOG_EVERY_S:
-                t_bar = now
-                print(f"LAMMPS {label}: step {step:,}, phi {solid_volume / (box[0] * box[1] * box[2]):.4f}, "
-                      f"p/p* {sum(p) / 3.0 / controller.p_target:.3f}, KE/mass {ke / total_mass:.2e}, "
-                      f"{now - t0:.0f} s", file=sys.stderr, flush=True)  # fmt: skip
+                phi, pr = solid_volume / (box[0] * box[1] * box[2]), sum(p) / 3.0 / controller.p_target
+                if bar is not None:
+                    bar.update(task, completed=step, phi=phi, pr=pr)
+                else:
+                    print(f"LAMMPS {label}: step {step:,}, phi {phi:.4f}, p/p* {pr:.3f}, "
+                          f"KE/mass {ke / total_mass:.2e}, {now - t0:.0f} s", file=sys.stderr, flush=True)  # fmt: skip
     finally:
         if bar is not None:
             bar.__exit__(None, None, None)
