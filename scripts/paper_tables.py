@@ -533,7 +533,8 @@ def study_command(manifest: dict, out: str = "out/study_t34") -> str:
     extra = (f" --damping-time {drag:g}" if drag != default else "") + "".join(
         f" --{k.replace('_', '-')} {st[k]:g}" for k in GRAIN_SETTINGS if st[k] != getattr(st0, k)
     )
-    return (f"jamjax study --preset paper --types {types} {d_sp} {mus} -r {r} --rate {jam['rate']:g} "
+    box = f" --grains {st['n_grains']}" if st["n_grains"] != st0.n_grains else ""
+    return (f"jamjax study --preset paper --types {types} {d_sp} {mus} -r {r}{box} --rate {jam['rate']:g} "
             f"--ke-stop {jam['ke_per_mass']:g} --max-steps {jam['max_steps']}{extra} --out {out}")  # fmt: skip
 
 

@@ -130,6 +130,7 @@ def test_a_level_of_another_contact_law_or_packing_is_not_the_reference(pt, tmp_
                       / "study.json").read_text())  # fmt: skip
     assert not pt._same_run(big, json.loads((main / "study.json").read_text()))
     assert "--packing-n 2000" in pt.study_command(big)
+    assert " -r 3 --grains 4 --rate" in pt.study_command(big)  # the box, when not the paper's 50
 
 
 def _lammps(data: Path, key: str, rows, model: str = "rigid") -> None:
