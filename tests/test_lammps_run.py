@@ -167,6 +167,51 @@ def _need_lammps():
 _FAST = Protocol(phi_init=0.3, rate=5e-4, ke_per_mass=1e-12, max_steps=100_000)
 
 
+def test_rigid_extent_is_measured_from_the_atom_nearest_the_bounding_box_centre():
+    from types import SimpleNamespace
+
+    from jamjax.lammps.run import rigid_extent
+
+    # a bent chain: the bounding-box centre (1, 0.5, 0) is nearest atom (1, 0, 0), 1.41 from the far end;
+    # the centroid (0.75, 0.25, 0) is nearest (1, 0, 0) too, but an atom nearest the COM would be no better
+    chain = SimpleNamespace(offsets=np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [2, 1, 0]]))
+    ident = np.array([[1.0, 0, 0, 0]])
+    assert rigid_extent([chain], ident) == pytest.approx(math.sqrt(2.0))
+    # a quarter turn about z moves the box's centre but not the distances: the same extent
+    q = np.array([[math.cos(math.pi / 4), 0, 0, math.sin(math.pi / 4)]])
+    assert rigid_extent([chain], q) == pytest.approx(math.sqrt(2.0))
+    # the largest over the grains
+    line = SimpleNamespace(offsets=np.array([[0.0, 0, 0], [0, 0, 3], [0, 0, 6]]))
+    assert rigid_extent([chain, line], np.repeat(ident, 2, axis=0)) == pytest.approx(3.0)
+    with pytest.raises(ValueError, match="orientations"):
+        rigid_extent([chain, line], ident)
+
+
+@pytest.mark.lammps
+def test_lammps_rigid_extent_is_the_one_lammps_measures(tmp_path):
+    """fix rigid/small logs the largest distance from a body's owner to its atoms; the ghost cutoff the
+    jams set is computed without LAMMPS and must agree with it (a shorter one stops LAMMPS)."""
+    _need_lammps()
+    from jamjax.grains import GrainLibrary, SphereEnvelope, build_grain, lattice_packing, library_engine
+    from jamjax.lammps.run import grain_commands, grain_start, load_lammps, rigid_extent, write_grain_data
+
+    g = build_grain(SphereEnvelope(), 0.3, packing=lattice_packing(5, "fcc", jitter=0.05, seed=2))
+    pr = Protocol(phi_init=0.05)
+    model, eng = library_engine(GrainLibrary([g]), System(n=5, mu=0.2), 1, 0, pr)
+    st = grain_start(model, 0, 0, pr.phi_init)
+    data, infile, _ = write_grain_data(tmp_path / "s", st["grains"], st["com"], st["quat"], st["box"])
+    log = tmp_path / "log.lammps"
+    lmp = load_lammps().lammps(cmdargs=["-log", str(log), "-screen", "none", "-nocite"])
+    try:
+        cmds = grain_commands(data, infile, st["grains"], eng, quat=st["quat"])
+        for c in cmds + ["thermo_style custom step", "run 0 post no"]:
+            lmp.command(c)
+    finally:
+        lmp.close()
+    line = next(x for x in log.read_text().splitlines() if "max distance from body owner" in x)
+    assert float(line.split("=")[0]) == pytest.approx(rigid_extent(st["grains"], st["quat"]), rel=1e-6)
+
+
 @pytest.mark.lammps
 def test_lammps_sphere_jam_matches_jamjax():
     _need_lammps()
@@ -300,7 +345,7 @@ def test_lammps_grain_drag_is_jamjax_drag():
         )
         lmp = load_lammps().lammps(cmdargs=["-log", "none", "-screen", "none", "-nocite"])
         try:
-            for c in grain_commands(data, infile, st["grains"], eng) + [
+            for c in grain_commands(data, infile, st["grains"], eng, quat=st["quat"]) + [
                 "compute rl all rigid/local integ vx vy vz angmomx angmomy angmomz",
                 "thermo_style custom step",
                 "thermo 1000000",
