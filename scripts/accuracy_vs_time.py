@@ -119,19 +119,23 @@ def next_blocks(records: list[dict], systems: dict, rounds: int, block: int, tar
                 max_rounds: int, protocols: list[str] | None = None) -> list[dict]:  # fmt: skip
     """What to run next: the first ``rounds`` blocks not yet stored; once they are, one more block for
     every protocol whose paired bias has a standard error above ``target_se`` (at most ``max_rounds``
-    blocks each), preceded by the reference's block of the same insertions when it is missing."""
+    blocks each), preceded by the reference's block of the same insertions when it is missing. The
+    protocols with the fewest blocks come first, so a run stopped at any point leaves them all within
+    a block of each other."""
     done = {r["key"] for r in records}
     keep = lambda pk: protocols is None or pk in protocols or pk == "reference"  # noqa: E731
     todo = [b for b in blocks(systems, rounds, block) if b["key"] not in done and keep(b["protocol"])]
     if todo or target_se is None:
         return todo
-    out: list[dict] = []
+    ext: list[tuple[int, dict]] = []
     for row in summarize(records, systems):
         if row["protocol"] == "reference" or not keep(row["protocol"]):
             continue
         k = sum(1 for key in done if key.startswith(f"{row['system']}/{row['protocol']}/"))
-        if k >= max_rounds or "bias_se" not in row or row["bias_se"] <= target_se:
-            continue
+        if k < max_rounds and "bias_se" in row and row["bias_se"] > target_se:
+            ext.append((k, row))
+    out: list[dict] = []
+    for k, row in sorted(ext, key=lambda e: e[0]):  # stable: priority order within a round
         ref = _block(row["system"], "reference", k, block)
         if ref["key"] not in done and ref["key"] not in {b["key"] for b in out}:
             out.append(ref)

@@ -104,6 +104,20 @@ def test_next_blocks_extends_only_what_is_not_resolved(avt):
     assert avt.next_blocks(tight, only, 1, 4, 0.001, 3, protocols) == []  # resolved
 
 
+def test_next_blocks_extend_the_protocols_with_fewest_blocks_first(avt):
+    """A protocol ahead of the others waits: each next block goes to the lowest round."""
+    rng = np.random.default_rng(5)
+    phi = lambda: list(0.58 + 0.01 * rng.standard_normal(4))  # noqa: E731  (scattered: s.e. > 0.001)
+    recs = [
+        _rec("s", "reference", 0, range(4), phi(), [1000] * 4),
+        _rec("s", "default", 0, range(4), phi(), [100] * 4),
+        _rec("s", "default", 1, range(4, 8), phi(), [100] * 4),  # a block ahead
+        _rec("s", "dt_0.05", 0, range(4), phi(), [50] * 4),
+    ]
+    nxt = avt.next_blocks(recs, {"s": SYSTEMS["s"]}, 1, 4, 0.001, 5, ["reference", "default", "dt_0.05"])
+    assert [b["key"] for b in nxt] == ["s/reference/1", "s/dt_0.05/1", "s/reference/2", "s/default/2"]
+
+
 def test_report_block_replaces_only_the_generated_part(avt, tmp_path):
     rng = np.random.default_rng(4)
     ref = 0.58 + 0.004 * rng.standard_normal(8)
