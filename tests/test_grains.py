@@ -235,6 +235,19 @@ def test_other_bad_inputs():
         GrainLibrary([])
 
 
+def test_packing_cache_key_ignores_the_step_budget(tmp_path, monkeypatch):
+    """A budget only decides whether a packing run ends jammed, so a packing made with one budget is the
+    one another would make; every setting that shapes the packing still keys it."""
+    from jamjax.grains import packing_cache_path, packing_protocol
+
+    monkeypatch.setenv("JAMJAX_CACHE", str(tmp_path / "cache"))
+    base = packing_cache_path(500, protocol=packing_protocol())
+    assert packing_cache_path(500, protocol=packing_protocol(max_steps=10)) == base
+    assert packing_cache_path(500, protocol=packing_protocol(rate=2e-4)) != base
+    assert packing_cache_path(500, protocol=packing_protocol(p_target=1e-4)) != base
+    assert packing_cache_path(501, protocol=packing_protocol()) != base
+
+
 # --- CLI -----------------------------------------------------------------------------------------------
 def test_cli_build_and_info(tmp_path, monkeypatch):
     from typer.testing import CliRunner

@@ -102,10 +102,13 @@ class Packing:
 
 def packing_protocol(**overrides):
     """The protocol subparticle packings are jammed with: the paper's target and KE stop from a denser
-    start (phi 0.3) at a 100x faster cap than the paper's, frictionless (Section 3.3 leaves it open)."""
+    start (phi 0.3) at a 100x faster cap than the paper's, frictionless (Section 3.3 leaves it open).
+    The step budget is twice the paper protocol's: the packings of the finest grains (thousands of
+    subparticles) keep rearranging at the target pressure long after they first reach it, and only
+    then settle to the KE stop."""
     from jamjax.engine.config import Protocol
 
-    return Protocol.paper(**{"phi_init": 0.3, "rate": 1e-4, **overrides})
+    return Protocol.paper(**{"phi_init": 0.3, "rate": 1e-4, "max_steps": 4_000_000, **overrides})
 
 
 def packing_cache_path(n: int, seed: int = 0, protocol=None, dtype: str = "float64") -> Path:
@@ -122,7 +125,9 @@ def _cache_path(n: int, seed: int, system, protocol) -> Path:
 
     from jamjax import __version__
 
-    what = {"n": n, "seed": seed, "system": dataclasses.asdict(system), "protocol": dataclasses.asdict(protocol),
+    # not the step budget: it decides whether the run ends in a packing, not which packing
+    pr = {k: v for k, v in dataclasses.asdict(protocol).items() if k != "max_steps"}
+    what = {"n": n, "seed": seed, "system": dataclasses.asdict(system), "protocol": pr,
             "format": PACKING_FORMAT, "jamjax": __version__}  # fmt: skip
     key = json.dumps(what, sort_keys=True)
     return cache_dir("packings") / f"n{n}_seed{seed}_{hashlib.sha256(key.encode()).hexdigest()[:12]}.npz"
