@@ -168,12 +168,12 @@ _FAST = Protocol(phi_init=0.3, rate=5e-4, ke_per_mass=1e-12, max_steps=100_000)
 
 
 def test_rigid_extent_is_measured_from_the_atom_nearest_the_bounding_box_centre():
+    from pathlib import Path
     from types import SimpleNamespace
 
-    from jamjax.lammps.run import rigid_extent
+    from jamjax.lammps.run import grain_commands, rigid_extent
 
-    # a bent chain: the bounding-box centre (1, 0.5, 0) is nearest atom (1, 0, 0), 1.41 from the far end;
-    # the centroid (0.75, 0.25, 0) is nearest (1, 0, 0) too, but an atom nearest the COM would be no better
+    # a bent chain: the bounding-box centre (1, 0.5, 0) is nearest atom (1, 0, 0), sqrt(2) from the far end
     chain = SimpleNamespace(offsets=np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [2, 1, 0]]))
     ident = np.array([[1.0, 0, 0, 0]])
     assert rigid_extent([chain], ident) == pytest.approx(math.sqrt(2.0))
@@ -185,6 +185,8 @@ def test_rigid_extent_is_measured_from_the_atom_nearest_the_bounding_box_centre(
     assert rigid_extent([chain, line], np.repeat(ident, 2, axis=0)) == pytest.approx(3.0)
     with pytest.raises(ValueError, match="orientations"):
         rigid_extent([chain, line], ident)
+    with pytest.raises(ValueError, match="orientations"):  # rigid grains cannot size their halo without them
+        grain_commands(Path("s.data"), Path("s.rigid"), [chain], SimpleNamespace(protocol=None))
 
 
 @pytest.mark.lammps
