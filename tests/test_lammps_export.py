@@ -188,10 +188,18 @@ def test_data_and_input_files(grain, tmp_path, mode):
     np.testing.assert_allclose(atoms[:, 5:8], pos * 0.2, atol=1e-10)
     script = inp.read_text()
     assert "units si" in script and "gran/hertz/history" in script
+    # the ghost halo: at least what the integrator needs (a bond's partner, or a body's own atoms from
+    # any one of them), and shorter than a whole grain plus the pair cutoff, the halo that always works
+    ghost = float(next(ln for ln in script.splitlines() if ln.startswith("comm_modify")).split()[-1])
+    assert ghost < (2.0 * np.max(np.linalg.norm(grain.offsets, axis=1)) + 1.3) * 0.2
     if mode == "bpm":
         assert f"{48 * grain.n} bonds" in lines and "bond_style bpm/rotational" in script
+        bonds = np.array(_section(lines, "Bonds"), int)[:, 2:] - 1
+        assert ghost >= np.max(np.linalg.norm(atoms[bonds[:, 0], 5:8] - atoms[bonds[:, 1], 5:8], axis=1))
     else:
         assert "rigid/small molecule" in script and "Bonds" not in lines
+        x = atoms[atoms[:, 1] == 1, 5:8]
+        assert ghost >= 0.5 * np.max(np.linalg.norm(x[:, None] - x[None], axis=-1))
     with pytest.raises(ValueError, match="mode"):
         write_packing(grains, com, q, box, tmp_path / "x", mode="soft")
 

@@ -171,7 +171,8 @@ def test_rigid_extent_is_measured_from_the_atom_nearest_the_bounding_box_centre(
     from pathlib import Path
     from types import SimpleNamespace
 
-    from jamjax.lammps.run import grain_commands, rigid_extent
+    from jamjax.lammps.export import rigid_extent
+    from jamjax.lammps.run import grain_commands
 
     # a bent chain: the bounding-box centre (1, 0.5, 0) is nearest atom (1, 0, 0), sqrt(2) from the far end
     chain = SimpleNamespace(offsets=np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [2, 1, 0]]))
@@ -195,7 +196,8 @@ def test_lammps_rigid_extent_is_the_one_lammps_measures(tmp_path):
     jams set is computed without LAMMPS and must agree with it (a shorter one stops LAMMPS)."""
     _need_lammps()
     from jamjax.grains import GrainLibrary, SphereEnvelope, build_grain, lattice_packing, library_engine
-    from jamjax.lammps.run import grain_commands, grain_start, load_lammps, rigid_extent, write_grain_data
+    from jamjax.lammps.export import rigid_extent
+    from jamjax.lammps.run import grain_commands, grain_start, load_lammps, write_grain_data
 
     g = build_grain(SphereEnvelope(), 0.3, packing=lattice_packing(5, "fcc", jitter=0.05, seed=2))
     pr = Protocol(phi_init=0.05)

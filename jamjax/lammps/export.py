@@ -45,6 +45,8 @@ __all__ = [
     "body_atoms",
     "packing_positions",
     "export_units",
+    "rigid_extent",
+    "ghost_cutoff",
 ]
 
 
@@ -125,6 +127,33 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     if not np.all(np.isfinite(nrm)) or np.any(nrm < 1e-12):
         raise ValueError("quaternions must be finite and non-zero")
     return Rotation.from_quat(q.reshape(-1, 4), scalar_first=True).as_matrix().reshape(q.shape[:-1] + (3, 3))
+
+
+def rigid_extent(grains: Sequence[Grain], quat: np.ndarray) -> float:
+    """The ghost cutoff ``fix rigid/small`` needs for ``grains`` at orientations ``quat``, in subparticle
+    diameters: the largest distance from a body's owning atom to its other atoms. LAMMPS makes the owner
+    the atom nearest the centre of the body's bounding box in the box frame (so the extent depends on the
+    orientation) and stops at set-up when the ghost cutoff is shorter than this extent."""
+    R = quat_to_matrix(np.asarray(quat, float).reshape(-1, 4))
+    if len(R) != len(grains):
+        raise ValueError(f"{len(grains)} grains but {len(R)} orientations")
+    reach = 0.0
+    for g, Rk in zip(grains, R):
+        r = np.asarray(g.offsets, float) @ Rk.T
+        owner = r[np.argmin(np.linalg.norm(r - 0.5 * (r.min(0) + r.max(0)), axis=1))]
+        reach = max(reach, float(np.max(np.linalg.norm(r - owner, axis=1))))
+    return reach
+
+
+def ghost_cutoff(grains: Sequence[Grain], quat: np.ndarray, *, bonded: bool, skin: float) -> float:
+    """``comm_modify cutoff`` for a packing of ``grains``, in subparticle diameters. Rigid bodies need
+    :func:`rigid_extent` (LAMMPS widens the halo to the pair cutoff plus ``skin`` by itself); bonded
+    atoms need ghosts only as far as their :func:`~jamjax.grains.bpm_bonds` partners and contacts. A
+    wider halo only adds ghosts to exchange every step."""
+    if bonded:
+        reach = max(float(np.max(np.linalg.norm(np.diff(g.offsets[bpm_bonds(g)], axis=1), axis=-1))) for g in grains)
+        return max(reach, 1.0) + skin + 0.1
+    return rigid_extent(grains, quat) + 0.1
 
 
 def _check_packing(grains: Sequence[Grain], com: np.ndarray, quat: np.ndarray, box: np.ndarray):
@@ -361,9 +390,7 @@ def write_packing(
     law = ContactParams.from_material(E=1.0, nu=nu, mu=mu)
     kn, kt = law.kn * E_pa, law.kt * E_pa  # pressure units for gran/hertz/history
     dt = dt_frac * u.time_s
-    # fix rigid/small needs ghosts out to the body extent (max |offset| + 1/2 from the COM)
-    extent = max(float(np.max(np.linalg.norm(g.offsets, axis=1))) + 0.5 for g in grains)
-    ghost = (2.0 * extent + 0.3 + 0.1) * L
+    ghost = ghost_cutoff(grains, quat, bonded=mode == "bpm", skin=0.3) * L
     s = [
         f"# jamjax export: {len(grains)} grains ({mode}), units si; see docs/grains.md",
         "units si",

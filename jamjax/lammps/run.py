@@ -95,7 +95,6 @@ __all__ = [
     "grain_start",
     "sphere_commands",
     "grain_commands",
-    "rigid_extent",
     "bonded_grain_stable",
     "bonded_ke_floor",
     "BOND_SUBSTEPS",
@@ -757,42 +756,23 @@ def sphere_commands(data: Path, engine, mu: float | None = None) -> list[str]:
     return cmds
 
 
-def rigid_extent(grains: Sequence, quat: np.ndarray) -> float:
-    """The ghost cutoff ``fix rigid/small`` needs for ``grains`` at orientations ``quat``: the largest
-    distance from a body's owning atom to its other atoms. LAMMPS makes the owner the atom nearest the
-    centre of the body's bounding box in the box frame (so the extent depends on the orientation) and
-    stops at set-up when the ghost cutoff is shorter than this extent."""
-    from .export import quat_to_matrix
-
-    R = quat_to_matrix(np.asarray(quat, float).reshape(-1, 4))
-    if len(R) != len(grains):
-        raise ValueError(f"{len(grains)} grains but {len(R)} orientations")
-    reach = 0.0
-    for g, Rk in zip(grains, R):
-        r = np.asarray(g.offsets, float) @ Rk.T
-        owner = r[np.argmin(np.linalg.norm(r - 0.5 * (r.min(0) + r.max(0)), axis=1))]
-        reach = max(reach, float(np.max(np.linalg.norm(r - owner, axis=1))))
-    return reach
-
-
 def grain_commands(
     data: Path, infile: Path, grains: Sequence, engine, substeps: int | None = None, quat: np.ndarray | None = None
 ) -> list[str]:
     """LAMMPS set-up of a packing of ``grains`` at orientations ``quat`` (no box driving, no output):
     data file, contact law, neighbour list without intra-grain pairs, ``fix rigid/small`` (the ghost
-    cutoff of :func:`rigid_extent`) and jamjax's drag. With ``substeps``,
+    cutoff of :func:`jamjax.lammps.export.ghost_cutoff`) and jamjax's drag. With ``substeps``,
     the grains are bonded instead (a data file with bonds): ``bond_style bpm/rotational`` with the
     unbreakable beam bonds of :func:`jamjax.lammps.export.bond_coefficients` (E, nu of the system),
     ``fix nve/bpm/sphere`` and a time step of the engine's over ``substeps``."""
+    from .export import bond_coefficients, ghost_cutoff
+
     sc = engine.protocol
     bonded = substeps is not None
+    if not bonded and quat is None:
+        raise ValueError("rigid grains need their orientations (quat) for the ghost cutoff")
+    ghost = ghost_cutoff(grains, quat, bonded=bonded, skin=sc.skin)
     if bonded:
-        from ..grains import bpm_bonds
-        from .export import bond_coefficients
-
-        # bonded atoms need ghosts only as far as their bond partners and contacts
-        reach = max(float(np.max(np.linalg.norm(np.diff(g.offsets[bpm_bonds(g)], axis=1), axis=-1))) for g in grains)
-        ghost = max(reach, 1.0) + sc.skin + 0.1
         bc = bond_coefficients(E=1.0, nu=engine.system.nu, length=1.0, radius=0.5)
         integrate = [
             "special_bonds lj 0 1 1 coul 1 1 1",
@@ -801,11 +781,6 @@ def grain_commands(
             "fix integ all nve/bpm/sphere",
         ]
     else:
-        if quat is None:
-            raise ValueError("rigid grains need their orientations (quat) for the ghost cutoff")
-        # the halo rigid/small asks for (it stops if the cutoff is shorter); LAMMPS widens it to the
-        # pair cutoff plus skin by itself. A wider halo only adds ghosts to exchange every step.
-        ghost = rigid_extent(grains, quat) + 0.1
         integrate = [f"fix integ all rigid/small molecule infile {infile}"]
     return [
         "units lj",
