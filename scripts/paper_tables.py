@@ -179,7 +179,7 @@ def _level_key(name: str) -> tuple:
 
 
 #: the settings besides the protocol that change a study's grains or contacts
-GRAIN_SETTINGS = ("seed", "nu", "packing_n", "packing_p")
+GRAIN_SETTINGS = ("seed", "nu", "packing_n", "packing_p", "wall_amplitude")
 
 
 def _same_run(manifest: dict, main: dict) -> bool:

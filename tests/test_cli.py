@@ -295,6 +295,18 @@ def test_study_contact_law_and_packing_options_reach_the_settings(tmp_path, monk
     assert r.exit_code == 2 and "other settings" in r.output  # a resumed folder keeps its settings
 
 
+def test_study_wall_amplitude_reaches_the_settings_of_smooth_grains_only(tmp_path, monkeypatch):
+    seen = _settings_seen(monkeypatch)
+    args = ["--types", "regular_smooth", "--wall-amplitude", "2", "--max-cases", "1", "--no-plot", "--no-progress"]
+    r = _invoke(["study", "--out", tmp_path / "s", *args])
+    assert r.exit_code == 3, r.output
+    assert [st.wall_amplitude for st in seen] == [2.0]
+    r = _invoke(["study", "--out", tmp_path / "r", "--wall-amplitude", "2", "--no-plot", "--no-progress"])
+    assert r.exit_code == 2 and "regular_smooth" in r.output  # the quick preset's rough grains have no wall
+    r = _invoke(["study", "--out", tmp_path / "n", "--types", "regular_smooth", "--wall-amplitude", "-1"])
+    assert r.exit_code == 2
+
+
 # --------------------------------------------------------------------------------------- --figure
 def _png(p) -> bool:
     p = Path(p)

@@ -25,6 +25,7 @@ from jamjax.grains import (
     exposed_mask,
     lattice_packing,
     monte_carlo_phi,
+    smooth_with_wall,
 )
 
 
@@ -164,6 +165,24 @@ def test_smoothing_rounds_the_surface_and_keeps_subparticles_inside():
     h = lambda g: (g.offsets @ u.T).max(0) + 0.5  # noqa: E731
     assert np.std(h(smooth)) < 0.9 * np.std(h(rough))
     assert smooth.provenance["surface"] == "smooth" and 0.4 < smooth.phi_G < 0.8
+
+
+def test_a_stronger_wall_smooths_more_and_keeps_every_touching_pair():
+    # an amplitude of 2 d moves subparticles faster than the default pair-list interval allows: the
+    # interval halves instead of the run failing, and the grain ends smoother than at the default
+    pk = lattice_packing(5, "fcc", jitter=0.08, seed=3)
+    pts = build_grain(SphereEnvelope(), 0.2, "rough", packing=pk).offsets
+    u = np.random.default_rng(0).normal(size=(2000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    h = lambda x: (x @ u.T).max(0) + 0.5  # noqa: E731
+    weak, strong = (smooth_with_wall(pts, 3.0, amplitude=a) for a in (0.5, 2.0))
+    assert np.std(h(strong)) < np.std(h(weak))
+    assert np.max(np.linalg.norm(strong, axis=1)) < 2.5 + 0.02
+    d = np.linalg.norm(strong[:, None] - strong[None], axis=-1) + 10 * np.eye(len(strong))
+    assert d.min() > 0.95  # no pair missed by the pair list ends overlapping
+    for bad in (dict(amplitude=-0.1), dict(amplitude=2.5), dict(amplitude=float("nan")), dict(rebuild_every=0)):
+        with pytest.raises(ValueError):
+            smooth_with_wall(pts, 3.0, **bad)
 
 
 def test_monte_carlo_phi_of_a_single_sphere():

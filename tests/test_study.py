@@ -234,6 +234,25 @@ def test_the_grain_packings_settings_reach_the_packing(tmp_path, monkeypatch):
         study.build_case_library(Case("irregular", 0.25, 0.0, 1), StudySettings(packing_n=900), tmp_path / "c", "x")
 
 
+def test_the_wall_amplitude_reaches_the_smoothing_of_smooth_grains(tmp_path, monkeypatch):
+    import jamjax.grains as grains
+
+    seen = []
+
+    def library(n, envelope, d_sp, surface, seed=0, packing=None, progress=False, **kw):
+        seen.append((surface, kw))
+        return grains.GrainLibrary([grains.build_grain(grains.SphereEnvelope(), 0.3, packing=grains.lattice_packing(4))])
+
+    monkeypatch.setattr(grains, "build_library", library)
+    st = StudySettings(wall_amplitude=2.0)
+    study.build_case_library(Case("regular_smooth", 0.25, 0.0, 1), st, tmp_path / "a")
+    study.build_case_library(Case("regular_rough", 0.25, 0.0, 1), st, tmp_path / "b")
+    study.build_case_library(Case("regular_smooth", 0.25, 0.0, 1), StudySettings(), tmp_path / "c")
+    assert seen == [("smooth", {"smooth_kw": {"amplitude": 2.0}}), ("rough", {}), ("smooth", {})]
+    with pytest.raises(ValueError, match="wall_amplitude"):
+        StudySettings(wall_amplitude=float("nan"))
+
+
 def test_results_csv_regenerated_from_records(tmp_path):
     """A kill between the cases.jsonl and results.csv writes leaves the CSV one case behind."""
     spec = small_spec(n_dsp=1, mus=(0.0, 0.2))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable, Sequence
+from functools import partial
 
 import numpy as np
 
@@ -230,8 +231,9 @@ def smooth_with_wall(
     on each inward swing (amplitude decaying by ``decay_per_period`` per period), then rests at
     ``wall_radius`` for ``relax`` time units. A background viscous damping (time ``damping_time``)
     removes the energy. Time unit ``sqrt(m / (E d))``; mass 1 per subparticle. Pairs come from a
-    ``scipy.spatial.cKDTree`` within 1.5 d, rebuilt every ``rebuild_every`` steps (no subparticle
-    moves 0.25 d in that time at these rates; checked and raised otherwise).
+    ``scipy.spatial.cKDTree`` within 1.5 d, rebuilt every ``rebuild_every`` steps; where a subparticle
+    moves more than 0.25 d in that time (a large ``amplitude``), those steps are rerun from the last
+    rebuild with half the interval, so the pair list always holds every touching pair.
 
     Returns the new centres, (n, 3), about the wall centre.
     """
@@ -249,6 +251,12 @@ def smooth_with_wall(
     x0 = np.asarray(points, dtype=np.float64)
     if x0.ndim != 2 or x0.shape[1] != 3:
         raise ValueError(f"points must be (n, 3), got {x0.shape}")
+    if not (math.isfinite(amplitude) and 0.0 <= amplitude < wall_radius - 0.5):
+        raise ValueError(
+            f"amplitude must lie in [0, wall_radius - 1/2) = [0, {wall_radius - 0.5:g}), got {amplitude!r}"
+        )
+    if not (isinstance(rebuild_every, (int, np.integer)) and rebuild_every >= 1):
+        raise ValueError(f"rebuild_every must be an integer >= 1, got {rebuild_every!r}")
     law = ContactParams.from_material(E=1.0, nu=nu)
     displacement, _ = space.free()
     tau = period / math.log(1.0 / decay_per_period)
@@ -270,8 +278,8 @@ def smooth_with_wall(
         fw = law.kn * jnp.sqrt(dw * 0.5) * dw  # Hertz sphere (R = 1/2) on a flat wall
         return f + fw[:, None] * inward
 
-    @jax.jit
-    def chunk(x, v, t0, i, j, valid):
+    @partial(jax.jit, static_argnums=6)
+    def chunk(x, v, t0, i, j, valid, n_steps):
         def body(k, c):
             x, v, f = c
             t = t0 + k * dt
@@ -282,12 +290,13 @@ def smooth_with_wall(
             return x, v, f
 
         f0 = forces(x, i, j, valid, t0)
-        return jax.lax.fori_loop(0, rebuild_every, body, (x, v, f0))[:2]
+        return jax.lax.fori_loop(0, n_steps, body, (x, v, f0))[:2]
 
     x = x0.copy()
     v = np.zeros_like(x)
     cap = None
     step = 0
+    every = int(rebuild_every)
     while step < n_total:
         pairs = cKDTree(x).query_pairs(cutoff, output_type="ndarray")
         m = pairs.shape[0]
@@ -303,16 +312,18 @@ def smooth_with_wall(
             jnp.asarray(idx[:, 0]),
             jnp.asarray(idx[:, 1]),
             jnp.asarray(valid),
+            every,
         )
         xn = np.asarray(xn)
         if not np.all(np.isfinite(xn)):
             raise ValueError("wall smoothing diverged (non-finite positions); lower dt")
         if np.max(np.linalg.norm(xn - x, axis=1)) > 0.25:
-            raise ValueError(
-                "wall smoothing moved a subparticle more than 0.25 d between pair rebuilds; lower dt or rebuild_every"
-            )
+            if every == 1:
+                raise ValueError("wall smoothing moved a subparticle more than 0.25 d in one step; lower dt")
+            every //= 2
+            continue
         x, v = xn, np.asarray(vn)
-        step += rebuild_every
+        step += every
     return x
 
 

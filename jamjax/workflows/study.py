@@ -150,6 +150,9 @@ class StudySettings:
     #: subparticles of the packing a regular grain is carved from (None: ``default_packing_size(d_sp)``)
     packing_n: int | None = None
     packing_p: float | None = None  #: p/E that packing is jammed to (None: the packing protocol's, the paper's)
+    #: amplitude of the smoothing wall's oscillation, subparticle diameters, for ``regular_smooth`` grains (the
+    #: other types have no wall; None: :func:`jamjax.grains.smooth_with_wall`'s; the paper gives no schedule)
+    wall_amplitude: float | None = None
 
     def __post_init__(self) -> None:
         _check(
@@ -167,6 +170,15 @@ class StudySettings:
         _check(
             self.packing_p is None or (isinstance(self.packing_p, (int, float)) and 0 < self.packing_p < 1),
             f"packing_p (p/E) must lie in (0, 1), got {self.packing_p!r}",
+        )
+        _check(
+            self.wall_amplitude is None
+            or (
+                isinstance(self.wall_amplitude, (int, float))
+                and math.isfinite(self.wall_amplitude)
+                and self.wall_amplitude >= 0
+            ),
+            f"wall_amplitude must be a finite number >= 0, got {self.wall_amplitude!r}",
         )
         self.jam.check_dtype(self.dtype)
 
@@ -371,7 +383,8 @@ def build_case_library(
     progress: bool = False,
 ):
     """The grain library of ``case`` (cached in ``folder/libraries``): one regular grain (rough or
-    smooth sphere envelope, carved from the packing ``settings.packing_n`` and ``packing_p`` say), or every
+    smooth sphere envelope, carved from the packing ``settings.packing_n`` and ``packing_p`` say, smooth ones
+    by a wall of ``settings.wall_amplitude``), or every
     CT envelope of ``envelopes`` carved at ``d_sp`` (irregular)."""
     from jamjax.grains import GrainLibrary, build_library, default_packing_size, packing_protocol, subparticle_packing
 
@@ -396,8 +409,11 @@ def build_case_library(
         lib = bpm_library(load_envelopes(envelopes), case.d_sp, seed=settings.seed, progress=progress)
     else:
         surface = "rough" if case.grain_type == "regular_rough" else "smooth"
+        kw = {}
+        if surface == "smooth" and settings.wall_amplitude is not None:
+            kw["smooth_kw"] = {"amplitude": float(settings.wall_amplitude)}
         lib = build_library(
-            1, "sphere", d_sp=case.d_sp, surface=surface, seed=settings.seed, packing=packing, progress=progress
+            1, "sphere", d_sp=case.d_sp, surface=surface, seed=settings.seed, packing=packing, progress=progress, **kw
         )
     lib.save(path)  # GrainLibrary.save writes a temp file + os.replace
     return lib
