@@ -241,7 +241,8 @@ def test_the_wall_amplitude_reaches_the_smoothing_of_smooth_grains(tmp_path, mon
 
     def library(n, envelope, d_sp, surface, seed=0, packing=None, progress=False, **kw):
         seen.append((surface, kw))
-        return grains.GrainLibrary([grains.build_grain(grains.SphereEnvelope(), 0.3, packing=grains.lattice_packing(4))])
+        pk = grains.lattice_packing(4)
+        return grains.GrainLibrary([grains.build_grain(grains.SphereEnvelope(), 0.3, packing=pk)])
 
     monkeypatch.setattr(grains, "build_library", library)
     st = StudySettings(wall_amplitude=2.0)
