@@ -69,6 +69,9 @@ CASES = [
     _case("paper_tables", "paper_tables.py", ["--data", "{dir}/data"], {"data/study.json": {"settings", "cases"}}),
     _case("profile_tests", "profile_tests.py", ["--out", "{dir}/p.json"], {"p.json": {"run", "machine", "summary"}}),
     _case(
+        "smoothing_wall", "smoothing_wall.py", ["--out", "{dir}/r.json", "--report", "{dir}/r.md"], {"r.json": RESULTS}
+    ),
+    _case(
         "morphology_choices", "morphology_choices.py", ["--no-progress", "--out", "{dir}"], {"results.json": RESULTS}
     ),
     _case(
@@ -144,6 +147,10 @@ def test_smoke(name, script, args, outputs, smoke_runs):
             if name == "throughput":  # every part ran (the grain rows included)
                 stored = {r["key"] for r in doc["records"]}
                 assert {"startup/warm", "spheres/one-core", "spheres/all-cores", "grains/one-core"} <= stored
+            if name == "smoothing_wall":  # the rough grain and two walls beside Table 4's smooth grain at d_sp 0.2
+                text = (folder / "r.md").read_text()
+                assert sum(ln.startswith("| 0.2 |") and "/ 0.968" in ln for ln in text.splitlines()) == 3
+                assert "**(closest)**" in text
         elif name == "profile_tests":  # every test timed, and the compile events of the one that compiles
             tests = doc["summary"]["tests"]
             assert len(tests) > 1 and all(t["outcome"] == "passed" for t in tests.values())
