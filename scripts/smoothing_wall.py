@@ -14,8 +14,10 @@ with the grain's phi_G by Monte Carlo and the spread of its outer-surface suppor
 ``h(u) = max_i x_i.u + 1/2`` (lower is smoother). The rough grain carved from the same packing is
 the row without a wall.
 
-Score per amplitude: each residual (computed - published) divided by the spread (population std) of
-that descriptor's published smooth values at these d_sp, RMS over descriptors and d_sp. Records go
+Score per amplitude: each chi_RD and chi_RH residual (computed - published) divided by the spread
+(population std) of that descriptor's published smooth values at these d_sp, RMS over both and the
+d_sp. chi_S is reported but left out of the score: jamjax's rough grains, which no wall touches, also
+lie below Table 3's chi_S, so that offset is the morphology pipeline's, not the wall's. Records go
 to ``--out`` after each grain, so a rerun continues; the report is regenerated from them.
 """
 
@@ -37,6 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 D_SPS = (0.2, 0.167, 0.143, 0.125, 0.1)
 AMPLITUDES = (0.5, 1.0, 1.5, 2.0)
 DESCRIPTORS = ("sphericity", "roundness", "roughness")
+SCORED = ("roundness", "roughness")  #: chi_S is off for wall-less rough grains too (module docstring)
 SYMBOL = {"sphericity": "chi_S", "roundness": "chi_RD", "roughness": "chi_RH"}
 REPORT = ROOT / "docs" / "reports" / "smoothing-wall.md"
 DATA = ROOT / "docs" / "reports" / "data" / "smoothing_wall.json"
@@ -73,8 +76,9 @@ def measure(d_sp: float, amplitude: float | None, smoke: bool) -> dict:
                     mc_points=100_000 if smoke else 1_000_000, **kw)  # fmt: skip
     m = measure_library(GrainLibrary([g]), px_per_grain=300.0 if smoke else 900.0).summary()["mean"]
     shape = {k: float(m[k]) for k in DESCRIPTORS}
-    return dict(key=record_key(d_sp, amplitude), d_sp=d_sp, amplitude=amplitude, n=int(g.n), phi_G=float(g.phi_G), h_std=support_spread(g.offsets),
-                **shape, seconds=time.perf_counter() - t0, machine=machine_info())  # fmt: skip
+    return dict(key=record_key(d_sp, amplitude), d_sp=d_sp, amplitude=amplitude, n=int(g.n), phi_G=float(g.phi_G),
+                h_std=support_spread(g.offsets), **shape, seconds=time.perf_counter() - t0,
+                machine=machine_info())  # fmt: skip
 
 
 def scores(records: list[dict], paper: dict) -> dict[float, dict]:
@@ -88,7 +92,7 @@ def scores(records: list[dict], paper: dict) -> dict[float, dict]:
         if {round(r["d_sp"], 3) for r in rs} != set(d_sps):
             continue  # not every grain measured yet: not comparable
         res = {k: np.array([r[k] - paper[round(r["d_sp"], 3)][k] for r in rs]) for k in DESCRIPTORS}
-        scaled = np.concatenate([res[k] / spread[k] for k in DESCRIPTORS])
+        scaled = np.concatenate([res[k] / spread[k] for k in SCORED])
         out[a] = dict(
             score=float(np.sqrt(np.mean(scaled**2))), rms={k: float(np.sqrt(np.mean(res[k] ** 2))) for k in DESCRIPTORS}
         )
@@ -116,10 +120,10 @@ def report(doc: dict, paper: dict, command: str) -> str:
         "Columns: *amplitude* of the wall (– is the rough grain carved from the same packing, no wall); *n* "
         "subparticles; *phi_G* by Monte Carlo (eqn (3) for the rough row); *h std* the spread of the outer "
         "surface's support function, subparticle diameters (lower is smoother); then each descriptor as "
-        "jamjax / paper.",
+        "jamjax / the paper's smooth grain (Table 4; the rough rows too, for the wall's change).",
         "",
         "| d_sp | amplitude | n | phi_G | h std | "
-        + " | ".join(f"{SYMBOL[k]} jamjax / paper" for k in DESCRIPTORS)
+        + " | ".join(f"{SYMBOL[k]} jamjax / Table 4" for k in DESCRIPTORS)
         + " |",
         "|---|---|---|---|---|---|---|---|",
     ]
@@ -136,8 +140,10 @@ def report(doc: dict, paper: dict, command: str) -> str:
         best = min(sc, key=lambda a: sc[a]["score"])
         lines += [
             "",
-            "Score per amplitude (RMS over the descriptors and d_sp of the residuals, each divided by the spread "
-            "of that descriptor's published values; lower is closer to Table 4), and each descriptor's RMS residual:",
+            "Score per amplitude (RMS over chi_RD, chi_RH and the d_sp of the residuals, each divided by the "
+            "spread of that descriptor's published values; lower is closer to Table 4), and each descriptor's "
+            "RMS residual. chi_S is not scored: jamjax's rough grains, which no wall touches, also lie below "
+            "Table 3's chi_S, an offset of the morphology pipeline ([morphology choices](morphology-choices.md)).",
             "",
             "| amplitude | score | " + " | ".join(f"{SYMBOL[k]} RMS" for k in DESCRIPTORS) + " |",
             "|---|---|" + "---|" * len(DESCRIPTORS),
