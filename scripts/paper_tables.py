@@ -464,10 +464,10 @@ def factor_sections(data: Path, paper: dict) -> list[str]:
         grains = sorted((g for g, lvs in per_grain.items() if len(lvs) >= 2), key=lambda g: (g[0], -g[1]))
         for gt, d in grains:
             lines += [f"### Factor: {fdir.name} ({gt.replace('regular_', '')} grain, d_sp {d:g})", "",
-                      "| " + fdir.name + " | chi_S | chi_RD | chi_RH | subparticles | "
+                      "| " + fdir.name + " | chi_S | chi_RD | chi_RH | subparticles | phi_G | "
                       + " | ".join(f"phi_J mu {m:g} (− paper)" for m in mus) + " |",
-                      "|---" * (5 + len(mus)) + "|"]  # fmt: skip
-            table = {}  # level -> (morphology, {mu: phi_J})
+                      "|---" * (6 + len(mus)) + "|"]  # fmt: skip
+            table = {}  # level -> (morphology, {mu: phi_J}, phi_G)
             for lv, rs in recs.items():
                 mine = {r["mu"]: r for r in rs if (r["grain_type"], r["d_sp"]) == (gt, d)}
                 if not mine:
@@ -483,9 +483,11 @@ def factor_sections(data: Path, paper: dict) -> list[str]:
                     cells.append("–" if r is None else f"{r['phi_j']:.3f} ± {_fmt(r['phi_j_std'])}"
                                  + (f" ({r['phi_j'] - p['phi_j']:+.3f})" if p else "")
                                  + (f", {r['n_jammed']} of {r['realizations']} jammed" if short else ""))  # fmt: skip
-                lines.append(f"| {lv} | {_fmt(m['sphericity'])} | {_fmt(m['roundness'])} | {_fmt(m['roughness'])} | "
-                             f"{sub[0] // n_g if sub else '–'} | " + " | ".join(cells) + " |")  # fmt: skip
-                table[lv] = (m, {mu: r["phi_j"] for mu, r in mine.items()})
+                phi_G = (det.get("phi_G") or [None])[0]
+                shape = " | ".join(_fmt(m[k]) for k in ("sphericity", "roundness", "roughness"))
+                lines.append(f"| {lv} | {shape} | {sub[0] // n_g if sub else '–'} | {_fmt(phi_G, 4)} | "
+                             + " | ".join(cells) + " |")  # fmt: skip
+                table[lv] = (m, {mu: r["phi_j"] for mu, r in mine.items()}, phi_G)
             lines.append("")
             for mu in mus:
                 p = paper_row(paper, gt, d, mu)
@@ -502,6 +504,7 @@ def factor_sections(data: Path, paper: dict) -> list[str]:
                 lines.append(f"* mu {mu:g}: over {len(phis)} levels phi_J {mean:.3f} ± {std:.3f} (std), "
                              f"{min(phis):.3f} to {max(phis):.3f}{vs}"
                              + (f"; correlation with {', '.join(corr)}." if corr else "."))  # fmt: skip
+            lines += rescaled_lines(table, ref, mus)
             lines += paired_lines(fdir.name, ref, recs, manifests, gt, d, mus)
             theirs = next((q for q in (paper_row(paper, gt, d, mu) for mu in mus) if q), None)
             if theirs:
@@ -511,6 +514,25 @@ def factor_sections(data: Path, paper: dict) -> list[str]:
         for lv in levels:  # LAMMPS run on a level's own study (`--lammps STUDY=FACTOR/LEVEL`)
             lines += lammps_section(lv, read_records(lv), f"{fdir.name}/{lv.name}")
     return (["## Factors measured with new jams", ""] + lines) if lines else []
+
+
+def rescaled_lines(table: dict, ref: str | None, mus) -> list[str]:
+    """For the levels whose grain has another phi_G than the reference level's: by eqn (9) phi_J scales as
+    1/phi_G at a fixed packing, so phi_J at the reference's phi_G leaves the change the packing makes."""
+    if ref not in table or table[ref][2] is None:
+        return []
+    out = []
+    g0 = table[ref][2]
+    for lv, (_, phis, g) in table.items():
+        if lv == ref or g is None or abs(g - g0) < 5e-4:
+            continue
+        parts = [f"mu {mu:g} {phis[mu] * g / g0:.3f} (from {phis[mu]:.3f}; {ref}: {table[ref][1][mu]:.3f})"
+                 for mu in mus if mu in phis and mu in table[ref][1]]  # fmt: skip
+        if parts:
+            out.append(
+                f"* {lv}: phi_G {g:.4f} against {g0:.4f} at {ref}; phi_J at {ref}'s phi_G: " + ", ".join(parts) + "."
+            )
+    return out
 
 
 def _fmt(x, nd=3):

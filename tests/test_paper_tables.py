@@ -48,7 +48,7 @@ def test_factor_table_spread_and_correlation(pt, tmp_path):
     text = "\n".join(pt.factor_sections(tmp_path, paper))
     assert "### Factor: seed (rough grain, d_sp 0.2)" in text
     assert "smooth grain" not in text  # run at one level only: no table
-    assert "| 2 | 0.820 | 0.600 | 0.040 | 70 | 0.600 ± 0.010 (-0.020) |" in text
+    assert "| 2 | 0.820 | 0.600 | 0.040 | 70 | – | 0.600 ± 0.010 (-0.020) |" in text  # no phi_G recorded
     assert "over 3 levels phi_J 0.600 ± 0.010 (std), 0.590 to 0.610; the paper 0.620, -0.020 from the mean" in text
     assert "chi_S +1.00" in text
     assert "--seed 3 --out out/study_seed3" in text
@@ -241,3 +241,13 @@ def test_lammps_records_of_a_factor_level_get_their_own_tables(pt, tmp_path):
     assert "--lammps out/main=rate/1e-4 --bonded" in text
     with pytest.raises(SystemExit):  # a level not given with --factor first
         pt.main(["--data", str(data), "--report", str(tmp_path / "r.md"), "--lammps", f"{fast}=seed/9"])
+
+
+def test_a_level_with_another_phi_G_is_also_given_at_the_references(pt):
+    # eqn (9): at a fixed packing phi_J scales as 1/phi_G; 0.66 * 0.6 / 0.66 = 0.600, 0.55 * 0.6 / 0.66 = 0.500
+    table = {"0.5": ({}, {0.0: 0.58, 0.2: 0.49}, 0.66), "2": ({}, {0.0: 0.66, 0.2: 0.55}, 0.60)}
+    (line,) = pt.rescaled_lines(table, "0.5", [0.0, 0.2])
+    assert "phi_G 0.6000 against 0.6600 at 0.5" in line
+    assert "mu 0 0.600 (from 0.660; 0.5: 0.580)" in line and "mu 0.2 0.500 (from 0.550; 0.5: 0.490)" in line
+    assert pt.rescaled_lines({**table, "2": ({}, {0.0: 0.66}, 0.6602)}, "0.5", [0.0]) == []  # the same grain
+    assert pt.rescaled_lines(table, None, [0.0]) == []  # no reference level
