@@ -169,13 +169,11 @@ def copy_factor(spec: str, data: Path, merged: set | None = None) -> None:
 
 
 def _level_key(name: str) -> tuple:
-    """Integer levels in order, then numbers by value, then names."""
-    if name.isdigit():
-        return (0, int(name), "")
+    """Numeric levels by value (integers and decimals together), then names."""
     try:
-        return (1, float(name), "")
+        return (0, float(name), "")
     except ValueError:
-        return (2, 0.0, name)
+        return (1, 0.0, name)
 
 
 #: the settings besides the protocol that change a study's grains or contacts

@@ -251,3 +251,8 @@ def test_a_level_with_another_phi_G_is_also_given_at_the_references(pt):
     assert "mu 0 0.600 (from 0.660; 0.5: 0.580)" in line and "mu 0.2 0.500 (from 0.550; 0.5: 0.490)" in line
     assert pt.rescaled_lines({**table, "2": ({}, {0.0: 0.66}, 0.6602)}, "0.5", [0.0]) == []  # the same grain
     assert pt.rescaled_lines(table, None, [0.0]) == []  # no reference level
+
+
+def test_numeric_levels_sort_by_value_whatever_their_spelling(pt):
+    names = ["2", "0.5", "1e-6", "10", "1.43", "paper"]
+    assert sorted(names, key=pt._level_key) == ["1e-6", "0.5", "1.43", "2", "10", "paper"]
