@@ -194,8 +194,12 @@ def test_data_and_input_files(grain, tmp_path, mode):
     assert ghost < (2.0 * np.max(np.linalg.norm(grain.offsets, axis=1)) + 1.3) * 0.2
     if mode == "bpm":
         assert f"{48 * grain.n} bonds" in lines and "bond_style bpm/rotational" in script
-        bonds = np.array(_section(lines, "Bonds"), int)[:, 2:] - 1
-        assert ghost >= np.max(np.linalg.norm(atoms[bonds[:, 0], 5:8] - atoms[bonds[:, 1], 5:8], axis=1))
+        for c in (12.0, 18.0):  # denser bond networks reach further
+            data, inp = write_packing(grains, com, q, box, tmp_path / f"c{c:g}", mode=mode, mu=0.2, coordination=c)
+            lines, script = data.read_text().splitlines(), inp.read_text()
+            ghost = float(next(ln for ln in script.splitlines() if ln.startswith("comm_modify")).split()[-1])
+            bonds = np.array(_section(lines, "Bonds"), int)[:, 2:] - 1
+            assert ghost >= np.max(np.linalg.norm(atoms[bonds[:, 0], 5:8] - atoms[bonds[:, 1], 5:8], axis=1))
     else:
         assert "rigid/small molecule" in script and "Bonds" not in lines
         x = atoms[atoms[:, 1] == 1, 5:8]

@@ -145,13 +145,16 @@ def rigid_extent(grains: Sequence[Grain], quat: np.ndarray) -> float:
     return reach
 
 
-def ghost_cutoff(grains: Sequence[Grain], quat: np.ndarray, *, bonded: bool, skin: float) -> float:
+def ghost_cutoff(
+    grains: Sequence[Grain], quat: np.ndarray, *, bonded: bool, skin: float, coordination: float = 12.0
+) -> float:
     """``comm_modify cutoff`` for a packing of ``grains``, in subparticle diameters. Rigid bodies need
     :func:`rigid_extent` (LAMMPS widens the halo to the pair cutoff plus ``skin`` by itself); bonded
-    atoms need ghosts only as far as their :func:`~jamjax.grains.bpm_bonds` partners and contacts. A
-    wider halo only adds ghosts to exchange every step."""
+    atoms need ghosts only as far as their :func:`~jamjax.grains.bpm_bonds` partners (at mean
+    ``coordination``) and contacts. A wider halo only adds ghosts to exchange every step."""
     if bonded:
-        reach = max(float(np.max(np.linalg.norm(np.diff(g.offsets[bpm_bonds(g)], axis=1), axis=-1))) for g in grains)
+        bond = lambda g: g.offsets[bpm_bonds(g, coordination)]  # noqa: E731
+        reach = max(float(np.max(np.linalg.norm(np.diff(bond(g), axis=1), axis=-1))) for g in grains)
         return max(reach, 1.0) + skin + 0.1
     return rigid_extent(grains, quat) + 0.1
 
@@ -390,7 +393,7 @@ def write_packing(
     law = ContactParams.from_material(E=1.0, nu=nu, mu=mu)
     kn, kt = law.kn * E_pa, law.kt * E_pa  # pressure units for gran/hertz/history
     dt = dt_frac * u.time_s
-    ghost = ghost_cutoff(grains, quat, bonded=mode == "bpm", skin=0.3) * L
+    ghost = ghost_cutoff(grains, quat, bonded=mode == "bpm", skin=0.3, coordination=coordination) * L
     s = [
         f"# jamjax export: {len(grains)} grains ({mode}), units si; see docs/grains.md",
         "units si",
