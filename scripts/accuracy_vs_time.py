@@ -160,8 +160,17 @@ def run_block(b: dict, systems: dict, max_steps: int, R_max: int, workers: int |
         realizations=[int(r) for r in res.realizations_index], phi_J=[float(x) for x in res.phi_J],
         z=[float(x) for x in res.contacts_per_particle], steps=[int(s) for s in res.steps],
         converged=[bool(c) for c in res.converged], reason=list(res.reason), wall_s=wall, workers=w,
-        core_s_per_jam=wall * w / len(jobs),
+        core_s_per_jam=wall * w / len(jobs), **_library_field(family, smoke),
     )  # fmt: skip
+
+
+def _library_field(family: str, smoke: bool) -> dict:
+    """The grain library's fingerprint: a library rebuilt on another machine is another grain (its
+    packing jam is chaotic), and pairs are only formed within one."""
+    if family != "grains":
+        return {}
+    lib = bench.smoke_library(0.2) if smoke else bench.rough_library(LIBRARY, 0.2)
+    return {"library": lib.fingerprint}
 
 
 # --- analysis ----------------------------------------------------------------------------------
@@ -175,7 +184,8 @@ def per_realization(records: list[dict], system: str, protocol: str) -> dict[int
             continue
         for i, r in enumerate(rec["realizations"]):
             out[r] = dict(phi=rec["phi_J"][i], z=rec["z"][i], steps=rec["steps"][i], ok=rec["converged"][i],
-                          core_s=rec["core_s_per_jam"], load=rec["machine"].get("load_avg_1min"))  # fmt: skip
+                          core_s=rec["core_s_per_jam"], load=rec["machine"].get("load_avg_1min"),
+                          library=rec.get("library"))  # fmt: skip
     return out
 
 
@@ -200,7 +210,7 @@ def summarize(records: list[dict], systems: dict) -> list[dict]:
             row["particle_steps"] = row["steps_mean"] * n
             row["core_s"] = float(np.mean([v["core_s"] for v in mine.values()]))
             row["load"] = float(np.mean([v["load"] for v in mine.values() if v["load"] is not None] or [float("nan")]))
-            pairs = [r for r in ok if r in ref and ref[r]["ok"]]
+            pairs = [r for r in ok if r in ref and ref[r]["ok"] and ref[r]["library"] == mine[r]["library"]]
             if pk != "reference" and len(pairs) >= 2:
                 d = np.array([mine[r]["phi"] - ref[r]["phi"] for r in pairs])
                 row.update(pairs=len(pairs), bias=float(d.mean()), bias_se=float(d.std(ddof=1) / math.sqrt(len(d))),

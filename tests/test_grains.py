@@ -6,6 +6,7 @@ lattice point sets whose packing fraction is known exactly.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -211,6 +212,11 @@ def test_library_save_load_round_trip(tmp_path):
     assert isinstance(back[1:], GrainLibrary) and len(back[1:]) == 2
     # different carving centres give different grains
     assert not all(a.n == lib[0].n for a in lib[1:]) or not np.allclose(lib[0].offsets, lib[1].offsets)
+    # the fingerprint follows the geometry through the file, and a last-bit move of one subparticle changes it
+    assert back.fingerprint == lib.fingerprint and len(lib.fingerprint) == 12
+    moved = dataclasses.replace(lib[0], offsets=np.nextafter(lib[0].offsets, np.inf))
+    assert GrainLibrary([moved, *lib[1:]]).fingerprint != lib.fingerprint
+    assert back[1:].fingerprint != lib.fingerprint
 
 
 def test_load_rejects_foreign_file(tmp_path):

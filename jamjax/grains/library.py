@@ -24,6 +24,7 @@ diameter ``D = 1 / d_sp`` subparticle diameters. ``docs/grains.md`` documents ev
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 from collections.abc import Iterator, Sequence
@@ -277,6 +278,19 @@ class GrainLibrary:
     @property
     def names(self) -> list[str]:
         return [g.name or f"grain_{i}" for i, g in enumerate(self.grains)]
+
+    @property
+    def fingerprint(self) -> str:
+        """12 hex digits of a SHA-256 over every grain's geometry and mass properties (not the
+        provenance): equal for the same grains whatever file or machine they came through, different
+        for a library rebuilt elsewhere, whose packing jam (chaotic) ends in other subparticle positions."""
+        h = hashlib.sha256()
+        for g in self.grains:
+            for a in (g.offsets, g.exposed, g.inertia, [g.d_sp, g.mass, g.phi_G, g.volume]):
+                arr = np.ascontiguousarray(a, dtype=bool if np.asarray(a).dtype == bool else np.float64)
+                h.update(str(arr.shape).encode())
+                h.update(arr.tobytes())
+        return h.hexdigest()[:12]
 
     def summary(self):
         """One row per grain (pandas DataFrame)."""
