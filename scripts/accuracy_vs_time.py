@@ -319,8 +319,37 @@ def report_block(rows: list[dict], records: list[dict], command: str, figure: st
             + ".",
             "",
         ]
+    lines += library_split(records)
     lines += [f"![accuracy vs cost, paired]({figure})", "", END]
     return "\n".join(lines)
+
+
+def library_split(records: list[dict]) -> list[str]:
+    """Where a system's blocks ran on more than one grain library: each protocol's paired bias on each
+    library alone, so that pooling them can be judged (the bias is a property of the protocol only if
+    they agree)."""
+    out = []
+    for sk, (family, n, mu) in SYSTEMS.items():
+        mine = [r for r in records if r["key"].split("/")[0] == sk]
+        libs = list(dict.fromkeys(r.get("library") for r in mine))
+        if family != "grains" or len(libs) < 2:
+            continue
+        parts = {lib: summarize([r for r in mine if r.get("library") == lib], {sk: (family, n, mu)}) for lib in libs}
+        names = {lib: f"library {lib}" if lib else "library not recorded" for lib in libs}
+        out += [f"{sk} on each grain library alone (paired bias ± s.e. (pairs)); the library not recorded is "
+                "that of the blocks stored before the fingerprint was (one cached file, unchecked):", "",
+                "| protocol | " + " | ".join(names[lib] for lib in libs) + " |",
+                "|---|" + "---|" * len(libs)]  # fmt: skip
+        for pk, (label, _, fams) in PROTOCOLS.items():
+            if pk == "reference" or family not in fams:
+                continue
+            cells = []
+            for lib in libs:
+                row = next((r for r in parts[lib] if r["protocol"] == pk and "bias" in r), None)
+                cells.append(f"{row['bias']:+.4f} ± {row['bias_se']:.4f} ({row['pairs']})" if row else "–")
+            out.append(f"| {label} | " + " | ".join(cells) + " |")
+        out.append("")
+    return out
 
 
 def write_report(path: Path, block: str) -> None:

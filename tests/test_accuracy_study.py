@@ -137,3 +137,22 @@ def test_report_block_replaces_only_the_generated_part(avt, tmp_path):
     path.write_text("no markers\n")
     with pytest.raises(SystemExit, match="no generated block"):
         avt.write_report(path, "x")
+
+
+def test_pairs_form_only_within_one_grain_library(avt):
+    # blocks 0 on one library, blocks 1 on another: the default is +0.002 on the first, -0.004 on the second
+    grains = {"grains_mu0.2": avt.SYSTEMS["grains_mu0.2"]}
+    ref = np.linspace(0.52, 0.53, 8)
+    fast = ref + np.r_[np.full(4, 0.002), np.full(4, -0.004)] + 2e-4 * np.tile(np.arange(4), 2)
+    recs = [dict(r, key="grains_mu0.2/" + r["key"].split("/", 1)[1], library=["aaa", "bbb"][int(r["key"][-1])])
+            for r in _records(ref, fast)]  # fmt: skip
+    row = next(r for r in avt.summarize(recs, grains) if r["protocol"] == "default")
+    assert row["pairs"] == 8 and row["bias"] == pytest.approx(-0.001 + 3e-4)
+    recs[2]["library"] = "ccc"  # the reference's block 1 on a third library: its realizations no longer pair
+    row = next(r for r in avt.summarize(recs, grains) if r["protocol"] == "default")
+    assert row["pairs"] == 4 and row["bias"] == pytest.approx(0.002 + 3e-4)
+    recs[2]["library"] = "bbb"
+    split = "\n".join(avt.library_split(recs))
+    assert "library aaa | library bbb" in split
+    assert "+0.0023 ± 0.0001 (4)" in split and "-0.0037 ± 0.0001 (4)" in split
+    assert avt.library_split([r for r in recs if r["library"] == "aaa"]) == []  # one library: nothing to split
