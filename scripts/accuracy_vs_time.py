@@ -325,9 +325,9 @@ def report_block(rows: list[dict], records: list[dict], command: str, figure: st
 
 
 def library_split(records: list[dict]) -> list[str]:
-    """Where a system's blocks ran on more than one grain library: each protocol's paired bias on each
-    library alone, so that pooling them can be judged (the bias is a property of the protocol only if
-    they agree)."""
+    """Where a system's blocks ran on more than one grain library: the reference's phi_J and each
+    protocol's paired bias on each library alone, so that pooling them can be judged (the bias is a
+    property of the protocol only if they agree)."""
     out = []
     for sk, (family, n, mu) in SYSTEMS.items():
         mine = [r for r in records if r["key"].split("/")[0] == sk]
@@ -340,6 +340,10 @@ def library_split(records: list[dict]) -> list[str]:
                 "that of the blocks stored before the fingerprint was (one cached file, unchecked):", "",
                 "| protocol | " + " | ".join(names[lib] for lib in libs) + " |",
                 "|---|" + "---|" * len(libs)]  # fmt: skip
+        refs = [next((r for r in parts[lib] if r["protocol"] == "reference" and "phi_mean" in r), None) for lib in libs]
+        out.append(f"| {PROTOCOLS['reference'][0]}: phi_J mean ± std (R) | "
+                   + " | ".join(f"{r['phi_mean']:.4f} ± {r['phi_std']:.4f} ({r['jammed']})" if r else "–" for r in refs)
+                   + " |")  # fmt: skip
         for pk, (label, _, fams) in PROTOCOLS.items():
             if pk == "reference" or family not in fams:
                 continue

@@ -155,4 +155,5 @@ def test_pairs_form_only_within_one_grain_library(avt):
     split = "\n".join(avt.library_split(recs))
     assert "library aaa | library bbb" in split
     assert "+0.0023 ± 0.0001 (4)" in split and "-0.0037 ± 0.0001 (4)" in split
+    assert f"| paper's cap 1e-6: phi_J mean ± std (R) | {ref[:4].mean():.4f} ± {ref[:4].std(ddof=1):.4f} (4) |" in split
     assert avt.library_split([r for r in recs if r["library"] == "aaa"]) == []  # one library: nothing to split
