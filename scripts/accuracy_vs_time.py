@@ -14,13 +14,14 @@ start (phi 0.1), the rest as jamjax's default for that family. Each protocol is 
   realization on the stated machine (the wall of the block times its workers, over its jams).
 
 Systems: 1000 spheres at mu = 0.2 and mu = 0, and 50 regular rough grains (d_sp 0.2, mu = 0.2, the
-throughput report's library). Work runs in blocks of ``--block`` realizations of one protocol on all
-cores (lane refill over worker processes), round by round (every protocol's first block, then the
-second ...); after ``--rounds`` blocks, a protocol whose paired bias still has a standard error above
-``--target-se`` gets more blocks, up to ``--max-rounds``, the reference's block of the same
-insertions first. The JSON (``--out``) is rewritten atomically after each block, so a killed run
-resumes where it stopped and a later run with larger limits extends it; ``--max-minutes`` starts no
-new block after that long.
+throughput report's recipe; the carving is docs/reports/data/accuracy_grain.npz, built there when
+missing, and each grain block records its fingerprint). Work runs in blocks of ``--block``
+realizations of one protocol on all cores (lane refill over worker processes), round by round (every
+protocol's first block, then the second ...); after ``--rounds`` blocks, a protocol whose paired bias
+still has a standard error above ``--target-se`` gets more blocks, up to ``--max-rounds``, the
+reference's block of the same insertions first. The JSON (``--out``) is rewritten atomically after
+each block, so a killed run resumes where it stopped and a later run with larger limits extends it;
+``--max-minutes`` starts no new block after that long.
 
 ``--plot-only`` prints the table and the recommended protocol per target accuracy, and draws the
 figure (``--figure``): one panel per system, |bias| against particle-steps per realization (each
@@ -50,7 +51,8 @@ import numpy as np
 from jamjax.workflows import bench
 
 ROOT = Path(__file__).resolve().parents[1]
-LIBRARY = ROOT / "out" / "lib_rough_0.2.npz"  # the throughput report's grain (built there when missing)
+# the throughput report's recipe, kept beside the records: a rebuild elsewhere would be another carving
+LIBRARY = ROOT / "docs" / "reports" / "data" / "accuracy_grain.npz"
 REFERENCE_RATE = 1e-6  # the paper's strain cap per increment (Section 3.2)
 
 #: systems in priority order: key -> (family, bodies, mu)
