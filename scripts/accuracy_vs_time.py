@@ -97,7 +97,7 @@ def factory_of(system_key: str, systems: dict, protocol, R_max: int, smoke: bool
         return partial(Engine, system, protocol, certify=False)
     from jamjax.grains import grain_engine
 
-    lib = bench.smoke_library(0.2) if smoke else bench.rough_library(LIBRARY, 0.2)  # loaded, or built once
+    lib = _grain_library(smoke)
     # the engine draws selections for R_max realizations in order, so realization r gets the same grains
     # whatever R_max (and a one-grain library repeats its grain)
     return partial(grain_engine, lib, system, R_max, 0, protocol, certify=False)
@@ -166,13 +166,14 @@ def run_block(b: dict, systems: dict, max_steps: int, R_max: int, workers: int |
     )  # fmt: skip
 
 
+def _grain_library(smoke: bool):
+    return bench.smoke_library(0.2) if smoke else bench.rough_library(LIBRARY, 0.2)  # loaded, or built once
+
+
 def _library_field(family: str, smoke: bool) -> dict:
     """The grain library's fingerprint: a library rebuilt on another machine is another grain (its
     packing jam is chaotic), and pairs are only formed within one."""
-    if family != "grains":
-        return {}
-    lib = bench.smoke_library(0.2) if smoke else bench.rough_library(LIBRARY, 0.2)
-    return {"library": lib.fingerprint}
+    return {"library": _grain_library(smoke).fingerprint} if family == "grains" else {}
 
 
 # --- analysis ----------------------------------------------------------------------------------
@@ -339,7 +340,7 @@ def library_split(records: list[dict]) -> list[str]:
         parts = {lib: summarize([r for r in mine if r.get("library") == lib], {sk: (family, n, mu)}) for lib in libs}
         names = {lib: f"library {lib}" if lib else "library not recorded" for lib in libs}
         out += [f"{sk} on each grain library alone (paired bias ± s.e. (pairs)); the library not recorded is "
-                "that of the blocks stored before the fingerprint was (one cached file, unchecked):", "",
+                "that of the blocks stored before fingerprints were recorded (one cached file, not checked):", "",
                 "| protocol | " + " | ".join(names[lib] for lib in libs) + " |",
                 "|---|" + "---|" * len(libs)]  # fmt: skip
         refs = [next((r for r in parts[lib] if r["protocol"] == "reference" and "phi_mean" in r), None) for lib in libs]

@@ -214,7 +214,9 @@ def test_library_save_load_round_trip(tmp_path):
     assert not all(a.n == lib[0].n for a in lib[1:]) or not np.allclose(lib[0].offsets, lib[1].offsets)
     # the fingerprint follows the geometry through the file, and a last-bit move of one subparticle changes it
     assert back.fingerprint == lib.fingerprint and len(lib.fingerprint) == 12
-    moved = dataclasses.replace(lib[0], offsets=np.nextafter(lib[0].offsets, np.inf))
+    offsets = lib[0].offsets.copy()
+    offsets[0, 0] = np.nextafter(offsets[0, 0], np.inf)
+    moved = dataclasses.replace(lib[0], offsets=offsets)
     assert GrainLibrary([moved, *lib[1:]]).fingerprint != lib.fingerprint
     assert back[1:].fingerprint != lib.fingerprint
 
