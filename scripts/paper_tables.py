@@ -177,15 +177,24 @@ def _level_key(name: str) -> tuple:
 
 
 #: the settings besides the protocol that change a study's grains or contacts
-GRAIN_SETTINGS = ("seed", "nu", "packing_n", "packing_p", "wall_amplitude")
+GRAIN_SETTINGS = ("seed", "nu", "packing_n", "packing_p", "wall_fraction", "wall_amplitude")
+WALL_SETTINGS = ("wall_fraction", "wall_amplitude")
+
+
+def grain_settings(manifest: dict) -> dict:
+    """A study's :data:`GRAIN_SETTINGS` as it ran them, less the wall's where it has no smooth grain."""
+    from jamjax.workflows.study import recorded_settings
+
+    st = recorded_settings(manifest)
+    smooth = any(c["grain_type"] == "regular_smooth" for c in manifest["cases"])
+    return {k: st[k] for k in GRAIN_SETTINGS if smooth or k not in WALL_SETTINGS}
 
 
 def _same_run(manifest: dict, main: dict) -> bool:
-    """Whether a study ran the main study's protocol, grains per box, seed, contact law and grain packing."""
-    from jamjax.workflows.study import recorded_settings
-
-    a, b = recorded_settings(manifest), recorded_settings(main)
-    return _protocol(manifest) == _protocol(main) and all(a[k] == b[k] for k in GRAIN_SETTINGS)
+    """Whether a study ran the main study's protocol, grains per box, seed, contact law and grain packing
+    (and smoothing wall, where both have smooth grains)."""
+    a, b = grain_settings(manifest), grain_settings(main)
+    return _protocol(manifest) == _protocol(main) and all(a[k] == b[k] for k in a.keys() & b.keys())
 
 
 def paired_lines(factor: str, ref: str | None, recs: dict, manifests: dict, gt: str, d: float, mus) -> list[str]:
@@ -514,6 +523,67 @@ def factor_sections(data: Path, paper: dict) -> list[str]:
     return (["## Factors measured with new jams", ""] + lines) if lines else []
 
 
+def default_wall_section(data: Path, paper: dict) -> list[str]:
+    """The smooth rows at jamjax's default smoothing wall (:data:`jamjax.grains.WALL_FRACTION` of the grain
+    diameter), gathered from every study kept in ``data`` (the main one, the extra ones, the factor levels)
+    whose wall swung by that amplitude at the row's d_sp: the same grain as the default builds."""
+    from jamjax.grains import WALL_FRACTION, wall_amplitude
+    from jamjax.workflows.study import read_records, recorded_settings
+
+    folders = [(f, None) for f in study_folders(data)] + [
+        (lv, f"{fd.name}/{lv.name}")
+        for fd in sorted((data / "factors").glob("*")) if fd.is_dir()
+        for lv in sorted(fd.iterdir(), key=lambda p: _level_key(p.name)) if (lv / "cases.jsonl").is_file()
+    ]  # fmt: skip
+    rows: dict = {}  # (d_sp, mu) -> (record, where)
+    for folder, where in folders:
+        st = recorded_settings(json.loads((folder / "study.json").read_text()))
+        for rec in read_records(folder).values():
+            if rec["grain_type"] != "regular_smooth" or (rec["d_sp"], rec["mu"]) in rows:
+                continue
+            swing = st["wall_amplitude"]
+            swing = wall_amplitude(rec["d_sp"], st["wall_fraction"]) if swing is None else swing
+            if math.isclose(swing, wall_amplitude(rec["d_sp"]), rel_tol=1e-9):
+                rows[(rec["d_sp"], rec["mu"])] = (rec, where or "the main table", st["n_grains"])
+    if not rows:
+        return []
+    lines = ["## Smooth grains at the default wall", "",
+             f"The smooth rows with jamjax's default smoothing wall, a swing of {WALL_FRACTION:g} of the grain "
+             "diameter (`jamjax.grains.WALL_FRACTION`; the main table's smooth rows were made with the earlier "
+             "default, half a subparticle diameter at every d_sp), each from the study in its *from* column (the main "
+             "table or a factor level below) that built that grain at the main table's protocol "
+             "([validation](../validation.md#the-papers-tables-3-4)).", "",
+             "| d_sp | mu | wall (subparticle diameters) | from | paper phi_J ± std (n) | "
+             "jamjax phi_J ± std (jammed) | jamjax − paper ± s.e. | phi_G (MC) | chi_S jamjax / paper | "
+             "chi_RD jamjax / paper | chi_RH jamjax / paper | subparticles |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    diffs = []
+    for (d, mu), (rec, where, n_grains) in sorted(rows.items(), key=lambda kv: (-kv[0][0], kv[0][1])):
+        p = paper_row(paper, "regular_smooth", d, mu)
+        ok = rec["status"] == "ok"
+        ours = f"{rec['phi_j']:.3f} ± {_fmt(rec['phi_j_std'])} ({rec['n_jammed']})" if ok else "**not jammed**"
+        theirs = f"{p['phi_j']:.3f} ± {p['phi_j_std']:.3f} ({int(p['n_realizations'])})" if p else "–"
+        diff = "–"
+        if ok and p:
+            dd = rec["phi_j"] - p["phi_j"]
+            se = math.hypot((rec["phi_j_std"] or 0) / math.sqrt(rec["n_jammed"]),
+                            p["phi_j_std"] / math.sqrt(p["n_realizations"]))  # fmt: skip
+            diff = f"{dd:+.3f} ± {se:.3f}"
+            diffs.append(dd)
+        m, det = rec["morphology"], rec.get("details") or {}
+        sub = det.get("subparticles")
+        phi_G = (det.get("phi_G") or [None])[0]
+        pm = {k: (_fmt(p[k]) if p else "–") for k in ("sphericity", "roundness", "roughness")}
+        cells = " | ".join(f"{_fmt(m[k])} / {pm[k]}" for k in ("sphericity", "roundness", "roughness"))
+        per = sub[0] // n_grains if sub else "–"
+        lines.append(f"| {d:g} | {mu:g} | {wall_amplitude(d):.3g} | {where} | {theirs} | {ours} | {diff} | "
+                     f"{_fmt(phi_G, 4)} | {cells} | {per} |")  # fmt: skip
+    lines.append("")
+    if diffs:
+        lines += [f"Mean of jamjax − paper over these {len(diffs)} rows: {sum(diffs) / len(diffs):+.3f}.", ""]
+    return lines
+
+
 def rescaled_lines(table: dict, ref: str | None, mus) -> list[str]:
     """For the levels whose grain has another phi_G than the reference level's: by eqn (9) phi_J scales as
     1/phi_G at a fixed packing, so phi_J at the reference's phi_G leaves the change the packing makes."""
@@ -549,9 +619,11 @@ def study_command(manifest: dict, out: str = "out/study_t34") -> str:
 
     default = Protocol().damping_time
     drag = jam.get("damping_time", default)
-    st, st0 = recorded_settings(manifest), StudySettings()
+    st, st0, gs = recorded_settings(manifest), StudySettings(), grain_settings(manifest)
+    if gs.get("wall_amplitude") is not None:  # the amplitude replaces the fraction
+        gs.pop("wall_fraction")
     extra = (f" --damping-time {drag:g}" if drag != default else "") + "".join(
-        f" --{k.replace('_', '-')} {st[k]:g}" for k in GRAIN_SETTINGS if st[k] != getattr(st0, k)
+        f" --{k.replace('_', '-')} {v:g}" for k, v in gs.items() if v != getattr(st0, k)
     )
     box = f" --grains {st['n_grains']}" if st["n_grains"] != st0.n_grains else ""
     return (f"jamjax study --preset paper --types {types} {d_sp} {mus} -r {r}{box} --rate {jam['rate']:g} "
@@ -629,6 +701,7 @@ def report(data: Path) -> str:
             lines.append(f"* {key}: eqn (3) {f['eqn3']:.4f}, MC {f['mc']:.4f} ({f['subparticles']} subparticles, "
                          f"radius {f['radius']:.2f}): phi_J x {f['eqn3'] / f['mc']:.4f}")  # fmt: skip
         lines.append("")
+    lines += default_wall_section(data, paper)
     lines += lammps_section(data, records)
     lines += factor_sections(data, paper)
     return "\n".join(lines)

@@ -305,6 +305,29 @@ def test_study_wall_amplitude_reaches_the_settings_of_smooth_grains_only(tmp_pat
     assert r.exit_code == 2 and "regular_smooth" in r.output  # the quick preset's rough grains have no wall
     r = _invoke(["study", "--out", tmp_path / "n", "--types", "regular_smooth", "--wall-amplitude", "-1"])
     assert r.exit_code == 2
+    r = _invoke(["study", "--out", tmp_path / "f", *args[:2], "--wall-fraction", "0.3", *args[4:]])
+    assert r.exit_code == 3, r.output
+    assert [(st.wall_fraction, st.wall_amplitude) for st in seen[1:]] == [(0.3, None)]
+    for bad in (["--wall-fraction", "0.5"], ["--wall-fraction", "0.3", "--wall-amplitude", "2"]):
+        r = _invoke(["study", "--out", tmp_path / "b", "--types", "regular_smooth", *bad, "--no-plot"])
+        assert r.exit_code == 2, r.output
+
+
+def test_a_study_from_before_the_wall_fraction_resumes_only_with_its_wall(tmp_path, monkeypatch):
+    """Its manifest says no amplitude, which meant half a subparticle diameter then: resumed as it was written,
+    the folder is refused (the default wall is another grain); with that amplitude it resumes."""
+    seen = _settings_seen(monkeypatch)
+    args = ["study", "--out", tmp_path, "--types", "regular_smooth", "--max-cases", "1", "--no-plot", "--no-progress"]
+    assert _invoke(args).exit_code == 3
+    path = tmp_path / "study.json"
+    old = json.loads(path.read_text())
+    del old["settings"]["wall_fraction"]
+    path.write_text(json.dumps(old))
+    r = _invoke(args)
+    assert r.exit_code == 2 and "other settings" in r.output, r.output
+    r = _invoke([*args, "--wall-amplitude", "0.5"])
+    assert r.exit_code == 0, r.output  # the second (last) case ran
+    assert seen[-1].wall_amplitude == 0.5
 
 
 # --------------------------------------------------------------------------------------- --figure

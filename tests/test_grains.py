@@ -14,6 +14,7 @@ import pytest
 
 from jamjax.grains import (
     V_SP,
+    WALL_FRACTION,
     Grain,
     GrainLibrary,
     Packing,
@@ -27,6 +28,7 @@ from jamjax.grains import (
     lattice_packing,
     monte_carlo_phi,
     smooth_with_wall,
+    wall_amplitude,
 )
 
 
@@ -184,6 +186,20 @@ def test_a_stronger_wall_smooths_more_and_keeps_every_touching_pair():
     for bad in (dict(amplitude=-0.1), dict(amplitude=2.5), dict(amplitude=float("nan")), dict(rebuild_every=0)):
         with pytest.raises(ValueError):
             smooth_with_wall(pts, 3.0, **bad)
+
+
+def test_the_default_wall_swings_by_a_fifth_of_the_grain_diameter():
+    # the wall of radius D/2 + 1/2 = 3 holds a grain of D = 5: a fifth is 1 subparticle diameter, whichever
+    # way it is asked for, and the library records the swing it ran
+    pk = lattice_packing(5, "fcc", jitter=0.08, seed=3)
+    pts = build_grain(SphereEnvelope(), 0.2, "rough", packing=pk).offsets
+    assert WALL_FRACTION == 0.2 and wall_amplitude(0.2) == 1.0 and wall_amplitude(0.1, 0.1) == pytest.approx(1.0)
+    np.testing.assert_array_equal(smooth_with_wall(pts, 3.0), smooth_with_wall(pts, 3.0, amplitude=1.0))
+    g = build_grain(SphereEnvelope(), 0.2, "smooth", packing=pk, mc_points=1000)
+    assert g.provenance["smooth"] == {"amplitude": 1.0}
+    for bad in (-0.1, 0.5, float("nan")):
+        with pytest.raises(ValueError, match="fraction"):
+            wall_amplitude(0.2, bad)
 
 
 def test_monte_carlo_phi_of_a_single_sphere():

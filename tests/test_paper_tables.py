@@ -256,3 +256,26 @@ def test_a_level_with_another_phi_G_is_also_given_at_the_references(pt):
 def test_numeric_levels_sort_by_value_whatever_their_spelling(pt):
     names = ["2", "0.5", "1e-6", "10", "1.43", "paper"]
     assert sorted(names, key=pt._level_key) == ["1e-6", "0.5", "1.43", "2", "10", "paper"]
+
+
+def test_the_default_walls_rows_come_from_whichever_study_built_that_grain(pt, tmp_path):
+    """The default wall swings by a fifth of the grain diameter: 1 subparticle diameter at d_sp 0.2, 1.6 at
+    0.125. A study gets a row in that table where its wall, as an amplitude or as a fraction, is that swing."""
+    data = tmp_path / "data"
+    smooth = lambda d, phis: ("regular_smooth", d, 0.0, phis)  # noqa: E731
+    pt.copy_study(_study(tmp_path / "main", [smooth(0.2, (0.60, 0.60, 0.60))]), data)  # the old 0.5 wall
+    pt.copy_factor(f"wall/1={_study(tmp_path / 'w1', [smooth(0.2, (0.62, 0.62, 0.62))], wall_amplitude=1.0)}", data)
+    pt.copy_factor(f"wall/2={_study(tmp_path / 'w2', [smooth(0.125, (0.70,) * 3)], wall_amplitude=2.0)}", data)
+    fifth = _study(tmp_path / "f", [smooth(0.125, (0.61, 0.61, 0.61))], wall_fraction=0.2, wall_amplitude=None)
+    pt.copy_factor(f"wall/0.2D={fifth}", data)
+    paper = {("regular_smooth", 0.2, 0.0): dict(phi_j=0.620, phi_j_std=0.0, n_realizations=5, sphericity=0.9,
+                                                roundness=0.8, roughness=0.04)}  # fmt: skip
+    text = "\n".join(pt.default_wall_section(data, paper))
+    rows = [ln for ln in text.splitlines() if ln.startswith("| 0.")]
+    assert [r.split(" | ")[:4] for r in rows] == [["| 0.2", "0", "1", "wall/1"], ["| 0.125", "0", "1.6", "wall/0.2D"]]
+    assert "| 0.620 ± 0.000 (5) | 0.620 ± 0.010 (3) | +0.000 ± 0.006 |" in rows[0]
+    assert "0.700 ±" not in text and "0.600 ±" not in text  # another wall: not the default's grain
+    assert "--wall-fraction" not in pt.study_command(json.loads((fifth / "study.json").read_text()))
+    assert "--wall-amplitude 0.5 " in pt.study_command(json.loads((data / "study.json").read_text()))
+    rough = _study(tmp_path / "r", [("regular_rough", 0.2, 0.0, (0.6,) * 3)])
+    assert "--wall" not in pt.study_command(json.loads((rough / "study.json").read_text()))

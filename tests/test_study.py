@@ -245,13 +245,33 @@ def test_the_wall_amplitude_reaches_the_smoothing_of_smooth_grains(tmp_path, mon
         return grains.GrainLibrary([grains.build_grain(grains.SphereEnvelope(), 0.3, packing=pk)])
 
     monkeypatch.setattr(grains, "build_library", library)
-    st = StudySettings(wall_amplitude=2.0)
+    st = StudySettings(wall_amplitude=2.0, wall_fraction=0.1)  # the amplitude replaces the fraction
     study.build_case_library(Case("regular_smooth", 0.25, 0.0, 1), st, tmp_path / "a")
     study.build_case_library(Case("regular_rough", 0.25, 0.0, 1), st, tmp_path / "b")
     study.build_case_library(Case("regular_smooth", 0.25, 0.0, 1), StudySettings(), tmp_path / "c")
-    assert seen == [("smooth", {"smooth_kw": {"amplitude": 2.0}}), ("rough", {}), ("smooth", {})]
-    with pytest.raises(ValueError, match="wall_amplitude"):
-        StudySettings(wall_amplitude=float("nan"))
+    study.build_case_library(Case("regular_smooth", 0.125, 0.0, 1), StudySettings(wall_fraction=0.25), tmp_path / "d")
+    # the default: a fifth of the grain diameter (4 subparticle diameters at d_sp 1/4); a quarter of 8 at 1/8
+    amp = lambda a: ("smooth", {"smooth_kw": {"amplitude": a}})  # noqa: E731
+    assert seen == [amp(2.0), ("rough", {}), amp(0.8), amp(2.0)]
+    for bad in (dict(wall_amplitude=float("nan")), dict(wall_fraction=-0.1), dict(wall_fraction=0.5),
+                dict(wall_fraction=float("inf"))):  # fmt: skip
+        with pytest.raises(ValueError, match="wall_"):
+            StudySettings(**bad)
+
+
+def test_a_manifest_from_before_the_wall_fraction_ran_the_half_subparticle_wall():
+    """Studies written before ``wall_fraction`` existed smoothed by half a subparticle diameter at every d_sp;
+    their manifests say ``wall_amplitude: null``, which now would mean the fraction."""
+    smooth = [dict(grain_type="regular_smooth", d_sp=0.2, mu=0.0, realizations=1)]
+    rough = [dict(grain_type="regular_rough", d_sp=0.2, mu=0.0, realizations=1)]
+    old = dict(settings=dict(n_grains=4, wall_amplitude=None), cases=smooth)
+    assert study.recorded_settings(old)["wall_amplitude"] == study.LEGACY_WALL_AMPLITUDE
+    assert study.recorded_settings(dict(old, cases=rough))["wall_amplitude"] is None  # no wall ran
+    given = dict(settings=dict(n_grains=4, wall_amplitude=2.0), cases=smooth)
+    assert study.recorded_settings(given)["wall_amplitude"] == 2.0
+    new = dict(settings=StudySettings(n_grains=4).to_dict(), cases=smooth)
+    got = study.recorded_settings(new)
+    assert got["wall_amplitude"] is None and got["wall_fraction"] == StudySettings().wall_fraction
 
 
 def test_results_csv_regenerated_from_records(tmp_path):

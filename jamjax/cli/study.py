@@ -213,13 +213,20 @@ def study_cmd(
         help="p/E that packing is jammed to.",
         show_default="the paper's 1e-5",
     ),
+    wall_fraction: float | None = typer.Option(
+        None,
+        "--wall-fraction",
+        min=0.0,
+        help="Amplitude of the smoothing wall's oscillation, a fraction of the grain diameter (regular_smooth "
+        "grains; the paper gives no schedule).",
+        show_default="0.2 (jamjax.grains.WALL_FRACTION)",
+    ),
     wall_amplitude: float | None = typer.Option(
         None,
         "--wall-amplitude",
         min=0.0,
-        help="Amplitude of the smoothing wall's oscillation, subparticle diameters (regular_smooth grains; the "
-        "paper gives no schedule).",
-        show_default="0.5 (jamjax.grains.smooth_with_wall)",
+        help="The same amplitude in subparticle diameters, one value for every d_sp (replaces --wall-fraction).",
+        show_default="--wall-fraction of the grain diameter",
     ),
     seed: int = typer.Option(0, "--seed", help="Insertion and grain-building seed."),
     envelopes: Path | None = typer.Option(
@@ -265,7 +272,7 @@ def study_cmd(
     tl = [t.value for t in types] if types else None
     overrides = dict(n_grains=grains, rate=rate, ke_per_mass=ke_stop, phi_init=phi_init, damping_time=damping_time,
                      max_steps=max_steps, seed=seed, nu=nu, packing_n=packing_n, packing_p=packing_p,
-                     wall_amplitude=wall_amplitude)  # fmt: skip
+                     wall_fraction=wall_fraction, wall_amplitude=wall_amplitude)  # fmt: skip
     try:
         spec = _study.preset(preset.value, grain_types=tl, d_sps=d_sp or None, mus=mu or None,
                              realizations=realizations, **overrides)  # fmt: skip
@@ -277,8 +284,11 @@ def study_cmd(
             "`jamjax ct library`); or leave them out with --types regular_rough --types regular_smooth",
             param_hint="--envelopes",
         )
-    if wall_amplitude is not None and not any(c.grain_type == "regular_smooth" for c in spec.cases):
-        raise typer.BadParameter("only regular_smooth grains are smoothed by a wall", param_hint="--wall-amplitude")
+    if wall_amplitude is not None and wall_fraction is not None:
+        raise typer.BadParameter("give the wall's amplitude one way", param_hint="--wall-amplitude, --wall-fraction")
+    for value, hint in ((wall_amplitude, "--wall-amplitude"), (wall_fraction, "--wall-fraction")):
+        if value is not None and not any(c.grain_type == "regular_smooth" for c in spec.cases):
+            raise typer.BadParameter("only regular_smooth grains are smoothed by a wall", param_hint=hint)
     if scheduler is not None and executor != ExecutorKind.dask:
         raise typer.BadParameter("a scheduler address needs --executor dask", param_hint="--scheduler")
     folder = out if out is not None else Path("out") / f"study_{preset.value}"

@@ -26,6 +26,7 @@ from __future__ import annotations
 from jamjax._lazy import lazy_exports
 from jamjax.grains.bonds import bpm_bonds, packing_bonds
 from jamjax.grains.carve import (
+    WALL_FRACTION,
     Envelope,
     SDFEnvelope,
     SphereEnvelope,
@@ -33,6 +34,7 @@ from jamjax.grains.carve import (
     carve,
     monte_carlo_phi,
     smooth_with_wall,
+    wall_amplitude,
 )
 from jamjax.grains.library import LIBRARY_FORMAT, Grain, GrainLibrary, build_grain, build_library, exposed_mask
 from jamjax.grains.packing import (
@@ -66,6 +68,8 @@ __all__ = [
     "Envelope",
     "carve",
     "smooth_with_wall",
+    "wall_amplitude",
+    "WALL_FRACTION",
     "monte_carlo_phi",
     "exposed_mask",
     "Grain",

@@ -208,11 +208,24 @@ def carve(
 # ------------------------------------------------------------------------------------------------
 # 3. Smoothing: damped oscillation of a spherical wall
 # ------------------------------------------------------------------------------------------------
+#: the smoothing wall's default swing, a fraction of the grain diameter. The paper gives no schedule; this one
+#: reproduces Table 4's smooth-grain roundness and its frictionless smooth rows (docs/validation.md)
+WALL_FRACTION = 0.2
+
+
+def wall_amplitude(d_sp: float, fraction: float = WALL_FRACTION) -> float:
+    """The wall's swing in subparticle diameters for a grain of ``d_sp``: ``fraction`` of its diameter ``1/d_sp``."""
+    d = check_dsp(d_sp)
+    if not (isinstance(fraction, (int, float)) and math.isfinite(fraction) and 0.0 <= fraction < 0.5):
+        raise ValueError(f"the wall's fraction of the grain diameter must lie in [0, 0.5), got {fraction!r}")
+    return fraction / d
+
+
 def smooth_with_wall(
     points: np.ndarray,
     wall_radius: float,
     *,
-    amplitude: float = 0.5,
+    amplitude: float | None = None,
     periods: int = 4,
     decay_per_period: float = 0.25,
     period: float = 60.0,
@@ -227,10 +240,11 @@ def smooth_with_wall(
     Frictionless unit spheres (Hertz, ``ContactParams.from_material(E=1)``) inside a spherical wall of
     radius ``R_w(t) = wall_radius + amplitude * exp(-t/tau) cos(2 pi t / period)`` that pushes with
     the Hertz law of a sphere on a flat of the same material (overlap ``|x| + 1/2 - R_w``,
-    ``R_eff = 1/2``). The wall starts slack (``+amplitude``), squeezes the rough outer shell inward
-    on each inward swing (amplitude decaying by ``decay_per_period`` per period), then rests at
-    ``wall_radius`` for ``relax`` time units. A background viscous damping (time ``damping_time``)
-    removes the energy. Time unit ``sqrt(m / (E d))``; mass 1 per subparticle. Pairs come from a
+    ``R_eff = 1/2``). ``amplitude`` is in subparticle diameters; None swings the wall by
+    :data:`WALL_FRACTION` of the grain diameter ``2 wall_radius - 1``. The wall starts slack (``+amplitude``),
+    squeezes the rough outer shell inward on each inward swing (amplitude decaying by ``decay_per_period``
+    per period), then rests at ``wall_radius`` for ``relax`` time units. A background viscous damping
+    (time ``damping_time``) removes the energy. Time unit ``sqrt(m / (E d))``; mass 1 per subparticle. Pairs come from a
     ``scipy.spatial.cKDTree`` within 1.5 d, rebuilt every ``rebuild_every`` steps; where a subparticle
     moves more than 0.25 d in that time (a large ``amplitude``), those steps are rerun from the last
     rebuild with half the interval, so the pair list always holds every touching pair.
@@ -251,7 +265,10 @@ def smooth_with_wall(
     x0 = np.asarray(points, dtype=np.float64)
     if x0.ndim != 2 or x0.shape[1] != 3:
         raise ValueError(f"points must be (n, 3), got {x0.shape}")
-    if not (math.isfinite(amplitude) and 0.0 <= amplitude < wall_radius - 0.5):
+    if amplitude is None:
+        amplitude = WALL_FRACTION * (2.0 * wall_radius - 1.0)
+    ok = isinstance(amplitude, (int, float, np.floating)) and math.isfinite(amplitude)
+    if not (ok and 0.0 <= amplitude < wall_radius - 0.5):
         raise ValueError(
             f"amplitude must lie in [0, wall_radius - 1/2) = [0, {wall_radius - 0.5:g}), got {amplitude!r}"
         )

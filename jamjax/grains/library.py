@@ -42,6 +42,7 @@ from jamjax.grains.carve import (
     carve,
     monte_carlo_phi,
     smooth_with_wall,
+    wall_amplitude,
 )
 from jamjax.grains.packing import V_SP, Packing, check_dsp, default_packing_size, subparticle_packing
 
@@ -414,14 +415,15 @@ def build_grain(
         phi_G = packing.phi
     else:
         D = 1.0 / d
-        pts = smooth_with_wall(pts, D / 2.0 + 0.5, **(smooth_kw or {}))
+        smooth_kw = {"amplitude": wall_amplitude(d), **(smooth_kw or {})}  # the wall recorded as it ran
+        pts = smooth_with_wall(pts, D / 2.0 + 0.5, **smooth_kw)
         com = pts.mean(axis=0)
         phi_G = monte_carlo_phi(pts - com, D / 2.0 - 0.5, n_points=mc_points, seed=seed)
         prov.update(
             phi_rule="monte_carlo_sphere_D/2-1/2",
             mc_points=int(mc_points),
             wall_radius=D / 2.0 + 0.5,
-            smooth=dict(smooth_kw or {}),
+            smooth=dict(smooth_kw),
         )
     return Grain.from_points(pts, d, phi_G, provenance=prov)
 

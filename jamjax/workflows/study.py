@@ -49,6 +49,7 @@ import numpy as np
 from jamjax._io import TEMP_GLOB, jsonable, read_jsonl, write_atomic
 from jamjax.engine.config import Protocol
 from jamjax.engine.units import PAPER
+from jamjax.grains.carve import WALL_FRACTION
 from jamjax.workflows.provenance import machine_info
 
 if TYPE_CHECKING:
@@ -150,8 +151,10 @@ class StudySettings:
     #: subparticles of the packing a regular grain is carved from (None: ``default_packing_size(d_sp)``)
     packing_n: int | None = None
     packing_p: float | None = None  #: p/E that packing is jammed to (None: the packing protocol's, the paper's)
-    #: amplitude of the smoothing wall's oscillation, subparticle diameters, for ``regular_smooth`` grains (the
-    #: other types have no wall; None: :func:`jamjax.grains.smooth_with_wall`'s; the paper gives no schedule)
+    #: swing of the smoothing wall for ``regular_smooth`` grains (the other types have no wall), a fraction of
+    #: the grain diameter, so that one value serves every d_sp (:data:`jamjax.grains.WALL_FRACTION`)
+    wall_fraction: float = WALL_FRACTION
+    #: the same swing in subparticle diameters; when set it replaces ``wall_fraction``
     wall_amplitude: float | None = None
 
     def __post_init__(self) -> None:
@@ -179,6 +182,12 @@ class StudySettings:
                 and self.wall_amplitude >= 0
             ),
             f"wall_amplitude must be a finite number >= 0, got {self.wall_amplitude!r}",
+        )
+        _check(
+            isinstance(self.wall_fraction, (int, float))
+            and math.isfinite(self.wall_fraction)
+            and 0 <= self.wall_fraction < 0.5,
+            f"wall_fraction (of the grain diameter) must lie in [0, 0.5), got {self.wall_fraction!r}",
         )
         self.jam.check_dtype(self.dtype)
 
@@ -384,7 +393,7 @@ def build_case_library(
 ):
     """The grain library of ``case`` (cached in ``folder/libraries``): one regular grain (rough or
     smooth sphere envelope, carved from the packing ``settings.packing_n`` and ``packing_p`` say, smooth ones
-    by a wall of ``settings.wall_amplitude``), or every
+    by a wall of :func:`wall_swing`), or every
     CT envelope of ``envelopes`` carved at ``d_sp`` (irregular)."""
     from jamjax.grains import GrainLibrary, build_library, default_packing_size, packing_protocol, subparticle_packing
 
@@ -409,14 +418,21 @@ def build_case_library(
         lib = bpm_library(load_envelopes(envelopes), case.d_sp, seed=settings.seed, progress=progress)
     else:
         surface = "rough" if case.grain_type == "regular_rough" else "smooth"
-        kw = {}
-        if surface == "smooth" and settings.wall_amplitude is not None:
-            kw["smooth_kw"] = {"amplitude": float(settings.wall_amplitude)}
+        kw = {"smooth_kw": {"amplitude": wall_swing(settings, case.d_sp)}} if surface == "smooth" else {}
         lib = build_library(
             1, "sphere", d_sp=case.d_sp, surface=surface, seed=settings.seed, packing=packing, progress=progress, **kw
         )
     lib.save(path)  # GrainLibrary.save writes a temp file + os.replace
     return lib
+
+
+def wall_swing(settings: StudySettings, d_sp: float) -> float:
+    """The smoothing wall's swing, subparticle diameters, for a smooth grain of ``d_sp`` under ``settings``."""
+    from jamjax.grains import wall_amplitude
+
+    if settings.wall_amplitude is not None:
+        return float(settings.wall_amplitude)
+    return wall_amplitude(d_sp, settings.wall_fraction)
 
 
 def case_morphology(case: Case, settings: StudySettings, folder: Path, library) -> dict:
@@ -550,10 +566,19 @@ def _record(case: Case, out: CaseOutcome, wall: float) -> dict:
 # ----------------------------------------------------------------------------------------------
 # runner
 # ----------------------------------------------------------------------------------------------
+#: the smoothing wall's swing, subparticle diameters, of the studies written before ``wall_fraction`` existed
+LEGACY_WALL_AMPLITUDE = 0.5
+
+
 def recorded_settings(manifest: Mapping) -> dict:
     """A study manifest's settings, with the settings added since it was written at their defaults (which
-    is what it ran)."""
-    return {**json.loads(json.dumps(jsonable(StudySettings().to_dict()))), **manifest.get("settings", {})}
+    is what it ran). The one exception: a manifest with smooth grains written before ``wall_fraction``
+    existed, and no ``wall_amplitude``, ran the wall of that time, :data:`LEGACY_WALL_AMPLITUDE`."""
+    settings = dict(manifest.get("settings", {}))
+    smooth = any(c.get("grain_type") == "regular_smooth" for c in manifest.get("cases", []))
+    if smooth and "wall_fraction" not in settings and settings.get("wall_amplitude") is None:
+        settings["wall_amplitude"] = LEGACY_WALL_AMPLITUDE
+    return {**json.loads(json.dumps(jsonable(StudySettings().to_dict()))), **settings}
 
 
 def _check_manifest(folder: Path, spec: StudySpec) -> None:
