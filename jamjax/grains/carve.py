@@ -208,8 +208,9 @@ def carve(
 # ------------------------------------------------------------------------------------------------
 # 3. Smoothing: damped oscillation of a spherical wall
 # ------------------------------------------------------------------------------------------------
-#: the smoothing wall's default swing, a fraction of the grain diameter. The paper gives no schedule; this one
-#: reproduces Table 4's smooth-grain roundness and its frictionless smooth rows (docs/validation.md)
+#: the smoothing wall's default swing, a fraction of the grain diameter. The paper gives no schedule; near this
+#: one jamjax's smooth grains come closest to Table 4's roundness and its frictionless smooth rows
+#: (docs/validation.md)
 WALL_FRACTION = 0.2
 
 
