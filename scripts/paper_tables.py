@@ -523,6 +523,21 @@ def factor_sections(data: Path, paper: dict) -> list[str]:
     return (["## Factors measured with new jams", ""] + lines) if lines else []
 
 
+def beside_paper(rec: dict, p: dict | None) -> tuple[str, str, str, float | None]:
+    """A case's cells beside the paper's row ``p``: the paper's phi_J, jamjax's, their difference with its
+    standard error (both sides' spreads over their realizations), and the difference itself (None
+    where either side has none)."""
+    ok = rec["status"] == "ok"
+    ours = f"{rec['phi_j']:.3f} ± {_fmt(rec['phi_j_std'])} ({rec['n_jammed']})" if ok else "**not jammed**"
+    theirs = f"{p['phi_j']:.3f} ± {p['phi_j_std']:.3f} ({int(p['n_realizations'])})" if p else "–"
+    if not (ok and p):
+        return theirs, ours, "–", None
+    d = rec["phi_j"] - p["phi_j"]
+    ours_se = (rec["phi_j_std"] or 0) / math.sqrt(rec["n_jammed"])
+    se = math.hypot(ours_se, p["phi_j_std"] / math.sqrt(p["n_realizations"]))
+    return theirs, ours, f"{d:+.3f} ± {se:.3f}", d
+
+
 def default_wall_section(data: Path, paper: dict) -> list[str]:
     """The smooth rows at jamjax's default smoothing wall (:data:`jamjax.grains.WALL_FRACTION` of the grain
     diameter), gathered from every study kept in ``data`` (the main one, the extra ones, the factor levels)
@@ -560,15 +575,8 @@ def default_wall_section(data: Path, paper: dict) -> list[str]:
     diffs = []
     for (d, mu), (rec, where, n_grains) in sorted(rows.items(), key=lambda kv: (-kv[0][0], kv[0][1])):
         p = paper_row(paper, "regular_smooth", d, mu)
-        ok = rec["status"] == "ok"
-        ours = f"{rec['phi_j']:.3f} ± {_fmt(rec['phi_j_std'])} ({rec['n_jammed']})" if ok else "**not jammed**"
-        theirs = f"{p['phi_j']:.3f} ± {p['phi_j_std']:.3f} ({int(p['n_realizations'])})" if p else "–"
-        diff = "–"
-        if ok and p:
-            dd = rec["phi_j"] - p["phi_j"]
-            se = math.hypot((rec["phi_j_std"] or 0) / math.sqrt(rec["n_jammed"]),
-                            p["phi_j_std"] / math.sqrt(p["n_realizations"]))  # fmt: skip
-            diff = f"{dd:+.3f} ± {se:.3f}"
+        theirs, ours, diff, dd = beside_paper(rec, p)
+        if dd is not None:
             diffs.append(dd)
         m, det = rec["morphology"], rec.get("details") or {}
         sub = det.get("subparticles")
@@ -667,18 +675,12 @@ def report(data: Path) -> str:
     diffs = []
     for rec in sorted(records.values(), key=lambda r: (r["grain_type"], -r["d_sp"], r["mu"])):
         p = paper_row(paper, rec["grain_type"], rec["d_sp"], rec["mu"])
-        ok = rec["status"] == "ok"
-        ours = f"{rec['phi_j']:.3f} ± {_fmt(rec['phi_j_std'])} ({rec['n_jammed']})" if ok else "**not jammed**"
-        theirs = f"{p['phi_j']:.3f} ± {p['phi_j_std']:.3f} ({int(p['n_realizations'])})" if p else "–"
-        diff = mc = "–"
-        if ok and p:
-            d = rec["phi_j"] - p["phi_j"]
-            se = math.hypot((rec["phi_j_std"] or 0) / math.sqrt(rec["n_jammed"]),
-                            p["phi_j_std"] / math.sqrt(p["n_realizations"]))  # fmt: skip
-            diff = f"{d:+.3f} ± {se:.3f}"
-            diffs.append((rec, d, se))
+        theirs, ours, diff, d = beside_paper(rec, p)
+        mc = "–"
+        if d is not None:
+            diffs.append(d)
         f = phis.get(library_key(rec))
-        if ok and f:
+        if rec["status"] == "ok" and f:
             mc = f"{rec['phi_j'] * f['eqn3'] / f['mc']:.3f}"
         m = rec["morphology"]
         det, G = rec.get("details") or {}, manifest["settings"]["n_grains"]
@@ -692,8 +694,7 @@ def report(data: Path) -> str:
         )
     lines.append("")
     if diffs:
-        mean = sum(d for _, d, _ in diffs) / len(diffs)
-        lines += [f"Mean of jamjax − paper over the {len(diffs)} rows: {mean:+.3f}.", ""]
+        lines += [f"Mean of jamjax − paper over the {len(diffs)} rows: {sum(diffs) / len(diffs):+.3f}.", ""]
     if phis:
         lines += ["phi_G of the rough grains (eqn (3), the packing fraction of the subparticle packing, against Monte "
                   "Carlo within D/2 − 1/2), and the factor it would put on phi_J:", ""]  # fmt: skip
