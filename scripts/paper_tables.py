@@ -543,21 +543,20 @@ def default_wall_section(data: Path, paper: dict) -> list[str]:
     diameter), gathered from every study kept in ``data`` (the main one, the extra ones, the factor levels)
     whose wall swung by that amplitude at the row's d_sp: the same grain as the default builds."""
     from jamjax.grains import WALL_FRACTION, wall_amplitude
-    from jamjax.workflows.study import read_records, recorded_settings
+    from jamjax.workflows.study import read_records, recorded_settings, wall_swing
 
     folders = [(f, None) for f in study_folders(data)] + [
         (lv, f"{fd.name}/{lv.name}")
         for fd in sorted((data / "factors").glob("*")) if fd.is_dir()
         for lv in sorted(fd.iterdir(), key=lambda p: _level_key(p.name)) if (lv / "cases.jsonl").is_file()
     ]  # fmt: skip
-    rows: dict = {}  # (d_sp, mu) -> (record, where)
+    rows: dict = {}  # (d_sp, mu) -> (record, where, grains per box)
     for folder, where in folders:
         st = recorded_settings(json.loads((folder / "study.json").read_text()))
         for rec in read_records(folder).values():
             if rec["grain_type"] != "regular_smooth" or (rec["d_sp"], rec["mu"]) in rows:
                 continue
-            swing = st["wall_amplitude"]
-            swing = wall_amplitude(rec["d_sp"], st["wall_fraction"]) if swing is None else swing
+            swing = wall_swing(rec["d_sp"], st["wall_fraction"], st["wall_amplitude"])
             if math.isclose(swing, wall_amplitude(rec["d_sp"]), rel_tol=1e-9):
                 rows[(rec["d_sp"], rec["mu"])] = (rec, where or "the main table", st["n_grains"])
     if not rows:

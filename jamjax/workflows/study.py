@@ -418,7 +418,8 @@ def build_case_library(
         lib = bpm_library(load_envelopes(envelopes), case.d_sp, seed=settings.seed, progress=progress)
     else:
         surface = "rough" if case.grain_type == "regular_rough" else "smooth"
-        kw = {"smooth_kw": {"amplitude": wall_swing(settings, case.d_sp)}} if surface == "smooth" else {}
+        swing = wall_swing(case.d_sp, settings.wall_fraction, settings.wall_amplitude)
+        kw = {"smooth_kw": {"amplitude": swing}} if surface == "smooth" else {}
         lib = build_library(
             1, "sphere", d_sp=case.d_sp, surface=surface, seed=settings.seed, packing=packing, progress=progress, **kw
         )
@@ -426,13 +427,12 @@ def build_case_library(
     return lib
 
 
-def wall_swing(settings: StudySettings, d_sp: float) -> float:
-    """The smoothing wall's swing, subparticle diameters, for a smooth grain of ``d_sp`` under ``settings``."""
-    from jamjax.grains import wall_amplitude
+def wall_swing(d_sp: float, wall_fraction: float, wall_amplitude: float | None) -> float:
+    """The smoothing wall's swing, subparticle diameters, for a smooth grain of ``d_sp`` under a study's
+    ``wall_fraction`` and ``wall_amplitude`` settings (the amplitude, when set, replaces the fraction)."""
+    from jamjax.grains import wall_amplitude as fraction_to_amplitude
 
-    if settings.wall_amplitude is not None:
-        return float(settings.wall_amplitude)
-    return wall_amplitude(d_sp, settings.wall_fraction)
+    return float(wall_amplitude) if wall_amplitude is not None else fraction_to_amplitude(d_sp, wall_fraction)
 
 
 def case_morphology(case: Case, settings: StudySettings, folder: Path, library) -> dict:
