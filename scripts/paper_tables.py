@@ -31,7 +31,10 @@ LAMMPS beside jamjax (``--lammps STUDY``, the ``lammps`` extra): every case of t
 one record per realization appended to ``--data/lammps_rigid.jsonl`` (``lammps_bonded.jsonl`` with
 ``--bonded``: the paper's bonded grains) as it finishes (a killed run resumes where it stopped);
 ``--lammps STUDY=FACTOR/LEVEL`` keeps them with a factor level's records instead; ``--only GRAIN/D_SP[/MU]``
-limits and orders the cases, ``--lammps-realizations`` the realizations.
+limits and orders the cases, ``--lammps-realizations`` the realizations. A study whose library files are gone
+(they stay in its folder under ``out/``; the records here keep only study.json and cases.jsonl) has each grain
+built again from its settings and checked against its record (:func:`rebuilt_library`): a folder holding a
+study's two record files runs as it is, and a grain that is not rebuilt identically is refused.
 
     LD_LIBRARY_PATH=$PWD/.venv/lib .venv/bin/python scripts/paper_tables.py --lammps out/study_t34 --only rough/0.2
 """
@@ -309,9 +312,9 @@ def run_lammps(
     libs: dict = {}
     for k, (case, r) in enumerate(todo):
         path = study / "libraries" / f"{case.library_key}.npz"
-        if not path.is_file():
-            raise SystemExit(f"{path} is missing: --lammps needs the study's library files")
-        lib = libs.setdefault(path, GrainLibrary.load(path))
+        if path not in libs:
+            libs[path] = GrainLibrary.load(path) if path.is_file() else rebuilt_library(study, manifest, case)
+        lib = libs[path]
         system = System(n=st["n_grains"], mu=case.mu, dtype=st["dtype"], nu=st["nu"])
         if bonded:
             check_substeps(data, case.library_key, lib, system, protocol)
@@ -325,6 +328,24 @@ def run_lammps(
         print(f"[{k + 1}/{len(todo)}] {case.key} r{r}: phi_J {res.phi_J:.4f} ({res.reason}, {res.steps:,} steps, "
               f"{res.wall_s:.0f} s)", file=sys.stderr)  # fmt: skip
     return len(todo)
+
+
+def rebuilt_library(study: Path, manifest: dict, case) -> object:
+    """The library of ``case`` that ``study`` lacks (its files under ``out/`` are not kept with the records),
+    built again from the study's settings and checked against its record
+    (:func:`jamjax.workflows.study.rebuild_case_library`)."""
+    from jamjax.workflows.study import StudySettings, read_records, rebuild_case_library, recorded_settings
+
+    rec = read_records(study).get(case.key)
+    if rec is None:
+        raise SystemExit(f"{study} has no record of {case.key}: nothing to check a rebuilt library against")
+    print(f"{case.library_key}: no library file in {study}; building it again from the study's settings",
+          file=sys.stderr)  # fmt: skip
+    try:
+        settings = StudySettings.from_dict(recorded_settings(manifest))
+        return rebuild_case_library(case, settings, study, rec, progress=True)
+    except ValueError as exc:
+        raise SystemExit(f"--lammps {study}: {exc}") from None
 
 
 def check_substeps(data: Path, key: str, library, system, protocol) -> None:

@@ -213,8 +213,33 @@ def test_lammps_rows_run_resume_and_refuse(pt, tmp_path):
         pt.run_lammps(main, data, only=[("regular_smooth", 0.2)], progress=False)
     (main / "libraries" / f"{Case('regular_rough', 0.2, 0.2, 2).library_key}.npz").unlink()
     (data / "lammps_rigid.jsonl").unlink()
-    with pytest.raises(SystemExit, match="library files"):
+    with pytest.raises(SystemExit, match="no record of"):  # a lost library is rebuilt only against a record
         pt.run_lammps(main, data, progress=False)
+
+
+def test_lammps_rebuilds_a_lost_library_only_as_the_recorded_grain(pt, tmp_path, monkeypatch):
+    import jamjax.grains as grains
+    from jamjax.workflows.study import Case, StudySettings, build_case_library, case_morphology
+
+    monkeypatch.setattr(grains, "subparticle_packing", lambda n, seed=0, protocol=None, progress=False:
+                        grains.lattice_packing(6, "fcc", jitter=0.05, seed=seed))  # fmt: skip
+    case = Case("regular_rough", 0.25, 0.2, 3)
+    study = _study(tmp_path / "s", [("regular_rough", 0.25, 0.2, (0.5,) * 3)], packing_n=900, px_per_grain=120.0)
+    manifest = json.loads((study / "study.json").read_text())
+    st = StudySettings(n_grains=4, packing_n=900, px_per_grain=120.0)
+    lib = build_case_library(case, st, tmp_path / "elsewhere")  # the grain the study jammed, as its record says
+    rec = dict(key=case.key, status="ok", morphology=case_morphology(case, st, tmp_path / "elsewhere", lib),
+               details=dict(subparticles=[4 * lib[0].n] * 3))  # fmt: skip
+    with pytest.raises(SystemExit, match="no record of"):
+        pt.rebuilt_library(study, manifest, case)
+    (study / "cases.jsonl").write_text(json.dumps(rec) + "\n")
+    assert pt.rebuilt_library(study, manifest, case).fingerprint == lib.fingerprint
+    for f in (study / "libraries").iterdir():
+        f.unlink()
+    rec["morphology"]["roundness"] += 1e-12
+    (study / "cases.jsonl").write_text(json.dumps(rec) + "\n")
+    with pytest.raises(SystemExit, match="roundness.*recorded.*rebuilt"):
+        pt.rebuilt_library(study, manifest, case)
 
 
 def test_only_names_a_grain_a_d_sp_and_perhaps_a_mu(pt):

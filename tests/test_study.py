@@ -234,6 +234,48 @@ def test_the_grain_packings_settings_reach_the_packing(tmp_path, monkeypatch):
         study.build_case_library(Case("irregular", 0.25, 0.0, 1), StudySettings(packing_n=900), tmp_path / "c", "x")
 
 
+def test_a_lost_library_is_rebuilt_only_as_the_grain_its_record_jammed(tmp_path, monkeypatch):
+    import jamjax.grains as grains
+
+    jitter = {"value": 0.05}  # the packing the grain is carved from; changed below to stand for another build
+
+    def packing(n, seed=0, protocol=None, progress=False):
+        return grains.lattice_packing(6, "fcc", jitter=jitter["value"], seed=seed)
+
+    monkeypatch.setattr(grains, "subparticle_packing", packing)
+    st = StudySettings(n_grains=4, packing_n=900, px_per_grain=120.0)
+    case, folder = Case("regular_rough", 0.25, 0.0, 1), tmp_path / "s"
+    lib = study.build_case_library(case, st, folder)
+    morph = study.case_morphology(case, st, folder, lib)
+    record = {"morphology": json.loads(json.dumps(morph)), "details": {"subparticles": [4 * lib[0].n]}}
+    files = sorted((folder / "libraries").iterdir())
+    with pytest.raises(ValueError, match="nothing to rebuild"):
+        study.rebuild_case_library(case, st, folder, record)
+    for f in files:
+        f.unlink()
+    again = study.rebuild_case_library(case, st, folder, record)
+    assert again.fingerprint == lib.fingerprint and sorted((folder / "libraries").iterdir()) == files
+    for f in files:
+        f.unlink()
+    jitter["value"] = 0.06  # another packing: another grain, refused and not left behind
+    with pytest.raises(ValueError, match="not the grain the study jammed.*roughness"):
+        study.rebuild_case_library(case, st, folder, record)
+    assert list((folder / "libraries").iterdir()) == []
+    jitter["value"] = 0.05
+    fewer = {**record, "details": {"subparticles": [4 * lib[0].n - 4]}}
+    with pytest.raises(ValueError, match="subparticles per grain"):
+        study.rebuild_case_library(case, st, folder, fewer)
+
+
+def test_settings_read_back_from_a_manifest():
+    st = StudySettings(n_grains=7, wall_amplitude=1.5, packing_p=1e-4).with_overrides(rate=3e-5)
+    assert StudySettings.from_dict(json.loads(json.dumps(st.to_dict()))) == st
+    old = {"settings": {"n_grains": 7}, "cases": [{"grain_type": "regular_smooth"}]}  # before wall_fraction
+    assert StudySettings.from_dict(study.recorded_settings(old)).wall_amplitude == study.LEGACY_WALL_AMPLITUDE
+    with pytest.raises(ValueError, match="unknown study settings"):
+        StudySettings.from_dict({"n_grain": 7})
+
+
 def test_the_wall_amplitude_reaches_the_smoothing_of_smooth_grains(tmp_path, monkeypatch):
     import jamjax.grains as grains
 

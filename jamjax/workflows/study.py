@@ -73,6 +73,7 @@ __all__ = [
     "run_case",
     "plot_study",
     "build_case_library",
+    "rebuild_case_library",
     "case_morphology",
     "run_and_plot",
     "TABLE2",
@@ -203,6 +204,16 @@ class StudySettings:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> StudySettings:
+        """The settings :meth:`to_dict` wrote (a manifest's: read it with :func:`recorded_settings`)."""
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        _check(not unknown, f"unknown study settings {sorted(unknown)}")
+        kw = dict(d)
+        if isinstance(kw.get("jam"), Mapping):
+            kw["jam"] = Protocol(**kw["jam"])
+        return cls(**kw)
 
 
 @dataclasses.dataclass
@@ -424,6 +435,40 @@ def build_case_library(
             1, "sphere", d_sp=case.d_sp, surface=surface, seed=settings.seed, packing=packing, progress=progress, **kw
         )
     lib.save(path)  # GrainLibrary.save writes a temp file + os.replace
+    return lib
+
+
+#: what a rebuilt library must reproduce of a case's record to be the grain that case jammed
+_GRAIN_IDENTITY = ("sphericity", "roundness", "roughness")
+
+
+def rebuild_case_library(case: Case, settings: StudySettings, folder: Path, record: Mapping, progress: bool = False):
+    """Build the missing library of ``case`` again from ``settings`` and check it is the grain ``record``
+    (the case's ``cases.jsonl`` record) jammed: its morphology equal to the record's, number for number,
+    and (a single-grain library) as many subparticles per grain. A regular grain is carved from a packing
+    the engine jams, and a packing is chaotic in the engine's arithmetic, so a packing built again by
+    another engine build or on another machine carves another grain; then the rebuilt library is removed
+    (it would otherwise stand in for the study's grain) and :class:`ValueError` says so."""
+    folder = Path(folder)
+    path = _library_path(folder, case)
+    if path.is_file():
+        raise ValueError(f"{path} exists: nothing to rebuild")
+    lib = build_case_library(case, settings, folder, progress=progress)
+    morph = case_morphology(case, settings, folder, lib)
+    was = record.get("morphology") or {}
+    diff = {k: (was.get(k), morph[k]) for k in _GRAIN_IDENTITY if was.get(k) != morph[k]}
+    subs = (record.get("details") or {}).get("subparticles") or []
+    if subs and len(lib) == 1 and subs[0] != settings.n_grains * lib[0].n:  # one grain: all of a box's grains
+        diff["subparticles per grain"] = (subs[0] / settings.n_grains, lib[0].n)
+    if diff:
+        path.unlink()
+        path.with_suffix(".morph.json").unlink(missing_ok=True)
+        said = "; ".join(f"{k} {a!r} recorded, {b!r} rebuilt" for k, (a, b) in diff.items())
+        raise ValueError(
+            f"{case.library_key}: the library built again is not the grain the study jammed ({said}); the packing "
+            "it is carved from was built again differently (another engine build or machine): use the study's "
+            "own library files"
+        )
     return lib
 
 
