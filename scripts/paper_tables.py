@@ -426,7 +426,9 @@ def lammps_section(data: Path, records: dict, level: str | None = None) -> list[
         version = ", ".join(str(v) for v in sorted({v["lammps_version"] for v in lam.values()}))
         flag = " --bonded" if model == "bonded" else ""
         lines += [f"Measured on {machines or 'unknown'}, LAMMPS version {version}, one MPI rank."
-                  " To rerun (appends what is missing):", "", "```bash",
+                  " To rerun (appends what is missing; a study folder that is gone: put its `study.json` and "
+                  "`cases.jsonl` from these records back in `out/`, and its grains are built again and checked "
+                  "against them):", "", "```bash",
                   *(f"LD_LIBRARY_PATH=$PWD/.venv/lib .venv/bin/python scripts/paper_tables.py --lammps out/{s}"
                     + (f"={level}" if level else "") + flag for s in studies), "```", ""]  # fmt: skip
     sub = data / "bond_substeps.json"  # checked before the first bonded jam, kept if that jam never ended
