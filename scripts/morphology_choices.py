@@ -624,11 +624,10 @@ def main(argv: list[str] | None = None) -> int:
         done = {r["key"] for r in doc["records"]}
 
         def run(todo: list[Choice]) -> None:
-            from rich.console import Console
-            from rich.progress import Progress
+            from jamjax._progress import progress_bar
 
             jobs = [(c, gk) for c in todo for gk in grains if f"{c.key}/{gk}" not in done]
-            with Progress(console=Console(stderr=True), disable=not a.progress) as bar:
+            with progress_bar(enabled=a.progress) as bar:
                 task = bar.add_task("morphology choices", total=len(jobs))
                 for c, gk in jobs:
                     t = time.perf_counter()

@@ -14,6 +14,7 @@ import math
 import numpy as np
 import pytest
 
+import jamjax._progress
 from jamjax.engine import Protocol, System
 from jamjax.lammps.run import PressureController
 
@@ -243,12 +244,12 @@ def test_lammps_jam_prints_progress_lines_to_a_log(monkeypatch, capsys):
     from jamjax.lammps import run
 
     # pytest's captured stderr is not a terminal, as a log file: plain lines, not a live bar
-    monkeypatch.setattr(run, "LOG_EVERY_S", 0.0)
+    monkeypatch.setattr(jamjax._progress, "LOG_EVERY_S", 0.0)
     res = run.jam_spheres(System(n=64, mu=0.2), dataclasses.replace(_FAST, max_steps=200), 0, seed=1, progress=True)
-    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("LAMMPS spheres r0: step ")]
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("LAMMPS spheres r0 ")]
     assert len(lines) >= 10, lines
-    steps = [int(ln.split("step ")[1].split(",")[0].replace(",", "")) for ln in lines]
-    phis = [float(ln.split("phi ")[1].split(",")[0]) for ln in lines]
+    steps = [int(ln.split("step ")[1].split()[0].replace(",", "")) for ln in lines]
+    phis = [float(ln.split("phi ")[1].split()[0]) for ln in lines]
     assert steps == sorted(steps) and steps[-1] <= res.steps == 200
     assert phis == sorted(phis) and phis[-1] > 0.3  # compressing from phi_init 0.3, nothing jammed yet
 

@@ -103,15 +103,9 @@ def grains_build_cmd(
         raise typer.BadParameter(str(exc), param_hint="--packing-n") from exc
     except (RuntimeError, OSError) as exc:
         fail(exc)
-    from rich.console import Console
-    from rich.progress import track
+    from jamjax._progress import track
 
-    steps = track(
-        range(n_grains),
-        description=f"building {surface} grains",
-        disable=not progress,
-        console=Console(stderr=True),
-    )
+    steps = track(range(n_grains), f"building {surface} grains", enabled=progress)
     try:
         grains = [
             _g.build_grain(envs[k], d_sp, surface.value, seed=seed + k, packing=packings[k], name=f"grain_{k}")

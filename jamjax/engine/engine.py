@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -1062,15 +1061,9 @@ class _Progress:
     def __init__(self, total: int, enabled: bool, unit: str = "steps"):
         self.enabled = enabled
         if enabled:
-            from rich.console import Console
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
+            from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+            from jamjax._progress import progress_bar
 
             count = MofNCompleteColumn() if unit == "jobs" else TextColumn("step {task.completed:,}")
             cols = [TextColumn("[bold]jamming"), BarColumn(), count, TextColumn("phi {task.fields[phi]}"),
@@ -1078,7 +1071,7 @@ class _Progress:
                     TimeElapsedColumn()]  # fmt: skip
             if unit == "jobs":
                 cols.append(TimeRemainingColumn())
-            self.p = Progress(*cols, console=Console(file=sys.stderr), transient=False)
+            self.p = progress_bar(*cols, transient=False)
             self.total = total
 
     def __enter__(self):

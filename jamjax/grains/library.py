@@ -453,12 +453,9 @@ def build_library(
     else:
         packs = [packing] * int(n_grains)
         centres = [rng.uniform(0, 1, 3) * packing.box if n_grains > 1 else None for _ in range(int(n_grains))]
-    from rich.console import Console
-    from rich.progress import track
+    from jamjax._progress import track
 
-    steps = track(  # on stderr, like every jamjax progress bar: stdout keeps the result
-        range(int(n_grains)), description="building grains", disable=not progress, console=Console(stderr=True)
-    )
+    steps = track(range(int(n_grains)), "building grains", enabled=progress)  # on stderr: stdout keeps the result
     grains = [
         build_grain(envs[k], d_sp, surface, seed=seed + k, packing=packs[k], centre=centres[k], name=f"grain_{k}", **kw)
         for k in steps

@@ -108,8 +108,6 @@ CONTROLLERS = ("jamjax", "paper")
 #: contacts at p*) is unstable for the beam bonds' fastest modes (:func:`bonded_grain_stable` finds the
 #: fewest substeps that hold; the paper-tables report records it), and this leaves a margin above that
 BOND_SUBSTEPS = 8
-#: seconds between the progress lines a jam prints when stderr is not a terminal
-LOG_EVERY_S = 300.0
 _CMDARGS = ["-log", "none", "-screen", "none", "-nocite"]
 _LAMMPS: Any = None
 
@@ -570,22 +568,22 @@ def _run_jam(
     releases = 0  # hold -> moving transitions (an axis left the band after the box was held)
     p, ke, ke_atoms = [0.0, 0.0, 0.0], 0.0, 0.0
     bar = None
-    # a live bar on a terminal; elsewhere (a log file) rich would print only once the jam ends, so a
-    # plain line every LOG_EVERY_S seconds instead
-    if progress and sys.stderr.isatty():
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+    if progress:
+        from rich.progress import BarColumn, TextColumn, TimeElapsedColumn
 
-        bar = Progress(
+        from jamjax._progress import progress_bar
+
+        bar = progress_bar(
             TextColumn(f"[bold]LAMMPS {label}"),
             BarColumn(),
             TextColumn("step {task.completed:,}"),
             TextColumn("phi {task.fields[phi]:.4f}"),
             TextColumn("p/p* {task.fields[pr]:.3f}"),
+            TextColumn("KE/mass {task.fields[ke]:.2e}"),
             TimeElapsedColumn(),
         )
         bar.__enter__()
-        task = bar.add_task("jam", total=max_steps, phi=0.0, pr=0.0)
-    t_bar = time.perf_counter()
+        task = bar.add_task("jam", total=max_steps, phi=0.0, pr=0.0, ke=0.0)
     t0 = time.perf_counter()
     try:
         while step < max_steps:
@@ -616,15 +614,9 @@ def _run_jam(
                 if controller.jammed(p, ke):
                     done = True
                     break
-            now = time.perf_counter()
-            if progress and now - t_bar > (0.5 if bar is not None else LOG_EVERY_S):
-                t_bar = now
+            if bar is not None:
                 phi, pr = solid_volume / (box[0] * box[1] * box[2]), sum(p) / 3.0 / controller.p_target
-                if bar is not None:
-                    bar.update(task, completed=step, phi=phi, pr=pr)
-                else:
-                    print(f"LAMMPS {label}: step {step:,}, phi {phi:.4f}, p/p* {pr:.3f}, "
-                          f"KE/mass {ke / total_mass:.2e}, {now - t0:.0f} s", file=sys.stderr, flush=True)  # fmt: skip
+                bar.update(task, completed=step, phi=phi, pr=pr, ke=ke / total_mass)
     finally:
         if bar is not None:
             bar.__exit__(None, None, None)

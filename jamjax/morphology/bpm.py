@@ -441,10 +441,9 @@ def measure_library(
         grains = library_grains(library)
     it: Any = grains
     if progress:
-        from rich.console import Console
-        from rich.progress import track
+        from jamjax._progress import track
 
-        it = track(grains, description="morphology", console=Console(stderr=True))
+        it = track(grains, "morphology")
     out = [
         measure_grain(g, px_per_grain=px_per_grain, px_per_dsp=px_per_dsp, orientation=orientation, params=params)
         for g in it

@@ -699,17 +699,11 @@ def run_study(
         return records
     executor = executor if executor is not None else LocalExecutor()
 
-    from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    bar = Progress(
+    from jamjax._progress import progress_bar
+
+    bar = progress_bar(
         TextColumn("[bold]study {task.fields[name]}"),
         BarColumn(),
         MofNCompleteColumn(),
@@ -717,8 +711,7 @@ def run_study(
         TimeElapsedColumn(),
         TextColumn("eta"),
         TimeRemainingColumn(),
-        console=Console(stderr=True),
-        disable=not progress,
+        enabled=progress,
     )
     with bar:
         task = bar.add_task("study", total=len(todo), name=spec.name, case="")
